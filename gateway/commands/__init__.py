@@ -1,0 +1,10 @@
+"""Subcommands of `wmsn-gateway`, one module each (see gateway/cli.py)."""
+
+from __future__ import annotations
+
+# Modules listed here are imported by gateway.cli; each defines register(subparsers).
+COMMAND_MODULES: tuple[str, ...] = ("demo",)
+
+
+class CommandError(Exception):
+    """A problem the user can fix; printed as one sentence, exit code 2."""
