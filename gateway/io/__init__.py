@@ -1,0 +1,1 @@
+"""The imperative shell: serial port, captures, the results store."""
