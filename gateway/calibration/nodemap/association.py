@@ -1,0 +1,136 @@
+"""ID association: give the unidentified points of a vision map the IDs of an ID map (thesis 3.1.3).
+
+`associate_thesis` is the thesis' algorithm: centroids aligned, rotation searched in 1-degree
+steps, the reflected ID map tried too, the smaller sum of squared closest-pair distances wins
+(pre-registration), then ICP (rotation + translation on closest pairs) refines it.
+
+`associate_anchored` is ours: the node itself is at the origin of its vision map and is a known
+member of its ID map, so the maps are registered about that fixed point instead of the
+centroids (which differ whenever the two maps cover different areas, e.g. at the border); the
+rotation search uses a robust, truncated cost on a 5-degree grid (ICP converges from within a
+few degrees), then ICP with a gate.
+
+Both return, for each vision point, the index into the ID map's members it is associated with,
+or -1. Each ID is given to at most one vision point (the closest) and never to the node itself.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+from scipy.spatial import cKDTree
+
+from gateway.calibration.nodemap.merge import fit_transform
+
+FloatArray = npt.NDArray[np.float64]
+IntArray = npt.NDArray[np.int64]
+
+_MIRROR = np.array([[1.0, 0.0], [0.0, -1.0]])
+
+
+def _rotations(step_deg: float) -> FloatArray:
+    """(R, 2, 2) rotations, then the same rotations composed with the mirror x, y -> x, -y."""
+    th = np.deg2rad(np.arange(0.0, 360.0, step_deg))
+    c, s = np.cos(th), np.sin(th)
+    rots = np.stack([np.stack([c, -s], axis=1), np.stack([s, c], axis=1)], axis=1)
+    return np.concatenate([rots, rots @ _MIRROR], axis=0)
+
+
+_ROT_1DEG = _rotations(1.0)
+_ROT_5DEG = _rotations(5.0)
+
+
+def _unique_assignment(
+    dist: FloatArray, nearest: IntArray, gate: float, self_index: int
+) -> IntArray:
+    """Keep each ID for its closest vision point only; drop pairs beyond gate and the node itself."""
+    out = np.where((dist < gate) & (nearest != self_index), nearest, -1)
+    order = np.argsort(dist)
+    taken: set[int] = set()
+    for v in order:
+        t = int(out[v])
+        if t < 0:
+            continue
+        if t in taken:
+            out[v] = -1
+        else:
+            taken.add(t)
+    return out.astype(np.int64)
+
+
+def _icp(
+    id_xy: FloatArray,
+    vis: FloatArray,
+    *,
+    iterations: int,
+    gate: float,
+    fixed: FloatArray | None = None,
+) -> FloatArray:
+    """Rigid ICP moving id_xy (M, 2) onto vis (K, 2); returns the moved id_xy.
+
+    fixed, when given, is the ID map's point known to lie at the vision map's origin; it is
+    kept in every fit as a heavily weighted pair.
+    """
+    cur = id_xy
+    tree_prev: IntArray | None = None
+    for _ in range(iterations):
+        tree = cKDTree(cur)
+        d, nn = tree.query(vis)
+        keep = d < gate
+        if keep.sum() < 2:
+            break
+        src = cur[nn[keep]]
+        dst = vis[keep]
+        w = np.ones(int(keep.sum()))
+        if fixed is not None:
+            src = np.vstack([src, fixed[None, :]])
+            dst = np.vstack([dst, np.zeros((1, 2))])
+            w = np.append(w, float(len(w)))
+        t = fit_transform(src, dst, scale=False, reflection=False, weights=w)
+        cur = t.apply(cur)
+        if fixed is not None:
+            fixed = t.apply(fixed[None, :])[0]
+        if tree_prev is not None and np.array_equal(tree_prev, nn):
+            break
+        tree_prev = nn
+    return cur
+
+
+def associate_thesis(
+    id_xy: FloatArray, vis: FloatArray, self_index: int = 0, unit: float = 1.0
+) -> IntArray:
+    """Thesis 3.1.3: id_xy (M, 2) ID map, vis (K, 2) vision map -> (K,) ID-map indices or -1."""
+    if vis.shape[0] == 0 or id_xy.shape[0] < 2:
+        return np.full(vis.shape[0], -1, dtype=np.int64)
+    centred = id_xy - id_xy.mean(axis=0) + vis.mean(axis=0)
+    c = vis.mean(axis=0)
+    moved = (centred - c)[None, :, :] @ _ROT_1DEG.transpose(0, 2, 1) + c  # (R, M, 2)
+    d2 = ((vis[None, :, None, :] - moved[:, None, :, :]) ** 2).sum(axis=3)  # (R, K, M)
+    cost = d2.min(axis=2).sum(axis=1)
+    best = moved[int(np.argmin(cost))]
+    refined = _icp(best, vis, iterations=30, gate=np.inf)
+    d, nn = cKDTree(refined).query(vis)
+    return _unique_assignment(d, nn.astype(np.int64), np.inf, self_index)
+
+
+def associate_anchored(
+    id_xy: FloatArray,
+    vis: FloatArray,
+    self_index: int = 0,
+    unit: float = 1.0,
+) -> IntArray:
+    """Ours: registration about the node itself; id_xy (M, 2), vis (K, 2) -> (K,) indices or -1."""
+    if vis.shape[0] == 0 or id_xy.shape[0] < 2:
+        return np.full(vis.shape[0], -1, dtype=np.int64)
+    centred = id_xy - id_xy[self_index]
+    reach = float(np.linalg.norm(vis, axis=1).max()) + 0.5 * unit
+    near = np.linalg.norm(centred, axis=1) <= reach
+    cand = centred[near]
+    moved = cand[None, :, :] @ _ROT_5DEG.transpose(0, 2, 1)  # (R, M', 2)
+    d2 = ((vis[None, :, None, :] - moved[:, None, :, :]) ** 2).sum(axis=3)
+    cost = np.minimum(d2.min(axis=2), (0.5 * unit) ** 2).sum(axis=1)
+    r = int(np.argmin(cost))
+    start = centred @ _ROT_5DEG[r].T
+    refined = _icp(start, vis, iterations=20, gate=0.6 * unit, fixed=start[self_index].copy())
+    d, nn = cKDTree(refined).query(vis)
+    return _unique_assignment(d, nn.astype(np.int64), 0.45 * unit, self_index)

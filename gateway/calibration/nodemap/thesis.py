@@ -1,0 +1,68 @@
+"""The thesis' location calibration (chapters 2.2 and 3), reproduced as written.
+
+1. Local maps (3.1): ID map by classical MDS over 2-hop shortest-path distances, with the
+   "optional refinement step" that 3.1.2 lists as step 4 of ID map generation (SMACOF here),
+   vision map, ID association by 1-degree pre-registration with reflection, then ICP.
+2. Validation (3.2): Procrustes against neighbours' maps, good when the MSE < 1 r^2.
+3. Merging (3.3): base = lowest id that validates (else the nearest good neighbour); merge the
+   good map with the most unknown IDs and >= 3 common IDs by the best similarity transform
+   (rotation or reflection, scale, translation), until nothing is left to add.
+
+Headings: the thesis takes them from a compass (assumption 2). With compass readings they are
+reported as given; without, a merged node's heading is the rotation of its merge transform
+(its local map is in its own orientation) and is unknown (NaN) for nodes never merged or
+merged through a reflection. Nodes in no good local map stay unplaced (NaN), as in the thesis.
+Choices the thesis leaves open are named where they are made: median over neighbours in
+validation, breadth-first instead of random base fallback, closest-point conflicts by distance.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gateway.calibration.nodemap.association import associate_thesis
+from gateway.calibration.nodemap.idmap import RangeGraph
+from gateway.calibration.nodemap.measurements import Measurements
+from gateway.calibration.nodemap.merge import choose_base, merge_maps
+from gateway.calibration.nodemap.nodemap import (
+    NodeMap,
+    build_local_maps,
+    estimate_unit,
+    range_residuals,
+    to_world,
+)
+from gateway.calibration.nodemap.validation import validate_procrustes
+
+
+def calibrate_thesis(meas: Measurements, *, good_mse: float = 1.0) -> NodeMap:
+    """Run the thesis' algorithm; good_mse is the validation threshold in r^2."""
+    graph = RangeGraph.from_measurements(meas)
+    unit = estimate_unit(meas, graph)
+    maps = build_local_maps(meas, graph, associate_thesis, unit, refine=True)
+    good = validate_procrustes(maps, graph, threshold=good_mse * unit**2)
+    neighbours = [graph.neighbours(k) for k in range(meas.n)]
+    base = choose_base(good, neighbours)
+    positions = np.full((meas.n, 2), np.nan)
+    headings = np.full(meas.n, np.nan)
+    if base is not None:
+        merged = merge_maps(maps, good, base, scale=True, reflection=True)
+        positions = merged.positions
+        for k, t in merged.transforms.items():
+            if not t.reflected:
+                headings[k] = t.angle
+    has_compass = np.isfinite(meas.compass)
+    if has_compass.any():
+        headings = np.where(has_compass, meas.compass, np.nan)
+        frame, positions, _ = to_world(meas, positions, headings)
+    else:
+        frame, positions, headings = to_world(meas, positions, headings)
+    return NodeMap(
+        frame=frame,
+        method="thesis",
+        unit_m=unit,
+        ids=meas.ids,
+        positions=positions,
+        headings=headings,
+        good=good,
+        residual_m=range_residuals(meas, positions),
+    )
