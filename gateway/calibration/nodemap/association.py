@@ -102,6 +102,12 @@ def associate_thesis(
     """Thesis 3.1.3: id_xy (M, 2) ID map, vis (K, 2) vision map -> (K,) ID-map indices or -1."""
     if vis.shape[0] == 0 or id_xy.shape[0] < 2:
         return np.full(vis.shape[0], -1, dtype=np.int64)
+    # The ID map covers the 2-hop neighbourhood, the vision map only the vision range: compare
+    # the part of the ID map the camera could see (the thesis leaves this implicit).
+    reach = float(np.linalg.norm(vis, axis=1).max()) + 0.5 * unit
+    near = np.flatnonzero(np.linalg.norm(id_xy - id_xy[self_index], axis=1) <= reach)
+    id_xy = id_xy[near]
+    self_index = int(np.flatnonzero(near == self_index)[0])
     centred = id_xy - id_xy.mean(axis=0) + vis.mean(axis=0)
     c = vis.mean(axis=0)
     moved = (centred - c)[None, :, :] @ _ROT_1DEG.transpose(0, 2, 1) + c  # (R, M, 2)
@@ -110,7 +116,8 @@ def associate_thesis(
     best = moved[int(np.argmin(cost))]
     refined = _icp(best, vis, iterations=30, gate=np.inf)
     d, nn = cKDTree(refined).query(vis)
-    return _unique_assignment(d, nn.astype(np.int64), np.inf, self_index)
+    out = _unique_assignment(d, nn.astype(np.int64), np.inf, self_index)
+    return np.where(out >= 0, near[np.maximum(out, 0)], -1).astype(np.int64)
 
 
 def associate_anchored(

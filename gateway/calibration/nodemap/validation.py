@@ -53,7 +53,7 @@ def validate_procrustes(
             if len(ia) < min_common:
                 continue
             errs.append(procrustes_mse(lm.xy[ia], other.xy[ib]))
-        good[k] = bool(errs) and float(np.median(errs)) < threshold
+        good[k] = bool(errs) and float(np.max(errs)) < threshold
     return good
 
 

@@ -1,0 +1,49 @@
+"""`wmsn-gateway calibrate nodes MEAS.json --out NODEMAP.json [--method ours|thesis]`.
+
+Reads the nodes' measurements (docs/nodemap.md), calibrates the node map and writes it.
+`register_nodes(calib_sub)` adds the `nodes` sub-subcommand to the `calibrate` command's
+subparsers; problems with the input become CommandError naming the field.
+"""
+
+from __future__ import annotations
+
+import argparse
+from typing import Any
+
+from gateway.commands import CommandError
+
+
+def register_nodes(calib_sub: Any) -> None:
+    p: argparse.ArgumentParser = calib_sub.add_parser(
+        "nodes", help="node map (positions and headings) from ranging and vision measurements"
+    )
+    p.add_argument("measurements", metavar="MEAS.json", help="measurements file")
+    p.add_argument(
+        "--out", required=True, metavar="NODEMAP.json", help="where to write the node map"
+    )
+    p.add_argument(
+        "--method",
+        choices=("ours", "thesis"),
+        default="ours",
+        help="ours (default) or the thesis' algorithm",
+    )
+    p.set_defaults(func=run_nodes)
+
+
+def run_nodes(args: argparse.Namespace) -> int:
+    from gateway.calibration.nodemap import MeasurementsError, calibrate_nodes, load_measurements
+
+    try:
+        meas = load_measurements(args.measurements)
+    except FileNotFoundError:
+        raise CommandError(f"no such file: {args.measurements}") from None
+    except MeasurementsError as exc:
+        raise CommandError(f"{args.measurements}: {exc}") from None
+    node_map = calibrate_nodes(meas, method=args.method)
+    node_map.write(args.out)
+    placed = int(sum(1 for p in node_map.positions if p[0] == p[0]))
+    print(
+        f"node map ({args.method}, {node_map.frame} frame): {placed} of {len(node_map.ids)} nodes "
+        f"placed, {int(node_map.good.sum())} good -> {args.out}"
+    )
+    return 0
