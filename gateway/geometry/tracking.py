@@ -47,7 +47,7 @@ class RobotTracker:
 
     def __init__(
         self,
-        accel_std: float = 1.0,
+        accel_std: float = 0.5,
         gate_chi2: float = CHI2_3DOF_999,
         max_speed: float = 3.0,
         reset_after: int = 3,
