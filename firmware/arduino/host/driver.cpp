@@ -1,0 +1,273 @@
+// Host driver: the firmware's plain C++ logic compiled with g++, driven line by line from
+// stdin by the pytest tests (tests/firmware/test_firmware_host.py). Each command prints one
+// or more lines and then "end". Numbers are decimal, byte strings hex ('-' for empty).
+//
+//   crc HEX                               -> crc value
+//   report NODE FLAGS SEQ BSEQ BLOCAL SKEW T0 C0 D0 T1 C1 D1 (SIG X Y W H A)*  -> payload hex
+//   status NODE FLAGS SEQ MAJ MIN UP RAM PIXY RESET SENT FAIL BEACONS PERR PFRAMES -> hex
+//   beacon NODE FLAGS SEQ GMS KF RP SLOT SLEN SYNC LAT -> payload hex
+//   parse_beacon HEX                      -> "ok <the beacon fields>" or "err CODE"
+//   slot NODE (beacon fields as above)     -> slot offset
+//   tx FRAME_ID OPTIONS HEX                -> the escaped 0x10 frame to the coordinator
+//   rx HEX                                 -> "frame TYPE HEX" per frame, then
+//                                             "stats CHECKSUM_ERRORS OVERSIZE RESYNCS"
+//   pixy HEX                               -> "frame N DROPPED (SIG X Y W H A)*" per frame,
+//                                             then "errors N"
+//   clock_reset
+//   clock_beacon L G FINE LATVALID LAT_US  -> "L G SKEW PAIRS"
+//   clock_now L                            -> T
+//   interp TPREV TNEW K NPREV (SIG X Y W H A)* NCUR (SIG X Y W H A)* -> "ok ..." or "none"
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include <sstream>
+#include <string>
+#include <vector>
+
+#include "node.h"
+#include "node_clock.h"
+#include "pixy.h"
+#include "wire.h"
+#include "xbee.h"
+
+using namespace wmsn;
+
+namespace {
+
+std::vector<uint8_t> from_hex(const std::string& s) {
+  std::vector<uint8_t> out;
+  if (s == "-") return out;
+  for (size_t i = 0; i + 1 < s.size(); i += 2) out.push_back(static_cast<uint8_t>(strtoul(s.substr(i, 2).c_str(), 0, 16)));
+  return out;
+}
+
+void print_hex(const uint8_t* p, size_t n) {
+  for (size_t i = 0; i < n; ++i) printf("%02x", p[i]);
+  if (n == 0) printf("-");
+}
+
+long long num(std::istringstream& in) {
+  long long v = 0;
+  in >> v;
+  return v;
+}
+
+PixyBlock read_block(std::istringstream& in) {
+  PixyBlock b;
+  b.signature = static_cast<uint16_t>(num(in));
+  b.x = static_cast<uint16_t>(num(in));
+  b.y = static_cast<uint16_t>(num(in));
+  b.width = static_cast<uint16_t>(num(in));
+  b.height = static_cast<uint16_t>(num(in));
+  b.angle = static_cast<int16_t>(num(in));
+  return b;
+}
+
+void print_block(const PixyBlock& b) {
+  printf(" %u %u %u %u %u %d", b.signature, b.x, b.y, b.width, b.height, b.angle);
+}
+
+Beacon read_beacon(std::istringstream& in) {
+  Beacon b;
+  b.node_id = static_cast<uint8_t>(num(in));
+  b.flags = static_cast<uint8_t>(num(in));
+  b.beacon_seq = static_cast<uint16_t>(num(in));
+  b.gateway_time_ms = static_cast<uint32_t>(num(in));
+  b.keyframe_period_ms = static_cast<uint16_t>(num(in));
+  b.report_period_ms = static_cast<uint16_t>(num(in));
+  b.slot_offset_ms = static_cast<uint16_t>(num(in));
+  b.slot_length_ms = static_cast<uint16_t>(num(in));
+  b.sync_period_ms = static_cast<uint16_t>(num(in));
+  b.latency_us = static_cast<uint16_t>(num(in));
+  return b;
+}
+
+// The PIXY client reads words through an SPI callback; the driver plays the bytes given.
+std::vector<uint8_t> spi_bytes;
+size_t spi_pos;
+uint8_t spi_play(uint8_t) { return spi_pos < spi_bytes.size() ? spi_bytes[spi_pos++] : 0; }
+
+}  // namespace
+
+int main() {
+  NodeClock clock;
+  std::string line;
+  char buf[65536];
+  while (fgets(buf, sizeof(buf), stdin)) {
+    std::istringstream in(buf);
+    std::string cmd;
+    in >> cmd;
+    if (cmd == "crc") {
+      std::string h;
+      in >> h;
+      std::vector<uint8_t> d = from_hex(h);
+      printf("%u\n", crc16_ccitt(d.data(), d.size()));
+    } else if (cmd == "report") {
+      ReportFields r;
+      r.node_id = static_cast<uint8_t>(num(in));
+      r.flags = static_cast<uint8_t>(num(in));
+      r.seq = static_cast<uint16_t>(num(in));
+      r.beacon_seq = static_cast<uint16_t>(num(in));
+      r.beacon_local_ms = static_cast<uint32_t>(num(in));
+      r.skew_ppm = static_cast<int16_t>(num(in));
+      for (int k = 0; k < 2; ++k) {
+        r.kf[k].time_ms = static_cast<uint32_t>(num(in));
+        r.kf[k].count = static_cast<uint8_t>(num(in));
+        r.kf[k].dropped = static_cast<uint8_t>(num(in));
+      }
+      for (int k = 0; k < 2; ++k)
+        for (int i = 0; i < r.kf[k].count && i < WMSN_BLOCKS_PER_KEYFRAME; ++i) r.kf[k].blocks[i] = read_block(in);
+      uint8_t out[WMSN_DETECTION_REPORT_SIZE];
+      pack_detection_report(r, out);
+      print_hex(out, sizeof(out));
+      printf("\n");
+    } else if (cmd == "status") {
+      StatusFields s;
+      s.node_id = static_cast<uint8_t>(num(in));
+      s.flags = static_cast<uint8_t>(num(in));
+      s.seq = static_cast<uint16_t>(num(in));
+      s.fw_major = static_cast<uint8_t>(num(in));
+      s.fw_minor = static_cast<uint8_t>(num(in));
+      s.uptime_ms = static_cast<uint32_t>(num(in));
+      s.free_ram = static_cast<uint16_t>(num(in));
+      s.pixy_type = static_cast<uint8_t>(num(in));
+      s.reset_cause = static_cast<uint8_t>(num(in));
+      s.reports_sent = static_cast<uint16_t>(num(in));
+      s.tx_failures = static_cast<uint16_t>(num(in));
+      s.beacons_received = static_cast<uint16_t>(num(in));
+      s.pixy_errors = static_cast<uint16_t>(num(in));
+      s.pixy_frames = static_cast<uint16_t>(num(in));
+      uint8_t out[WMSN_NODE_STATUS_SIZE];
+      pack_node_status(s, out);
+      print_hex(out, sizeof(out));
+      printf("\n");
+    } else if (cmd == "beacon") {
+      Beacon b = read_beacon(in);
+      uint8_t out[WMSN_SYNC_BEACON_SIZE];
+      pack_sync_beacon(b, out);
+      print_hex(out, sizeof(out));
+      printf("\n");
+    } else if (cmd == "parse_beacon") {
+      std::string h;
+      in >> h;
+      std::vector<uint8_t> d = from_hex(h);
+      Beacon b;
+      BeaconResult res = parse_sync_beacon(d.data(), static_cast<uint8_t>(d.size() > 255 ? 255 : d.size()), &b);
+      if (res != BEACON_OK) {
+        printf("err %d\n", res);
+      } else {
+        printf("ok %u %u %u %u %u %u %u %u %u %u\n", b.node_id, b.flags, b.beacon_seq, b.gateway_time_ms,
+               b.keyframe_period_ms, b.report_period_ms, b.slot_offset_ms, b.slot_length_ms,
+               b.sync_period_ms, b.latency_us);
+      }
+    } else if (cmd == "slot") {
+      uint8_t node = static_cast<uint8_t>(num(in));
+      Beacon b = read_beacon(in);
+      printf("%u\n", beacon_slot_for(b, node));
+    } else if (cmd == "tx") {
+      uint8_t fid = static_cast<uint8_t>(num(in));
+      uint8_t opt = static_cast<uint8_t>(num(in));
+      std::string h;
+      in >> h;
+      std::vector<uint8_t> d = from_hex(h);
+      XbeeTx tx;
+      if (!tx.transmit_to_coordinator(fid, opt, d.data(), static_cast<uint8_t>(d.size()))) {
+        printf("refused\n");
+      } else {
+        // Pump in small, uneven chunks, as the sketch does against Serial's TX buffer.
+        uint8_t chunk[7];
+        uint8_t room = 1;
+        while (!tx.idle()) {
+          uint8_t n = tx.pump(chunk, room);
+          print_hex(chunk, n);
+          room = static_cast<uint8_t>(room % 7 + 1);
+        }
+        printf("\n");
+      }
+    } else if (cmd == "rx") {
+      std::string h;
+      in >> h;
+      std::vector<uint8_t> d = from_hex(h);
+      XbeeRx rx;
+      XbeeFrame f;
+      for (size_t i = 0; i < d.size(); ++i) {
+        if (rx.feed(d[i], &f)) {
+          printf("frame %u ", f.type);
+          print_hex(f.data, f.len);
+          XbeeRxPacket p;
+          XbeeTxStatus s;
+          uint8_t m;
+          if (xbee_parse_rx_packet(f, &p)) {
+            printf(" rx ");
+            print_hex(p.src64, 8);
+            printf(" %u %u ", p.src16, p.options);
+            print_hex(p.rf, p.rf_len);
+          } else if (xbee_parse_tx_status(f, &s)) {
+            printf(" status %u %u %u %u %u", s.frame_id, s.dest16, s.retries, s.delivery, s.discovery);
+          } else if (xbee_parse_modem_status(f, &m)) {
+            printf(" modem %u", m);
+          }
+          printf("\n");
+        }
+      }
+      printf("stats %u %u %u\n", rx.checksum_errors(), rx.oversize_frames(), rx.resyncs());
+    } else if (cmd == "pixy") {
+      std::string h;
+      in >> h;
+      spi_bytes = from_hex(h);
+      spi_pos = 0;
+      PixyClient pixy(spi_play);
+      while (spi_pos < spi_bytes.size()) {
+        if (pixy.poll(1)) {
+          printf("frame %u %u", pixy.count(), pixy.dropped());
+          for (uint8_t i = 0; i < pixy.count(); ++i) print_block(pixy.block(i));
+          printf("\n");
+        }
+      }
+      // Trailing idle words end the last frame, as the camera's idle output does.
+      for (int i = 0; i < 2; ++i) {
+        if (pixy.feed_word(0)) {
+          printf("frame %u %u", pixy.count(), pixy.dropped());
+          for (uint8_t k = 0; k < pixy.count(); ++k) print_block(pixy.block(k));
+          printf("\n");
+        }
+      }
+      printf("errors %u frames %u\n", pixy.checksum_errors(), pixy.frames());
+    } else if (cmd == "clock_reset") {
+      clock = NodeClock();
+      printf("ok\n");
+    } else if (cmd == "clock_beacon") {
+      uint32_t l = static_cast<uint32_t>(num(in));
+      uint32_t g = static_cast<uint32_t>(num(in));
+      bool fine = num(in) != 0;
+      bool lat_valid = num(in) != 0;
+      uint16_t lat = static_cast<uint16_t>(num(in));
+      clock.apply_beacon(l, g, fine, lat_valid, lat);
+      printf("%u %u %d %u\n", clock.anchor_local(), clock.anchor_gateway(), clock.skew_ppm(), clock.pairs());
+    } else if (cmd == "clock_now") {
+      printf("%u\n", clock.now(static_cast<uint32_t>(num(in))));
+    } else if (cmd == "interp") {
+      uint32_t tp = static_cast<uint32_t>(num(in));
+      uint32_t tn = static_cast<uint32_t>(num(in));
+      uint32_t K = static_cast<uint32_t>(num(in));
+      PixyBlock prev[WMSN_BLOCKS_PER_KEYFRAME], cur[WMSN_BLOCKS_PER_KEYFRAME], out[WMSN_BLOCKS_PER_KEYFRAME];
+      uint8_t np = static_cast<uint8_t>(num(in));
+      for (uint8_t i = 0; i < np; ++i) prev[i] = read_block(in);
+      uint8_t nc = static_cast<uint8_t>(num(in));
+      for (uint8_t i = 0; i < nc; ++i) cur[i] = read_block(in);
+      if (interpolate_key_frame(prev, np, tp, cur, nc, tn, K, out)) {
+        printf("ok");
+        for (uint8_t i = 0; i < nc; ++i) print_block(out[i]);
+        printf("\n");
+      } else {
+        printf("none\n");
+      }
+    } else if (!cmd.empty()) {
+      printf("error unknown command %s\n", cmd.c_str());
+    }
+    printf("end\n");
+    fflush(stdout);
+  }
+  return 0;
+}
