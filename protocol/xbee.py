@@ -65,10 +65,11 @@ from __future__ import annotations
 
 import struct
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from enum import IntEnum
 from itertools import accumulate
 from typing import ClassVar, Final, TypeAlias
+from zlib import adler32
 
 __all__ = [
     "BROADCAST64",
@@ -559,6 +560,12 @@ Frame: TypeAlias = (
 # --- checksum, escaping, encoding ---------------------------------------------------------
 
 
+# zlib.adler32's low half is (1 + sum of the bytes) mod 65521: for at most 256 bytes
+# (1 + 256 * 255 < 65521) that is 1 + the plain sum, computed in C at ~1 ns a byte where
+# sum() over bytes takes ~4.5. Frames with LEN < 253 (LEN + 3 bytes summed) qualify.
+_ADLER_MAX: Final = 253
+
+
 def checksum(data: bytes) -> int:
     """Checksum of unescaped frame data: 0xFF - (sum & 0xFF)."""
     return 0xFF - (sum(data) & 0xFF)
@@ -623,10 +630,12 @@ def next_frame_id() -> int:
 
 # --- parsing ------------------------------------------------------------------------------
 
-# Per type: the class, the header layout, (offset, name) of the header fields (to name the
-# field a short frame cuts into), and whether a variable-length tail (data, parameter) follows.
 _Fields: TypeAlias = tuple[tuple[int, str], ...]
-_LAYOUTS: Final[dict[int, tuple[Callable[..., Frame], struct.Struct, _Fields, bool]]] = {
+
+# Per type: the class, the header layout (type byte and fixed fields), (offset, name) of the
+# fixed fields (to name the field a short frame cuts into), and whether a variable-length tail
+# (data, parameter) follows. 0x95 has its own parser (NI string, then more fixed fields).
+_LAYOUTS: Final[dict[int, tuple[type[Frame], struct.Struct, _Fields, bool]]] = {
     0x08: (AtCommand, _S_AT, ((1, "frame_id"), (2, "command")), True),
     0x09: (AtCommandQueue, _S_AT, ((1, "frame_id"), (2, "command")), True),
     0x10: (
@@ -704,8 +713,62 @@ def _too_short(code: int, fields: _Fields, base: int, need: int, got: int) -> Fr
     )
 
 
-def _parse_node_identification(data: bytes) -> NodeIdentification:
+def _too_long(code: int, size: int, got: int) -> FrameError:
+    return FrameError(
+        f"{_LAYOUTS[code][0].__name__} (0x{code:02X}) too long: unexpected bytes at offset "
+        f"{size}, frame data must be {size} bytes, got {got}"
+    )
+
+
+def _make_parser(code: int, framed: bool = False) -> Callable[[bytes], Frame]:
+    """Parser of one frame type's data, generated so the hot path is a few C calls.
+
+    struct gives ints in range and bytes slices, so the field checks of ``__post_init__`` (and
+    the ``object.__setattr__`` calls of a frozen dataclass's ``__init__``) would cost more than
+    everything else in decoding a frame: the fields are set through the slots' descriptors
+    instead, unrolled as dataclasses does with its generated ``__init__``. The result equals
+    (==, hash) the checked constructor's. ``framed``: the input is LEN + frame data + checksum
+    (the decoder's unescaped segment), which saves slicing the frame data out first.
+    """
+    cls, header, names, tail = _LAYOUTS[code]
+    size = header.size
+    lo, trail = (2, 1) if framed else (0, 0)
+    names_in_order = [f.name for f in fields(cls)]
+    count = len(names_in_order) - (1 if tail else 0)
+    values = [f"v{i}" for i in range(count)]
+    namespace: dict[str, object] = {
+        "new": object.__new__,
+        "cls": cls,
+        "unpack_from": header.unpack_from,
+        "too_short": _too_short,
+        "too_long": _too_long,
+        "names": names,
+    }
+    lines = [
+        "def parse(data):",
+        f"    got = len(data) - {lo + trail}",
+        f"    if got < {size}:",
+        f"        raise too_short({code}, names, 0, {size}, got)",
+    ]
+    if not tail:
+        lines += [f"    if got != {size}:", f"        raise too_long({code}, {size}, got)"]
+    lines.append(f"    _, {', '.join(values)}, = unpack_from(data, {lo})")
+    lines.append("    frame = new(cls)")
+    for i, name in enumerate(names_in_order):
+        namespace[f"set{i}"] = getattr(cls, name).__set__
+        value = values[i] if i < count else f"data[{lo + size}:{'-1' if trail else ''}]"
+        lines.append(f"    set{i}(frame, {value})")
+    lines.append("    return frame")
+    exec("\n".join(lines), namespace)
+    parse = namespace["parse"]
+    assert callable(parse)
+    return parse
+
+
+def _parse_node_identification(data: bytes) -> Frame:
     head = _S_NI_HEAD.size
+    if len(data) < head:
+        raise _too_short(0x95, _LAYOUTS[0x95][2], 0, head + 1 + _S_NI_TAIL.size, len(data))
     end = data.find(0, head)
     if end < 0:
         raise FrameError(
@@ -716,14 +779,22 @@ def _parse_node_identification(data: bytes) -> NodeIdentification:
     if len(data) < size:
         raise _too_short(0x95, _NI_TAIL_FIELDS, end + 1, size, len(data))
     if len(data) > size:
-        raise FrameError(
-            f"NodeIdentification (0x95) too long: unexpected bytes at offset {size}, "
-            f"frame data must be {size} bytes, got {len(data)}"
-        )
+        raise _too_long(0x95, size, len(data))
     _, s64, s16, opts, r16, r64 = _S_NI_HEAD.unpack_from(data)
     parent, dtype, event, profile, manuf = _S_NI_TAIL.unpack_from(data, end + 1)
     ni = data[head:end].decode("latin-1")
     return NodeIdentification(s64, s16, opts, r16, r64, ni, parent, dtype, event, profile, manuf)
+
+
+_PARSERS: Final[dict[int, Callable[[bytes], Frame]]] = {
+    code: _make_parser(code) for code in _LAYOUTS if code != 0x95
+}
+_PARSERS[0x95] = _parse_node_identification
+# The same for LEN + frame data + checksum, as the AP=2 decoder holds a frame.
+_FRAMED_PARSERS: Final[dict[int, Callable[[bytes], Frame]]] = {
+    code: _make_parser(code, framed=True) for code in _LAYOUTS if code != 0x95
+}
+_FRAMED_PARSERS[0x95] = lambda framed: _parse_node_identification(framed[2:-1])
 
 
 def parse_frame_data(data: bytes) -> Frame:
@@ -735,24 +806,10 @@ def parse_frame_data(data: bytes) -> Frame:
     if not data:
         raise FrameError("empty frame data: no frame type byte at offset 0")
     data = bytes(data)
-    layout = _LAYOUTS.get(data[0])
-    if layout is None:
+    parse = _PARSERS.get(data[0])
+    if parse is None:
         return UnknownFrame(data[0], data[1:])
-    cls, header, fields, tail = layout
-    size = header.size
-    if len(data) < size:
-        need = size + 1 + _S_NI_TAIL.size if cls is NodeIdentification else size
-        raise _too_short(data[0], fields, 0, need, len(data))
-    if cls is NodeIdentification:
-        return _parse_node_identification(data)
-    if tail:
-        return cls(*header.unpack_from(data)[1:], data[size:])
-    if len(data) > size:
-        raise FrameError(
-            f"{_LAYOUTS[data[0]][0].__name__} (0x{data[0]:02X}) too long: unexpected bytes at offset "
-            f"{size}, frame data must be {size} bytes, got {len(data)}"
-        )
-    return cls(*header.unpack_from(data)[1:])
+    return parse(data)
 
 
 # --- streaming decoder --------------------------------------------------------------------
@@ -838,9 +895,13 @@ class FrameDecoder:
         stats.frames += 1
         stats.frame_bytes += wire
         data = bytes(body)
+        parse = _PARSERS.get(data[0])
+        if parse is None:
+            out.append(UnknownFrame(data[0], data[1:]))
+            return
         try:
-            out.append(parse_frame_data(data))
-        except ValueError:  # FrameError (wrong size); field ranges cannot fail after unpack
+            out.append(parse(data))
+        except FrameError:  # wrong size for the type; field ranges cannot fail after unpack
             stats.parse_errors += 1
             out.append(UnknownFrame(data[0], data[1:]))
 
@@ -882,57 +943,133 @@ class FrameDecoder:
         out: list[Frame] = []
         stats = self.stats
         n = len(data)
-        pos = 0
+        pos = self._segment(data, 0, out) if self._in_frame else 0
         while pos < n:
-            if not self._in_frame:
-                start = data.find(START_DELIMITER, pos)
-                if start < 0:
-                    stats.discarded_bytes += n - pos
-                    break
-                stats.discarded_bytes += start - pos
-                self._in_frame = True
-                self._acc.clear()
-                self._esc = False
-                self._need = -1
-                self._wire = 1
-                pos = start + 1
-            end = data.find(START_DELIMITER, pos)
+            start = data.find(START_DELIMITER, pos)
+            if start < 0:
+                stats.discarded_bytes += n - pos
+                break
+            stats.discarded_bytes += start - pos
+            pos = self._whole_frames(data, start, out)
+            if pos < n:
+                pos = self._segment(data, pos, out)
+        return out
+
+    def _whole_frames(self, data: bytes, start: int, out: list[Frame]) -> int:
+        """The good path: consecutive segments that hold exactly one whole frame each.
+
+        ``data[start]`` is a 0x7E. Returns ``len(data)`` or the offset of the first 0x7E whose
+        segment needs the careful path (``_segment``): not complete in this chunk, a
+        non-canonical escape, a bad or impossible length, or bytes after the checksum.
+        """
+        n = len(data)
+        find = data.find
+        limit = self._max
+        parsers = _FRAMED_PARSERS
+        frames = frame_bytes = checksum_errors = discarded = parse_errors = 0
+        while True:
+            end = find(0x7E, start + 1)
             if end < 0:
                 end = n
-            if self._need < 0:
-                new = self._take(data, pos, end, 2 - len(self._acc))
-                self._wire += new - pos
-                pos = new
-                if len(self._acc) < 2:
-                    if end < n:  # a new delimiter before the length was complete
-                        self._drop_segment()
-                        stats.truncated_frames += 1
-                    continue
-                length = (self._acc[0] << 8) | self._acc[1]
-                if length == 0 or length > self._max:
-                    if length == 0:
-                        stats.empty_frames += 1
-                    else:
-                        stats.oversize_frames += 1
-                    self._drop_segment()
-                    continue
-                self._need = length + 3
-            new = self._take(data, pos, end, self._need - len(self._acc))
+            seg = data[start + 1 : end]
+            if 0x7D in seg:
+                # Unescape with four C-level replaces. Each removes one byte per escape it
+                # undoes and none creates a 0x7D (``7D 5D`` goes last), so every 0x7D started
+                # a canonical escape exactly when the length fell by the number of 0x7D (and
+                # surely when no 0x7D is left).
+                plain = (
+                    seg.replace(b"\x7d\x33", b"\x13")
+                    .replace(b"\x7d\x31", b"\x11")
+                    .replace(b"\x7d\x5e", b"\x7e")
+                    .replace(b"\x7d\x5d", b"\x7d")
+                )
+                if 0x7D in plain and len(plain) != len(seg) - seg.count(0x7D):
+                    break
+            else:
+                plain = seg
+            length = len(plain) - 3
+            if length <= 0 or length > limit or ((plain[0] << 8) | plain[1]) != length:
+                break
+            total = adler32(plain) - 1 if length < _ADLER_MAX else sum(plain)
+            if (total - (length >> 8) - (length & 0xFF)) & 0xFF == 0xFF:
+                frames += 1
+                frame_bytes += end - start
+                parse = parsers.get(plain[2])
+                if parse is None:
+                    out.append(UnknownFrame(plain[2], plain[3:-1]))
+                else:
+                    try:
+                        out.append(parse(plain))
+                    except FrameError:
+                        parse_errors += 1
+                        out.append(UnknownFrame(plain[2], plain[3:-1]))
+            else:
+                checksum_errors += 1
+                discarded += end - start
+            start = end
+            if start == n:
+                break
+        stats = self.stats
+        stats.frames += frames
+        stats.frame_bytes += frame_bytes
+        stats.checksum_errors += checksum_errors
+        stats.discarded_bytes += discarded
+        stats.parse_errors += parse_errors
+        return start
+
+    def _segment(self, data: bytes, pos: int, out: list[Frame]) -> int:
+        """The careful path: one segment, incrementally, across chunks if need be.
+
+        Starts a segment when ``data[pos]`` is a 0x7E (else continues the pending one). Returns
+        where the segment (or this chunk) ended; a completed frame ends the segment and the
+        bytes after it, up to the next 0x7E, are left to the caller to discard.
+        """
+        stats = self.stats
+        n = len(data)
+        if not self._in_frame:
+            self._in_frame = True
+            self._acc.clear()
+            self._esc = False
+            self._need = -1
+            self._wire = 1
+            pos += 1
+        end = data.find(START_DELIMITER, pos)
+        if end < 0:
+            end = n
+        if self._need < 0:
+            new = self._take(data, pos, end, 2 - len(self._acc))
             self._wire += new - pos
             pos = new
-            acc = self._acc
-            if len(acc) == self._need:
-                self._in_frame = False
-                body = acc[2:-1]
-                if (sum(body) + acc[-1]) & 0xFF == 0xFF:
-                    self._emit(out, body, self._wire)
+            if len(self._acc) < 2:
+                if end < n:  # a new delimiter before the length was complete
+                    stats.truncated_frames += 1
+                    self._drop_segment()
+                return pos
+            length = (self._acc[0] << 8) | self._acc[1]
+            if length == 0 or length > self._max:
+                if length == 0:
+                    stats.empty_frames += 1
                 else:
-                    stats.checksum_errors += 1
-                    stats.discarded_bytes += self._wire
-            elif end < n:
+                    stats.oversize_frames += 1
                 self._drop_segment()
-                stats.truncated_frames += 1
-        return out
+                return pos
+            self._need = length + 3
+        new = self._take(data, pos, end, self._need - len(self._acc))
+        self._wire += new - pos
+        pos = new
+        acc = self._acc
+        if len(acc) == self._need:
+            self._in_frame = False
+            body = acc[2:-1]
+            if (sum(body) + acc[-1]) & 0xFF == 0xFF:
+                self._emit(out, body, self._wire)
+            else:
+                stats.checksum_errors += 1
+                stats.discarded_bytes += self._wire
+        elif end < n:
+            stats.truncated_frames += 1
+            self._drop_segment()
+        return pos
 
     def _drop_segment(self) -> None:
         self.stats.discarded_bytes += self._wire
@@ -976,6 +1113,8 @@ class FrameDecoder:
                 break
             if self._dirty:
                 ok = self._window_sum(view, start + 3, end) == 0xFF
+            elif length < _ADLER_MAX:
+                ok = (adler32(view[start + 3 : end]) - 1) & 0xFF == 0xFF
             else:
                 ok = (sum(view[start + 3 : end]) & 0xFF) == 0xFF
             if ok:
