@@ -221,11 +221,29 @@ def cameras_document(calibrations: Mapping[int, CameraCalibration]) -> dict[str,
     }
 
 
+def format_cameras_document(doc: dict[str, Any]) -> str:
+    """JSON with one line per camera field, so that matrices stay readable rows."""
+    lines = ["{"]
+    for key in ("format", "version"):
+        lines.append(f"  {json.dumps(key)}: {json.dumps(doc[key])},")
+    lines.append('  "cameras": [')
+    for i, cam in enumerate(doc["cameras"]):
+        fields = [f"      {json.dumps(k)}: {json.dumps(v)}" for k, v in cam.items()]
+        lines.append(
+            "    {\n"
+            + ",\n".join(fields)
+            + "\n    }"
+            + ("," if i < len(doc["cameras"]) - 1 else "")
+        )
+    lines += ["  ]", "}", ""]
+    return "\n".join(lines)
+
+
 def write_cameras(path: str | Path, calibrations: Mapping[int, CameraCalibration]) -> None:
     """Write CAMERAS.json (atomically: a temporary file renamed over the target)."""
     p = Path(path)
     tmp = p.with_name(p.name + ".tmp")
-    tmp.write_text(json.dumps(cameras_document(calibrations), indent=2) + "\n", encoding="utf-8")
+    tmp.write_text(format_cameras_document(cameras_document(calibrations)), encoding="utf-8")
     tmp.replace(p)
 
 

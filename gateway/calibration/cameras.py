@@ -288,7 +288,8 @@ def calibrate_camera(
     rms = reprojection_rms_px(cam, obs.world, obs.pixels)
     werr = world_error_mm(cam, obs.world, obs.pixels)
     boards = tuple(sorted(set(obs.boards)))
-    warnings = _warnings(obs, rms, boards, center_std)
+    estimated = obs.intrinsics is None or bool(refine_intrinsics and method == "refined")
+    warnings = _warnings(obs, rms, boards, center_std, estimated)
     return CameraCalibration(
         camera_id=cid,
         camera=cam,
@@ -303,7 +304,11 @@ def calibrate_camera(
 
 
 def _warnings(
-    obs: CameraObservations, rms: float, boards: tuple[str, ...], center_std: float
+    obs: CameraObservations,
+    rms: float,
+    boards: tuple[str, ...],
+    center_std: float,
+    intrinsics_estimated: bool,
 ) -> tuple[str, ...]:
     out = []
     n = len(obs.world)
@@ -314,7 +319,7 @@ def _warnings(
     w, h = obs.image_size
     span = np.ptp(obs.pixels, axis=0)
     coverage = float(span[0] * span[1]) / float(w * h) if w > 0 and h > 0 else 0.0
-    if coverage < MIN_COVERAGE:
+    if intrinsics_estimated and coverage < MIN_COVERAGE:
         out.append(
             f"board points cover {100 * coverage:.0f}% of the image (less than "
             f"{100 * MIN_COVERAGE:.0f}%); intrinsics and distortion are poorly constrained"
