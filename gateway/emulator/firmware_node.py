@@ -135,7 +135,7 @@ class FirmwareNode:
         assert self._proc.stdin is not None
         self._proc.stdin.write(line + "\n")
         self._proc.stdin.flush()
-        out = []
+        out: list[str] = []
         while True:
             reply = self._readline()
             if reply.startswith("error"):

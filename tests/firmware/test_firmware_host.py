@@ -327,20 +327,20 @@ class SpecClock:
         self.L = self.G = self.skew = 0
         self.synced = False
 
-    def now(self, l: int) -> int:
+    def now(self, local: int) -> int:
         if not self.synced:
-            return l
-        d = _s32(l - self.L)
+            return local
+        d = _s32(local - self.L)
         return (self.G + d + _trunc_div(d * self.skew, 1_000_000)) & 0xFFFFFFFF
 
-    def beacon(self, l: int, g: int, fine: bool, lat_valid: bool, lat: int) -> None:
+    def beacon(self, local: int, g: int, fine: bool, lat_valid: bool, lat: int) -> None:
         if not fine:
-            self.L, self.G, self.skew, self.pairs, self.synced = l, g, 0, [], True
+            self.L, self.G, self.skew, self.pairs, self.synced = local, g, 0, [], True
             return
         G = (g + (lat + 500) // 1000) & 0xFFFFFFFF if lat_valid else g
-        if self.pairs and abs(_s32(G - self.now(l))) > 50:
+        if self.pairs and abs(_s32(G - self.now(local))) > 50:
             self.pairs, self.skew = [], 0
-        self.pairs = [*self.pairs, (l, G)][-L.SKEW_PAIRS :]
+        self.pairs = [*self.pairs, (local, G)][-L.SKEW_PAIRS :]
         if len(self.pairs) >= 2:
             ln, gn = self.pairs[-1]
             dls = [_s32(li - ln) for li, _ in self.pairs]
@@ -354,7 +354,7 @@ class SpecClock:
                     self.pairs = self.pairs[-1:]
                 else:
                     self.skew = skew
-        self.L, self.G = l, G
+        self.L, self.G = local, G
         self.synced = True
 
 
@@ -382,15 +382,17 @@ def test_clock_matches_spec(
 ) -> None:
     assert host.one("clock_reset") == "ok"
     spec = SpecClock()
-    l = start_l
+    local = start_l
+    elapsed = 0
     for gap, jitter, lat_valid, lat in steps:
-        l = (l + gap) & 0xFFFFFFFF  # millis() wraps; the clock must not care
-        g = (offset + (l - start_l) * 1_000_000 // (1_000_000 + rate_ppm) + jitter) & 0xFFFFFFFF
-        spec.beacon(l, g, fine, lat_valid, lat)
-        got = host.one(f"clock_beacon {l} {g} {int(fine)} {int(lat_valid)} {lat}")
+        elapsed += gap
+        local = (start_l + elapsed) & 0xFFFFFFFF  # millis() wraps; the clock must not care
+        g = (offset + elapsed * 1_000_000 // (1_000_000 + rate_ppm) + jitter) & 0xFFFFFFFF
+        spec.beacon(local, g, fine, lat_valid, lat)
+        got = host.one(f"clock_beacon {local} {g} {int(fine)} {int(lat_valid)} {lat}")
         assert got == f"{spec.L} {spec.G} {spec.skew} {len(spec.pairs)}"
         for ahead in (0, 1, 499, 5000, 70_000):
-            probe = (l + ahead) & 0xFFFFFFFF
+            probe = (local + ahead) & 0xFFFFFFFF
             assert int(host.one(f"clock_now {probe}")) == spec.now(probe)
 
 
@@ -400,7 +402,7 @@ def test_clock_estimates_a_resonator_error(host: HostDriver) -> None:
     for i in range(4):
         g = 10_000 + 5000 * i
         host.one(f"clock_beacon {i * 5010} {g} 1 0 0")
-    L_n, G_n, skew, pairs = map(int, host.one("clock_beacon 20040 30000 1 0 0").split())
+    _, _, skew, pairs = map(int, host.one("clock_beacon 20040 30000 1 0 0").split())
     assert (pairs, skew) == (4, -1996)  # -2000 / 1.002, truncated
     assert int(host.one("clock_now 25050")) == 30000 + 5010 - 9  # 5010 * -1996e-6 -> -9
 

@@ -1,0 +1,169 @@
+"""The real firmware ELF in simavr (firmware/arduino/sim/harness.c) against real beacons.
+
+One node, its resonator 1500 ppm fast, runs 12 simulated seconds. The XBee side feeds it
+fine-mode SyncBeacons every 2 s in 0x90 frames (AP=2); the PIXY side shows a scene that
+changes every 500 ms, halfway between key-frame instants, so the blocks of each instant are
+known exactly. Everything the node transmits must decode with `protocol`; key frames must
+sit on the synchronised 500 ms instants (SPEC.md 5.3); reports must leave in the node's slot.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from gateway.emulator.firmware_node import FirmwareNode
+from protocol import layout as L
+from protocol import xbee
+from protocol.messages import Block, DetectionReport, NodeStatus, SyncBeacon, decode, encode
+
+pytestmark = pytest.mark.firmware
+
+NODE_ID = 3
+RATE_PPM = 1500.0
+EPOCH_MS = 1_234_567  # gateway time at the node's reset
+SYNC_PERIOD_MS = 2000
+BEACON_LINK_US = 2_000  # gateway serial port -> radio -> the node's XBee, before the UART
+SIM_MS = 12_000
+STEP_MS = 250
+SLOT_MS = SyncBeacon(0, 0).slot_for(NODE_ID)
+
+
+def scene(gateway_ms: int) -> list[Block]:
+    """What the camera sees: constant from K - 250 to K + 250 around each instant K."""
+    s = (gateway_ms + 250) // 500
+    return [
+        Block(1, 20 + (37 * s) % 280, 10 + (11 * s) % 180, 24, 30),
+        Block(0o12, 300 - (13 * s) % 250, 150, 8, 9, angle=(s * 17) % 360 - 180),
+    ][: 1 + s % 2]
+
+
+@dataclass
+class Sent:
+    t_us: int
+    frame: xbee.TransmitRequest
+
+    @property
+    def gateway_ms(self) -> float:
+        return EPOCH_MS + self.t_us / 1000
+
+
+def beacon_frame(seq: int, gateway_ms: int, latency_us: int) -> bytes:
+    beacon = SyncBeacon(
+        beacon_seq=seq,
+        gateway_time_ms=gateway_ms,
+        node_id=NODE_ID,
+        flags=L.SB_FLAG_FINE | L.SB_FLAG_LATENCY,
+        sync_period_ms=SYNC_PERIOD_MS,
+        latency_us=latency_us,
+    )
+    pkt = xbee.ReceivePacket(0, 0, 0x01, encode(beacon))
+    return xbee.encode_frame(pkt, api_mode=2)
+
+
+@pytest.fixture(scope="module")
+def run(harness: Path, firmware_elf: Path) -> list[Sent]:
+    decoder = xbee.FrameDecoder(api_mode=2)
+    sent: list[Sent] = []
+    # One 0x90 beacon frame at 115200 baud: ~40 bytes of ~95 us reach the node after the link.
+    uart_us = 40 * 95
+    with FirmwareNode(firmware_elf, NODE_ID, rate_ppm=RATE_PPM, harness=harness) as node:
+        node.deliver(50_000, xbee.encode_frame(xbee.ModemStatus(2), api_mode=2))
+        seq = 0
+        for t_ms in range(0, SIM_MS, STEP_MS):
+            # PIXY scene changes inside this step, in true (gateway) time.
+            first = t_ms + (-(EPOCH_MS + t_ms + 250)) % 500
+            for change in ([0] if t_ms == 0 else []) + list(range(first, t_ms + STEP_MS, 500)):
+                node.set_pixy_frame(change * 1000, scene(EPOCH_MS + change))
+            if t_ms % SYNC_PERIOD_MS == 0 and t_ms > 0:
+                seq += 1
+                frame = beacon_frame(seq, EPOCH_MS + t_ms, BEACON_LINK_US + uart_us)
+                node.deliver(t_ms * 1000 + BEACON_LINK_US, frame)
+            for t_us, data in node.advance_to((t_ms + STEP_MS) * 1000):
+                for f in decoder.feed(data):
+                    assert isinstance(f, xbee.TransmitRequest), f
+                    sent.append(Sent(t_us, f))
+    assert decoder.stats.discarded_bytes == 0
+    return sent
+
+
+def test_every_frame_is_a_transmit_request_to_the_coordinator(run: list[Sent]) -> None:
+    # A status, one report per second, less the report periods skipped when the first
+    # beacon moves T from local to gateway time (a new epoch).
+    assert len(run) >= SIM_MS // 1000 - 2
+    for s in run:
+        assert (s.frame.dest64, s.frame.dest16, s.frame.radius, s.frame.options) == (
+            0,
+            0xFFFE,
+            0,
+            0,
+        )
+    assert [s.frame.frame_id for s in run] == list(range(1, len(run) + 1))
+
+
+def test_every_payload_decodes_and_status_comes_first(run: list[Sent]) -> None:
+    messages = [decode(s.frame.data) for s in run]
+    assert isinstance(messages[0], NodeStatus)
+    status = messages[0]
+    assert (status.node_id, status.seq, status.fw_major, status.pixy_type) == (NODE_ID, 0, 1, 1)
+    assert all(isinstance(m, DetectionReport) for m in messages[1:])
+    reports = [m for m in messages if isinstance(m, DetectionReport)]
+    assert [r.seq for r in reports] == list(range(len(reports)))
+    assert reports[0].flags & L.DR_FLAG_FIRST and not any(
+        r.flags & L.DR_FLAG_FIRST for r in reports[1:]
+    )
+    assert {r.node_id for r in reports} == {NODE_ID}
+
+
+def _synced_reports(run: list[Sent]) -> list[tuple[Sent, DetectionReport]]:
+    out = []
+    for s in run:
+        m = decode(s.frame.data)
+        # From the second beacon on, the node has a rate estimate (SPEC.md 5.2).
+        if isinstance(m, DetectionReport) and m.beacon_seq >= 2:
+            out.append((s, m))
+    assert len(out) >= 6
+    return out
+
+
+def test_key_frames_sit_on_the_synchronised_instants(run: list[Sent]) -> None:
+    for _, r in _synced_reports(run):
+        assert r.flags & L.DR_FLAG_SYNCED and r.flags & L.DR_FLAG_FINE
+        assert r.flags & L.DR_FLAG_KF0_VALID and r.flags & L.DR_FLAG_KF1_VALID
+        k0, k1 = r.key_frames
+        base = k0.time_ms - k0.time_ms % 1000
+        for i, kf in enumerate(r.key_frames):
+            instant = base + 500 * i
+            assert instant <= kf.time_ms < instant + L.SAMPLE_TOLERANCE_MS
+            if r.flags & (L.DR_FLAG_KF0_INTERP << i):
+                assert kf.time_ms == instant
+        assert k1.time_ms - k0.time_ms < 500 + L.SAMPLE_TOLERANCE_MS
+
+
+def test_skew_estimate_matches_the_resonator(run: list[Sent]) -> None:
+    # The node runs 1500 ppm fast, so it must slow its clock by 1500 / 1.0015 ppm. Receipt
+    # times are whole millis() (which step by 1 or 2 ms): over beacon pairs 2 to 6 s apart
+    # that leaves several hundred ppm of error in each estimate.
+    want = -RATE_PPM / (1 + RATE_PPM * 1e-6)
+    for _, r in _synced_reports(run):
+        assert abs(r.skew_ppm - want) < 800, r.skew_ppm
+
+
+def test_reports_leave_in_the_nodes_slot(run: list[Sent]) -> None:
+    for s, r in _synced_reports(run):
+        j = r.key_frames[0].time_ms // 1000
+        slot_start = 1000 * (j + 1) + SLOT_MS
+        # The first byte goes out on the first loop pass with T >= slot start; T is within a
+        # few ms of gateway time in fine mode, and the slot is 100 ms long.
+        assert slot_start - 5 <= s.gateway_ms < slot_start + 10, (s.gateway_ms, slot_start)
+
+
+def test_blocks_reported_are_the_blocks_the_pixy_showed(run: list[Sent]) -> None:
+    for _, r in _synced_reports(run):
+        base = r.key_frames[0].time_ms - r.key_frames[0].time_ms % 1000
+        for i, kf in enumerate(r.key_frames):
+            want = scene(base + 500 * i)
+            assert list(kf.blocks) == want, (kf.time_ms, kf.blocks, want)
+            assert kf.dropped == 0
