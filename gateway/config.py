@@ -22,26 +22,32 @@ from pydantic_settings import (
 
 class SerialSettings(BaseModel):
     port: str = Field(
-        "emulator",
+        default="emulator",
         description="serial device (prefer /dev/serial/by-id/...), a pyserial URL such as "
         "socket://host:port, or 'emulator' to start the built-in emulator on a pty",
     )
-    baud: int = Field(115200, description="UART baud rate of the coordinator (XBee BD)")
-    api_mode: Literal[1, 2] = Field(2, description="XBee AP setting of the coordinator")
-    rtscts: bool = Field(False, description="hardware flow control")
-    reconnect_s: float = Field(2.0, description="wait between attempts to reopen a lost port")
+    baud: int = Field(default=115200, description="UART baud rate of the coordinator (XBee BD)")
+    api_mode: Literal[1, 2] = Field(default=2, description="XBee AP setting of the coordinator")
+    rtscts: bool = Field(default=False, description="hardware flow control")
+    reconnect_s: float = Field(
+        default=2.0, description="wait between attempts to reopen a lost port"
+    )
 
 
 class SyncSettings(BaseModel):
-    mode: Literal["coarse", "fine"] = Field("fine", description="time-sync scheme (SPEC.md 5)")
-    period_s: float = Field(5.0, description="interval between sync beacons")
-    broadcast: bool = Field(False, description="one broadcast beacon instead of one per node")
+    mode: Literal["coarse", "fine"] = Field(
+        default="fine", description="time-sync scheme (SPEC.md 5)"
+    )
+    period_s: float = Field(default=5.0, description="interval between sync beacons")
+    broadcast: bool = Field(
+        default=False, description="one broadcast beacon instead of one per node"
+    )
 
 
 class HttpSettings(BaseModel):
-    host: str = Field("127.0.0.1", description="address the REST/WebSocket server binds")
-    port: int = Field(8080, description="TCP port of the REST/WebSocket server")
-    token: str | None = Field(None, description="bearer token required by the API when set")
+    host: str = Field(default="127.0.0.1", description="address the REST/WebSocket server binds")
+    port: int = Field(default=8080, description="TCP port of the REST/WebSocket server")
+    token: str | None = Field(default=None, description="bearer token required by the API when set")
 
 
 class Settings(BaseSettings):
@@ -49,17 +55,21 @@ class Settings(BaseSettings):
 
     model_config = SettingsConfigDict(env_prefix="WMSN_", env_nested_delimiter="__", extra="forbid")
 
-    serial: SerialSettings = SerialSettings()
-    sync: SyncSettings = SyncSettings()
-    http: HttpSettings = HttpSettings()
+    serial: SerialSettings = Field(default_factory=SerialSettings)
+    sync: SyncSettings = Field(default_factory=SyncSettings)
+    http: HttpSettings = Field(default_factory=HttpSettings)
     scenario: str = Field(
-        "paper-room1", description="emulator scenario when serial.port = emulator"
+        default="paper-room1", description="emulator scenario when serial.port = emulator"
     )
-    cameras: Path | None = Field(None, description="CAMERAS.json from `calibrate cameras`")
-    method: Literal["ls", "rls", "ta", "taa", "robust"] = Field("robust", description="fusion")
-    database: Path = Field(Path("wmsn-gateway.sqlite3"), description="SQLite file of results")
-    capture_dir: Path | None = Field(None, description="write a capture of the port here")
-    log_level: str = Field("INFO", description="logging level")
+    cameras: Path | None = Field(default=None, description="CAMERAS.json from `calibrate cameras`")
+    method: Literal["ls", "rls", "ta", "taa", "robust"] = Field(
+        default="robust", description="fusion"
+    )
+    database: Path = Field(
+        default=Path("wmsn-gateway.sqlite3"), description="SQLite file of results"
+    )
+    capture_dir: Path | None = Field(default=None, description="write a capture of the port here")
+    log_level: str = Field(default="INFO", description="logging level")
 
     @classmethod
     def settings_customise_sources(

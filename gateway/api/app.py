@@ -1,0 +1,233 @@
+"""The FastAPI application: REST under /api/v1, a WebSocket stream, and the dashboard.
+
+One router per resource; the running gateway reaches them through the `Runtime`
+dependency (gateway/api/runtime.py), so tests can run the app over any runtime.
+When a token is configured every /api route requires `Authorization: Bearer <token>`
+(the WebSocket takes `?token=`).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import hmac
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, WebSocket
+from fastapi.responses import FileResponse
+from fastapi.staticfiles import StaticFiles
+from pydantic import BaseModel, ConfigDict, Field
+from starlette.websockets import WebSocketDisconnect
+
+from gateway import __version__
+from gateway.api.runtime import Runtime
+
+STATIC = Path(__file__).resolve().parent / "static"
+
+
+# --- models ------------------------------------------------------------------------------
+class Pose(BaseModel):
+    """One fused robot position (the same object `replay --out` writes)."""
+
+    model_config = ConfigDict(
+        extra="allow",
+        json_schema_extra={
+            "example": {
+                "type": "pose",
+                "robot": 1,
+                "t": 12.5,
+                "index": 25,
+                "position": [1.8, 2.2, 0.3],
+                "views": [1, 2, 4],
+                "method": "robust",
+                "reproj_rms_px": 0.8,
+                "tracked": [1.79, 2.21, 0.3],
+            }
+        },
+    )
+    type: Literal["pose"] = "pose"
+    robot: int = Field(description="robot id: the PIXY signature of its helmet")
+    t: float = Field(description="gateway time of the key-frame instant (s)")
+    index: int = Field(description="key-frame index: t / key-frame period")
+    position: list[float] = Field(description="fused position, metres, world frame")
+    views: list[int] = Field(description="nodes whose views were used")
+    method: str
+    reproj_rms_px: float | None = None
+    tracked: list[float] | None = Field(None, description="Kalman-tracked position, metres")
+
+
+class Node(BaseModel):
+    model_config = ConfigDict(
+        extra="allow",
+        json_schema_extra={
+            "example": {
+                "node": 3,
+                "address64": "0013A20040A1B2C3",
+                "last_seen": 120.4,
+                "reports": 118,
+                "synced": True,
+                "offset_ms": 2.1,
+                "rate_ppm": -1840.0,
+            }
+        },
+    )
+    node: int = Field(description="node id (1..254)")
+
+
+class Health(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    status: Literal["ok", "degraded"]
+    version: str
+    uptime_s: float
+
+
+class NodeMapRequest(BaseModel):
+    method: Literal["thesis", "ours"] = "ours"
+
+
+# --- dependencies ------------------------------------------------------------------------
+def get_runtime(request: Request) -> Runtime:
+    runtime: Runtime = request.app.state.runtime
+    return runtime
+
+
+def require_token(request: Request) -> None:
+    token: str | None = request.app.state.token
+    if token is None:
+        return
+    header = request.headers.get("authorization", "")
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(value.encode(), token.encode()):
+        raise HTTPException(401, "missing or wrong bearer token", {"WWW-Authenticate": "Bearer"})
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
+
+# --- routers -------------------------------------------------------------------------------
+robots = APIRouter(prefix="/robots", tags=["robots"])
+
+
+@robots.get("", summary="Latest pose of every robot")
+def list_robots(rt: RuntimeDep) -> list[Pose]:
+    out = []
+    for robot in rt.store.robots():
+        pose = rt.store.latest_pose(robot)
+        if pose is not None:
+            out.append(Pose.model_validate(pose))
+    return out
+
+
+@robots.get("/{robot}", summary="Latest pose of one robot")
+def get_robot(robot: int, rt: RuntimeDep) -> Pose:
+    pose = rt.store.latest_pose(robot)
+    if pose is None:
+        raise HTTPException(404, f"no pose of robot {robot} yet")
+    return Pose.model_validate(pose)
+
+
+@robots.get("/{robot}/poses", summary="Pose history of one robot")
+def robot_poses(
+    robot: int,
+    rt: RuntimeDep,
+    since: Annotated[float | None, Query(description="from this gateway time (s)")] = None,
+    until: Annotated[float | None, Query(description="up to this gateway time (s)")] = None,
+    limit: Annotated[int, Query(ge=1, le=100_000)] = 1000,
+) -> list[Pose]:
+    if since is not None and until is not None and until < since:
+        raise HTTPException(422, f"until ({until}) is before since ({since})")
+    return [Pose.model_validate(p) for p in rt.store.poses(robot, since, until, limit)]
+
+
+nodes = APIRouter(prefix="/nodes", tags=["nodes"])
+
+
+@nodes.get("", summary="Every node with link and clock statistics")
+def list_nodes(rt: RuntimeDep) -> list[Node]:
+    return [Node.model_validate(n) for n in rt.nodes()]
+
+
+@nodes.get("/{node}", summary="One node")
+def get_node(node: int, rt: RuntimeDep) -> Node:
+    for n in rt.nodes():
+        if n["node"] == node:
+            return Node.model_validate(n)
+    raise HTTPException(404, f"node {node} is not known")
+
+
+calibration = APIRouter(tags=["calibration"])
+
+
+@calibration.get("/nodemap", summary="The node map: where every node stands and faces")
+def get_nodemap(rt: RuntimeDep) -> dict[str, Any]:
+    nm = rt.nodemap()
+    if nm is None:
+        raise HTTPException(404, "no node map yet: no ranging or vision measurements received")
+    return nm
+
+
+@calibration.post("/nodemap", summary="Recompute the node map from the kept measurements")
+def post_nodemap(body: NodeMapRequest, rt: RuntimeDep) -> dict[str, Any]:
+    try:
+        return rt.recompute_nodemap(body.method)
+    except ValueError as exc:
+        raise HTTPException(409, str(exc)) from None
+
+
+@calibration.get("/cameras", summary="The calibrated cameras in use")
+def get_cameras(rt: RuntimeDep) -> dict[str, Any]:
+    cams = rt.cameras()
+    if cams is None:
+        raise HTTPException(404, "no cameras loaded: start the gateway with --cameras CAMERAS.json")
+    return cams
+
+
+health = APIRouter(tags=["health"])
+
+
+@health.get("/health", summary="Liveness, link state and counters of every drop")
+def get_health(rt: RuntimeDep) -> Health:
+    return Health.model_validate(rt.health())
+
+
+# --- app --------------------------------------------------------------------------------
+def create_app(runtime: Runtime, token: str | None = None) -> FastAPI:
+    app = FastAPI(
+        title="wmsn-gateway",
+        version=__version__,
+        description="Robot poses and the node map of a wireless multimedia sensor network.",
+    )
+    app.state.runtime = runtime
+    app.state.token = token
+    api = APIRouter(prefix="/api/v1", dependencies=[Depends(require_token)])
+    for router in (robots, nodes, calibration, health):
+        api.include_router(router)
+    app.include_router(api)
+
+    @app.websocket("/api/v1/ws")
+    async def stream(ws: WebSocket) -> None:
+        """Every live event as JSON: {"type": "pose"|"group"|"node"|"nodemap", ...}."""
+        if token is not None and not hmac.compare_digest(
+            ws.query_params.get("token", "").encode(), token.encode()
+        ):
+            await ws.close(code=4401, reason="missing or wrong token")
+            return
+        await ws.accept()
+        queue = runtime.subscribe()
+        try:
+            while True:
+                event = await queue.get()
+                await ws.send_json(event)
+        except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
+            pass
+        finally:
+            runtime.unsubscribe(queue)
+            with contextlib.suppress(RuntimeError):
+                await ws.close()
+
+    @app.get("/", include_in_schema=False)
+    def index() -> FileResponse:
+        return FileResponse(STATIC / "index.html")
+
+    app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    return app
