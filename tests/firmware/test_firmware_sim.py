@@ -1,7 +1,8 @@
 """The real firmware ELF in simavr (firmware/arduino/sim/harness.c) against real beacons.
 
-One node, its resonator 1500 ppm fast, runs 12 simulated seconds. The XBee side feeds it
-fine-mode SyncBeacons every 2 s in 0x90 frames (AP=2); the PIXY side shows a scene that
+One node, its resonator 1500 ppm fast, runs 12 simulated seconds. The XBee side feeds it the
+fine-mode SyncBeacons the gateway's timesync (gateway/core/timesync.py) schedules, every 2 s,
+as the coordinator delivers them: 0x90 frames (AP=2); the PIXY side shows a scene that
 changes every 500 ms, halfway between key-frame instants, so the blocks of each instant are
 known exactly. Everything the node transmits must decode with `protocol`; key frames must
 sit on the synchronised 500 ms instants (SPEC.md 5.3); reports must leave in the node's slot.
@@ -14,10 +15,11 @@ from pathlib import Path
 
 import pytest
 
+from gateway.core.timesync import TimeSync, TimesyncConfig
 from gateway.emulator.firmware_node import FirmwareNode
 from protocol import layout as L
 from protocol import xbee
-from protocol.messages import Block, DetectionReport, NodeStatus, SyncBeacon, decode, encode
+from protocol.messages import Block, DetectionReport, NodeStatus, SyncBeacon, decode
 
 pytestmark = pytest.mark.firmware
 
@@ -25,10 +27,13 @@ NODE_ID = 3
 RATE_PPM = 1500.0
 EPOCH_MS = 1_234_567  # gateway time at the node's reset
 SYNC_PERIOD_MS = 2000
-BEACON_LINK_US = 2_000  # gateway serial port -> radio -> the node's XBee, before the UART
+NODE64 = 0x0013A20040000003
+COORDINATOR64 = 0x0013A20040B0C0DE
+# Gateway UART (the 0x10 beacon frame, ~44 bytes at 115200 baud) plus the radio hop: when
+# the 0x90 frame starts reaching the node's UART after the gateway wrote the beacon.
+BEACON_LINK_US = 44 * 87 + 2_000
 SIM_MS = 12_000
 STEP_MS = 250
-SLOT_MS = SyncBeacon(0, 0).slot_for(NODE_ID)
 
 
 def scene(gateway_ms: int) -> list[Block]:
@@ -50,37 +55,29 @@ class Sent:
         return EPOCH_MS + self.t_us / 1000
 
 
-def beacon_frame(seq: int, gateway_ms: int, latency_us: int) -> bytes:
-    beacon = SyncBeacon(
-        beacon_seq=seq,
-        gateway_time_ms=gateway_ms,
-        node_id=NODE_ID,
-        flags=L.SB_FLAG_FINE | L.SB_FLAG_LATENCY,
-        sync_period_ms=SYNC_PERIOD_MS,
-        latency_us=latency_us,
-    )
-    pkt = xbee.ReceivePacket(0, 0, 0x01, encode(beacon))
-    return xbee.encode_frame(pkt, api_mode=2)
+beacons: list[object] = []
 
 
 @pytest.fixture(scope="module")
 def run(harness: Path, firmware_elf: Path) -> list[Sent]:
     decoder = xbee.FrameDecoder(api_mode=2)
     sent: list[Sent] = []
-    # One 0x90 beacon frame at 115200 baud: ~40 bytes of ~95 us reach the node after the link.
-    uart_us = 40 * 95
+    timesync = TimeSync(TimesyncConfig(mode="fine", sync_period_ms=SYNC_PERIOD_MS))
     with FirmwareNode(firmware_elf, NODE_ID, rate_ppm=RATE_PPM, harness=harness) as node:
         node.deliver(50_000, xbee.encode_frame(xbee.ModemStatus(2), api_mode=2))
-        seq = 0
         for t_ms in range(0, SIM_MS, STEP_MS):
             # PIXY scene changes inside this step, in true (gateway) time.
             first = t_ms + (-(EPOCH_MS + t_ms + 250)) % 500
             for change in ([0] if t_ms == 0 else []) + list(range(first, t_ms + STEP_MS, 500)):
                 node.set_pixy_frame(change * 1000, scene(EPOCH_MS + change))
-            if t_ms % SYNC_PERIOD_MS == 0 and t_ms > 0:
-                seq += 1
-                frame = beacon_frame(seq, EPOCH_MS + t_ms, BEACON_LINK_US + uart_us)
-                node.deliver(t_ms * 1000 + BEACON_LINK_US, frame)
+            # The first round would go out at t=0, before the node listens: start at 2 s.
+            if t_ms >= SYNC_PERIOD_MS:
+                now_s = (EPOCH_MS + t_ms) / 1000
+                for request in timesync.due_beacons(now_s, [(NODE_ID, NODE64, 0x1003)]):
+                    assert request.dest64 == NODE64
+                    beacons.append(decode(request.data))
+                    rx = xbee.ReceivePacket(COORDINATOR64, 0x0000, 0x01, request.data)
+                    node.deliver(t_ms * 1000 + BEACON_LINK_US, xbee.encode_frame(rx, api_mode=2))
             for t_us, data in node.advance_to((t_ms + STEP_MS) * 1000):
                 for f in decoder.feed(data):
                     assert isinstance(f, xbee.TransmitRequest), f
@@ -152,9 +149,13 @@ def test_skew_estimate_matches_the_resonator(run: list[Sent]) -> None:
 
 
 def test_reports_leave_in_the_nodes_slot(run: list[Sent]) -> None:
+    assert len(beacons) >= 5 and all(isinstance(b, SyncBeacon) for b in beacons)
+    slots = {b.slot_for(NODE_ID) for b in beacons if isinstance(b, SyncBeacon)}
+    assert len(slots) == 1
+    (slot_ms,) = slots
     for s, r in _synced_reports(run):
         j = r.key_frames[0].time_ms // 1000
-        slot_start = 1000 * (j + 1) + SLOT_MS
+        slot_start = 1000 * (j + 1) + slot_ms
         # The first byte goes out on the first loop pass with T >= slot start; T is within a
         # few ms of gateway time in fine mode, and the slot is 100 ms long.
         assert slot_start - 5 <= s.gateway_ms < slot_start + 10, (s.gateway_ms, slot_start)
