@@ -1,0 +1,143 @@
+"""Events the core returns to the shell, and the small value types they carry.
+
+Everything here is a frozen, slotted dataclass: events are facts about what the pipeline
+saw or decided, they are never mutated, and they are cheap to create on the hot path.
+Times are gateway seconds (the gateway's epoch; in replay the capture's time base).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from protocol.messages import Block, NodeStatus, RangingReport, VisionReport
+from protocol.xbee import TransmitRequest
+
+__all__ = [
+    "BeaconSent",
+    "Event",
+    "GroupClosed",
+    "MeasurementReceived",
+    "NodeJoined",
+    "PayloadRejected",
+    "SendFrame",
+    "StatusReceived",
+    "View",
+    "ViewGroup",
+]
+
+
+@dataclass(frozen=True, slots=True)
+class View:
+    """One node's view of one signature at one key-frame instant.
+
+    `t_claimed` is the timestamp the node wrote (its synchronised time); `t_est` is the
+    gateway's estimate of the true sampling instant and `sigma` its standard uncertainty.
+    `blocks` are the key frame's blocks of this signature, largest first (PIXY order).
+    """
+
+    node_id: int
+    signature: int
+    index: int
+    seq: int
+    t_claimed: float
+    t_est: float
+    sigma: float
+    interpolated: bool
+    blocks: tuple[Block, ...]
+    rx_time: float
+
+
+@dataclass(frozen=True, slots=True)
+class ViewGroup:
+    """The views of one signature at one key-frame instant (paper: one "group").
+
+    `t_u_ms` is the paper's t^u, the spread (max - min) of claimed timestamps;
+    `spread_est_ms` the spread of the estimated true sampling instants. `t` is the mean of
+    the views' `t_est`. A group that had to be reopened by a late key frame is emitted again
+    with `late=True` and `revision` counting up from 0.
+    """
+
+    signature: int
+    index: int
+    instant: float
+    t: float
+    t_u_ms: float
+    spread_est_ms: float
+    views: tuple[View, ...]
+    late: bool
+    revision: int
+    closed_at: float
+    reason: str  # "complete", "watermark", "late" or "flush"
+
+    @property
+    def nodes(self) -> tuple[int, ...]:
+        return tuple(v.node_id for v in self.views)
+
+
+@dataclass(frozen=True, slots=True)
+class GroupClosed:
+    group: ViewGroup
+
+
+@dataclass(frozen=True, slots=True)
+class SendFrame:
+    """A frame the core wants written to the radio; report it back with `feed_sent`."""
+
+    frame: TransmitRequest
+    reason: str  # "beacon"
+
+
+@dataclass(frozen=True, slots=True)
+class BeaconSent:
+    """A SyncBeacon left the gateway (seen through `feed_sent`)."""
+
+    time: float
+    node_id: int  # 255: broadcast
+    beacon_seq: int
+    gateway_time_ms: int
+    latency_us: int
+
+
+@dataclass(frozen=True, slots=True)
+class NodeJoined:
+    """The first message from a node id, or a node that rebooted (FIRST flag)."""
+
+    time: float
+    node_id: int
+    src64: int
+    src16: int
+    rebooted: bool
+
+
+@dataclass(frozen=True, slots=True)
+class StatusReceived:
+    time: float
+    status: NodeStatus
+
+
+@dataclass(frozen=True, slots=True)
+class MeasurementReceived:
+    """Ranging or vision data for the node map (kept by the registry, used by calibration)."""
+
+    time: float
+    message: RangingReport | VisionReport
+
+
+@dataclass(frozen=True, slots=True)
+class PayloadRejected:
+    """RF data that did not decode; the pipeline counts it and goes on."""
+
+    time: float
+    src64: int
+    error: str
+
+
+Event = (
+    GroupClosed
+    | SendFrame
+    | BeaconSent
+    | NodeJoined
+    | StatusReceived
+    | MeasurementReceived
+    | PayloadRejected
+)

@@ -1,0 +1,106 @@
+"""The nodes the gateway knows: addresses, last seen, counters, latest status and measurements.
+
+A node is known by its node id (1..254, from the payloads); its 64- and 16-bit addresses
+come from the frames that carried its messages (the 16-bit one changes when it rejoins).
+Everything is keyed by node id, so the registry holds at most 254 entries; per node it
+keeps only the newest status and the newest ranging and vision rounds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import TypeVar
+
+from protocol.messages import NodeStatus, RangingReport, VisionReport
+
+__all__ = ["NodeRecord", "Registry", "RegistryStats"]
+
+M = TypeVar("M", RangingReport, VisionReport)
+
+
+@dataclass(slots=True)
+class NodeRecord:
+    """Mutable state of one node (owned by the Registry; copy before handing it out)."""
+
+    node_id: int
+    src64: int
+    src16: int
+    first_seen: float
+    last_seen: float
+    messages: int = 0
+    reports: int = 0
+    duplicates: int = 0
+    statuses: int = 0
+    reboots: int = 0
+    beacons_sent: int = 0
+    beacons_delivered: int = 0
+    beacons_failed: int = 0
+    beacon_retries: int = 0
+    last_report_synced: bool = False
+    last_report_time: float | None = None
+    status: NodeStatus | None = None
+    ranging: dict[int, RangingReport] = field(default_factory=dict)  # part -> newest round
+    vision: dict[int, VisionReport] = field(default_factory=dict)
+
+
+@dataclass(slots=True)
+class RegistryStats:
+    frames: int = 0
+    payload_errors: int = 0
+    unknown_messages: int = 0
+    other_frames: int = 0
+    modem_status: int = 0
+
+
+class Registry:
+    __slots__ = ("_by64", "nodes", "stats")
+
+    def __init__(self) -> None:
+        self.nodes: dict[int, NodeRecord] = {}
+        self._by64: dict[int, int] = {}
+        self.stats = RegistryStats()
+
+    def note(self, node_id: int, src64: int, src16: int, time: float) -> bool:
+        """A message from `node_id` arrived; True when the node is new."""
+        rec = self.nodes.get(node_id)
+        new = rec is None
+        if rec is None:
+            rec = self.nodes[node_id] = NodeRecord(node_id, src64, src16, time, time)
+        rec.src64, rec.src16 = src64, src16
+        rec.last_seen = max(rec.last_seen, time)
+        rec.messages += 1
+        self._by64[src64] = node_id
+        return new
+
+    def node_for(self, src64: int) -> int | None:
+        return self._by64.get(src64)
+
+    def addresses(self) -> list[tuple[int, int, int]]:
+        """(node_id, src64, src16) of every known node, by node id."""
+        return [(r.node_id, r.src64, r.src16) for _, r in sorted(self.nodes.items())]
+
+    def active(self, now: float, within_s: float) -> frozenset[int]:
+        """Nodes whose last report was SYNCED and arrived at most `within_s` ago."""
+        return frozenset(
+            r.node_id
+            for r in self.nodes.values()
+            if r.last_report_synced
+            and r.last_report_time is not None
+            and now - r.last_report_time <= within_s
+        )
+
+    def keep_measurement(self, message: RangingReport | VisionReport) -> None:
+        rec = self.nodes.get(message.node_id)
+        if rec is None:
+            return
+        if isinstance(message, RangingReport):
+            _keep_round(rec.ranging, message)
+        else:
+            _keep_round(rec.vision, message)
+
+
+def _keep_round(store: dict[int, M], message: M) -> None:
+    """Keep the parts of the newest round only (a new seq replaces the old round)."""
+    for part in [p for p, m in store.items() if m.seq != message.seq]:
+        del store[part]
+    store[message.part] = message
