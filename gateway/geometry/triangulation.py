@@ -60,9 +60,9 @@ class ViewObservation:
     """
 
     camera_id: int
-    pixel: tuple[float, float]
+    pixel: ArrayLike  # stored as a (u, v) tuple of floats
     t: float
-    neighbour: tuple[tuple[float, float], float] | None = None
+    neighbour: tuple[ArrayLike, float] | None = None  # stored as ((u, v), t)
 
     def __post_init__(self) -> None:
         u, v = (float(c) for c in np.asarray(self.pixel, dtype=np.float64).reshape(2))
@@ -328,7 +328,6 @@ def _robust(
     n_avail = avail.sum(axis=1)
     best_X = np.full((N, 3), np.nan)
     best_used = np.zeros((N, V), dtype=bool)
-    best_rms = np.full(N, np.inf)
     decided = np.zeros(N, dtype=bool)
     full_rms = np.full(N, np.inf)
     for drop in range(max_outliers + 1):
@@ -366,7 +365,6 @@ def _robust(
         take = accept | (active & (drop == 0))
         best_X[take] = level_X[take]
         best_used[take] = level_used[take]
-        best_rms[take] = level_rms[take]
         decided |= accept
     return best_X, best_used
 
