@@ -1,0 +1,184 @@
+"""A minimal stand-in gateway for `--fast` captures: it only sends the paper's sync beacons.
+
+In `--fast` mode no gateway process runs, yet nodes must be synchronised for the capture to be
+useful, so this sender plays the gateway's part of the paper's scheme with nothing but
+`protocol`: it learns nodes from what the port outputs (0x95 joins and the node id inside 0x90
+RF data), and every `sync_period` it writes one unicast 0x10 SyncBeacon per known node, in node
+order, back to back in one write, each stamped with the gateway time of that write. Its writes
+are recorded as tx records exactly like a real gateway's would be.
+
+In fine mode the beacons carry FINE and LATENCY, with `latency_us` from nominal figures: the
+frame's own UART time and those queued before it in the round, the XBee turnaround, one radio
+attempt per hop plus the nominal hop latency, and the node-side UART time of the 0x90.
+
+Also here: the OBS.json writer (camera-calibration boards seen by each emulated camera) and the
+MEAS.json writer of the thesis grid.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from pathlib import Path
+from typing import Any
+
+from gateway.emulator.camera import CameraModel
+from gateway.emulator.coordinator import PROCESS_US, byte_time_us
+from gateway.emulator.radio import airtime_us
+from gateway.emulator.scenarios import ScenarioParams, World
+from protocol import layout as L
+from protocol import messages as M
+from protocol import xbee as X
+
+
+class BeaconSender:
+    def __init__(self, params: ScenarioParams, api_mode: int, baud: int) -> None:
+        self.params = params
+        self.api_mode = api_mode
+        self.baud = baud
+        self.fine = params.sync == "fine"
+        self.decoder = X.FrameDecoder(api_mode)
+        self.nodes: dict[int, int] = {}  # node id -> address64
+        self.beacon_seq = 0
+        self.frame_id = 0
+        self.period_us = int(params.sync_period_s * 1e6)
+        self.next_round_us = int(params.first_beacon_s * 1e6)
+
+    def observe(self, data: bytes) -> None:
+        """Learn node addresses from bytes the port output."""
+        for f in self.decoder.feed(data):
+            if isinstance(f, X.ReceivePacket | X.ExplicitRxIndicator):
+                try:
+                    m = M.decode(f.data)
+                except M.DecodeError:
+                    continue
+                node_id = getattr(m, "node_id", None)
+                if isinstance(node_id, int) and 1 <= node_id <= 254:
+                    self.nodes[node_id] = f.src64
+            elif isinstance(f, X.NodeIdentification) and f.node_id.startswith("CAM"):
+                digits = f.node_id[3:]
+                if digits.isdigit() and 1 <= int(digits) <= 254:
+                    self.nodes[int(digits)] = f.src64
+
+    def _latency_us(self, position: int, wire_len: int, rf_len: int) -> int:
+        p = self.params
+        gw_uart = byte_time_us(wire_len, self.baud) * (position + 1)
+        air = (airtime_us(rf_len) + int(p.latency_ms * 1000)) * p.hops
+        node_uart = byte_time_us(rf_len + 16, p.node_baud)
+        return min(0xFFFF, gw_uart + PROCESS_US + air + node_uart)
+
+    def round(self, now_us: int) -> list[bytes]:
+        """The frames of the beacon round due at `now_us` (one write), and plan the next."""
+        self.next_round_us = now_us + self.period_us
+        if not self.nodes:
+            return []
+        self.beacon_seq = self.beacon_seq % 0xFFFF + 1
+        out = []
+        for position, (node_id, addr) in enumerate(sorted(self.nodes.items())):
+            self.frame_id = self.frame_id % 255 + 1
+            beacon = M.SyncBeacon(
+                beacon_seq=self.beacon_seq,
+                gateway_time_ms=(now_us // 1000) & 0xFFFFFFFF,
+                node_id=node_id,
+                flags=(L.SB_FLAG_FINE | L.SB_FLAG_LATENCY) if self.fine else 0,
+                sync_period_ms=int(self.params.sync_period_s * 1000),
+            )
+            rf = M.encode(beacon)
+            frame = X.TransmitRequest(self.frame_id, addr, X.UNKNOWN16, 0, 0, rf)
+            wire = X.encode_frame(frame, self.api_mode)
+            if self.fine:
+                lat = self._latency_us(position, len(wire), len(rf))
+                beacon = M.SyncBeacon(**{**_fields(beacon), "latency_us": lat})
+                rf = M.encode(beacon)
+                wire = X.encode_frame(
+                    X.TransmitRequest(self.frame_id, addr, X.UNKNOWN16, 0, 0, rf), self.api_mode
+                )
+            out.append(wire)
+        return out
+
+
+def _fields(b: M.SyncBeacon) -> dict[str, Any]:
+    return {k: getattr(b, k) for k in M.SyncBeacon.__dataclass_fields__}
+
+
+# --- OBS.json: calibration boards as the paper places them ------------------------------------
+
+
+def _board(
+    name: str,
+    origin: tuple[float, float, float],
+    ex: tuple[float, float, float],
+    ey: tuple[float, float, float],
+    nx: int,
+    ny: int,
+    square: float,
+) -> dict[str, Any]:
+    pts = []
+    for j in range(ny):
+        for i in range(nx):
+            pts.append([origin[k] + (i * ex[k] + j * ey[k]) * square for k in range(3)])
+    return {"name": name, "points": pts}
+
+
+def calibration_observations(world: World, seed: int, noise_px: float = 0.3) -> dict[str, Any]:
+    """OBS.json (issue 5): two boards per room seen by every camera of the room.
+
+    The paper calibrates each room's cameras together from two calibration planes (section 3.1):
+    here a horizontal board on the floor at the room's centre (A) and a vertical board standing
+    across the room's centre line (B), 8 x 6 inner corners of 0.1 m (0.12 m for B).
+    """
+    rng = random.Random(f"wmsn-emulator:{seed}:obs")
+    boards = []
+    for r, room in enumerate(world.rooms):
+        cx, cy = room.centre
+        suffix = "" if r == 0 else str(r + 1)
+        boards.append(
+            _board("A" + suffix, (cx - 0.35, cy - 0.25, 0.0), (1, 0, 0), (0, 1, 0), 8, 6, 0.1)
+        )
+        boards.append(_board("B" + suffix, (cx - 0.42, cy, 0.3), (1, 0, 0), (0, 0, 1), 8, 6, 0.12))
+    cameras = []
+    for cfg in world.nodes:
+        cam = cfg.camera
+        if cam is None:
+            continue
+        observations = []
+        for b in boards:
+            pix: list[list[float] | None] = []
+            for p in b["points"]:
+                uv = cam.project((p[0], p[1], p[2]))
+                if uv is None or not (0 <= uv[0] < cam.width and 0 <= uv[1] < cam.height):
+                    pix.append(None)
+                else:
+                    pix.append([uv[0] + rng.gauss(0, noise_px), uv[1] + rng.gauss(0, noise_px)])
+            if any(q is not None for q in pix):
+                observations.append({"board": b["name"], "pixels": pix})
+        cameras.append(
+            {
+                "id": cfg.node_id,
+                "image_size": [cam.width, cam.height],
+                "intrinsics": intrinsics_json(cam),
+                "observations": observations,
+            }
+        )
+    return {"boards": boards, "cameras": cameras}
+
+
+def intrinsics_json(cam: CameraModel) -> dict[str, Any]:
+    """Bouguet's names: fc, cc, alpha_c, kc."""
+    return {
+        "fc": [cam.fx, cam.fy],
+        "cc": [cam.cx, cam.cy],
+        "alpha_c": cam.alpha,
+        "kc": list(cam.kc),
+    }
+
+
+def write_json(path: str | Path, doc: dict[str, Any]) -> None:
+    Path(path).write_text(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+
+
+def grid_measurements(world: World) -> dict[str, Any]:
+    if world.grid is None:
+        raise ValueError("measurements exist only for the thesis-grid scenario (grid_n > 0)")
+    meas: dict[str, Any] = world.grid.world.measurements()
+    return meas

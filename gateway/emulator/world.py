@@ -1,0 +1,116 @@
+"""Rooms and robots: where every helmet is at any simulated time.
+
+The paper's robots carry a coloured helmet on a tripod (paper section 3, "a red helmet that we
+fix atop the tripod") and follow three trajectories (section 5): a circle around the room's
+centre, a cross (out and back along two perpendicular arms through the centre) and a square.
+A trajectory is a closed path walked at constant speed; `Robot.position(t)` is exact for any t.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from dataclasses import dataclass
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Room:
+    """An axis-aligned room: origin (x0, y0) of its floor corner and size in metres."""
+
+    name: str
+    origin: tuple[float, float]
+    size: Vec3
+
+    @property
+    def centre(self) -> tuple[float, float]:
+        return (self.origin[0] + self.size[0] / 2.0, self.origin[1] + self.size[1] / 2.0)
+
+
+def _polyline(points: list[tuple[float, float]]) -> tuple[list[tuple[float, float]], list[float]]:
+    cum = [0.0]
+    for a, b in itertools.pairwise(points):
+        cum.append(cum[-1] + math.hypot(b[0] - a[0], b[1] - a[1]))
+    return points, cum
+
+
+@dataclass(frozen=True, slots=True)
+class Trajectory:
+    """A closed path: 'circle' (radius = size), 'cross' (arm length = size), 'square' (half side)."""
+
+    kind: str
+    centre: tuple[float, float]
+    size: float
+    speed: float  # m/s along the path
+    phase: float = 0.0  # fraction of the path at t = 0
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("circle", "cross", "square", "still"):
+            raise ValueError(f"unknown trajectory {self.kind!r} (circle, cross, square, still)")
+
+    def _points(self) -> list[tuple[float, float]]:
+        cx, cy = self.centre
+        s = self.size
+        if self.kind == "cross":
+            return [
+                (cx, cy),
+                (cx + s, cy),
+                (cx, cy),
+                (cx, cy + s),
+                (cx, cy),
+                (cx - s, cy),
+                (cx, cy),
+                (cx, cy - s),
+                (cx, cy),
+            ]
+        return [
+            (cx - s, cy - s),
+            (cx + s, cy - s),
+            (cx + s, cy + s),
+            (cx - s, cy + s),
+            (cx - s, cy - s),
+        ]
+
+    @property
+    def length(self) -> float:
+        if self.kind == "still":
+            return 0.0
+        if self.kind == "circle":
+            return 2.0 * math.pi * self.size
+        return _polyline(self._points())[1][-1]
+
+    def xy(self, t: float) -> tuple[float, float]:
+        if self.kind == "still" or self.speed == 0.0 or self.size == 0.0:
+            return self.centre
+        total = self.length
+        s = (self.phase * total + self.speed * t) % total
+        if self.kind == "circle":
+            a = s / self.size
+            return (
+                self.centre[0] + self.size * math.cos(a),
+                self.centre[1] + self.size * math.sin(a),
+            )
+        pts, cum = _polyline(self._points())
+        for i in range(1, len(cum)):
+            if s <= cum[i] or i == len(cum) - 1:
+                seg = cum[i] - cum[i - 1]
+                f = 0.0 if seg == 0 else (s - cum[i - 1]) / seg
+                p0, p1 = pts[i - 1], pts[i]
+                return (p0[0] + f * (p1[0] - p0[0]), p0[1] + f * (p1[1] - p0[1]))
+        return pts[-1]
+
+
+@dataclass(frozen=True, slots=True)
+class Robot:
+    """A robot with a helmet (sphere of `helmet_radius` at `height`) and a PIXY signature."""
+
+    robot_id: int
+    trajectory: Trajectory
+    height: float
+    helmet_radius: float
+    signature: int
+
+    def position(self, t: float) -> Vec3:
+        x, y = self.trajectory.xy(t)
+        return (x, y, self.height)

@@ -1,0 +1,353 @@
+"""Capture files: every chunk read from and written to the serial port, with times.
+
+What it is for: a live session (`wmsn-gateway record`, the service's journal) or an emulated one
+(`wmsn-gateway emulate --fast --capture`) is written as a capture, and `wmsn-gateway replay`
+feeds it through the same pipeline with the recorded receive times. The format is documented in
+docs/capture.md; in short::
+
+    header : magic b"\\x89WCAP\\r\\n\\x1a" | version u16 | meta_len u32 | meta (JSON) | crc32 u32
+    record : direction u8 (1 rx, 2 tx) | length u32 | mono_ns i64 | wall_ns i64 | data | crc32 u32
+
+Big-endian; each CRC-32 (zlib) covers every byte of its header or record before it.
+
+Guarantees: the writer appends and flushes one whole record per `write`, so a capture cut by a
+crash or `kill -9` holds every record written before the cut, and at most one partial record at
+its end. The reader never raises on damaged content: it returns every record whose CRC checks,
+stops trusting bytes at the first bad one, says where (`CaptureDamage`: byte offset, index of the
+record that would have come next, reason), and then looks for the next intact record so a
+corrupted byte in the middle loses only the records it touches. A resynchronisation candidate
+must pass its CRC-32, so a false resync needs a 1 in 4 billion accident.
+
+Also read as input: a raw byte dump (`cat /dev/ttyUSB0 > dump.bin`, no times; times are
+synthesised from a nominal baud rate, 10 bits per byte) and an XCTU console log (CSV lines
+`date time,index,SENT|RECV,HEX`).
+
+Not covered: files larger than memory (the reader loads the file at once; captures are a few
+MB per hour).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import io
+import json
+import os
+import struct
+import time
+import zlib
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, BinaryIO, Literal
+
+__all__ = [
+    "MAGIC",
+    "Capture",
+    "CaptureDamage",
+    "CaptureError",
+    "CaptureRecord",
+    "CaptureWriter",
+    "Direction",
+    "read_capture",
+]
+
+Direction = Literal["rx", "tx"]
+
+MAGIC = b"\x89WCAP\r\n\x1a"
+VERSION = 1
+_HEAD = struct.Struct(">HI")  # version, meta length
+_REC = struct.Struct(">BIqq")  # direction, length, mono_ns, wall_ns
+_CRC = struct.Struct(">I")
+_DIR_CODE: dict[str, int] = {"rx": 1, "tx": 2}
+_CODE_DIR: dict[int, Direction] = {1: "rx", 2: "tx"}
+MAX_RECORD = 1 << 20  # a record longer than this is treated as corruption
+
+
+class CaptureError(ValueError):
+    """A file that is no capture of any known kind, or a header that cannot be trusted."""
+
+
+@dataclass(frozen=True, slots=True)
+class CaptureRecord:
+    """One chunk: `rx` = read from the port, `tx` = written to it; times in nanoseconds."""
+
+    direction: Direction
+    mono_ns: int
+    wall_ns: int
+    data: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class CaptureDamage:
+    """Where a capture stops being trustworthy: byte offset, index of the next record, why."""
+
+    offset: int
+    record_index: int
+    reason: str
+
+    def __str__(self) -> str:
+        return f"damaged at byte {self.offset} (record {self.record_index}): {self.reason}"
+
+
+@dataclass(slots=True)
+class Capture:
+    """A capture as read: records in file order, the format, and the first damage if any."""
+
+    records: list[CaptureRecord]
+    format: Literal["wcap", "raw", "xctu"]
+    damage: CaptureDamage | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+    damages: list[CaptureDamage] = field(default_factory=list)
+
+
+class CaptureWriter:
+    """Append-only capture writer; each `write` is one record, flushed to the OS at once.
+
+    Times default to `time.monotonic_ns()` and `time.time_ns()`; pass them to record simulated
+    time. `fsync=True` also forces each record to the disk (slower; a `kill -9` does not need it,
+    a power cut does).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        meta: dict[str, Any] | None = None,
+        *,
+        fsync: bool = False,
+    ) -> None:
+        self.path = Path(path)
+        self._fsync = fsync
+        self._file: BinaryIO | None = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        meta_bytes = json.dumps(meta or {}, sort_keys=True, separators=(",", ":")).encode()
+        head = MAGIC + _HEAD.pack(VERSION, len(meta_bytes)) + meta_bytes
+        self._emit(head + _CRC.pack(zlib.crc32(head)))
+        self.records = 0
+
+    def _emit(self, blob: bytes) -> None:
+        f = self._file
+        if f is None:
+            raise ValueError(f"capture {self.path} is closed")
+        f.write(blob)
+        f.flush()
+        if self._fsync:
+            os.fsync(f.fileno())
+
+    def write(
+        self,
+        direction: Direction,
+        data: bytes,
+        mono_ns: int | None = None,
+        wall_ns: int | None = None,
+    ) -> None:
+        code = _DIR_CODE.get(direction)
+        if code is None:
+            raise ValueError(f"direction must be 'rx' or 'tx', got {direction!r}")
+        if len(data) > MAX_RECORD:
+            raise ValueError(f"a record holds at most {MAX_RECORD} bytes, got {len(data)}")
+        mono = time.monotonic_ns() if mono_ns is None else mono_ns
+        wall = time.time_ns() if wall_ns is None else wall_ns
+        rec = _REC.pack(code, len(data), mono, wall) + bytes(data)
+        self._emit(rec + _CRC.pack(zlib.crc32(rec)))
+        self.records += 1
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def __enter__(self) -> CaptureWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+# --- reading -------------------------------------------------------------------------------
+
+
+def read_capture(
+    path: str | os.PathLike[str],
+    *,
+    baud: int = 115200,
+    format: Literal["auto", "wcap", "raw", "xctu"] = "auto",
+) -> Capture:
+    """Read a capture, a raw dump or an XCTU log; `baud` sets synthetic times of a raw dump."""
+    blob = Path(path).read_bytes()
+    kind = format
+    if kind == "auto":
+        if blob.startswith(MAGIC):
+            kind = "wcap"
+        elif _looks_like_xctu(blob):
+            kind = "xctu"
+        else:
+            kind = "raw"
+    if kind == "wcap":
+        return _read_wcap(blob)
+    if kind == "xctu":
+        return _read_xctu(blob)
+    return _read_raw(blob, baud)
+
+
+def iter_records(capture: Capture, direction: Direction | None = None) -> Iterator[CaptureRecord]:
+    """The records of `capture`, optionally only one direction."""
+    for r in capture.records:
+        if direction is None or r.direction == direction:
+            yield r
+
+
+def _read_wcap(blob: bytes) -> Capture:
+    n = len(blob)
+    base = len(MAGIC)
+    if n < base + _HEAD.size:
+        raise CaptureError(f"capture header is cut short: {n} bytes, need {base + _HEAD.size}")
+    version, meta_len = _HEAD.unpack_from(blob, base)
+    if version > VERSION:
+        raise CaptureError(f"capture version {version} is newer than this reader ({VERSION})")
+    end = base + _HEAD.size + meta_len
+    if end + 4 > n:
+        raise CaptureError(f"capture header is cut short: meta needs {meta_len} bytes")
+    (crc,) = _CRC.unpack_from(blob, end)
+    if crc != zlib.crc32(blob[:end]):
+        raise CaptureError("capture header CRC mismatch: the header is corrupted")
+    try:
+        meta = json.loads(blob[base + _HEAD.size : end] or b"{}")
+    except ValueError as exc:
+        raise CaptureError(f"capture metadata is not JSON: {exc}") from None
+    records: list[CaptureRecord] = []
+    damages: list[CaptureDamage] = []
+    pos = end + 4
+    while pos < n:
+        rec, why = _record_at(blob, pos)
+        if rec is not None:
+            records.append(rec[0])
+            pos = rec[1]
+            continue
+        damages.append(CaptureDamage(pos, len(records), why))
+        nxt = _resync(blob, pos + 1)
+        if nxt is None:
+            break
+        pos = nxt
+    return Capture(records, "wcap", damages[0] if damages else None, meta, damages)
+
+
+def _record_at(blob: bytes, pos: int) -> tuple[tuple[CaptureRecord, int] | None, str]:
+    n = len(blob)
+    if pos + _REC.size > n:
+        return None, f"truncated: record header needs {_REC.size} bytes, {n - pos} left"
+    code, length, mono, wall = _REC.unpack_from(blob, pos)
+    direction = _CODE_DIR.get(code)
+    if direction is None:
+        return None, f"bad direction byte 0x{code:02X} (expected 0x01 rx or 0x02 tx)"
+    if length > MAX_RECORD:
+        return None, f"record length {length} exceeds the {MAX_RECORD}-byte limit"
+    stop = pos + _REC.size + length
+    if stop + 4 > n:
+        return None, f"truncated: record needs {stop + 4 - pos} bytes, {n - pos} left"
+    (crc,) = _CRC.unpack_from(blob, stop)
+    if crc != zlib.crc32(blob[pos:stop]):
+        return None, "record CRC mismatch"
+    return (CaptureRecord(direction, mono, wall, blob[pos + _REC.size : stop]), stop + 4), ""
+
+
+def _resync(blob: bytes, start: int) -> int | None:
+    """The offset of the next record that checks, scanning forward from `start`."""
+    n = len(blob)
+    pos = start
+    while pos + _REC.size + 4 <= n:
+        # Candidates start with a direction byte; skip ahead with find() over both codes.
+        cands = [p for p in (blob.find(b"\x01", pos), blob.find(b"\x02", pos)) if p >= 0]
+        if not cands:
+            return None
+        pos = min(cands)
+        rec, _ = _record_at(blob, pos)
+        if rec is not None:
+            return pos
+        pos += 1
+    return None
+
+
+def _read_raw(blob: bytes, baud: int) -> Capture:
+    """A raw dump as rx records split before each 0x7E, timed by bytes at `baud` (10 bits each)."""
+    if baud <= 0:
+        raise CaptureError(f"baud must be positive, got {baud}")
+    records: list[CaptureRecord] = []
+    starts = [0]
+    k = blob.find(b"\x7e", 1)
+    while k >= 0:
+        starts.append(k)
+        k = blob.find(b"\x7e", k + 1)
+    for k, s in enumerate(starts):
+        e = starts[k + 1] if k + 1 < len(starts) else len(blob)
+        if e <= s:
+            continue
+        t = (e * 10 * 1_000_000_000) // baud  # the chunk is complete when its last byte is in
+        records.append(CaptureRecord("rx", t, t, blob[s:e]))
+    return Capture(records, "raw", None, {"baud": baud})
+
+
+_XCTU_FORMATS = (
+    "%Y-%m-%d %H:%M:%S.%f",
+    "%Y/%m/%d %H:%M:%S.%f",
+    "%d-%m-%Y %H:%M:%S.%f",
+    "%m-%d-%Y %H:%M:%S.%f",
+    "%d/%m/%Y %H:%M:%S.%f",
+    "%m/%d/%Y %H:%M:%S.%f",
+    "%Y-%m-%d %H:%M:%S",
+    "%H:%M:%S.%f",
+)
+
+
+def _xctu_rows(text: str) -> Iterator[tuple[int, list[str]]]:
+    for lineno, row in enumerate(csv.reader(io.StringIO(text)), start=1):
+        cells = [c.strip() for c in row]
+        if any(c.upper() in ("SENT", "RECV") for c in cells):
+            yield lineno, cells
+
+
+def _looks_like_xctu(blob: bytes) -> bool:
+    try:
+        text = blob[:4096].decode("utf-8-sig")
+    except UnicodeDecodeError:
+        return False
+    return any(True for _ in _xctu_rows(text))
+
+
+def _parse_time(cell: str) -> int | None:
+    for fmt in _XCTU_FORMATS:
+        with contextlib.suppress(ValueError):
+            dt = datetime.strptime(cell, fmt).replace(tzinfo=timezone.utc)  # noqa: UP017
+            if fmt.startswith("%H"):
+                dt = dt.replace(year=1970, month=1, day=1)
+            return int(dt.timestamp() * 1_000_000) * 1000
+    return None
+
+
+def _read_xctu(blob: bytes) -> Capture:
+    text = blob.decode("utf-8-sig", errors="replace")
+    records: list[CaptureRecord] = []
+    damages: list[CaptureDamage] = []
+    first: int | None = None
+    line_offsets = [0]
+    for line in text.splitlines(keepends=True):
+        line_offsets.append(line_offsets[-1] + len(line.encode("utf-8", errors="replace")))
+    for lineno, cells in _xctu_rows(text):
+        where = line_offsets[min(lineno - 1, len(line_offsets) - 1)]
+        k = next(i for i, c in enumerate(cells) if c.upper() in ("SENT", "RECV"))
+        direction: Direction = "tx" if cells[k].upper() == "SENT" else "rx"
+        hexpart = "".join(cells[k + 1 :]).replace(" ", "").replace("-", "").replace(":", "")
+        try:
+            data = bytes.fromhex(hexpart)
+        except ValueError:
+            damages.append(
+                CaptureDamage(where, len(records), f"line {lineno}: not hex: {hexpart[:40]!r}")
+            )
+            continue
+        wall = _parse_time(cells[0]) if k > 0 else None
+        if wall is None:
+            wall = records[-1].wall_ns if records else 0
+        if first is None:
+            first = wall
+        records.append(CaptureRecord(direction, wall - first, wall, data))
+    return Capture(records, "xctu", damages[0] if damages else None, {}, damages)
