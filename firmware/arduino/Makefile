@@ -20,6 +20,10 @@ CFLAGS   += -DDECIMAL_DIG=__DECIMAL_DIG__
 ifdef WMSN_NODE_ID
 CPPFLAGS += -DWMSN_NODE_ID=$(WMSN_NODE_ID)
 endif
+# UART baud to the XBee (SPEC.md: 115200 by default): make WMSN_BAUD=9600
+ifdef WMSN_BAUD
+CPPFLAGS += -DWMSN_BAUD=$(WMSN_BAUD)
+endif
 
 HOST_CXX   ?= g++
 HOST_SRCS   = $(wildcard src/*.cpp) host/driver.cpp
