@@ -302,7 +302,7 @@ def refine_reprojection(
         rw[better] = rwn[better]
         Jw[better] = Jwn[better]
         lam = np.where(better, lam * 0.3, lam * 10.0)
-        small = np.linalg.norm(step, axis=1) <= 1e-12 * (1.0 + np.linalg.norm(X, axis=1))
+        small = np.linalg.norm(step, axis=1) <= 1e-11 * (1.0 + np.linalg.norm(X, axis=1))
         if np.all(~good | small):
             break
     return X

@@ -218,3 +218,24 @@ def test_robust_with_motion_compensation_beats_rls_on_a_moving_target() -> None:
     mean = {m: float(np.mean(e)) for m, e in errors.items()}
     assert mean["robust"] < mean["rls"] / 3
     assert mean["rls"] < mean["ta"]
+
+
+@pytest.mark.parametrize("loss", ["soft_l1", "huber", "linear"])
+def test_every_robust_loss_is_exact_on_noise_free_views(loss: str) -> None:
+    X = points_in_room(np.random.default_rng(10), 50)
+    res = triangulate_points(_views(X), CAMERAS, "robust", loss=loss)  # type: ignore[arg-type]
+    assert np.max(np.abs(res.positions - X)) < 1e-9
+
+
+def test_robust_finds_the_outlier_among_three_views() -> None:
+    rng = np.random.default_rng(11)
+    X = points_in_room(rng, 100)
+    pix = _views(X) + rng.normal(0, 0.3, (4, 100, 2))
+    pix[3] = np.nan  # camera 4 saw nothing
+    pix[1] += [25.0, -20.0]  # camera 2 is off (a wrong blob)
+    res = triangulate_points(pix, CAMERAS, "robust")
+    assert np.all(res.views_used == [True, False, True, False])
+    # as good as a fit of the two good views alone (cameras 1 and 3 face each other, so
+    # depth along their diagonal is weakly constrained: centimetres, not millimetres)
+    clean = triangulate_points(pix[[0, 2]], [CAMERAS[0], CAMERAS[2]], "robust")
+    assert np.allclose(res.positions, clean.positions, atol=1e-9)
