@@ -1,0 +1,112 @@
+"""Node-map benchmark: the thesis scenario (chapter 4) for both methods, then scale.
+
+Thesis scenario: 10 x 10 grid, unit spacing r, Gaussian placement error 5..30 % of r, radio
+range 1.95 r, vision range 2.1 / 3.1 / 4.1 r, 2 % ranging error, --seeds seeds each. Prints,
+per method and setting: share of nodes placed with the correct ID, share of maps fully correct,
+share of good nodes, mean map MSE (r^2, after the best rigid alignment to truth) over seeds,
+median heading error, mean run time; and the ratio of ours' run time to the thesis' (same
+process, the thesis method is the baseline). Scale: 1,000 (32 x 32) and 10,000 (100 x 100)
+nodes at the same density, `ours` only (calibration time from parsed measurements).
+
+    python bench/bench_nodemap.py --quick            # 3 seeds, 10 % and 25 %, vision 3.1
+    python bench/bench_nodemap.py                    # full: 20 seeds, all errors and ranges
+    python bench/bench_nodemap.py --scale-only
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+from gateway.calibration.nodemap import calibrate_nodes, parse_measurements
+from gateway.calibration.nodemap.metrics import score_map
+from gateway.emulator.grid_world import generate_grid
+
+
+def run_setting(method: str, err: float, vr: float, seeds: int) -> dict[str, float]:
+    rows = []
+    for seed in range(seeds):
+        w = generate_grid(seed, placement_error=err, vision_range=vr)
+        meas = parse_measurements(w.measurements())
+        t0 = time.perf_counter()
+        nm = calibrate_nodes(meas, method=method)
+        dt = time.perf_counter() - t0
+        s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
+        rows.append(
+            (s.share_correct, s.map_correct, nm.good.mean(), s.mse_r2, s.heading_median_deg, dt)
+        )
+    a = np.array(rows, dtype=np.float64)
+    ok = a[:, 1] > 0
+    return {
+        "correct": float(a[:, 0].mean()),
+        "maps_ok": int(ok.sum()),
+        "good": float(a[:, 2].mean()),
+        "mse_median": float(np.median(a[:, 3])),
+        "mse_ok": float(a[ok, 3].mean()) if ok.any() else float("nan"),
+        "ok_le_002": int((ok & (a[:, 3] <= 0.002)).sum()),
+        "ok_le_005": int((ok & (a[:, 3] <= 0.005)).sum()),
+        "heading": float(np.nanmedian(a[:, 4])),
+        "time": float(a[:, 5].mean()),
+    }
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--seeds", type=int, default=20)
+    ap.add_argument("--errors", default="0.05,0.10,0.15,0.20,0.25,0.30")
+    ap.add_argument("--vision", default="2.1,3.1,4.1")
+    ap.add_argument("--methods", default="thesis,ours")
+    ap.add_argument("--quick", action="store_true", help="3 seeds, errors 0.10,0.25, vision 3.1")
+    ap.add_argument("--scale-only", action="store_true")
+    ap.add_argument("--no-scale", action="store_true")
+    args = ap.parse_args()
+    if args.quick:
+        args.seeds, args.errors, args.vision = 3, "0.10,0.25", "3.1"
+    errors = [float(e) for e in args.errors.split(",")]
+    visions = [float(v) for v in args.vision.split(",")]
+    methods = args.methods.split(",")
+    if not args.scale_only:
+        print(
+            f"{'method':7} {'err':>4} {'Rv':>4} {'correct':>8} {'maps ok':>8} {'good':>5} "
+            f"{'MSE med':>8} {'MSE ok':>8} {'<=.002':>6} {'<=.005':>6} {'head deg':>8} {'time s':>7}"
+        )
+        for vr in visions:
+            for err in errors:
+                res = {}
+                for method in methods:
+                    r = run_setting(method, err, vr, args.seeds)
+                    res[method] = r
+                    print(
+                        f"{method:7} {err:4.2f} {vr:4.1f} {r['correct']:8.3f} "
+                        f"{r['maps_ok']:>4}/{args.seeds:<3} {r['good']:5.2f} {r['mse_median']:8.4f} "
+                        f"{r['mse_ok']:8.4f} {r['ok_le_002']:>6} {r['ok_le_005']:>6} "
+                        f"{r['heading']:8.3f} {r['time']:7.2f}",
+                        flush=True,
+                    )
+                if "thesis" in res and "ours" in res:
+                    print(
+                        f"        time ratio ours/thesis: {res['ours']['time'] / res['thesis']['time']:.2f}"
+                    )
+    if not args.no_scale:
+        base = None
+        for n in (10, 32, 100):
+            w = generate_grid(0, n=n, placement_error=0.10)
+            meas = parse_measurements(w.measurements())
+            t0 = time.perf_counter()
+            nm = calibrate_nodes(meas, method="ours")
+            dt = time.perf_counter() - t0
+            s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
+            base = base or dt
+            print(
+                f"scale ours {n * n:6d} nodes: {dt:7.2f} s ({dt / base:6.1f} x the 100-node run), "
+                f"correct {s.share_correct:.4f}, MSE {s.mse_r2:.5f} r^2, heading {s.heading_median_deg:.3f} deg",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
