@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -84,6 +84,20 @@ def _image_size(value: Any, where: str) -> tuple[int, int]:
     return (value[0], value[1])
 
 
+def _camera_objects(root: dict[str, Any], name: str) -> Iterator[tuple[int, dict[str, Any], str]]:
+    """The `cameras` list of either file: (id, object, where-prefix), ids unique."""
+    seen: set[int] = set()
+    for i, c in enumerate(_list(_field(root, "cameras", name), f"{name}: cameras")):
+        where = f"{name}: cameras[{i}]"
+        co = _object(c, where)
+        cid = _camera_id(_field(co, "id", where), where)
+        where = f"{where} (id {cid})"
+        if cid in seen:
+            raise CameraFileError(f"{where}: camera id {cid} appears twice")
+        seen.add(cid)
+        yield cid, co, where
+
+
 def _read_json(path: Path, name: str) -> Any:
     try:
         text = path.read_text(encoding="utf-8")
@@ -130,15 +144,7 @@ def parse_observations(data: Any, name: str = "OBS.json") -> list[CameraObservat
             raise CameraFileError(f"{where}.points: board {bname!r} has no points")
         boards[bname] = np.array([_vector(p, 3, f"{where}.points[{j}]") for j, p in enumerate(pts)])
     out: list[CameraObservations] = []
-    seen: set[int] = set()
-    for i, c in enumerate(_list(_field(root, "cameras", name), f"{name}: cameras")):
-        where = f"{name}: cameras[{i}]"
-        co = _object(c, where)
-        cid = _camera_id(_field(co, "id", where), where)
-        where = f"{where} (id {cid})"
-        if cid in seen:
-            raise CameraFileError(f"{where}: camera id {cid} appears twice")
-        seen.add(cid)
+    for cid, co, where in _camera_objects(root, name):
         size = _image_size(_field(co, "image_size", where), f"{where}.image_size")
         intr = None
         if co.get("intrinsics") is not None:
@@ -301,13 +307,7 @@ def parse_cameras(data: Any, name: str = "CAMERAS.json") -> dict[int, CameraMode
     if version != CAMERAS_VERSION:
         raise CameraFileError(f"{name}: version: expected {CAMERAS_VERSION}, got {version!r}")
     out: dict[int, CameraModel] = {}
-    for i, c in enumerate(_list(_field(root, "cameras", name), f"{name}: cameras")):
-        where = f"{name}: cameras[{i}]"
-        co = _object(c, where)
-        cid = _camera_id(_field(co, "id", where), where)
-        where = f"{where} (id {cid})"
-        if cid in out:
-            raise CameraFileError(f"{where}: camera id {cid} appears twice")
+    for cid, co, where in _camera_objects(root, name):
         out[cid] = _camera_from_entry(co, cid, where)
     return out
 

@@ -24,7 +24,7 @@ Both methods need the points of at least two non-parallel planes (or any non-cop
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -166,24 +166,20 @@ def _coplanar(world: FloatArray) -> bool:
 # -- the two methods -----------------------------------------------------------------------------
 
 
-def _calibrate_paper(obs: CameraObservations) -> CameraModel:
+def _linear_camera(
+    obs: CameraObservations, solve: Callable[[FloatArray, FloatArray], FloatArray], skew: bool
+) -> CameraModel:
+    """A camera from a linear projection-matrix estimate `solve(world, image)`: on normalized
+    coordinates when the intrinsics are known (only R, t come from it), else on pixels and
+    split by RQ (the skew kept only when `skew`)."""
     if obs.intrinsics is not None:
         base = obs.intrinsics.camera(np.eye(3), np.zeros(3), obs.image_size)
-        M = projection_matrix_ls(obs.world, base.undistort(obs.pixels))
+        M = solve(obs.world, base.undistort(obs.pixels))
         R, t = extrinsics_from_normalized_projection(M, obs.world)
         return base.with_extrinsics(R, t)
-    M = projection_matrix_ls(obs.world, obs.pixels)
-    return CameraModel.from_projection_matrix(M, image_size=obs.image_size)
-
-
-def _initial_refined(obs: CameraObservations) -> CameraModel:
-    if obs.intrinsics is not None:
-        base = obs.intrinsics.camera(np.eye(3), np.zeros(3), obs.image_size)
-        M = resection_dlt(obs.world, base.undistort(obs.pixels))
-        R, t = extrinsics_from_normalized_projection(M, obs.world)
-        return base.with_extrinsics(R, t)
-    cam = CameraModel.from_projection_matrix(resection_dlt(obs.world, obs.pixels))
-    return CameraModel(cam.fc, cam.cc, 0.0, cam.kc, cam.R, cam.t, obs.image_size)
+    cam = CameraModel.from_projection_matrix(solve(obs.world, obs.pixels))
+    alpha = cam.alpha_c if skew else 0.0
+    return CameraModel(cam.fc, cam.cc, alpha, cam.kc, cam.R, cam.t, obs.image_size)
 
 
 class _Params:
@@ -260,12 +256,12 @@ def calibrate_camera(
     center_std = float("nan")
     try:
         if method == "paper":
-            cam = _calibrate_paper(obs)
+            cam = _linear_camera(obs, projection_matrix_ls, skew=True)
         elif method == "refined":
             intr = obs.intrinsics is None if refine_intrinsics is None else refine_intrinsics
             if obs.intrinsics is None and not intr:
                 raise CalibrationError("no intrinsics given, so they must be refined")
-            cam0 = _initial_refined(obs)
+            cam0 = _linear_camera(obs, resection_dlt, skew=False)
             params = _Params(intr, estimate_k3, estimate_skew)
 
             def residuals(p: FloatArray) -> FloatArray:

@@ -49,15 +49,19 @@ def test_noise_free_group_with_missing_views(method: str) -> None:
         assert len(est.views_used) == (2 if method == "ta" else len(views))
 
 
-def _eq_12_14_by_hand(cams: list[CameraModel], xn: np.ndarray) -> np.ndarray:
-    """Direct transcription of eq. 12-14 for one point: xn (V, 2) normalized coordinates."""
+def _eq_12_13_by_hand(cams: list[CameraModel], xn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Direct transcription of eq. 12-13 for one point: xn (V, 2) normalized coordinates."""
     A, B = [], []
     for cam, (x, y) in zip(cams, xn, strict=True):
         m = cam.M
         A.append([m[0, 0] - m[2, 0] * x, m[0, 1] - m[2, 1] * x, m[0, 2] - m[2, 2] * x])
         A.append([m[1, 0] - m[2, 0] * y, m[1, 1] - m[2, 1] * y, m[1, 2] - m[2, 2] * y])
         B += [x - m[0, 3], y - m[1, 3]]
-    A_w, B_w = np.array(A), np.array(B)
+    return np.array(A), np.array(B)
+
+
+def _eq_14_by_hand(cams: list[CameraModel], xn: np.ndarray) -> np.ndarray:
+    A_w, B_w = _eq_12_13_by_hand(cams, xn)
     return np.linalg.inv(A_w.T @ A_w) @ A_w.T @ B_w
 
 
@@ -68,7 +72,7 @@ def test_ls_equals_a_direct_solve_of_eq_12_to_14() -> None:
     res = triangulate_points(pix, CAMERAS, "ls")
     for n in range(50):
         xn = np.array([cam.undistort(pix[v, n : n + 1])[0] for v, cam in enumerate(CAMERAS)])
-        assert np.allclose(res.positions[n], _eq_12_14_by_hand(CAMERAS, xn), atol=1e-12, rtol=0)
+        assert np.allclose(res.positions[n], _eq_14_by_hand(CAMERAS, xn), atol=1e-12, rtol=0)
 
 
 def test_rls_follows_eq_15_to_18_row_by_row() -> None:
@@ -78,15 +82,11 @@ def test_rls_follows_eq_15_to_18_row_by_row() -> None:
     res = triangulate_points(pix, CAMERAS, "rls")
     for n in range(10):
         xn = np.array([cam.undistort(pix[v, n : n + 1])[0] for v, cam in enumerate(CAMERAS)])
-        rows, rhs = [], []
-        for cam, (x, y) in zip(CAMERAS, xn, strict=True):
-            m = cam.M
-            rows += [m[0, :3] - x * m[2, :3], m[1, :3] - y * m[2, :3]]
-            rhs += [x - m[0, 3], y - m[1, 3]]
-        p = _eq_12_14_by_hand(CAMERAS, xn)  # P_w(1), eq. 14
+        rows, rhs = _eq_12_13_by_hand(CAMERAS, xn)
+        p = _eq_14_by_hand(CAMERAS, xn)  # P_w(1), eq. 14
         P = 10.0 * np.eye(3)  # P(1) = 10 I
         for k in range(2, len(rows) + 2):  # k = 2 .. rn + 1
-            h = np.array(rows[k - 2])  # eq. 18: h(k) = A_w(k - 1, :)
+            h = rows[k - 2]  # eq. 18: h(k) = A_w(k - 1, :)
             K = P @ h / (h @ P @ h + 1.0)  # eq. 16
             p = p + K * (rhs[k - 2] - h @ p)  # eq. 15
             P = (np.eye(3) - np.outer(K, h)) @ P  # eq. 17
