@@ -1,0 +1,175 @@
+"""The live service over a real pseudo-terminal, with the test playing the XBee coordinator.
+
+The test writes real API frames (built with `protocol`) into the pty master; the service
+reads the slave with pyserial like a /dev/ttyUSB0. Results are read back over real HTTP
+and a real WebSocket on 127.0.0.1, and from the real SQLite file.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import os
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import httpx
+import pytest
+import websockets.sync.client
+
+from gateway.config import load_settings
+from gateway.service import GatewayService
+from protocol import layout as L
+from protocol.messages import Block, DetectionReport, KeyFrame, SyncBeacon, decode, encode
+from protocol.xbee import FrameDecoder, ReceivePacket, TransmitRequest, encode_frame
+
+NODES = {1: 0x0013A20040000001, 2: 0x0013A20040000002}
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@dataclass
+class Running:
+    service: GatewayService
+    master: int
+    base: str
+    stop: asyncio.Event
+    loop: asyncio.AbstractEventLoop
+    decoder: FrameDecoder
+
+    def send(self, frame: ReceivePacket) -> None:
+        os.write(self.master, encode_frame(frame, api_mode=2))
+
+    def read_frames(self, timeout: float) -> list[object]:
+        out: list[object] = []
+        end = time.monotonic() + timeout
+        os.set_blocking(self.master, False)
+        while time.monotonic() < end:
+            try:
+                out.extend(self.decoder.feed(os.read(self.master, 4096)))
+            except BlockingIOError:
+                time.sleep(0.02)
+        return out
+
+
+@pytest.fixture
+def running(tmp_path: Path) -> Iterator[Running]:
+    master, slave = os.openpty()
+    port = os.ttyname(slave)
+    settings = load_settings(
+        None,
+        **{
+            "serial.port": port,
+            "sync.mode": "coarse",
+            "sync.period_s": 1.0,
+            "http.port": _free_port(),
+            "database": tmp_path / "gw.sqlite3",
+        },
+    )
+    service = GatewayService(settings, port=port)
+    loop = asyncio.new_event_loop()
+    stop = asyncio.Event()
+    thread = threading.Thread(target=loop.run_until_complete, args=(service.run(stop),))
+    thread.start()
+    base = f"http://127.0.0.1:{settings.http.port}"
+    for _ in range(100):
+        try:
+            httpx.get(base + "/api/v1/health", timeout=1.0)
+            break
+        except httpx.TransportError:
+            time.sleep(0.05)
+    r = Running(service, master, base, stop, loop, FrameDecoder(api_mode=2))
+    try:
+        yield r
+    finally:
+        loop.call_soon_threadsafe(stop.set)
+        thread.join(timeout=10)
+        os.close(master)
+        os.close(slave)
+
+
+def _report(node: int, seq: int, t_ms: int, x: int) -> ReceivePacket:
+    blocks = (Block(1, x, 100, 20, 30),)
+    flags = L.DR_FLAG_PIXY_OK | L.DR_FLAG_SYNCED | L.DR_FLAG_KF0_VALID | L.DR_FLAG_KF1_VALID
+    report = DetectionReport(
+        node, seq, 1, 1000, flags, (KeyFrame(t_ms, blocks), KeyFrame(t_ms + 500, blocks))
+    )
+    return ReceivePacket(NODES[node], 0x1000 + node, 0x01, encode(report))
+
+
+def test_service_sends_beacons_groups_reports_and_serves_them(running: Running) -> None:
+    # A first report makes node 1 known; the service then beacons it on the pty.
+    running.send(_report(1, 1, 0, 100))
+    beacons = [
+        (f, decode(f.data)) for f in running.read_frames(2.5) if isinstance(f, TransmitRequest)
+    ]
+    assert beacons, "the service wrote no beacon"
+    frame, beacon = beacons[-1]
+    assert isinstance(beacon, SyncBeacon)
+    assert frame.dest64 == NODES[1] and beacon.node_id == 1
+    now_ms = beacon.gateway_time_ms
+
+    with websockets.sync.client.connect(running.base.replace("http", "ws") + "/api/v1/ws") as ws:
+        # Two nodes report the same two key-frame instants, one second ahead of now.
+        k0 = (now_ms // 1000 + 1) * 1000
+        running.send(_report(1, 2, k0 + 3, 100))
+        running.send(_report(2, 1, k0 + 11, 140))
+        events = []
+        end = time.monotonic() + 8
+        while time.monotonic() < end and len([e for e in events if e["type"] == "group"]) < 2:
+            with contextlib.suppress(TimeoutError):
+                events.append(json.loads(ws.recv(timeout=0.5)))
+    groups = [e for e in events if e["type"] == "group"]
+    assert len(groups) >= 2
+    first = min(groups, key=lambda g: g["index"])
+    assert first["index"] == k0 // 500
+    assert sorted(v["node"] for v in first["views"]) == [1, 2]
+    assert first["t_u_ms"] == pytest.approx(8.0)
+
+    nodes = httpx.get(running.base + "/api/v1/nodes").json()
+    assert [n["node"] for n in nodes] == [1, 2]
+    assert nodes[0]["address64"] == f"{NODES[1]:016X}"
+    assert nodes[0]["reports"] == 2
+    health = httpx.get(running.base + "/api/v1/health").json()
+    assert health["serial"]["connected"] is True
+    assert health["decoder"]["frames"] == 3
+    assert health["decoder"]["checksum_errors"] == 0
+    assert httpx.get(running.base + "/api/v1/nodes/9").status_code == 404
+
+
+def test_garbage_on_the_port_is_counted_and_does_not_stop_the_service(running: Running) -> None:
+    os.write(running.master, b"\x7e\x00\x05\x90garbage\x00\x7e\xff" + bytes(range(40)))
+    bad = ReceivePacket(NODES[1], 0x1001, 0x01, b"\x01\x01short")
+    running.send(bad)
+    running.send(_report(1, 1, 0, 100))
+    time.sleep(0.8)
+    health = httpx.get(running.base + "/api/v1/health").json()
+    assert health["pipeline"]["payload_errors"] == 1
+    assert health["decoder"]["discarded_bytes"] > 0
+    nodes = httpx.get(running.base + "/api/v1/nodes").json()
+    assert [n["node"] for n in nodes] == [1]
+    assert health["status"] == "ok"
+
+
+def test_api_token_is_required_when_configured(tmp_path: Path) -> None:
+    from fastapi.testclient import TestClient
+
+    from gateway.api.app import create_app
+
+    settings = load_settings(None, **{"database": tmp_path / "gw.sqlite3"})
+    service = GatewayService(settings, port="loop://")
+    client = TestClient(create_app(service, token="s3cret"))
+    assert client.get("/api/v1/health").status_code == 401
+    assert client.get("/api/v1/health", headers={"Authorization": "Bearer nope"}).status_code == 401
+    ok = client.get("/api/v1/health", headers={"Authorization": "Bearer s3cret"})
+    assert ok.status_code == 200 and ok.json()["version"]
+    assert client.get("/").status_code == 200  # the dashboard page itself is public
