@@ -36,12 +36,16 @@ where ``frame_bytes`` are the wire bytes (escapes included) of frames returned.
 Goal: fast on the good path, O(n) in the worst case, with n the number of bytes fed and a
 constant that depends neither on the input nor on ``max_frame_length``.
 
-AP=2 plan. An unescaped 0x7E only ever starts a frame, so the stream splits into segments at
-0x7E (``bytes.find``). A segment is unescaped incrementally (``find`` of 0x7D, slices, one
-step per escape, never per byte) into an accumulator holding at most LEN + 3 bytes; the
-segment ends either when LEN + 3 bytes are in (a frame: check and emit) or at the next 0x7E
-(truncated: drop). Bytes after a complete frame up to the next 0x7E are discarded without
-being copied. Each byte fed is touched by a constant number of C-level operations, so the
+AP=2 plan. An unescaped 0x7E only ever starts a frame, so each chunk is cut into segments at
+0x7E with one ``bytes.split``. The good path takes a segment that holds exactly one whole,
+canonically escaped frame: four ``bytes.replace`` unescape it, a length comparison proves the
+escapes were canonical, ``zlib.adler32`` sums it, a generated parser per type unpacks it with
+one ``struct.Struct``. Any other segment goes to the careful path, which unescapes it
+incrementally (``find`` of 0x7D, slices, one step per escape, never per byte) into an
+accumulator of at most LEN + 3 bytes, across chunks if need be; it ends when LEN + 3 bytes
+are in (a frame: check and emit) or at the next 0x7E (truncated: drop); bytes after a
+complete frame up to the next 0x7E are discarded. Each byte fed is touched by a constant
+number of C-level operations (at most twice: good path tried, then careful path), so the
 total is O(n), whatever the input.
 
 AP=1 plan. 0x7E may appear inside a frame, so any 0x7E is a candidate start, and after a bad
@@ -944,34 +948,29 @@ class FrameDecoder:
         stats = self.stats
         n = len(data)
         pos = self._segment(data, 0, out) if self._in_frame else 0
-        while pos < n:
-            start = data.find(START_DELIMITER, pos)
-            if start < 0:
-                stats.discarded_bytes += n - pos
-                break
+        start = data.find(START_DELIMITER, pos)
+        if start < 0:
+            stats.discarded_bytes += n - pos
+        else:
             stats.discarded_bytes += start - pos
-            pos = self._whole_frames(data, start, out)
-            if pos < n:
-                pos = self._segment(data, pos, out)
+            self._segments(data, start, out)
         return out
 
-    def _whole_frames(self, data: bytes, start: int, out: list[Frame]) -> int:
-        """The good path: consecutive segments that hold exactly one whole frame each.
+    def _segments(self, data: bytes, start: int, out: list[Frame]) -> None:
+        """Every segment from the 0x7E at ``data[start]`` to the end of the chunk.
 
-        ``data[start]`` is a 0x7E. Returns ``len(data)`` or the offset of the first 0x7E whose
-        segment needs the careful path (``_segment``): not complete in this chunk, a
-        non-canonical escape, a bad or impossible length, or bytes after the checksum.
+        One ``split`` cuts the chunk into segments. The good path: a segment that holds
+        exactly one whole frame, canonically escaped, is checked and parsed right here. Any
+        other (incomplete at the end of the chunk, a non-canonical escape, a bad or impossible
+        length, bytes after the checksum) goes to the careful path, ``_segment``.
         """
-        n = len(data)
-        find = data.find
         limit = self._max
         parsers = _FRAMED_PARSERS
+        stats = self.stats
         frames = frame_bytes = checksum_errors = discarded = parse_errors = 0
-        while True:
-            end = find(0x7E, start + 1)
-            if end < 0:
-                end = n
-            seg = data[start + 1 : end]
+        at = start  # offset of the current segment's 0x7E
+        for seg in data[start + 1 :].split(b"\x7e"):
+            end = at + 1 + len(seg)  # the next 0x7E, or n
             if 0x7D in seg:
                 # Unescape with four C-level replaces. Each removes one byte per escape it
                 # undoes and none creates a 0x7D (``7D 5D`` goes last), so every 0x7D started
@@ -983,39 +982,40 @@ class FrameDecoder:
                     .replace(b"\x7d\x5e", b"\x7e")
                     .replace(b"\x7d\x5d", b"\x7d")
                 )
-                if 0x7D in plain and len(plain) != len(seg) - seg.count(0x7D):
-                    break
+                canonical = 0x7D not in plain or len(plain) == len(seg) - seg.count(0x7D)
             else:
                 plain = seg
+                canonical = True
             length = len(plain) - 3
-            if length <= 0 or length > limit or ((plain[0] << 8) | plain[1]) != length:
-                break
-            total = adler32(plain) - 1 if length < _ADLER_MAX else sum(plain)
-            if (total - (length >> 8) - (length & 0xFF)) & 0xFF == 0xFF:
-                frames += 1
-                frame_bytes += end - start
-                parse = parsers.get(plain[2])
-                if parse is None:
-                    out.append(UnknownFrame(plain[2], plain[3:-1]))
-                else:
-                    try:
-                        out.append(parse(plain))
-                    except FrameError:
-                        parse_errors += 1
+            if canonical and 0 < length <= limit and ((plain[0] << 8) | plain[1]) == length:
+                total = adler32(plain) - 1 if length < _ADLER_MAX else sum(plain)
+                if (total - (length >> 8) - (length & 0xFF)) & 0xFF == 0xFF:
+                    frames += 1
+                    frame_bytes += end - at
+                    parse = parsers.get(plain[2])
+                    if parse is None:
                         out.append(UnknownFrame(plain[2], plain[3:-1]))
+                    else:
+                        try:
+                            out.append(parse(plain))
+                        except FrameError:
+                            parse_errors += 1
+                            out.append(UnknownFrame(plain[2], plain[3:-1]))
+                else:
+                    checksum_errors += 1
+                    discarded += end - at
             else:
-                checksum_errors += 1
-                discarded += end - start
-            start = end
-            if start == n:
-                break
-        stats = self.stats
+                # Careful path; what it leaves of the segment (after a frame, or after a
+                # dropped length) is garbage up to the next 0x7E. At the end of the chunk it
+                # may keep the segment pending instead (then pos == n).
+                pos = self._segment(data, at, out)
+                discarded += end - pos
+            at = end
         stats.frames += frames
         stats.frame_bytes += frame_bytes
         stats.checksum_errors += checksum_errors
         stats.discarded_bytes += discarded
         stats.parse_errors += parse_errors
-        return start
 
     def _segment(self, data: bytes, pos: int, out: list[Frame]) -> int:
         """The careful path: one segment, incrementally, across chunks if need be.
