@@ -55,6 +55,7 @@ from protocol.xbee import (
     ReceivePacket,
     TransmitRequest,
     TransmitStatus,
+    encode_frame,
 )
 
 __all__ = ["Pipeline", "PipelineConfig", "PipelineStats"]
@@ -130,8 +131,11 @@ class Pipeline:
         try:
             msg = decode(frame.data)
         except DecodeError:
-            return []
+            msg = None
         if not isinstance(msg, SyncBeacon):
+            self.timesync.note_write(
+                tx_time, len(encode_frame(frame, self.config.timesync.api_mode))
+            )
             return []
         rec = self.timesync.on_beacon_sent(tx_time, frame, msg)
         node = self.registry.nodes.get(msg.node_id)

@@ -75,7 +75,8 @@ class TimesyncConfig:
     keyframe_period_ms: int = L.DEFAULT_KEYFRAME_PERIOD_MS
     report_period_ms: int = L.DEFAULT_REPORT_PERIOD_MS
     slot_length_ms: int = L.DEFAULT_SLOT_LENGTH_MS
-    baud: int = 115200  # gateway <-> coordinator and node <-> XBee UARTs
+    baud: int = 115200  # gateway <-> coordinator UART
+    node_baud: int = 115200  # node <-> its XBee
     api_mode: int = 2
     beacon_spacing_ms: int = 20  # unicast beacons of one round are spread this far apart
     radio_one_way_ms: float = 2.0  # prior for the radio hop before any 0x8B timing
@@ -193,15 +194,22 @@ class ClockModel:
             return None
         outliers = 0
         fit = _line(pts, prior_ppm)
+        # Leave-one-out: the pair furthest from the line through the others goes, if it is
+        # further than `outlier_ms` and 5 residual RMS of that line (a beacon held up by
+        # MAC retries or a busy coordinator); at least 3 pairs stay.
         while len(pts) >= 4:
-            res = [abs(g - fit.at(lo)) for lo, g, _ in pts]
-            mad = sorted(res)[len(res) // 2] * 1.4826
-            worst = max(range(len(res)), key=res.__getitem__)
-            if res[worst] <= max(self.config.outlier_ms, 4.0 * mad):
+            worst, worst_res, worst_fit = -1, 0.0, fit
+            for i in range(len(pts)):
+                rest = pts[:i] + pts[i + 1 :]
+                f = _line(rest, prior_ppm)
+                res = abs(pts[i][1] - f.at(pts[i][0]))
+                if res > max(self.config.outlier_ms, 5.0 * f.jitter_ms) and res > worst_res:
+                    worst, worst_res, worst_fit = i, res, f
+            if worst < 0:
                 break
             del pts[worst]
             outliers += 1
-            fit = _line(pts, prior_ppm)
+            fit = worst_fit
         fit = ClockFit(fit.l0, fit.g0, fit.slope, fit.n, fit.jitter_ms, fit.sxx, outliers)
         self._fit = fit
         return fit
@@ -249,6 +257,7 @@ class TimesyncStats:
     statuses_unmatched: int = 0
     unknown_beacons: int = 0
     pairs_added: int = 0
+    stale_mappings: int = 0  # reports whose beacon_local_ms belongs to an older beacon
 
 
 class TimeSync:
@@ -262,6 +271,7 @@ class TimeSync:
         "_nodes",
         "_pending",
         "_seq",
+        "_uart_free_ms",
         "config",
         "stats",
     )
@@ -275,6 +285,7 @@ class TimeSync:
         self._seq = 0
         self._next_round_ms: float | None = None
         self._pending: list[tuple[float, int, int, int]] = []  # (due_ms, node, dest64, dest16)
+        self._uart_free_ms = -math.inf  # when the gateway's UART finishes what was written
         self.stats = TimesyncStats()
 
     # --- state ---------------------------------------------------------------------------
@@ -430,7 +441,7 @@ class TimeSync:
             flags=b.flags,
             sent_ms=sent_ms,
             uart_tx_ms=self._uart_ms(len(encode_frame(tx, self.config.api_mode))),
-            uart_node_ms=self._uart_ms(len(encode_frame(rx, 2))),
+            uart_node_ms=len(encode_frame(rx, 2)) * 10_000.0 / self.config.node_baud,
             frame_id=frame_id,
             slot_offset_ms=b.slot_offset_ms,
             slot_length_ms=b.slot_length_ms,
@@ -438,12 +449,21 @@ class TimeSync:
         )
 
     # --- what went out and what came back ----------------------------------------------------
+    def note_write(self, tx_time_s: float, nbytes: int) -> None:
+        """Another frame of `nbytes` wire bytes was written (it occupies the UART)."""
+        start = max(tx_time_s * 1000.0, self._uart_free_ms)
+        self._uart_free_ms = start + self._uart_ms(nbytes)
+
     def on_beacon_sent(
         self, tx_time_s: float, frame: TransmitRequest, beacon: SyncBeacon
     ) -> BeaconRecord:
         """A beacon was written to the port at `tx_time_s` (live: just now; replay: recorded)."""
         sent_ms = tx_time_s * 1000.0
         rec = self._record(beacon, frame.data, sent_ms, frame.frame_id)
+        # frames written back to back queue on the UART: this one ends after those before it
+        start = max(sent_ms, self._uart_free_ms)
+        rec = replace(rec, uart_tx_ms=start + rec.uart_tx_ms - sent_ms)
+        self._uart_free_ms = start + self._uart_ms(len(encode_frame(frame, self.config.api_mode)))
         key = (beacon.node_id, beacon.beacon_seq)
         self._beacons.pop(key, None)
         self._beacons[key] = rec
@@ -500,6 +520,11 @@ class TimeSync:
             return
         key = report.beacon_seq
         rec = self._beacon_for(report.node_id, key)
+        if any(lo == report.beacon_local_ms and k != key for k, (lo, _) in ns.mappings.items()):
+            # beacon_local_ms still of an earlier beacon: the report was sampled under that
+            # one and names the newer beacon only; that pair would be wrong, skip it
+            self.stats.stale_mappings += 1
+            return
         if key not in ns.mappings:
             ns.mappings[key] = (report.beacon_local_ms, report.skew_ppm)
             while len(ns.mappings) > L.SKEW_PAIRS:

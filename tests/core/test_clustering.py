@@ -1,0 +1,95 @@
+"""Streaming clustering: completeness, watermark, duplicates, late revisions, bounded memory."""
+
+from __future__ import annotations
+
+from gateway.core.clustering import ClusterConfig, Clusterer
+from gateway.core.events import GroupClosed, View
+from gateway.core.pipeline import Pipeline, PipelineConfig
+from protocol.messages import Block
+
+from .traffic import feed, make_traffic
+
+
+def view(node: int, index: int, claimed_ms: int, sig: int = 1) -> View:
+    t = claimed_ms / 1000.0
+    b = Block(sig, 10, 10, 5, 5)
+    return View(node, sig, index, 0, t, t, 0.001, False, (b,), t)
+
+
+def test_index_closes_when_every_expected_node_reported() -> None:
+    c = Clusterer()
+    c.set_expected(frozenset({1, 2}))
+    assert c.add(1, [view(1, 20, 10_003)], [20, 21], 11_100) == []
+    (g,) = c.add(2, [view(2, 20, 10_011)], [20, 21], 11_200)
+    assert (g.index, g.nodes, g.reason, g.late) == (20, (1, 2), "complete", False)
+    assert g.t_u_ms == 8.0
+
+
+def test_watermark_closes_an_index_missing_a_node() -> None:
+    c = Clusterer(ClusterConfig(allowed_delay_ms=500))
+    c.set_expected(frozenset({1, 2}))
+    c.add(1, [view(1, 20, 10_003)], [20, 21], 11_100)
+    assert c.advance(12_499) == []
+    (g,) = c.advance(12_500)  # end of the next report period + 500 ms
+    assert (g.nodes, g.reason) == ((1,), "watermark")
+
+
+def test_late_key_frame_revises_the_closed_group_and_duplicates_are_dropped() -> None:
+    c = Clusterer()
+    c.add(1, [view(1, 20, 10_003)], [20, 21], 11_100)
+    c.advance(13_000)
+    (g,) = c.add(2, [view(2, 20, 10_009)], [20, 21], 13_100)
+    assert (g.nodes, g.late, g.revision, g.reason) == ((1, 2), True, 1, "late")
+    assert c.add(2, [view(2, 20, 10_009)], [20, 21], 13_200) == []
+    assert c.stats.late == 2 and c.stats.duplicate_views == 1
+    assert c.is_duplicate(1, 7, 0xBEEF) is False and c.is_duplicate(1, 7, 0xBEEF) is True
+
+
+def test_far_future_and_too_old_key_frames_are_dropped() -> None:
+    c = Clusterer(ClusterConfig(horizon_ms=5000, retention_ms=10_000))
+    assert c.add(1, [view(1, 200, 100_000)], [200, 201], 50_000) == []
+    assert c.stats.out_of_window == 1
+    assert c.add(1, [view(1, 2, 1_000)], [2, 3], 50_000) == []
+    assert c.stats.too_late == 1
+
+
+def test_an_hour_of_lossy_duplicated_reordered_traffic_keeps_groups_clean_and_memory_flat() -> None:
+    tr = make_traffic(
+        n_nodes=4, duration_s=3600.0, fine=False, loss=0.10, dup=0.02, reorder_ms=600.0, seed=7
+    )
+    p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
+    peak: dict[str, int] = {}
+    peak_first_10_min: dict[str, int] = {}
+    groups = 0
+    t_start = tr.items[0][0]
+    for t, direction, frame in tr.items:
+        evs = p.tick(t)
+        evs += p.feed_received(t, frame) if direction == "rx" else p.feed_sent(t, frame)  # type: ignore[arg-type]
+        for e in evs:
+            if isinstance(e, GroupClosed):
+                groups += 1
+                g = e.group
+                assert len(set(g.nodes)) == len(g.nodes)  # no duplicate in a group
+                for v in g.views:
+                    assert v.index == g.index  # no group mixes instants
+                    assert round(tr.truth[(v.node_id, v.index)] * 2) == g.index  # truly that K
+                    assert tr.claimed[(v.node_id, v.index)] // 500 == g.index
+        sizes = p.sizes()
+        target = peak_first_10_min if t - t_start < 600 else peak
+        for k, n in sizes.items():
+            target[k] = max(target.get(k, 0), n)
+    assert groups > 6000
+    assert p.clusterer.stats.duplicates > 100
+    assert peak["timesync.beacons"] <= p.config.timesync.beacons_kept  # a fixed-size window
+    for k, n in peak.items():
+        if k.startswith("cluster."):  # the clusterer's structures stay flat after 10 minutes
+            assert n <= peak_first_10_min[k] * 1.25 + 8, (k, n, peak_first_10_min[k])
+
+
+def test_feed_is_deterministic() -> None:
+    tr = make_traffic(duration_s=20.0, loss=0.1, dup=0.05, reorder_ms=300.0, seed=3)
+    runs = [
+        [e for e in feed(Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False)), tr)]
+        for _ in range(2)
+    ]
+    assert runs[0] == runs[1]

@@ -1,0 +1,88 @@
+"""The pipeline on real frame bytes, and `wmsn-gateway replay` on real capture files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from gateway.cli import main
+from gateway.core.events import NodeJoined, PayloadRejected, SendFrame, StatusReceived
+from gateway.core.pipeline import Pipeline, PipelineConfig
+from gateway.io.capture import CaptureWriter
+from protocol.messages import NodeStatus, SyncBeacon, decode, encode
+from protocol.xbee import FrameDecoder, ReceivePacket, encode_frame
+
+from .traffic import make_traffic
+
+ADDR = 0x0013A20040000001
+
+
+def test_bad_payload_is_counted_and_never_raises() -> None:
+    p = Pipeline()
+    frames = FrameDecoder(2).feed(encode_frame(ReceivePacket(ADDR, 0x1001, 1, b"\x01\x01\x05")))
+    (ev,) = p.feed_received(1.0, frames[0])
+    assert isinstance(ev, PayloadRejected) and "72 bytes" in ev.error
+    assert p.stats.payload_errors == 1
+
+
+def test_new_node_gets_an_immediate_unicast_beacon_live_but_not_in_replay() -> None:
+    status = NodeStatus(1, 0, 0, 1, 0, 900, 700, 1, 1)
+    frame = ReceivePacket(ADDR, 0x1001, 1, encode(status))
+    live = Pipeline(PipelineConfig.for_mode("fine"))
+    joined, beacon, got = live.feed_received(2.0, frame)
+    assert isinstance(joined, NodeJoined) and isinstance(got, StatusReceived)
+    assert isinstance(beacon, SendFrame) and beacon.frame.dest64 == ADDR
+    b = decode(beacon.frame.data)
+    assert isinstance(b, SyncBeacon) and b.node_id == 1 and b.gateway_time_ms == 2000
+    replay = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
+    assert [type(e) for e in replay.feed_received(2.0, frame)] == [NodeJoined, StatusReceived]
+    assert replay.registry.nodes[1].status == status
+
+
+def _write_capture(path: Path) -> None:
+    tr = make_traffic(duration_s=30.0, loss=0.05, dup=0.02, seed=5)
+    with CaptureWriter(path, {"api_mode": 2}) as w:
+        for t, direction, frame in tr.items:
+            ns = round(t * 1e9)
+            w.write(direction, encode_frame(frame, 2), ns, ns)  # type: ignore[arg-type]
+
+
+def test_replay_writes_identical_group_lines_across_runs(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cap = tmp_path / "run.wcap"
+    _write_capture(cap)
+    outs = []
+    for k in range(2):
+        out = tmp_path / f"groups{k}.jsonl"
+        assert (
+            main(["replay", str(cap), "--groups", str(out), "--out", str(tmp_path / "p.jsonl")])
+            == 0
+        )
+        outs.append(out.read_bytes())
+    assert outs[0] == outs[1] and outs[0]
+    first = json.loads(outs[0].splitlines()[0])
+    assert list(first)[:6] == ["type", "robot", "index", "t", "t_u_ms", "late"]
+    assert first["type"] == "group" and {"node", "t_claimed", "t_est"} <= set(first["views"][0])
+    assert "replayed" in capsys.readouterr().out
+
+
+def test_replay_reports_damage_and_replays_the_intact_records(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cap = tmp_path / "run.wcap"
+    _write_capture(cap)
+    blob = bytearray(cap.read_bytes())
+    blob[len(blob) // 2] ^= 0xFF
+    cap.write_bytes(bytes(blob))
+    out = tmp_path / "g.jsonl"
+    assert main(["replay", str(cap), "--groups", str(out), "--sync", "coarse"]) == 0
+    err = capsys.readouterr().err
+    assert "damaged at byte" in err and "replaying the intact records" in err
+    assert len(out.read_bytes().splitlines()) > 40
+
+
+def test_replay_of_a_missing_file_is_a_user_error(tmp_path: Path) -> None:
+    assert main(["replay", str(tmp_path / "nope.wcap")]) == 2

@@ -1,0 +1,125 @@
+"""Clock models, beacon schedule and claimed-timestamp inversion (SPEC.md section 5)."""
+
+from __future__ import annotations
+
+import statistics
+
+import pytest
+
+from gateway.core.events import GroupClosed
+from gateway.core.pipeline import Pipeline, PipelineConfig
+from gateway.core.timesync import ClockModel, TimeSync, TimesyncConfig, unwrap_u32
+from protocol import layout as L
+from protocol.messages import SyncBeacon, decode
+from protocol.xbee import TransmitStatus
+
+from .traffic import feed, make_traffic
+
+
+def test_unwrap_u32_picks_the_value_nearest_the_reference() -> None:
+    assert unwrap_u32(5, (1 << 32) - 10) == (1 << 32) + 5
+    assert unwrap_u32((1 << 32) - 3, 4) == -3
+    assert unwrap_u32(1234, 1000) == 1234
+
+
+def test_clock_model_recovers_offset_and_rate_exactly_on_a_line() -> None:
+    m = ClockModel(TimesyncConfig())
+    for i in range(6):
+        local = 10_000 + 5000 * i
+        m.add_pair(local, 2_000_000.0 + local * 1.003, i, 0.0)
+    fit = m.fit()
+    assert fit is not None and fit.n == 6 and fit.outliers == 0
+    assert fit.slope == pytest.approx(1.003, abs=1e-12)
+    assert fit.at(40_000) == pytest.approx(2_000_000.0 + 40_000 * 1.003, abs=1e-6)
+
+
+def test_clock_model_drops_an_outlier_pair() -> None:
+    m = ClockModel(TimesyncConfig())
+    for i in range(6):
+        local = 5000 * i
+        late = 20.0 if i == 3 else 0.0  # one beacon delayed by MAC retries
+        m.add_pair(local, 1000.0 + local * 0.998 + late, i, 0.0)
+    fit = m.fit()
+    assert fit is not None and fit.outliers == 1 and fit.n == 5
+    assert fit.slope == pytest.approx(0.998, abs=1e-12)
+
+
+def test_clock_model_restarts_when_a_pair_is_far_off_the_line() -> None:
+    m = ClockModel(TimesyncConfig())
+    for i in range(4):
+        m.add_pair(5000 * i, 5000.0 * i, i, 0.0)
+    m.add_pair(20_000, 20_000.0 + 500.0, 9, 0.0)  # gateway restarted its epoch
+    assert m.resets == 1 and len(m.pairs) == 1
+
+
+def test_scheduler_sends_spaced_unicast_rounds_with_fine_flags_and_slots() -> None:
+    ts = TimeSync(TimesyncConfig(mode="fine"))
+    nodes = [(3, 0x0013A20000000003, 0x1003), (1, 0x0013A20000000001, 0x1001)]
+    first = ts.due_beacons(100.0, nodes)
+    assert [decode(f.data).node_id for f in first] == [1]  # type: ignore[union-attr]
+    second = ts.due_beacons(100.02, nodes)
+    assert len(second) == 1 and second[0].dest64 == 0x0013A20000000003
+    b1, b3 = (decode(f.data) for f in (*first, *second))
+    assert isinstance(b1, SyncBeacon) and isinstance(b3, SyncBeacon)
+    assert b1.beacon_seq == b3.beacon_seq == 1
+    assert b1.flags == b3.flags == L.SB_FLAG_FINE | L.SB_FLAG_LATENCY
+    assert (b1.slot_offset_ms, b3.slot_offset_ms) == (0, 100)
+    assert b1.gateway_time_ms == 100_000 and b3.gateway_time_ms == 100_020
+    assert ts.due_beacons(104.99, nodes) == []
+    third = ts.due_beacons(105.0, nodes)
+    assert decode(third[0].data).beacon_seq == 2  # type: ignore[union-attr]
+    assert [f.frame_id for f in (*first, *second, *third)] == [1, 2, 3]
+
+
+def test_coarse_broadcast_beacon_has_no_flags_and_derived_slot() -> None:
+    ts = TimeSync(TimesyncConfig(mode="coarse", broadcast=True))
+    (frame,) = ts.due_beacons(7.0, [])
+    b = decode(frame.data)
+    assert frame.dest64 == 0xFFFF and isinstance(b, SyncBeacon)
+    assert (b.node_id, b.flags, b.slot_offset_ms, b.latency_us) == (255, 0, 0xFFFF, 0)
+
+
+def test_transmit_status_times_the_beacon_round_trip() -> None:
+    ts = TimeSync(TimesyncConfig())
+    (frame,) = ts.due_beacons(10.0, [(2, 0x0013A20000000002, 0x1002)])
+    beacon = decode(frame.data)
+    assert isinstance(beacon, SyncBeacon)
+    rec = ts.on_beacon_sent(10.0, frame, beacon)
+    assert ts.on_transmit_status(10.0125, TransmitStatus(frame.frame_id, 0x1002, 0, 0, 0))
+    assert ts.on_transmit_status(10.02, TransmitStatus(frame.frame_id, 0x1002, 0, 0, 0)) is None
+    assert ts.stats.statuses_matched == 1 and ts.stats.statuses_unmatched == 1
+    got = ts._beacons[(2, beacon.beacon_seq)]
+    assert got.rtt_ms == pytest.approx(12.5)
+    # the latency is write -> node parsed: both UART transfers plus the forward radio hop
+    radio = 12.5 - rec.uart_tx_ms - 11 * 10_000 / 115200 - 0.35
+    assert ts.latency_estimate_ms(got) == pytest.approx(rec.uart_tx_ms + radio + rec.uart_node_ms)
+
+
+def _errors(fine_nodes: bool, gateway: str, warmup_s: float) -> list[float]:
+    tr = make_traffic(fine=fine_nodes, duration_s=60.0, n_nodes=4)
+    p = Pipeline(PipelineConfig.for_mode(gateway, generate_beacons=False))  # type: ignore[arg-type]
+    views = {
+        (v.node_id, v.index): v
+        for e in feed(p, tr)
+        if isinstance(e, GroupClosed)
+        for v in e.group.views
+    }
+    t0 = min(v.t_claimed for v in views.values())
+    return sorted(
+        abs(v.t_est - tr.truth[k]) * 1000.0
+        for k, v in views.items()
+        if v.t_claimed - t0 >= warmup_s
+    )
+
+
+def test_fine_mode_estimates_true_instants_within_a_millisecond_after_warmup() -> None:
+    errs = _errors(True, "fine", warmup_s=10.0)
+    assert statistics.mean(errs) <= 1.0
+    assert errs[int(0.99 * len(errs))] <= 5.0
+
+
+def test_fine_gateway_corrects_coarse_nodes_that_coarse_gateway_leaves_off() -> None:
+    coarse = _errors(False, "coarse", warmup_s=10.0)
+    fine = _errors(False, "fine", warmup_s=10.0)
+    assert statistics.mean(coarse) > 5.0  # latency and drift left in the claims
+    assert statistics.mean(fine) <= 1.0
