@@ -37,14 +37,12 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
 
+from protocol import pixy
 from protocol.messages import Block
 
 FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware" / "arduino"
 DEFAULT_ELF = FIRMWARE_DIR / "build-uno" / "wmsn_node.elf"
 HARNESS = FIRMWARE_DIR / "build-sim" / "harness"
-
-PIXY_SYNC = 0xAA55
-PIXY_SYNC_CC = 0xAA56
 
 
 class FirmwareError(RuntimeError):
@@ -71,20 +69,8 @@ def build_firmware() -> Path:
 
 
 def pixy_frame_bytes(blocks: Iterable[Block]) -> bytes:
-    """One PIXY (CMUcam5) frame as its SPI stream: frame sync, then one record per block.
-
-    Each record is sync (0xaa55, or 0xaa56 for colour codes), checksum (16-bit sum of the
-    words after it), signature, x, y, width, height [, angle]; words are MSB first on SPI.
-    """
-    words = [PIXY_SYNC]
-    for b in blocks:
-        fields = [b.signature, b.x, b.y, b.width, b.height]
-        if b.is_color_code:
-            fields.append(b.angle & 0xFFFF)
-        words += [PIXY_SYNC_CC if b.is_color_code else PIXY_SYNC, sum(fields) & 0xFFFF, *fields]
-    if len(words) == 1:
-        return b""  # a PIXY that sees nothing sends only idle words
-    return b"".join(w.to_bytes(2, "big") for w in words)
+    """One PIXY (CMUcam5) frame as its SPI stream (protocol.pixy; empty when nothing is seen)."""
+    return pixy.encode_frame(blocks, "big")
 
 
 class FirmwareNode:
