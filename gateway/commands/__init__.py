@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 # Modules listed here are imported by gateway.cli; each defines register(subparsers).
-COMMAND_MODULES: tuple[str, ...] = ("demo", "run", "calibrate", "replay")
+COMMAND_MODULES: tuple[str, ...] = ("demo", "run", "calibrate", "replay", "emulate", "record")
 
 
 class CommandError(Exception):

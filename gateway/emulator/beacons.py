@@ -4,11 +4,12 @@ In `--fast` mode no gateway process runs, yet nodes must be synchronised for the
 useful, so this sender plays the gateway's part of the paper's scheme with nothing but
 `protocol`: it learns nodes from what the port outputs (0x95 joins and the node id inside 0x90
 RF data), and every `sync_period` it writes one unicast 0x10 SyncBeacon per known node, in node
-order, back to back in one write, each stamped with the gateway time of that write. Its writes
+order, one write each as soon as the previous frame has left the UART, each stamped with the
+gateway time of its own write. Its writes
 are recorded as tx records exactly like a real gateway's would be.
 
 In fine mode the beacons carry FINE and LATENCY, with `latency_us` from nominal figures: the
-frame's own UART time and those queued before it in the round, the XBee turnaround, one radio
+frame's own UART time, the XBee turnaround, one radio
 attempt per hop plus the nominal hop latency, and the node-side UART time of the 0x90.
 
 Also here: the OBS.json writer (camera-calibration boards seen by each emulated camera) and the
@@ -29,6 +30,8 @@ from gateway.emulator.scenarios import ScenarioParams, World
 from protocol import layout as L
 from protocol import messages as M
 from protocol import xbee as X
+
+WRITE_GAP_US = 500  # between one beacon frame leaving the UART and the next write
 
 
 class BeaconSender:
@@ -60,41 +63,47 @@ class BeaconSender:
                 if digits.isdigit() and 1 <= int(digits) <= 254:
                     self.nodes[int(digits)] = f.src64
 
-    def _latency_us(self, position: int, wire_len: int, rf_len: int) -> int:
+    def _latency_us(self, wire_len: int, rf_len: int) -> int:
         p = self.params
-        gw_uart = byte_time_us(wire_len, self.baud) * (position + 1)
+        gw_uart = byte_time_us(wire_len, self.baud)
         air = (airtime_us(rf_len) + int(p.latency_ms * 1000)) * p.hops
         node_uart = byte_time_us(rf_len + 16, p.node_baud)
         return min(0xFFFF, gw_uart + PROCESS_US + air + node_uart)
 
-    def round(self, now_us: int) -> list[bytes]:
-        """The frames of the beacon round due at `now_us` (one write), and plan the next."""
+    def round(self, now_us: int) -> list[tuple[int, bytes]]:
+        """The writes (time, frame) of the beacon round due at `now_us`, and plan the next.
+
+        One write per node, each after the previous frame has left the UART (like a writer
+        that drains the port between frames), stamped with its own write time, so a node's
+        beacon does not carry the queueing delay of the frames before it.
+        """
         self.next_round_us = now_us + self.period_us
         if not self.nodes:
             return []
         self.beacon_seq = self.beacon_seq % 0xFFFF + 1
         out = []
-        for position, (node_id, addr) in enumerate(sorted(self.nodes.items())):
+        t = now_us
+        for node_id, addr in sorted(self.nodes.items()):
             self.frame_id = self.frame_id % 255 + 1
+            flags = (L.SB_FLAG_FINE | L.SB_FLAG_LATENCY) if self.fine else 0
             beacon = M.SyncBeacon(
                 beacon_seq=self.beacon_seq,
-                gateway_time_ms=(now_us // 1000) & 0xFFFFFFFF,
+                gateway_time_ms=(t // 1000) & 0xFFFFFFFF,
                 node_id=node_id,
-                flags=(L.SB_FLAG_FINE | L.SB_FLAG_LATENCY) if self.fine else 0,
+                flags=flags,
                 sync_period_ms=int(self.params.sync_period_s * 1000),
             )
-            rf = M.encode(beacon)
-            frame = X.TransmitRequest(self.frame_id, addr, X.UNKNOWN16, 0, 0, rf)
-            wire = X.encode_frame(frame, self.api_mode)
+            wire = self._wire(beacon, addr)
             if self.fine:
-                lat = self._latency_us(position, len(wire), len(rf))
-                beacon = M.SyncBeacon(**{**_fields(beacon), "latency_us": lat})
-                rf = M.encode(beacon)
-                wire = X.encode_frame(
-                    X.TransmitRequest(self.frame_id, addr, X.UNKNOWN16, 0, 0, rf), self.api_mode
-                )
-            out.append(wire)
+                lat = self._latency_us(len(wire), len(M.encode(beacon)))
+                wire = self._wire(M.SyncBeacon(**{**_fields(beacon), "latency_us": lat}), addr)
+            out.append((t, wire))
+            t += byte_time_us(len(wire), self.baud) + WRITE_GAP_US
         return out
+
+    def _wire(self, beacon: M.SyncBeacon, addr: int) -> bytes:
+        frame = X.TransmitRequest(self.frame_id, addr, X.UNKNOWN16, 0, 0, M.encode(beacon))
+        return X.encode_frame(frame, self.api_mode)
 
 
 def _fields(b: M.SyncBeacon) -> dict[str, Any]:

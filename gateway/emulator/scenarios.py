@@ -40,8 +40,10 @@ class ScenarioParams:
     cameras_per_room: int = 4  # 4 in the corners; a 5th looks from the middle of a long wall
     camera_height: float = 2.3
     camera_inset: float = 0.15
-    camera_target_height: float = 0.4
-    camera_target_shift: float = 0.35  # metres towards the camera's own corner
+    camera_target_height: float = 1.2
+    camera_target_shift: float = (
+        -0.8
+    )  # metres towards the camera's own corner (< 0: beyond the centre)
     hfov_deg: float = 60.0
     distortion: tuple[float, float, float, float, float] = (-0.28, 0.09, 0.0006, -0.0004, 0.0)
     distortion_spread: float = 0.15  # relative spread of k1, k2 between cameras
@@ -51,13 +53,13 @@ class ScenarioParams:
     # robots
     robots: int = 1
     trajectory: str = "circle"  # circle, cross, square, still
-    trajectory_size: float = 0.9  # circle radius / cross arm / half side of the square
+    trajectory_size: float = 1.0  # circle radius / cross arm / half side of the square
     speed: float = 0.25
     robot_height: float = 0.75
     helmet_radius: float = 0.13
     # node clocks and firmware
     sync: str = "coarse"  # the paper's coarse sync; "fine" for SPEC.md 5.2
-    clock_rate_ppm: float = 1500.0  # sigma of the resonators' rate error
+    clock_rate_ppm: float = 1000.0  # sigma of the resonators' rate error
     loop_jitter_us: int = 1500
     pixy_read_us: int = 1800  # SPI read of a frame's blocks after the frame is complete
     boot_spread_s: tuple[float, float] = (0.2, 1.0)
@@ -65,7 +67,7 @@ class ScenarioParams:
     node_baud: int = 115200
     # radio (each node's link to the coordinator; drawn per node between the bounds)
     loss: tuple[float, float] = (0.02, 0.08)
-    burst_fraction: tuple[float, float] = (0.05, 0.30)
+    burst_fraction: tuple[float, float] = (0.15, 0.45)
     burst_mean_ms: float = 600.0
     ack_loss: float = 0.02
     mac_retries: int = 3

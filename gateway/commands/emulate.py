@@ -1,0 +1,129 @@
+"""`wmsn-gateway emulate`: the emulated network on a pty in real time, or a fast capture.
+
+    wmsn-gateway emulate --scenario paper-room1 [--api-mode 2] [--baud 115200] [--seed N]
+    wmsn-gateway emulate --scenario S --duration 60 --fast --capture FILE [--truth FILE]
+
+Scenarios and parameters: docs/emulator.md (`--set name=value` changes any parameter).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from contextlib import ExitStack
+from typing import Any
+
+from gateway.commands import CommandError
+
+
+def register(sub: Any) -> None:
+    from gateway.emulator.scenarios import SCENARIOS
+
+    p: argparse.ArgumentParser = sub.add_parser(
+        "emulate",
+        help="run an emulated camera network behind a virtual XBee coordinator",
+        description="Run an emulated network. Without --fast: open a pseudo-terminal, print "
+        "its path on the first line and run in real time until stopped. With --fast: write "
+        "--duration simulated seconds to --capture as fast as possible, with a stand-in "
+        "gateway that sends the sync beacons.",
+    )
+    p.add_argument("--scenario", default="paper-room1", choices=sorted(SCENARIOS))
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--api-mode", type=int, choices=(1, 2), default=2, help="coordinator AP")
+    p.add_argument("--baud", type=int, default=115200, help="coordinator UART baud")
+    p.add_argument("--ao", type=int, choices=(0, 1), default=0, help="AO=1 gives 0x91 frames")
+    p.add_argument(
+        "--sync", choices=("coarse", "fine"), default=None, help="sync mode of the beacons"
+    )
+    p.add_argument("--duration", type=float, default=None, help="simulated seconds")
+    p.add_argument("--fast", action="store_true", help="no pty: write a capture at full speed")
+    p.add_argument("--capture", metavar="FILE", help="write a capture of the port traffic")
+    p.add_argument("--truth", metavar="FILE", help="write ground truth as JSON lines")
+    p.add_argument("--calibration-obs", metavar="FILE", help="write OBS.json of the boards")
+    p.add_argument("--measurements", metavar="FILE", help="write MEAS.json (thesis-grid)")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="override a scenario parameter (repeatable)",
+    )
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import json
+
+    from gateway.emulator.beacons import calibration_observations, grid_measurements, write_json
+    from gateway.emulator.engine import Emulator
+    from gateway.emulator.fast import WALL_EPOCH_NS, run_fast
+    from gateway.emulator.pty import run_pty
+    from gateway.emulator.scenarios import build, parse_override, scenario
+    from gateway.io.capture import CaptureWriter
+
+    overrides: dict[str, Any] = {}
+    try:
+        for item in args.set:
+            k, v = parse_override(item)
+            overrides[k] = v
+        if args.sync:
+            overrides["sync"] = args.sync
+        params = scenario(args.scenario, **overrides)
+        world = build(params, args.seed)
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CommandError(str(exc).strip("'\"")) from None
+    if args.fast and args.duration is None:
+        raise CommandError("--fast needs --duration (simulated seconds)")
+    if args.calibration_obs:
+        write_json(args.calibration_obs, calibration_observations(world, args.seed))
+    if args.measurements:
+        try:
+            write_json(args.measurements, grid_measurements(world))
+        except ValueError as exc:
+            raise CommandError(str(exc)) from None
+    meta = {
+        "source": "emulator",
+        "scenario": params.name,
+        "seed": args.seed,
+        "api_mode": args.api_mode,
+        "baud": args.baud,
+        "sync": params.sync,
+        "fast": bool(args.fast),
+        "wall_epoch_ns": WALL_EPOCH_NS if args.fast else None,
+    }
+    with ExitStack() as stack:
+        try:
+            cap = stack.enter_context(CaptureWriter(args.capture, meta)) if args.capture else None
+            truth = stack.enter_context(open(args.truth, "w")) if args.truth else None
+        except OSError as exc:
+            raise CommandError(f"cannot write {exc.filename}: {exc.strerror}") from None
+        if args.fast:
+            run_fast(
+                params,
+                args.seed,
+                args.duration,
+                api_mode=args.api_mode,
+                baud=args.baud,
+                ao=args.ao,
+                capture=cap,
+                truth=truth,
+            )
+            if cap is not None:
+                print(f"wrote {cap.records} records to {args.capture}", file=sys.stderr)
+            return 0
+
+        def sink(rec: dict[str, Any]) -> None:
+            if truth is not None:
+                truth.write(json.dumps(rec, separators=(",", ":")) + "\n")
+                truth.flush()
+
+        emu = Emulator(
+            params,
+            seed=args.seed,
+            api_mode=args.api_mode,
+            baud=args.baud,
+            ao=args.ao,
+            truth=sink if truth else False,
+        )
+        run_pty(emu, args.duration, capture=cap)
+    return 0

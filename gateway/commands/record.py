@@ -1,0 +1,50 @@
+"""`wmsn-gateway record --serial PORT --out FILE`: record a live port into a capture file."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from typing import Any
+
+from gateway.commands import CommandError
+from gateway.io.capture import CaptureWriter
+from gateway.io.serial import SerialPortError, open_serial
+
+
+def register(sub: Any) -> None:
+    p: argparse.ArgumentParser = sub.add_parser(
+        "record",
+        help="record every chunk read from a serial port into a capture file",
+        description="Record a live serial port (the XBee coordinator) into a capture file "
+        "(docs/capture.md); each chunk is appended and flushed at once, so the file survives "
+        "a crash. Stop with Ctrl-C.",
+    )
+    p.add_argument("--serial", required=True, metavar="PORT", help="device path or pyserial URL")
+    p.add_argument("--out", required=True, metavar="FILE", help="capture file to write")
+    p.add_argument("--baud", type=int, default=115200, help="baud rate (default 115200)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    try:
+        port = open_serial(args.serial, args.baud)
+    except SerialPortError as exc:
+        raise CommandError(str(exc)) from None
+    meta = {"source": "record", "port": args.serial, "baud": args.baud}
+    n = 0
+    try:
+        with port, CaptureWriter(args.out, meta) as cap:
+            end = None if args.duration is None else time.monotonic() + args.duration
+            while end is None or time.monotonic() < end:
+                data = port.read(max(1, port.in_waiting or 1))
+                if data:
+                    cap.write("rx", data)
+                    n += len(data)
+    except KeyboardInterrupt:
+        pass
+    except OSError as exc:
+        raise CommandError(f"recording stopped: {exc}") from None
+    print(f"recorded {n} bytes to {args.out}", file=sys.stderr)
+    return 0
