@@ -17,7 +17,9 @@ def test_committed_header_is_current() -> None:
 
 def test_check_mode_fails_on_a_stale_header(tmp_path) -> None:  # type: ignore[no-untyped-def]
     stale = tmp_path / "wmsn_protocol.h"
-    stale.write_text(gen_header.render().replace("#define WMSN_VERSION 1", "#define WMSN_VERSION 9"))
+    stale.write_text(
+        gen_header.render().replace("#define WMSN_VERSION 1", "#define WMSN_VERSION 9")
+    )
     args = [sys.executable, "-m", "protocol.gen_header", "--check", "--out", str(stale)]
     assert subprocess.run(args, capture_output=True).returncode == 1
     stale.write_text(gen_header.render())

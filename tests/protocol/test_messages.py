@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import contextlib
+
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -61,7 +63,9 @@ def test_detection_report_is_72_bytes_with_exact_layout() -> None:
 
 
 def test_sync_beacon_layout() -> None:
-    raw = encode(SyncBeacon(beacon_seq=0x0102, gateway_time_ms=0x0A0B0C0D, node_id=4, slot_offset_ms=300))
+    raw = encode(
+        SyncBeacon(beacon_seq=0x0102, gateway_time_ms=0x0A0B0C0D, node_id=4, slot_offset_ms=300)
+    )
     assert len(raw) == L.SYNC_BEACON_SIZE == 24
     assert raw[:22] == bytes.fromhex("02 01 04 00 0102 0a0b0c0d 01f4 03e8 012c 0064 1388 0000")
 
@@ -219,7 +223,9 @@ def test_vision_round_trip(report: VisionReport) -> None:
 
 
 def test_node_status_round_trip_and_size() -> None:
-    status = NodeStatus(9, 3, L.DR_FLAG_PIXY_OK, 1, 2, 123456, 812, L.PIXY_CMUCAM5, 0x08, 5, 1, 7, 2, 65535)
+    status = NodeStatus(
+        9, 3, L.DR_FLAG_PIXY_OK, 1, 2, 123456, 812, L.PIXY_CMUCAM5, 0x08, 5, 1, 7, 2, 65535
+    )
     raw = encode(status)
     assert len(raw) == L.NODE_STATUS_SIZE == 28
     assert decode(raw) == status
@@ -227,7 +233,5 @@ def test_node_status_round_trip_and_size() -> None:
 
 @given(st.binary(max_size=100))
 def test_decode_never_raises_anything_but_decode_error(data: bytes) -> None:
-    try:
+    with contextlib.suppress(DecodeError):
         decode(data)
-    except DecodeError:
-        pass
