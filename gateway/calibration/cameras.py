@@ -19,7 +19,16 @@ of each board point from the ray through its observed pixel), centre, viewing di
 number of points and warnings when the camera is poorly constrained (few points, one board,
 little image coverage, large error, uncertain centre).
 
-Both methods need the points of at least two non-parallel planes (or any non-coplanar set).
+Both methods need the points of at least two non-parallel planes (or any non-coplanar set),
+except ``refined`` with known intrinsics (only R and t refined): a pose needs only one plane,
+so one board is accepted there, with a warning.
+
+Starting points of ``refined`` with known intrinsics: the linear M of the normalized
+coordinates (as the paper's eq. 5-11, Hartley-normalised) is ill-conditioned when a camera
+sees one board well and the other barely (a few points of a second plane), and LM from it can
+stop in a wrong, even mirrored, pose. So LM also starts from the pose of each board's plane
+(the homography of its points, H = [r1 r2 t] up to scale, Zhang's planar pose) and keeps the
+start that ends with the lowest reprojection error.
 """
 
 from __future__ import annotations
@@ -166,6 +175,84 @@ def _coplanar(world: FloatArray) -> bool:
 # -- the two methods -----------------------------------------------------------------------------
 
 
+def planar_pose(world: ArrayLike, xn: ArrayLike) -> tuple[FloatArray, FloatArray]:
+    """Pose (R, t) of a camera from >= 4 points of one plane, world (N, 3) metres, and their
+    undistorted normalized coordinates xn (N, 2): the homography from plane coordinates to xn
+    (Hartley-normalised DLT) is s [r1 r2 t] (Zhang's planar pose); R is the nearest rotation,
+    with the points in front of the camera. A linear start for refinement, not a final pose."""
+    X = np.asarray(world, dtype=np.float64).reshape(-1, 3)
+    x = np.asarray(xn, dtype=np.float64).reshape(-1, 2)
+    if len(X) < 4:
+        raise CalibrationError(f"a planar pose needs at least 4 points, got {len(X)}")
+    o = X.mean(axis=0)
+    _, _, vt = np.linalg.svd(X - o)
+    B = vt.T  # columns: two in-plane axes and the normal
+    if np.linalg.det(B) < 0:
+        B[:, 2] = -B[:, 2]  # right-handed, so that R below is a rotation
+    ab = (X - o) @ B[:, :2]
+    H = _homography(ab, x)
+    scale = 2.0 / (np.linalg.norm(H[:, 0]) + np.linalg.norm(H[:, 1]))
+    H = H * scale
+    if np.median(np.hstack([ab, np.ones((len(ab), 1))]) @ H[2]) < 0:
+        H = -H
+    r3 = np.cross(H[:, 0], H[:, 1])
+    U, _, Vt = np.linalg.svd(np.column_stack([H[:, 0], H[:, 1], r3]))
+    Rp = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    R = Rp @ B.T
+    t = H[:, 2] - R @ o
+    return R, t
+
+
+def _homography(src: FloatArray, dst: FloatArray) -> FloatArray:
+    """(3, 3) H with dst ~ H [src, 1], Hartley-normalised DLT over N >= 4 pairs of 2D points."""
+
+    def norm(p: FloatArray) -> FloatArray:
+        c = p.mean(axis=0)
+        d = float(np.mean(np.linalg.norm(p - c, axis=1))) or 1.0
+        s = np.sqrt(2.0) / d
+        return np.array([[s, 0.0, -s * c[0]], [0.0, s, -s * c[1]], [0.0, 0.0, 1.0]])
+
+    Ts, Td = norm(src), norm(dst)
+    sh = np.hstack([src, np.ones((len(src), 1))]) @ Ts.T
+    dh = np.hstack([dst, np.ones((len(dst), 1))]) @ Td.T
+    A = np.zeros((2 * len(src), 9))
+    A[0::2, 0:3] = sh
+    A[0::2, 6:9] = -dh[:, 0:1] * sh
+    A[1::2, 3:6] = sh
+    A[1::2, 6:9] = -dh[:, 1:2] * sh
+    _, _, vt = np.linalg.svd(A)
+    out: FloatArray = np.linalg.solve(Td, vt[-1].reshape(3, 3)) @ Ts
+    return out
+
+
+def _starts(obs: CameraObservations, refine_intrinsics: bool) -> list[CameraModel]:
+    """Starting cameras for LM: the linear resection (when the points are not coplanar) and,
+    with known intrinsics kept fixed, the planar pose of each board with >= 4 points."""
+    out: list[CameraModel] = []
+    errors: list[str] = []
+    if not _coplanar(obs.world):
+        try:
+            out.append(_linear_camera(obs, resection_dlt, skew=False))
+        except (CalibrationError, np.linalg.LinAlgError, ValueError) as exc:
+            errors.append(str(exc))
+    if obs.intrinsics is not None and not refine_intrinsics:
+        base = obs.intrinsics.camera(np.eye(3), np.zeros(3), obs.image_size)
+        xn = base.undistort(obs.pixels)
+        names = np.array(obs.boards)
+        for board in sorted(set(obs.boards)):
+            sel = names == board
+            if sel.sum() < 4:
+                continue
+            try:
+                R, t = planar_pose(obs.world[sel], xn[sel])
+                out.append(base.with_extrinsics(R, t))
+            except (CalibrationError, np.linalg.LinAlgError, ValueError) as exc:
+                errors.append(str(exc))
+    if not out:
+        raise CalibrationError("; ".join(errors) or "no starting pose")
+    return out
+
+
 def _linear_camera(
     obs: CameraObservations, solve: Callable[[FloatArray, FloatArray], FloatArray], skew: bool
 ) -> CameraModel:
@@ -249,7 +336,9 @@ def calibrate_camera(
     n = len(obs.world)
     if n < MIN_POINTS:
         raise CalibrationError(f"camera {cid}: {n} board points, at least {MIN_POINTS} needed")
-    if _coplanar(obs.world):
+    intr = obs.intrinsics is None if refine_intrinsics is None else refine_intrinsics
+    pose_only = method == "refined" and obs.intrinsics is not None and not intr
+    if _coplanar(obs.world) and not pose_only:
         raise CalibrationError(
             f"camera {cid}: all its board points lie on one plane; it must see two boards"
         )
@@ -258,22 +347,31 @@ def calibrate_camera(
         if method == "paper":
             cam = _linear_camera(obs, projection_matrix_ls, skew=True)
         elif method == "refined":
-            intr = obs.intrinsics is None if refine_intrinsics is None else refine_intrinsics
             if obs.intrinsics is None and not intr:
                 raise CalibrationError("no intrinsics given, so they must be refined")
-            cam0 = _linear_camera(obs, resection_dlt, skew=False)
             params = _Params(intr, estimate_k3, estimate_skew)
+            best: tuple[float, FloatArray, FloatArray, CameraModel] | None = None
+            for cam0 in _starts(obs, intr):
 
-            def residuals(p: FloatArray) -> FloatArray:
-                c = params.unpack(p, cam0)
-                return (c.project(obs.world) - obs.pixels).reshape(-1)
+                def residuals(p: FloatArray, like: CameraModel = cam0) -> FloatArray:
+                    c = params.unpack(p, like)
+                    return (c.project(obs.world) - obs.pixels).reshape(-1)
 
-            sol = scipy.optimize.least_squares(
-                residuals, params.pack(cam0), method="lm", x_scale="jac"
-            )
-            cam = params.unpack(sol.x, cam0)
+                sol = scipy.optimize.least_squares(
+                    residuals, params.pack(cam0), method="lm", x_scale="jac"
+                )
+                c = params.unpack(sol.x, cam0)
+                if np.median(c.depth(obs.world)) <= 0:
+                    continue  # a mirrored pose behind the camera
+                cost = float(sol.cost) if np.isfinite(sol.cost) else np.inf
+                if best is None or cost < best[0]:
+                    best = (cost, sol.x, sol.jac, cam0)
+            if best is None:
+                raise CalibrationError("the board points come out behind the camera")
+            _, x_best, jac, cam0 = best
+            cam = params.unpack(x_best, cam0)
             center_std = _center_std(
-                params, sol.x, cam0, sol.jac, reprojection_rms_px(cam, obs.world, obs.pixels)
+                params, x_best, cam0, jac, reprojection_rms_px(cam, obs.world, obs.pixels)
             )
         else:
             raise CalibrationError(f"unknown method {method!r}")

@@ -12,6 +12,7 @@ from gateway.calibration.cameras import (
     CameraObservations,
     calibrate_camera,
     calibrate_cameras,
+    planar_pose,
     projection_matrix_ls,
 )
 
@@ -102,10 +103,57 @@ def test_report_has_viewing_direction_and_point_count() -> None:
         assert cal.world_error_mm < 1e-6
 
 
-def test_one_board_only_is_an_error_naming_the_camera() -> None:
+def test_one_board_only_is_an_error_naming_the_camera_when_m_must_be_estimated() -> None:
+    """The paper's M (11 unknowns) and the intrinsics need two planes; a pose does not."""
     obs = observe(7, ROOM_CAMERAS[1], {"A": BOARDS["A"]})
     with pytest.raises(CalibrationError, match=r"camera 7: .*one plane"):
-        calibrate_camera(obs)
+        calibrate_camera(obs, "paper")
+    no_intrinsics = observe(7, ROOM_CAMERAS[1], {"A": BOARDS["A"]}, with_intrinsics=False)
+    with pytest.raises(CalibrationError, match=r"camera 7: .*one plane"):
+        calibrate_camera(no_intrinsics)
+
+
+@pytest.mark.parametrize("board", ["A", "B"])
+def test_one_board_with_known_intrinsics_gives_the_pose_and_a_warning(board: str) -> None:
+    for cid, cam in ROOM_CAMERAS.items():
+        cal = calibrate_camera(observe(cid, cam, {board: BOARDS[board]}))
+        assert np.allclose(cal.center, cam.center, atol=1e-8)
+        assert np.allclose(cal.camera.R, cam.R, atol=1e-9)
+        assert any("only one board" in w for w in cal.warnings)
+
+
+def test_planar_pose_is_exact_on_noise_free_points() -> None:
+    for cid, cam in ROOM_CAMERAS.items():
+        obs = observe(cid, cam, {"B": BOARDS["B"]})
+        R, t = planar_pose(obs.world, cam.undistort(obs.pixels))
+        assert np.allclose(R, cam.R, atol=1e-9)
+        assert np.allclose(t, cam.t, atol=1e-9)
+
+
+def test_a_few_points_of_a_second_board_do_not_flip_the_pose() -> None:
+    """Most points on one board and 5 nearly collinear points of the other: the linear M
+    is ill-conditioned there (the emulator's rooms produced a mirrored camera from it);
+    the planar start keeps the fit right."""
+    rng = np.random.default_rng(11)
+    for cid, cam in ROOM_CAMERAS.items():
+        full = observe(cid, cam, BOARDS, rng, noise_px=0.4)
+        names = np.array(full.boards)
+        keep = np.flatnonzero(names == "B").tolist() + np.flatnonzero(names == "A")[:5].tolist()
+        obs = CameraObservations(
+            cid,
+            full.image_size,
+            full.world[keep],
+            full.pixels[keep],
+            tuple(names[keep]),
+            full.intrinsics,
+        )
+        cal = calibrate_camera(obs)
+        ok, rvec, tvec = cv2.solvePnP(obs.world, obs.pixels, cam.K, cam.dist_coeffs)
+        assert ok
+        R, _ = cv2.Rodrigues(rvec)
+        err_pnp = np.linalg.norm(-R.T @ tvec[:, 0] - cam.center)
+        assert np.linalg.norm(cal.center - cam.center) <= 1.5 * err_pnp
+        assert cal.rms_px < 0.6
 
 
 def test_too_few_points_is_an_error_naming_the_camera() -> None:
