@@ -38,7 +38,13 @@ class _Collect:
 
 def group_stats(params: ScenarioParams, seed: int, duration_s: float) -> dict[str, Any]:
     col = _Collect()
-    run_fast(params, seed, duration_s, capture=col)
+    true_t: dict[tuple[int, int], float] = {}
+
+    def sink(rec: dict[str, Any]) -> None:
+        if rec["type"] == "keyframe":
+            true_t[(rec["node"], rec["index"])] = rec["t_true"]
+
+    run_fast(params, seed, duration_s, capture=col, truth=_Sink(sink))
     dec = X.FrameDecoder(2)
     seen: set[tuple[int, int]] = set()
     groups: dict[int, dict[int, int]] = collections.defaultdict(dict)
@@ -61,14 +67,6 @@ def group_stats(params: ScenarioParams, seed: int, duration_s: float) -> dict[st
                 valid = m.flags & (L.DR_FLAG_KF0_VALID if k == 0 else L.DR_FLAG_KF1_VALID)
                 if valid and kf.blocks:
                     groups[kf.time_ms // 500][m.node_id] = kf.time_ms
-    # ground truth of the same run: true sampling instants per (node, index)
-    true_t: dict[tuple[int, int], float] = {}
-
-    def sink(rec: dict[str, Any]) -> None:
-        if rec["type"] == "keyframe":
-            true_t[(rec["node"], rec["index"])] = rec["t_true"]
-
-    run_fast(params, seed, duration_s, truth=_Sink(sink))
     views = collections.Counter(len(g) for g in groups.values())
     tu = [max(g.values()) - min(g.values()) for g in groups.values() if len(g) >= 2]
     spread = [
