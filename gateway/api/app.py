@@ -214,13 +214,27 @@ def create_app(runtime: Runtime, token: str | None = None) -> FastAPI:
             return
         await ws.accept()
         queue = runtime.subscribe()
-        try:
+
+        async def pump() -> None:
             while True:
-                event = await queue.get()
-                await ws.send_json(event)
-        except (WebSocketDisconnect, RuntimeError, asyncio.CancelledError):
-            pass
+                await ws.send_json(await queue.get())
+
+        async def until_closed() -> None:
+            # Clients send nothing we use, but reading is how a close is noticed while no
+            # event is flowing; without it the handler would sit in queue.get() forever and
+            # hold up the server's shutdown.
+            while True:
+                await ws.receive_text()
+
+        tasks = [asyncio.ensure_future(pump()), asyncio.ensure_future(until_closed())]
+        try:
+            await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:
+            for task in tasks:
+                task.cancel()
+            for task in tasks:
+                with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
+                    await task
             runtime.unsubscribe(queue)
             with contextlib.suppress(RuntimeError):
                 await ws.close()

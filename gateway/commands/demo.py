@@ -1,18 +1,283 @@
-"""`wmsn-gateway demo`: run the gateway against the emulator (filled in as the pipeline grows)."""
+"""`wmsn-gateway demo`: the whole gateway on an emulated room, with no hardware.
+
+    wmsn-gateway demo [--scenario paper-room1] [--duration 30] [--seed 0] [--port 8080]
+
+What it does, in the order a real installation would:
+1. starts the emulator (`wmsn-gateway emulate`) as a separate process behind a real
+   pseudo-terminal, exactly as a USB XBee coordinator would appear, and has it write the
+   calibration-board observations of its cameras (OBS.json);
+2. calibrates the cameras from those boards (`calibrate cameras`) into CAMERAS.json;
+3. runs the live gateway service on the pty with those cameras: time sync, clustering,
+   fusion, SQLite, REST, WebSocket and the dashboard;
+4. prints progress every few seconds and, at the end, the 3D error of the poses against the
+   emulator's ground truth.
+
+Files go to --workdir (default: a new temporary folder, kept and named at the end).
+`start_emulator` is also what `run --serial emulator` uses.
+"""
 
 from __future__ import annotations
 
 import argparse
+import bisect
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
 from typing import Any
+
+from gateway.commands import CommandError
+from gateway.commands.run import add_gateway_options, serve, settings_from_args
+
+PROGRESS_EVERY_S = 5.0
 
 
 def register(sub: Any) -> None:
+    from gateway.emulator.scenarios import SCENARIOS
+
     p: argparse.ArgumentParser = sub.add_parser(
-        "demo", help="run the gateway on an emulated room and print poses"
+        "demo",
+        help="run the gateway on an emulated room and print poses",
+        description="Start the emulator on a pseudo-terminal, calibrate its cameras from "
+        "boards, run the gateway on it with the dashboard, and compare the poses with the "
+        "emulator's ground truth.",
     )
+    p.add_argument("--scenario", default="paper-room1", choices=sorted(SCENARIOS))
+    p.add_argument("--seed", type=int, default=0, help="emulator seed (default 0)")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=30.0,
+        help="seconds to run (default 30); 0 runs until Ctrl-C",
+    )
+    p.add_argument("--workdir", type=Path, help="folder for OBS/CAMERAS/truth/SQLite files")
+    add_gateway_options(p)
     p.set_defaults(func=run)
 
 
+class EmulatorProcess:
+    """`wmsn-gateway emulate` in a child process; `path` is its pty (like /dev/ttyUSB0)."""
+
+    def __init__(
+        self,
+        scenario: str,
+        seed: int,
+        api_mode: int,
+        baud: int,
+        sync: str,
+        truth: Path | None = None,
+        calibration_obs: Path | None = None,
+    ) -> None:
+        cmd = [sys.executable, "-m", "gateway", "emulate", "--scenario", scenario]
+        cmd += ["--seed", str(seed), "--api-mode", str(api_mode), "--baud", str(baud)]
+        cmd += ["--sync", sync]
+        if truth is not None:
+            cmd += ["--truth", str(truth)]
+        if calibration_obs is not None:
+            cmd += ["--calibration-obs", str(calibration_obs)]
+        # stderr goes to a file: a pipe nobody reads would stall the emulator when full.
+        self.log = tempfile.TemporaryFile(mode="w+", prefix="wmsn-emulator-")  # noqa: SIM115
+        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True)
+        assert self.proc.stdout is not None
+        line = self.proc.stdout.readline().strip()
+        # The emulator's simulated clock starts right after it prints the path, and
+        # CLOCK_MONOTONIC is shared by every process: this maps simulated to our time.
+        self.started_monotonic = time.monotonic()
+        if not line.startswith("/dev/"):
+            self.proc.wait(timeout=5)
+            self.log.seek(0)
+            err = self.log.read()
+            raise CommandError(f"the emulator did not start: {(err or line).strip()}")
+        self.path = line
+
+    def close(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+            try:
+                self.proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self.log.close()
+
+
+def start_emulator(settings: Any) -> tuple[EmulatorProcess, str]:
+    """For `run --serial emulator`: the configured scenario on a pty; returns (handle, path)."""
+    emu = EmulatorProcess(
+        settings.scenario,
+        0,
+        settings.serial.api_mode,
+        settings.serial.baud,
+        settings.sync.mode,
+    )
+    return emu, emu.path
+
+
+def calibrate(obs: Path, out: Path) -> list[str]:
+    """CAMERAS.json from the emulator's boards; returns one report line per camera."""
+    from gateway.calibration.camera_files import read_observations, write_cameras
+    from gateway.calibration.cameras import calibrate_cameras
+    from gateway.commands.calibrate_cameras import report_line
+
+    calibrations = calibrate_cameras(read_observations(obs), "refined")
+    write_cameras(out, calibrations)
+    return [report_line(calibrations[c]) for c in sorted(calibrations)]
+
+
+class Truth:
+    """Robot positions the emulator wrote (`--truth`), by robot, in simulated seconds."""
+
+    def __init__(self, path: Path) -> None:
+        self.times: dict[int, list[float]] = {}
+        self.positions: dict[int, list[list[float]]] = {}
+        if not path.exists():
+            return
+        with path.open(encoding="utf-8") as f:
+            for line in f:
+                if not line.endswith("\n"):
+                    break  # the emulator may be writing this line right now
+                rec = json.loads(line)
+                if rec.get("type") == "robot":
+                    self.times.setdefault(rec["robot"], []).append(rec["t"])
+                    self.positions.setdefault(rec["robot"], []).append(rec["position"])
+
+    def at(self, robot: int, t: float) -> list[float] | None:
+        """Linear interpolation between the 10 ms truth samples around t."""
+        ts = self.times.get(robot)
+        if not ts or t < ts[0] or t > ts[-1]:
+            return None
+        i = bisect.bisect_left(ts, t)
+        if ts[i] == t or i == 0:
+            return self.positions[robot][i]
+        a, b = ts[i - 1], ts[i]
+        w = (t - a) / (b - a)
+        pa, pb = self.positions[robot][i - 1], self.positions[robot][i]
+        return [pa[k] + w * (pb[k] - pa[k]) for k in range(3)]
+
+
+def pose_errors_mm(poses: list[dict[str, Any]], truth: Truth, offset_s: float) -> list[float]:
+    """3D error of each pose; gateway time + offset_s = emulator (simulated) time.
+
+    The robot is numbered by its helmet's signature in the emulator, as in the gateway."""
+    errors = []
+    for p in poses:
+        true = truth.at(int(p["robot"]), float(p["t"]) + offset_s)
+        if true is not None:
+            errors.append(1000.0 * math.dist(p["position"], true))
+    return errors
+
+
+def _percentile(values: list[float], q: float) -> float:
+    s = sorted(values)
+    return s[min(len(s) - 1, int(q * (len(s) - 1) + 0.5))]
+
+
 def run(args: argparse.Namespace) -> int:
-    print("wmsn-gateway demo: the emulator and pipeline are not built yet.")
+    if args.duration < 0:
+        raise CommandError(f"--duration must be 0 (until Ctrl-C) or positive, got {args.duration}")
+    workdir = args.workdir or Path(tempfile.mkdtemp(prefix="wmsn-demo-"))
+    workdir.mkdir(parents=True, exist_ok=True)
+    obs, cameras, truth_path = (
+        workdir / "OBS.json",
+        workdir / "CAMERAS.json",
+        workdir / "truth.jsonl",
+    )
+    if args.db is None:
+        args.db = workdir / "demo.sqlite"
+    args.serial_port = "emulator"
+    settings = settings_from_args(args)
+    print(
+        f"wmsn-gateway demo: scenario {args.scenario}, seed {args.seed}, "
+        f"sync {settings.sync.mode}, method {settings.method}; files in {workdir}"
+    )
+    emu = EmulatorProcess(
+        args.scenario,
+        args.seed,
+        settings.serial.api_mode,
+        settings.serial.baud,
+        settings.sync.mode,
+        truth=truth_path,
+        calibration_obs=obs,
+    )
+    try:
+        print(f"  emulated XBee coordinator on {emu.path} (emulator pid {emu.proc.pid})")
+        if args.cameras is None:
+            from gateway.calibration.camera_files import CameraFileError
+            from gateway.calibration.cameras import CalibrationError
+
+            try:
+                lines = calibrate(obs, cameras)
+            except (CalibrationError, CameraFileError) as exc:
+                raise CommandError(f"camera calibration from {obs} failed: {exc}") from None
+            for line in lines:
+                print(f"  calibrated {line}")
+            settings = settings.model_copy(update={"cameras": cameras})
+        settings = settings.model_copy(
+            update={"serial": settings.serial.model_copy(update={"port": emu.path})}
+        )
+        url = f"http://{settings.http.host}:{settings.http.port}/"
+        print(f"  dashboard {url}  (REST {url}api/v1/robots, {url}api/v1/nodes)")
+        print("  Ctrl-C stops" if args.duration == 0 else f"  running for {args.duration:g} s")
+        sys.stdout.flush()
+        service = serve(
+            settings,
+            emu.path,
+            on_started=_progress,
+            duration=args.duration or None,
+        )
+    finally:
+        emu.close()
+    offset = service.t0 - emu.started_monotonic
+    poses = [p for r in service.store.robots() for p in service.store.poses(r, limit=10**9)]
+    _summary(service, poses, Truth(truth_path), offset)
     return 0
+
+
+def _progress(service: Any) -> None:
+    import asyncio
+
+    loop = asyncio.get_running_loop()
+
+    def tick() -> None:
+        c = service.counters
+        reg = service.pipeline.registry
+        last = ""
+        for robot in service.store.robots():
+            pose = service.store.latest_pose(robot)
+            if pose is not None:
+                x, y, z = pose["position"]
+                last += f", robot {robot} at ({x:.2f}, {y:.2f}, {z:.2f}) m"
+        print(
+            f"  t={service.now():5.1f} s: {len(reg.nodes)} nodes, "
+            f"{service.pipeline.stats.reports} reports, {c['groups']} groups, "
+            f"{c['poses']} poses{last}",
+            flush=True,
+        )
+        loop.call_later(PROGRESS_EVERY_S, tick)
+
+    loop.call_later(PROGRESS_EVERY_S, tick)
+
+
+def _summary(service: Any, poses: list[dict[str, Any]], truth: Truth, offset: float) -> None:
+    c = service.counters
+    st = service.pipeline.stats
+    print(
+        f"summary: {len(service.pipeline.registry.nodes)} nodes, {st.reports} reports, "
+        f"{c['groups']} groups, {c['poses']} poses, {st.payload_errors} bad payloads, "
+        f"{service.decoder.stats.checksum_errors} checksum errors"
+    )
+    errors = pose_errors_mm(poses, truth, offset)
+    if errors:
+        print(
+            f"  3D error against the emulator's truth over {len(errors)} poses: mean "
+            f"{sum(errors) / len(errors):.1f} mm, median {_percentile(errors, 0.5):.1f} mm, "
+            f"p90 {_percentile(errors, 0.9):.1f} mm"
+        )
+    elif c["poses"] == 0:
+        print("  no poses: no group had two calibrated views (see the log above)")
+    db = service.settings.database
+    print(f"  results kept in {db} ({os.path.getsize(db)} bytes)")
