@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, Field, SecretStr, field_validator, model_validator
 from pydantic_settings import (
     BaseSettings,
     PydanticBaseSettingsSource,
@@ -50,6 +50,57 @@ class HttpSettings(BaseModel):
     token: str | None = Field(default=None, description="bearer token required by the API when set")
 
 
+class MqttSettings(BaseModel):
+    """The MQTT bridge (gateway/mqtt.py, docs/mqtt.md). Credentials come from the environment
+    (`WMSN_MQTT__USERNAME`, `WMSN_MQTT__PASSWORD`) rather than the file."""
+
+    enabled: bool = Field(default=False, description="publish events to an MQTT broker")
+    host: str = Field(default="127.0.0.1", description="broker address")
+    port: int = Field(default=1883, ge=1, le=65535, description="broker TCP port")
+    topic_prefix: str = Field(default="wmsn", description="first level(s) of every topic")
+    client_id: str | None = Field(
+        default=None, description="MQTT client id; a random one when unset"
+    )
+    username: str | None = Field(default=None, description="broker user (WMSN_MQTT__USERNAME)")
+    password: SecretStr | None = Field(
+        default=None, description="broker password (WMSN_MQTT__PASSWORD)"
+    )
+    qos: Literal[0, 1, 2] = Field(default=1, description="QoS of every publication")
+    retain: bool = Field(
+        default=True, description="retain node state, health and the node map on the broker"
+    )
+    groups: bool = Field(default=False, description="also publish every closed view group")
+    keepalive_s: int = Field(default=30, ge=5, description="MQTT keepalive")
+    reconnect_min_s: float = Field(
+        default=1.0, gt=0, description="first wait before reconnecting; doubles per failure"
+    )
+    reconnect_max_s: float = Field(default=30.0, gt=0, description="longest wait between tries")
+    queue_size: int = Field(
+        default=1000, ge=1, description="events kept while the broker is slow or away"
+    )
+    state_interval_s: float = Field(
+        default=5.0, gt=0, description="period of the retained health and node records"
+    )
+
+    @field_validator("topic_prefix")
+    @classmethod
+    def _check_prefix(cls, v: str) -> str:
+        if not v or v.startswith("/") or v.endswith("/") or "//" in v:
+            raise ValueError(f"topic prefix {v!r} must be non-empty levels joined by '/'")
+        if any(c in v for c in "+#\x00"):
+            raise ValueError(f"topic prefix {v!r} must not contain '+', '#' or NUL")
+        return v
+
+    @model_validator(mode="after")
+    def _check_backoff(self) -> MqttSettings:
+        if self.reconnect_max_s < self.reconnect_min_s:
+            raise ValueError(
+                f"reconnect_max_s ({self.reconnect_max_s}) is below "
+                f"reconnect_min_s ({self.reconnect_min_s})"
+            )
+        return self
+
+
 class Settings(BaseSettings):
     """All options of `wmsn-gateway run` and `demo`."""
 
@@ -58,6 +109,7 @@ class Settings(BaseSettings):
     serial: SerialSettings = Field(default_factory=SerialSettings)
     sync: SyncSettings = Field(default_factory=SyncSettings)
     http: HttpSettings = Field(default_factory=HttpSettings)
+    mqtt: MqttSettings = Field(default_factory=MqttSettings)
     scenario: str = Field(
         default="paper-room1", description="emulator scenario when serial.port = emulator"
     )

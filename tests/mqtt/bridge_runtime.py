@@ -1,0 +1,134 @@
+"""Helpers for the bridge tests: a small runtime of real records, and a loop in a thread.
+
+`RecordRuntime` implements what the bridge uses of gateway.api.runtime.Runtime with records of
+the exact REST/WebSocket shapes (validated with the API's own pydantic models), and fans events
+out like GatewayService._publish does. `BridgeThread` runs an asyncio loop in a thread, the way
+the service runs it, with the bridge as one task; `call()` runs a function on that loop.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import concurrent.futures
+import threading
+from collections.abc import Callable
+from typing import Any
+
+from gateway.api.app import Health, Node, Pose
+from gateway.config import MqttSettings
+from gateway.mqtt import MqttBridge
+
+
+def pose_record(robot: int, index: int) -> dict[str, Any]:
+    """A pose as the fusion stage emits it (the Pose model of the REST API checks it)."""
+    rec: dict[str, Any] = {
+        "type": "pose",
+        "robot": robot,
+        "t": index * 0.5,
+        "index": index,
+        "position": [1.0 + 0.01 * index, 2.0, 0.3],
+        "views": [1, 2, 4],
+        "method": "robust",
+        "reproj_rms_px": 0.75,
+        "tracked": [1.0 + 0.01 * index, 2.0, 0.3],
+    }
+    Pose.model_validate(rec)
+    return rec
+
+
+def node_record(node: int, reports: int) -> dict[str, Any]:
+    rec: dict[str, Any] = {
+        "node": node,
+        "address64": f"0013A200400000{node:02X}",
+        "address16": f"{0x1000 + node:04X}",
+        "first_seen": 1.0,
+        "last_seen": 1.0 + reports,
+        "age_s": 0.2,
+        "messages": reports,
+        "reports": reports,
+        "synced": True,
+        "offset_ms": 2.1,
+        "rate_ppm": -1840.0,
+    }
+    Node.model_validate(rec)
+    return rec
+
+
+class RecordRuntime:
+    def __init__(self) -> None:
+        self.node_records: dict[int, dict[str, Any]] = {}
+        self.health_record: dict[str, Any] = {"status": "ok", "version": "test", "uptime_s": 1.5}
+        Health.model_validate(self.health_record)
+        self.nodemap_record: dict[str, Any] | None = None
+        self.queues: set[asyncio.Queue[dict[str, Any]]] = set()
+
+    def health(self) -> dict[str, Any]:
+        return dict(self.health_record)
+
+    def nodes(self) -> list[dict[str, Any]]:
+        return [self.node_records[k] for k in sorted(self.node_records)]
+
+    def nodemap(self) -> dict[str, Any] | None:
+        return self.nodemap_record
+
+    def subscribe(self) -> asyncio.Queue[dict[str, Any]]:
+        q: asyncio.Queue[dict[str, Any]] = asyncio.Queue(maxsize=1000)
+        self.queues.add(q)
+        return q
+
+    def unsubscribe(self, queue: asyncio.Queue[dict[str, Any]]) -> None:
+        self.queues.discard(queue)
+
+    def publish(self, event: dict[str, Any]) -> None:
+        for q in self.queues:
+            q.put_nowait(event)
+
+
+class BridgeThread:
+    """An asyncio loop in a thread running `MqttBridge(settings).run(runtime, stop)`."""
+
+    def __init__(self, settings: MqttSettings, runtime: Any, max_inflight: int = 20) -> None:
+        self.bridge = MqttBridge(settings, max_inflight=max_inflight)
+        self.runtime = runtime
+        self.loop = asyncio.new_event_loop()
+        self.stop = asyncio.Event()
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._main, name="bridge-loop")
+
+    def _main(self) -> None:
+        try:
+            self.loop.run_until_complete(self.bridge.run(self.runtime, self.stop))
+        except BaseException as exc:
+            self.error = exc
+        finally:
+            self.loop.close()
+
+    def __enter__(self) -> BridgeThread:
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        if self.thread.is_alive():
+            self.loop.call_soon_threadsafe(self.stop.set)
+            self.thread.join(timeout=15)
+        assert not self.thread.is_alive(), "the bridge did not stop"
+        assert self.error is None, f"the bridge raised {self.error!r}"
+
+    def call(self, fn: Callable[..., Any], *args: Any) -> Any:
+        """Run fn(*args) on the bridge's loop (where the service publishes) and return it."""
+        fut: concurrent.futures.Future[Any] = concurrent.futures.Future()
+
+        def run() -> None:
+            try:
+                fut.set_result(fn(*args))
+            except BaseException as exc:
+                fut.set_exception(exc)
+
+        self.loop.call_soon_threadsafe(run)
+        return fut.result(timeout=10)
+
+    def stats(self) -> dict[str, Any]:
+        return dict(self.call(self.bridge.stats))
