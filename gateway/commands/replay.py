@@ -5,6 +5,9 @@ records through another into `Pipeline.feed_sent` (that is how the gateway learn
 beacon's send time), in file order, with `tick` before each record so watermarks move as
 they did live. Gateway time is the capture's time base (`mono_ns`). No beacons are
 generated. Output JSON lines are byte-identical across runs of the same capture.
+
+With `--cameras CAMERAS.json` each closed group is fused into a pose (`--method`, robust by
+default; camera ids are node ids) and `--out` gets one `{"type":"pose",...}` line per pose.
 """
 
 from __future__ import annotations
@@ -16,9 +19,11 @@ import time
 from pathlib import Path
 from typing import IO, Any
 
+from gateway.calibration.camera_files import CameraFileError, load_cameras
 from gateway.commands import CommandError
-from gateway.core.events import Event, GroupClosed
+from gateway.core.events import Event, GroupClosed, PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
+from gateway.geometry.triangulation import METHODS
 from gateway.io.capture import CaptureError, read_capture
 from protocol.xbee import FrameDecoder
 
@@ -34,7 +39,13 @@ def register(sub: Any) -> None:
         default=0.0,
         help="0: as fast as possible (default); 1: real time; N: N times real time",
     )
-    p.add_argument("--out", type=Path, help="write poses as JSON lines to this file")
+    p.add_argument("--out", type=Path, help="write poses as JSON lines (needs --cameras)")
+    p.add_argument(
+        "--cameras", type=Path, help="CAMERAS.json from `calibrate cameras`: fuse groups into poses"
+    )
+    p.add_argument(
+        "--method", choices=METHODS, default="robust", help="fusion method (default robust)"
+    )
     p.add_argument("--groups", type=Path, help="write closed view groups as JSON lines here")
     p.add_argument(
         "--sync", choices=("coarse", "fine"), default="fine", help="time-sync scheme (fine)"
@@ -89,19 +100,42 @@ def run(args: argparse.Namespace) -> int:
         )
     if args.speed < 0:
         raise CommandError(f"--speed must be 0 or positive, got {args.speed}")
+    if args.out is not None and args.cameras is None:
+        print(
+            f"wmsn-gateway replay: --out {args.out}: no --cameras CAMERAS.json given, so no "
+            "group can be fused and the file stays empty",
+            file=sys.stderr,
+        )
+    cameras = None
+    if args.cameras is not None:
+        try:
+            cameras = load_cameras(args.cameras)
+        except CameraFileError as exc:
+            raise CommandError(str(exc)) from None
+        except OSError as exc:
+            raise CommandError(f"cannot read cameras file {args.cameras}: {exc.strerror}") from None
     api_mode = args.api_mode or int(capture.meta.get("api_mode", 2))
-    pipeline = Pipeline(PipelineConfig.for_mode(args.sync, generate_beacons=False))
+    pipeline = Pipeline(
+        PipelineConfig.for_mode(
+            args.sync, generate_beacons=False, cameras=cameras, method=args.method
+        )
+    )
     rx, tx = FrameDecoder(api_mode), FrameDecoder(api_mode)
     groups_out = open(args.groups, "w", encoding="utf-8") if args.groups else None  # noqa: SIM115
     poses_out = open(args.out, "w", encoding="utf-8") if args.out else None  # noqa: SIM115
     progress = _Progress(len(capture.records), sys.stderr)
     n_groups = 0
+    n_poses = 0
     t_u: list[float] = []
 
     def emit(events: list[Event]) -> None:
-        nonlocal n_groups
+        nonlocal n_groups, n_poses
         for ev in events:
-            if isinstance(ev, GroupClosed):
+            if isinstance(ev, PoseEstimated):
+                n_poses += 1
+                if poses_out is not None:
+                    poses_out.write(_dumps(ev.pose_record()) + "\n")
+            elif isinstance(ev, GroupClosed):
                 n_groups += 1
                 if not ev.group.late:
                     t_u.append(ev.group.t_u_ms)
@@ -143,4 +177,13 @@ def run(args: argparse.Namespace) -> int:
         f"{cs.late} late, {st.payload_errors} bad payloads, "
         f"{rx.stats.checksum_errors + tx.stats.checksum_errors} frame checksum errors"
     )
+    fu = pipeline.fusion
+    if fu is not None:
+        fs = fu.stats
+        print(
+            f"fusion ({args.method}): {n_poses} poses from {fs.groups} groups; "
+            f"{fs.too_few_views} with fewer than 2 calibrated views, {fs.degenerate} degenerate, "
+            f"{fs.errors} failed, {fs.unknown_camera_views} views of uncalibrated nodes, "
+            f"{fs.tracker_rejected} gated out by the tracker"
+        )
     return 0

@@ -19,6 +19,7 @@ __all__ = [
     "MeasurementReceived",
     "NodeJoined",
     "PayloadRejected",
+    "PoseEstimated",
     "SendFrame",
     "StatusReceived",
     "View",
@@ -79,6 +80,48 @@ class GroupClosed:
     group: ViewGroup
 
 
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class PoseEstimated:
+    """A robot's 3D position fused from one closed group (gateway.core.fusion).
+
+    `position` is the raw estimate (metres, world frame) at gateway time `t` (the group's
+    instant), `covariance` its first-order covariance (m^2, pixel noise only), `views` the
+    node ids of the views used, `tracked`/`velocity` the robot's Kalman track after this
+    measurement, `accepted` whether the tracker's gate let it in.
+    """
+
+    robot: int
+    index: int
+    t: float
+    position: Vec3
+    covariance: tuple[Vec3, Vec3, Vec3]
+    views: tuple[int, ...]
+    method: str
+    reproj_rms_px: float
+    tracked: Vec3
+    velocity: Vec3
+    accepted: bool
+    late: bool
+    revision: int
+
+    def pose_record(self) -> dict[str, object]:
+        """The JSON-lines record of issue 5 (`replay --out`, REST, WebSocket, SQLite)."""
+        return {
+            "type": "pose",
+            "robot": self.robot,
+            "t": self.t,
+            "index": self.index,
+            "position": [round(c, 6) for c in self.position],
+            "views": list(self.views),
+            "method": self.method,
+            "reproj_rms_px": round(self.reproj_rms_px, 4),
+            "tracked": [round(c, 6) for c in self.tracked],
+        }
+
+
 @dataclass(frozen=True, slots=True)
 class SendFrame:
     """A frame the core wants written to the radio; report it back with `feed_sent`."""
@@ -134,6 +177,7 @@ class PayloadRejected:
 
 Event = (
     GroupClosed
+    | PoseEstimated
     | SendFrame
     | BeaconSent
     | NodeJoined

@@ -16,10 +16,15 @@ ReceivePacket / ExplicitRxIndicator -> protocol.messages.decode ->
   DetectionReport: registry -> duplicate filter -> timesync (pairs, estimates) -> clustering
   NodeStatus: registry; RangingReport / VisionReport: kept per node (node map)
 TransmitStatus -> timesync (the timing point of a beacon) and link counters.
+
+With cameras (`PipelineConfig.cameras`, node id -> CameraModel), every GroupClosed is
+followed by a PoseEstimated event when the group can be fused (gateway.core.fusion), with
+`PipelineConfig.method` (default ``robust``).
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from gateway.core.clustering import ClusterConfig, Clusterer
@@ -35,8 +40,11 @@ from gateway.core.events import (
     View,
     ViewGroup,
 )
+from gateway.core.fusion import Fusion
 from gateway.core.registry import Registry
 from gateway.core.timesync import SyncMode, TimeSync, TimesyncConfig, unwrap_u32
+from gateway.geometry.camera import CameraModel
+from gateway.geometry.triangulation import Method
 from protocol import layout as L
 from protocol.messages import (
     DecodeError,
@@ -67,10 +75,25 @@ class PipelineConfig:
     cluster: ClusterConfig = field(default_factory=ClusterConfig)
     generate_beacons: bool = True  # live: the core schedules beacons; replay: off
     active_within_s: float = 3.0  # a node is expected in groups if it reported this recently
+    cameras: Mapping[int, CameraModel] | None = None  # node id -> camera; None: no fusion
+    method: Method = "robust"
+    motion_compensation: bool | None = None  # None: on for robust, off for the paper's methods
 
     @classmethod
-    def for_mode(cls, sync: SyncMode, *, generate_beacons: bool = True) -> PipelineConfig:
-        return cls(timesync=TimesyncConfig(mode=sync), generate_beacons=generate_beacons)
+    def for_mode(
+        cls,
+        sync: SyncMode,
+        *,
+        generate_beacons: bool = True,
+        cameras: Mapping[int, CameraModel] | None = None,
+        method: Method = "robust",
+    ) -> PipelineConfig:
+        return cls(
+            timesync=TimesyncConfig(mode=sync),
+            generate_beacons=generate_beacons,
+            cameras=cameras,
+            method=method,
+        )
 
 
 @dataclass(slots=True)
@@ -85,7 +108,7 @@ class PipelineStats:
 
 
 class Pipeline:
-    __slots__ = ("_first_report", "clusterer", "config", "registry", "stats", "timesync")
+    __slots__ = ("_first_report", "clusterer", "config", "fusion", "registry", "stats", "timesync")
 
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = config or PipelineConfig()
@@ -94,6 +117,23 @@ class Pipeline:
         self.registry = Registry()
         self.stats = PipelineStats()
         self._first_report: float | None = None
+        c = self.config
+        self.fusion: Fusion | None = (
+            Fusion(c.cameras, c.method, motion_compensation=c.motion_compensation)
+            if c.cameras
+            else None
+        )
+
+    def _closed(self, groups: Iterable[ViewGroup]) -> list[Event]:
+        """GroupClosed for each group, each followed by its PoseEstimated when fused."""
+        out: list[Event] = []
+        for g in groups:
+            out.append(GroupClosed(g))
+            if self.fusion is not None:
+                pose = self.fusion.on_group(g)
+                if pose is not None:
+                    out.append(pose)
+        return out
 
     def _expected(self, now: float) -> frozenset[int]:
         """Nodes a group waits for; none (watermark only) until the node set has settled."""
@@ -147,19 +187,21 @@ class Pipeline:
 
     def tick(self, now: float) -> list[Event]:
         self.clusterer.set_expected(self._expected(now))
-        out: list[Event] = [GroupClosed(g) for g in self.clusterer.advance(int(now * 1000.0))]
+        out = self._closed(self.clusterer.advance(int(now * 1000.0)))
         if self.config.generate_beacons:
             for tx in self.timesync.due_beacons(now, self.registry.addresses()):
                 out.append(SendFrame(tx, "beacon"))
         return out
 
     def finish(self) -> list[Event]:
-        return [GroupClosed(g) for g in self.clusterer.flush()]
+        return self._closed(self.clusterer.flush())
 
     def sizes(self) -> dict[str, int]:
         sizes = {f"cluster.{k}": v for k, v in self.clusterer.sizes().items()}
         sizes.update({f"timesync.{k}": v for k, v in self.timesync.sizes().items()})
         sizes["registry.nodes"] = len(self.registry.nodes)
+        if self.fusion is not None:
+            sizes.update({f"fusion.{k}": v for k, v in self.fusion.sizes().items()})
         return sizes
 
     # --- messages ----------------------------------------------------------------------------
@@ -246,9 +288,11 @@ class Pipeline:
                         rx_time=t,
                     )
                 )
+        if self.fusion is not None:
+            self.fusion.observe(views)
         self.clusterer.set_expected(self._expected(t))
         groups = self.clusterer.add(r.node_id, views, sorted(covered), now_ms)
-        return [GroupClosed(g) for g in groups]
+        return self._closed(groups)
 
 
 def group_record(g: ViewGroup) -> dict[str, object]:

@@ -1,0 +1,282 @@
+"""Fusion: closed view groups -> 3D robot positions (PoseEstimated events), per robot tracked.
+
+The pipeline owns one `Fusion` when it has cameras. For every closed group it takes the views
+whose node id is a calibrated camera (camera ids are node ids), the centre of each view's
+largest block of the group's signature as the pixel, and fuses them with the configured
+method (gateway.geometry.triangulation: ``ls`` eq. 12-14, ``rls`` eq. 15-18, ``ta``, ``taa``,
+``robust``). Each pose also goes through the robot's constant-velocity Kalman tracker
+(gateway.geometry.tracking); the event keeps the raw and the tracked position.
+
+Motion compensation (``robust`` by default; `motion_compensation` forces it on or off): the
+views of a group were not sampled at one instant (each node's estimated sampling instant
+t_est differs, by milliseconds in fine sync and tens of them in coarse sync). Every view is
+moved to the group's instant t (the mean of its views' t_est) along the line to the same
+node's adjacent key frame of the same signature (index - 1 or + 1: the one on the side of t
+when both are known), in pixel space, by the fraction (t - t_est) / (t_neighbour - t_est).
+Both key frames of a report arrive together, so the partner of the pair is always at hand;
+the other side only when the earlier report did arrive. `observe` keeps the last
+`history` key frames per (node, signature), and at most `max_tracks` of those keys.
+
+Blobs cut by the image border (``robust`` by default; `edge_correction` forces it): the PIXY
+reports only the part of a blob inside the image, so the centre of a helmet's box at the
+border is pulled inwards, by up to half the helmet's diameter in pixels (the paper's large
+errors at the image edges, section 5, are partly this). A helmet is a sphere, whose image is
+nearly round: when the box touches one border of an axis, its extent along the other axis
+stands in for the diameter and the centre is put half a diameter from the box's inner edge.
+A box cut along both axes (a corner) cannot be corrected; it is left out when at least two
+other views remain.
+
+Tracking: groups close out of order (a group waits for a node's late report while the next
+one is already complete). The tracker only takes measurements in time order, so each robot
+keeps its last `replay_window` measurements sorted by time and a checkpoint tracker from before
+them; a measurement older than the newest is inserted and the window re-filtered from the
+checkpoint, and its "tracked" position is the track's state at its own time.
+
+Guarantees: deterministic (the same inputs give the same events, bit for bit); never raises on
+what the radio delivers: a group with fewer than two calibrated views, a degenerate geometry
+(parallel rays, points behind cameras) or a numerical failure gives no pose and is counted in
+`FusionStats`. The covariance is first-order in pixel noise only (see triangulation.py).
+"""
+
+from __future__ import annotations
+
+import bisect
+import copy
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from gateway.core.events import PoseEstimated, View, ViewGroup
+from gateway.geometry.camera import CameraModel
+from gateway.geometry.tracking import RobotTracker, TrackedState
+from gateway.geometry.triangulation import METHODS, Method, ViewObservation, triangulate
+
+__all__ = ["Fusion", "FusionStats"]
+
+
+@dataclass(slots=True)
+class FusionStats:
+    groups: int = 0
+    poses: int = 0
+    too_few_views: int = 0  # fewer than two views of calibrated cameras
+    unknown_camera_views: int = 0  # views of nodes that have no camera in CAMERAS.json
+    degenerate: int = 0  # triangulation gave no finite position
+    errors: int = 0  # numerical failures (caught)
+    compensated_views: int = 0
+    uncompensated_views: int = 0  # compensation asked for, but no adjacent key frame known
+    edge_corrected_views: int = 0  # box cut by one border, centre corrected
+    corner_views_dropped: int = 0  # box cut along both axes, left out
+    out_of_order: int = 0  # poses older than their robot's newest, re-filtered
+    tracker_rejected: int = 0
+    tracker_resets: int = 0
+
+
+EDGE_TOLERANCE_PX = 1.0  # box centre and size are rounded to whole pixels
+DEFAULT_IMAGE_SIZE = (320, 200)  # PIXY
+
+
+def block_pixel(
+    view: View, image_size: tuple[int, int] | None, correct_edges: bool
+) -> tuple[float, float, int]:
+    """The helmet's image centre from the view's largest block (PIXY: box centre, largest
+    first), and how many axes of the box the image border cut (0, 1 or 2; see module note).
+    With correct_edges, a box cut on one axis is re-centred with the other axis' extent."""
+    b = view.blocks[0]
+    W, H = image_size or DEFAULT_IMAGE_SIZE
+    u, v, w, h = float(b.x), float(b.y), float(b.width), float(b.height)
+    tol = EDGE_TOLERANCE_PX
+    left, right = u - w / 2 <= tol, u + w / 2 >= W - 1 - tol
+    top, bottom = v - h / 2 <= tol, v + h / 2 >= H - 1 - tol
+    cut_u = left != right  # both borders: the blob spans the image, nothing to correct from
+    cut_v = top != bottom
+    if (left and right) or (top and bottom) or (cut_u and cut_v):
+        return u, v, 2
+    if not correct_edges:
+        return u, v, int(cut_u or cut_v)
+    if cut_v and w > h:
+        v = (v - h / 2 + w / 2) if bottom else (v + h / 2 - w / 2)
+    elif cut_u and h > w:
+        u = (u - w / 2 + h / 2) if right else (u + w / 2 - h / 2)
+    return u, v, int(cut_u or cut_v)
+
+
+class _Track:
+    """One robot's tracker over time-sorted measurements (see module note)."""
+
+    __slots__ = ("checkpoint", "size", "window")
+
+    def __init__(self, size: int) -> None:
+        self.checkpoint = RobotTracker()
+        self.window: list[tuple[float, tuple[float, float, float], np.ndarray]] = []
+        self.size = size
+
+    def update(self, t: float, position: np.ndarray, cov: np.ndarray) -> tuple[TrackedState, bool]:
+        """Add a measurement; returns the tracked state at t and whether it was out of order."""
+        late = bool(self.window) and t < self.window[-1][0]
+        item = (t, _triple(position), np.array(cov, dtype=np.float64))
+        keys = [w[0] for w in self.window]
+        self.window.insert(bisect.bisect_right(keys, t), item)
+        if len(self.window) > self.size:
+            t0, p0, c0 = self.window.pop(0)
+            self.checkpoint.update(t0, p0, c0)
+        tracker = copy.deepcopy(self.checkpoint)
+        mine: TrackedState | None = None
+        for w in self.window:
+            st = tracker.update(w[0], w[1], w[2])
+            if w is item:
+                mine = st
+        assert mine is not None
+        return mine, late
+
+
+class Fusion:
+    __slots__ = (
+        "_recent",
+        "_trackers",
+        "cameras",
+        "compensate",
+        "edges",
+        "history",
+        "max_tracks",
+        "method",
+        "replay_window",
+        "stats",
+    )
+
+    def __init__(
+        self,
+        cameras: Mapping[int, CameraModel],
+        method: Method = "robust",
+        *,
+        motion_compensation: bool | None = None,
+        edge_correction: bool | None = None,
+        history: int = 4,
+        max_tracks: int = 4096,
+        replay_window: int = 8,
+    ) -> None:
+        if method not in METHODS:
+            raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+        self.cameras = dict(cameras)
+        self.method: Method = method
+        self.compensate = method == "robust" if motion_compensation is None else motion_compensation
+        self.edges = method == "robust" if edge_correction is None else edge_correction
+        self.replay_window = replay_window
+        self.history = history
+        self.max_tracks = max_tracks
+        self.stats = FusionStats()
+        # (node, signature) -> {index: (pixel, t_est)}, oldest key first
+        self._recent: OrderedDict[tuple[int, int], dict[int, tuple[tuple[float, float], float]]]
+        self._recent = OrderedDict()
+        self._trackers: dict[int, _Track] = {}
+
+    def observe(self, views: Sequence[View]) -> None:
+        """Remember the views' key frames, for motion compensation of later groups."""
+        for v in views:
+            if not v.blocks or v.node_id not in self.cameras:
+                continue
+            key = (v.node_id, v.signature)
+            kfs = self._recent.get(key)
+            if kfs is None:
+                kfs = self._recent[key] = {}
+                while len(self._recent) > self.max_tracks:
+                    self._recent.popitem(last=False)
+            else:
+                self._recent.move_to_end(key)
+            u, w, _ = block_pixel(v, self.cameras[v.node_id].image_size, self.edges)
+            kfs[v.index] = ((u, w), v.t_est)
+            while len(kfs) > self.history:
+                del kfs[min(kfs)]
+
+    def _neighbour(self, v: View, t_group: float) -> tuple[tuple[float, float], float] | None:
+        kfs = self._recent.get((v.node_id, v.signature))
+        if kfs is None:
+            return None
+        before, after = kfs.get(v.index - 1), kfs.get(v.index + 1)
+        first, second = (after, before) if t_group >= v.t_est else (before, after)
+        return first if first is not None else second
+
+    def on_group(self, g: ViewGroup) -> PoseEstimated | None:
+        """The pose of one closed group, or None (counted) when it cannot be fused."""
+        self.stats.groups += 1
+        obs: list[ViewObservation] = []
+        corners: list[ViewObservation] = []
+        seen: set[int] = set()
+        for v in g.views:
+            if v.node_id not in self.cameras:
+                self.stats.unknown_camera_views += 1
+                continue
+            if not v.blocks or v.node_id in seen:
+                continue
+            seen.add(v.node_id)
+            u, w, cut = block_pixel(v, self.cameras[v.node_id].image_size, self.edges)
+            nb = self._neighbour(v, g.t) if self.compensate else None
+            ob = ViewObservation(v.node_id, (u, w), v.t_est, nb)
+            if self.edges and cut == 2:
+                corners.append(ob)
+                continue
+            if self.edges and cut == 1:
+                self.stats.edge_corrected_views += 1
+            if self.compensate:
+                if nb is None:
+                    self.stats.uncompensated_views += 1
+                else:
+                    self.stats.compensated_views += 1
+            obs.append(ob)
+        if len(obs) >= 2:
+            self.stats.corner_views_dropped += len(corners)
+        else:
+            obs += corners
+        if len(obs) < 2:
+            self.stats.too_few_views += 1
+            return None
+        try:
+            pose = triangulate(
+                obs,
+                self.cameras,
+                self.method,
+                t_group=g.t,
+                motion_compensation=self.compensate,
+            )
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError):
+            self.stats.errors += 1
+            return None
+        if pose is None or not np.all(np.isfinite(pose.position)):
+            self.stats.degenerate += 1
+            return None
+        track = self._trackers.get(g.signature)
+        if track is None:
+            track = self._trackers[g.signature] = _Track(self.replay_window)
+        cov = pose.covariance if np.all(np.isfinite(pose.covariance)) else np.eye(3)
+        state, late = track.update(g.t, pose.position, cov)
+        if late:
+            self.stats.out_of_order += 1
+        if not state.accepted:
+            self.stats.tracker_rejected += 1
+        if state.reset and self.stats.poses > 0:
+            self.stats.tracker_resets += 1
+        self.stats.poses += 1
+        return PoseEstimated(
+            robot=g.signature,
+            index=g.index,
+            t=g.t,
+            position=_triple(pose.position),
+            covariance=tuple(_triple(row) for row in pose.covariance),  # type: ignore[arg-type]
+            views=pose.views_used,
+            method=pose.method,
+            reproj_rms_px=float(pose.reproj_rms_px),
+            tracked=_triple(state.position),
+            velocity=_triple(state.velocity),
+            accepted=state.accepted,
+            late=g.late,
+            revision=g.revision,
+        )
+
+    def sizes(self) -> dict[str, int]:
+        return {"tracks": len(self._recent), "robots": len(self._trackers)}
+
+
+def _triple(a: object) -> tuple[float, float, float]:
+    x, y, z = (float(c) for c in np.asarray(a, dtype=np.float64).reshape(3))
+    return x, y, z
