@@ -257,7 +257,7 @@ class TimesyncStats:
     statuses_unmatched: int = 0
     unknown_beacons: int = 0
     pairs_added: int = 0
-    stale_mappings: int = 0  # reports whose beacon_local_ms belongs to an older beacon
+    stale_mappings: int = 0  # reports naming one beacon with another's receipt time
 
 
 class TimeSync:
@@ -521,8 +521,9 @@ class TimeSync:
         key = report.beacon_seq
         rec = self._beacon_for(report.node_id, key)
         if any(lo == report.beacon_local_ms and k != key for k, (lo, _) in ns.mappings.items()):
-            # beacon_local_ms still of an earlier beacon: the report was sampled under that
-            # one and names the newer beacon only; that pair would be wrong, skip it
+            # another beacon's receipt time under this beacon's number: a node that breaks
+            # SPEC.md 5.3 (the emulator's model did, before it named the beacon of the
+            # pending report); that pair would be wrong, skip it and count it
             self.stats.stale_mappings += 1
             return
         if key not in ns.mappings:

@@ -413,7 +413,7 @@ class CameraNode:
         report = M.DetectionReport(
             self.cfg.node_id,
             self.seq,
-            self.beacon_seq & 0xFFFF,
+            r.beacon_seq & 0xFFFF,  # the beacon whose L and skew the report carries (5.3)
             r.beacon_local_ms & 0xFFFFFFFF,
             flags,
             (kfs[0], kfs[1]),
