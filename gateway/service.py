@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import dataclasses
+import json
 import logging
 import os
 import socket
@@ -30,6 +31,7 @@ from typing import Any
 import serial
 
 from gateway import __version__
+from gateway.calibration.camera_files import load_cameras
 from gateway.config import Settings
 from gateway.core.events import (
     Event,
@@ -162,6 +164,12 @@ class GatewayService:
         self.port = port or settings.serial.port
         self.t0 = time.monotonic()
         self.store = Store(settings.database)
+        self._cameras: dict[str, Any] | None = None
+        models = None
+        if settings.cameras is not None:
+            # CameraFileError (a ValueError naming the file and field) when missing or invalid
+            models = load_cameras(settings.cameras)
+            self._cameras = json.loads(Path(settings.cameras).read_text())
         self.pipeline = Pipeline(
             PipelineConfig(
                 timesync=TimesyncConfig(
@@ -170,7 +178,9 @@ class GatewayService:
                     broadcast=settings.sync.broadcast,
                     baud=settings.serial.baud,
                     api_mode=settings.serial.api_mode,
-                )
+                ),
+                cameras=models,
+                method=settings.method,
             )
         )
         self.decoder = FrameDecoder(api_mode=settings.serial.api_mode)
@@ -178,7 +188,6 @@ class GatewayService:
         self._subscribers: set[asyncio.Queue[dict[str, Any]]] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._nodemap: dict[str, Any] | None = self.store.document("nodemap")
-        self._cameras: dict[str, Any] | None = None
         self.counters = {
             "chunks": 0,
             "groups": 0,
@@ -188,10 +197,6 @@ class GatewayService:
             "events_dropped_slow_clients": 0,
         }
         self.link: SerialLink | None = None
-        if settings.cameras is not None:
-            import json
-
-            self._cameras = json.loads(Path(settings.cameras).read_text())
 
     def now(self) -> float:
         return time.monotonic() - self.t0
@@ -222,6 +227,12 @@ class GatewayService:
                 "parse_errors": d.parse_errors,
             },
             "pipeline": dataclasses.asdict(self.pipeline.stats),
+            "fusion": (
+                dataclasses.asdict(self.pipeline.fusion.stats)
+                if self.pipeline.fusion is not None
+                else None
+            ),
+            "method": self.settings.method if self.pipeline.fusion is not None else None,
             "service": dict(self.counters),
             "sync_mode": self.settings.sync.mode,
         }

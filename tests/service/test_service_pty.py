@@ -61,8 +61,10 @@ class Running:
         return out
 
 
-@pytest.fixture
-def running(tmp_path: Path) -> Iterator[Running]:
+@contextlib.contextmanager
+def start_service(tmp_path: Path, **overrides: object) -> Iterator[Running]:
+    """The service on a fresh pty, HTTP on a free port, SQLite in tmp_path; settings overrides
+    as `load_settings` takes them."""
     master, slave = os.openpty()
     port = os.ttyname(slave)
     settings = load_settings(
@@ -73,6 +75,7 @@ def running(tmp_path: Path) -> Iterator[Running]:
             "sync.period_s": 1.0,
             "http.port": _free_port(),
             "database": tmp_path / "gw.sqlite3",
+            **overrides,
         },
     )
     service = GatewayService(settings, port=port)
@@ -95,6 +98,12 @@ def running(tmp_path: Path) -> Iterator[Running]:
         thread.join(timeout=10)
         os.close(master)
         os.close(slave)
+
+
+@pytest.fixture
+def running(tmp_path: Path) -> Iterator[Running]:
+    with start_service(tmp_path) as r:
+        yield r
 
 
 def _report(node: int, seq: int, t_ms: int, x: int) -> ReceivePacket:

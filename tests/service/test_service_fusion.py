@@ -1,0 +1,102 @@
+"""The live service with CAMERAS.json: groups become poses in WebSocket, REST and SQLite."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import sqlite3
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import websockets.sync.client
+from test_service_pty import NODES, start_service
+
+from gateway.geometry.camera import CameraModel
+from protocol import layout as L
+from protocol.messages import Block, DetectionReport, KeyFrame, SyncBeacon, decode, encode
+from protocol.xbee import ReceivePacket, TransmitRequest
+
+F = 160.0 / np.tan(np.radians(30.0))
+ROBOT = np.array([1.6, 2.0, 0.75])
+
+
+def _camera(center: tuple[float, float, float]) -> CameraModel:
+    c = np.array(center)
+    z = np.array([1.8, 2.25, 0.7]) - c
+    z /= np.linalg.norm(z)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return CameraModel((F, F), (160.0, 100.0), 0.0, (-0.2, 0.05, 0, 0, 0), R, -R @ c, (320, 200))
+
+
+CAMERAS = {1: _camera((0.15, 0.15, 2.3)), 2: _camera((3.45, 0.15, 2.3))}
+
+
+def _cameras_json(path: Path) -> Path:
+    doc = {
+        "format": "wmsn-cameras",
+        "version": 1,
+        "cameras": [
+            {"id": k, "image_size": [320, 200], "K": c.K.tolist(), "kc": list(c.kc),
+             "R": c.R.tolist(), "t": c.t.tolist()}
+            for k, c in CAMERAS.items()
+        ],
+    }  # fmt: skip
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def _report(node: int, seq: int, t_ms: int) -> ReceivePacket:
+    u, v = CAMERAS[node].project(ROBOT[None])[0]
+    blocks = (Block(1, round(u), round(v), 16, 16),)
+    flags = L.DR_FLAG_PIXY_OK | L.DR_FLAG_SYNCED | L.DR_FLAG_KF0_VALID | L.DR_FLAG_KF1_VALID
+    report = DetectionReport(
+        node, seq, 1, 1000, flags, (KeyFrame(t_ms, blocks), KeyFrame(t_ms + 500, blocks))
+    )
+    return ReceivePacket(NODES[node], 0x1000 + node, 0x01, encode(report))
+
+
+def test_poses_reach_the_websocket_rest_and_sqlite(tmp_path: Path) -> None:
+    db = tmp_path / "gw.sqlite3"
+    cams = _cameras_json(tmp_path / "cameras.json")
+    with start_service(tmp_path, cameras=cams, method="rls") as running:
+        running.send(_report(1, 1, 0))
+        beacons = [
+            decode(f.data) for f in running.read_frames(2.5) if isinstance(f, TransmitRequest)
+        ]
+        assert beacons and isinstance(beacons[-1], SyncBeacon)
+        now_ms = beacons[-1].gateway_time_ms
+        ws_url = running.base.replace("http", "ws") + "/api/v1/ws"
+        with websockets.sync.client.connect(ws_url) as ws:
+            k0 = (now_ms // 1000 + 1) * 1000
+            running.send(_report(1, 2, k0 + 3))
+            running.send(_report(2, 1, k0 + 11))
+            poses = []
+            end = time.monotonic() + 8
+            while time.monotonic() < end and len(poses) < 2:
+                with contextlib.suppress(TimeoutError):
+                    ev = json.loads(ws.recv(timeout=0.5))
+                    if ev["type"] == "pose":
+                        poses.append(ev)
+        assert len(poses) == 2
+        assert {p["index"] for p in poses} == {k0 // 500, k0 // 500 + 1}
+        for p in poses:
+            assert p["views"] == [1, 2] and p["method"] == "rls" and p["robot"] == 1
+            assert np.linalg.norm(np.array(p["position"]) - ROBOT) < 0.02  # whole pixels
+        for _ in range(40):  # the store commits every 0.5 s
+            got = httpx.get(running.base + "/api/v1/robots/1")
+            if got.status_code == 200 and got.json()["index"] == k0 // 500 + 1:
+                break
+            time.sleep(0.1)
+        latest = got.json()
+        assert latest["index"] == k0 // 500 + 1 and latest["position"] == poses[-1]["position"]
+        health = httpx.get(running.base + "/api/v1/health").json()
+        assert health["fusion"]["poses"] == 2 and health["method"] == "rls"
+        assert health["service"]["poses"] == 2
+    with sqlite3.connect(db) as conn:
+        rows = [json.loads(b) for (b,) in conn.execute("SELECT body FROM poses ORDER BY t")]
+    assert [r["index"] for r in rows] == [k0 // 500, k0 // 500 + 1]
+    assert rows[-1]["position"] == poses[-1]["position"]
