@@ -17,7 +17,7 @@ def register(sub: Any) -> None:
         "record",
         help="record every chunk read from a serial port into a capture file",
         description="Record a live serial port (the XBee coordinator) into a capture file "
-        "(docs/capture.md); each chunk is appended and flushed at once, so the file survives "
+        "(docs/emulator.md); each chunk is appended and flushed at once, so the file survives "
         "a crash. Stop with Ctrl-C.",
     )
     p.add_argument("--serial", required=True, metavar="PORT", help="device path or pyserial URL")

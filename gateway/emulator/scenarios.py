@@ -60,7 +60,11 @@ class ScenarioParams:
     # node clocks and firmware
     sync: str = "coarse"  # the paper's coarse sync; "fine" for SPEC.md 5.2
     clock_rate_ppm: float = 1000.0  # sigma of the resonators' rate error
-    loop_jitter_us: int = 1500
+    # main-loop latency between a PIXY frame being ready (or a beacon parsed) and the firmware
+    # acting on it: SPI, UART parsing, a Serial write blocked on the 64-byte TX buffer. SPEC.md
+    # 5.3 allows up to 5 ms (SAMPLE_TOLERANCE_MS = 20 + 5); 3 ms lets a few claimed t^u pass
+    # 20 ms, as in the paper (docs/emulator.md, paper-room1 tuning).
+    loop_jitter_us: int = 3000
     pixy_read_us: int = 1800  # SPI read of a frame's blocks after the frame is complete
     boot_spread_s: tuple[float, float] = (0.2, 1.0)
     join_delay_s: tuple[float, float] = (0.1, 0.6)

@@ -3,7 +3,7 @@
 What it is for: a live session (`wmsn-gateway record`, the service's journal) or an emulated one
 (`wmsn-gateway emulate --fast --capture`) is written as a capture, and `wmsn-gateway replay`
 feeds it through the same pipeline with the recorded receive times. The format is documented in
-docs/capture.md; in short::
+docs/emulator.md ("Capture format"); in short::
 
     header : magic b"\\x89WCAP\\r\\n\\x1a" | version u16 | meta_len u32 | meta (JSON) | crc32 u32
     record : direction u8 (1 rx, 2 tx) | length u32 | mono_ns i64 | wall_ns i64 | data | crc32 u32
