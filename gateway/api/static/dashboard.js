@@ -59,10 +59,13 @@ function renderTables() {
   }
   const nb = document.querySelector("#nodes tbody");
   nb.innerHTML = "";
+  const where = new Map(nodePositions.map(p => [Number(p.id), p]));
   for (const n of nodes) {
+    const p = where.get(n.node);
     nb.insertAdjacentHTML("beforeend",
       `<tr data-node="${n.node}"><td>${n.node}</td><td>${fmt(n.last_seen, 1)}</td><td>${n.reports ?? ""}</td>` +
-      `<td>${n.synced ? "yes" : "no"}</td><td>${fmt(n.rate_ppm, 0)}</td></tr>`);
+      `<td>${n.synced ? "yes" : "no"}</td><td>${fmt(n.rate_ppm, 0)}</td>` +
+      `<td>${p ? fmt(p.x, 2) : ""}</td><td>${p ? fmt(p.y, 2) : ""}</td></tr>`);
   }
 }
 
@@ -78,7 +81,7 @@ function onPose(p) {
 
 function connect() {
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  const ws = new WebSocket(`${proto}://${location.host}/api/v1/ws` + (token ? `?token=${token}` : ""));
+  const ws = new WebSocket(`${proto}://${location.host}/api/v1/ws` + (token ? `?token=${encodeURIComponent(token)}` : ""));
   const badge = document.getElementById("link");
   ws.onopen = () => { badge.textContent = "live"; badge.className = "badge on"; };
   ws.onclose = () => { badge.textContent = "reconnecting"; badge.className = "badge off"; setTimeout(connect, 2000); };
@@ -87,9 +90,10 @@ function connect() {
 
 async function poll() {
   nodes = (await getJSON("/api/v1/nodes")) || nodes;
+  // CAMERAS.json (docs/cameras.md): a list of cameras, camera id = node id.
   const cams = await getJSON("/api/v1/cameras");
-  if (cams && cams.cameras) {
-    nodePositions = Object.entries(cams.cameras).map(([id, c]) => ({ id, x: c.center[0], y: c.center[1] }));
+  if (cams && Array.isArray(cams.cameras)) {
+    nodePositions = cams.cameras.filter(c => c.center).map(c => ({ id: c.id, x: c.center[0], y: c.center[1] }));
   } else {
     const nm = await getJSON("/api/v1/nodemap");
     if (nm) nodePositions = nm.nodes.map(n => ({ id: n.id, x: n.position[0], y: n.position[1] }));
