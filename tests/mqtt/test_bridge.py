@@ -308,3 +308,15 @@ def test_payloads_are_the_websocket_encoding(tmp_path: Path) -> None:
     finally:
         server.should_exit = True
         t.join(timeout=10)
+
+
+def test_stops_cleanly_while_the_broker_is_away(tmp_path: Path) -> None:
+    nowhere = Broker(tmp_path / "never-started")
+    rt = RecordRuntime()
+    b = BridgeThread(settings(nowhere, "gw10"), rt)
+    with b:
+        wait_until(lambda: b.stats()["connect_failures"] >= 1, "a failed attempt")
+        b.call(rt.publish, pose_record(1, 0))
+    # BridgeThread.close asserted that run() returned without raising.
+    assert rt.queues == set()  # it unsubscribed
+    assert b.bridge.stats()["connected"] is False
