@@ -14,11 +14,17 @@ paper's methods that do not compensate motion, compares with the mean of the rob
 positions at the views' true sampling instants (keyframe truth records), which does not
 charge them for time-sync error.
 
+Methods: the five of `--method`, plus "rls+edges" and "ta+edges", the paper's methods with
+our correction of boxes cut by the image border (fusion.py), to show how much of robust's
+gain is that correction. Robust uses it, motion compensation and its reprojection fit.
+
 Cases (the paper's categories, section 5): easy = one robot, circle and cross, in room 1
 and room 2; moderate = two robots on squares; hard = two robots on crosses. The paper
 reports RLS mean errors only for the easy category (88.53 / 235.78 mm room 1 circle / cross,
 137.48 / 183.53 mm room 2 circle / cross); for TA and TAA only that about 20 % of errors
-exceed 200 mm (room 1) or 300 mm (room 2).
+exceed 200 mm (room 1) or 300 mm (room 2). The paper gives no robot speed; the emulator's is
+0.25 m/s. One extra case (not the paper's) runs room 1's circle at 1 m/s, where time sync
+matters more.
 
     python bench/bench_fusion.py [--duration 120] [--seed 1] [--quick]
 """
@@ -27,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import bisect
+import dataclasses
 import json
 import statistics
 import subprocess
@@ -59,16 +66,24 @@ class Case:
     scenario: str
     trajectory: str
     robots: int
+    speed: float | None = None  # m/s; None: the scenario's (0.25)
 
     @property
     def category(self) -> str:
+        if self.speed is not None:
+            return "extra"
         if self.robots == 1:
             return "easy"
         return "moderate" if self.trajectory == "square" else "hard"
 
     @property
     def name(self) -> str:
-        return f"{self.scenario.removeprefix('paper-')} {self.trajectory} x{self.robots}"
+        fast = f" {self.speed:g}m/s" if self.speed is not None else ""
+        return f"{self.scenario.removeprefix('paper-')} {self.trajectory} x{self.robots}{fast}"
+
+
+VARIANTS: dict[str, tuple[Method, bool | None]] = {m: (m, None) for m in METHODS}
+VARIANTS.update({"rls+edges": ("rls", True), "ta+edges": ("ta", True)})
 
 
 def cases(quick: bool) -> list[Case]:
@@ -76,6 +91,7 @@ def cases(quick: bool) -> list[Case]:
         return [Case("paper-room1", "circle", 1)]
     out = [Case(s, t, 1) for s in ("paper-room1", "paper-room2") for t in ("circle", "cross")]
     out += [Case(s, t, 2) for s in ("paper-room1", "paper-room2") for t in ("square", "cross")]
+    out.append(Case("paper-room1", "circle", 1, speed=1.0))
     return out
 
 
@@ -84,26 +100,35 @@ def run(cmd: list[str]) -> None:
 
 
 def emulate(d: Path, case: Case, sync: str, duration: float, seed: int) -> tuple[Path, Path, Path]:
-    stem = d / f"{case.scenario}-{case.trajectory}-{case.robots}-{sync}"
+    stem = d / f"{case.scenario}-{case.trajectory}-{case.robots}-{case.speed}-{sync}"
     cap, truth, obs, cams = (Path(f"{stem}.{e}") for e in ("wcap", "truth", "obs", "cams"))
     cmd = ["emulate", "--scenario", case.scenario, "--fast", "--duration", str(duration)]
     cmd += ["--sync", sync, "--seed", str(seed), "--capture", str(cap), "--truth", str(truth)]
     cmd += ["--calibration-obs", str(obs), "--set", f"trajectory={case.trajectory}"]
     cmd += ["--set", f"robots={case.robots}"]
+    if case.speed is not None:
+        cmd += ["--set", f"speed={case.speed}"]
     run(cmd)
     run(["calibrate", "cameras", str(obs), "--out", str(cams)])
     return cap, truth, cams
 
 
 def replay(
-    cap: Path, sync: str, cameras: dict[int, CameraModel], method: Method
+    cap: Path,
+    sync: str,
+    cameras: dict[int, CameraModel],
+    method: Method,
+    edge_correction: bool | None = None,
 ) -> tuple[list[PoseEstimated], Pipeline]:
     capture = read_capture(cap)
-    cfg = PipelineConfig.for_mode(
-        sync,  # type: ignore[arg-type]
-        generate_beacons=False,
-        cameras=cameras,
-        method=method,
+    cfg = dataclasses.replace(
+        PipelineConfig.for_mode(
+            sync,  # type: ignore[arg-type]
+            generate_beacons=False,
+            cameras=cameras,
+            method=method,
+        ),
+        edge_correction=edge_correction,
     )
     p = Pipeline(cfg)
     rx, tx = FrameDecoder(2), FrameDecoder(2)
@@ -189,19 +214,20 @@ def main() -> int:
                 cap, truth_path, cams = emulate(Path(d), case, sync, duration, args.seed)
                 truth = Truth(truth_path)
                 cameras = load_cameras(cams)
-                for method in METHODS:
-                    poses, _ = replay(cap, sync, cameras, method)
-                    rows.append((case, sync, method, evaluate(poses, truth)))
+                for name, (method, edges) in VARIANTS.items():
+                    poses, _ = replay(cap, sync, cameras, method, edges)
+                    rows.append((case, sync, name, evaluate(poses, truth)))
     print(f"{duration:.0f} s emulated per run, seed {args.seed}; 3D error in mm vs truth at t")
     print(
-        "case                 cat       sync    method  poses   mean  median    p90"
+        "case                      cat       sync    method     poses   mean  median    p90"
         "   mean@sampling  tracked  paper RLS mean"
     )
     for case, sync, method, r in rows:
-        paper = PAPER_RLS_MM.get((case.scenario, case.trajectory)) if case.robots == 1 else None
+        easy = case.category == "easy"
+        paper = PAPER_RLS_MM.get((case.scenario, case.trajectory)) if easy else None
         ptxt = f"{paper:.2f}" if paper is not None and method == "rls" else ""
         print(
-            f"{case.name:20s} {case.category:9s} {sync:7s} {method:6s} {r['poses']:6.0f} "
+            f"{case.name:25s} {case.category:9s} {sync:7s} {method:10s} {r['poses']:5.0f} "
             f"{r['mean']:7.1f} {r['median']:7.1f} {r['p90']:7.1f}  {r['mean_sampling']:10.1f}"
             f"   {r['tracked_mean']:7.1f}  {ptxt}"
         )
@@ -218,7 +244,7 @@ def main() -> int:
         ok = rf <= rc / 3.0 and rls_ta
         ok_all &= ok
         print(
-            f"  {case.name:20s} robust+fine / rls+coarse = {rf / rc:.3f}; "
+            f"  {case.name:25s} robust+fine / rls+coarse = {rf / rc:.3f}; "
             f"rls < ta (both syncs): {rls_ta}  {'ok' if ok else 'NOT MET'}"
         )
     print(f"total {time.perf_counter() - t0:.1f} s")

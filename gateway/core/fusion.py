@@ -107,8 +107,8 @@ class _Track:
 
     __slots__ = ("checkpoint", "size", "window")
 
-    def __init__(self, size: int) -> None:
-        self.checkpoint = RobotTracker()
+    def __init__(self, size: int, accel_std: float) -> None:
+        self.checkpoint = RobotTracker(accel_std=accel_std)
         self.window: list[tuple[float, tuple[float, float, float], np.ndarray]] = []
         self.size = size
 
@@ -135,6 +135,7 @@ class Fusion:
     __slots__ = (
         "_recent",
         "_trackers",
+        "accel_std",
         "cameras",
         "compensate",
         "edges",
@@ -155,6 +156,7 @@ class Fusion:
         history: int = 4,
         max_tracks: int = 4096,
         replay_window: int = 8,
+        accel_std: float = 0.5,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -163,6 +165,7 @@ class Fusion:
         self.compensate = method == "robust" if motion_compensation is None else motion_compensation
         self.edges = method == "robust" if edge_correction is None else edge_correction
         self.replay_window = replay_window
+        self.accel_std = accel_std
         self.history = history
         self.max_tracks = max_tracks
         self.stats = FusionStats()
@@ -247,7 +250,7 @@ class Fusion:
             return None
         track = self._trackers.get(g.signature)
         if track is None:
-            track = self._trackers[g.signature] = _Track(self.replay_window)
+            track = self._trackers[g.signature] = _Track(self.replay_window, self.accel_std)
         cov = pose.covariance if np.all(np.isfinite(pose.covariance)) else np.eye(3)
         state, late = track.update(g.t, pose.position, cov)
         if late:

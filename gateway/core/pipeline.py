@@ -78,6 +78,7 @@ class PipelineConfig:
     cameras: Mapping[int, CameraModel] | None = None  # node id -> camera; None: no fusion
     method: Method = "robust"
     motion_compensation: bool | None = None  # None: on for robust, off for the paper's methods
+    edge_correction: bool | None = None  # border-cut boxes (fusion.py); None: as motion
 
     @classmethod
     def for_mode(
@@ -119,7 +120,12 @@ class Pipeline:
         self._first_report: float | None = None
         c = self.config
         self.fusion: Fusion | None = (
-            Fusion(c.cameras, c.method, motion_compensation=c.motion_compensation)
+            Fusion(
+                c.cameras,
+                c.method,
+                motion_compensation=c.motion_compensation,
+                edge_correction=c.edge_correction,
+            )
             if c.cameras
             else None
         )

@@ -148,7 +148,7 @@ def test_out_of_order_groups_are_tracked_as_if_they_had_come_in_order() -> None:
     xs = [np.array([1.0 + 0.1 * t, 2.0, 0.75]) + rng.normal(0, 0.01, 3) for t in ts]
     cov = np.eye(3) * 1e-4
     order = [0, 1, 2, 4, 3, 5, 6, 9, 7, 8, *range(10, 20)]
-    track = _Track(8)
+    track = _Track(8, 0.5)
     results = {k: track.update(ts[k], xs[k], cov) for k in order}
     assert sum(late for _, late in results.values()) == 3  # 3, 7 and 8
     reference = RobotTracker()
