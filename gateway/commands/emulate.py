@@ -2,8 +2,11 @@
 
     wmsn-gateway emulate --scenario paper-room1 [--api-mode 2] [--baud 115200] [--seed N]
     wmsn-gateway emulate --scenario S --duration 60 --fast --capture FILE [--truth FILE]
+    wmsn-gateway emulate ... --firmware firmware/arduino/build-uno/wmsn_node.elf [--firmware-nodes 1,2]
 
 Scenarios and parameters: docs/emulator.md (`--set name=value` changes any parameter).
+`--firmware` runs the camera nodes as the real firmware in simavr (firmware/arduino/README.md,
+"Firmware in the loop"), on the pty or with --fast alike.
 """
 
 from __future__ import annotations
@@ -11,9 +14,13 @@ from __future__ import annotations
 import argparse
 import sys
 from contextlib import ExitStack
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from gateway.commands import CommandError
+
+if TYPE_CHECKING:
+    from gateway.emulator.engine import FirmwareSpec
+    from gateway.emulator.scenarios import World
 
 
 def register(sub: Any) -> None:
@@ -48,15 +55,55 @@ def register(sub: Any) -> None:
         metavar="NAME=VALUE",
         help="override a scenario parameter (repeatable)",
     )
+    p.add_argument(
+        "--firmware",
+        metavar="PATH.elf",
+        help="run camera nodes as this firmware ELF in simavr (make -C firmware/arduino)",
+    )
+    p.add_argument(
+        "--firmware-nodes",
+        metavar="IDS",
+        help="with --firmware: only these node ids, comma-separated (default: every camera node)",
+    )
     p.set_defaults(func=run)
+
+
+def _firmware_spec(args: argparse.Namespace, world: World) -> FirmwareSpec | None:
+    """The FirmwareSpec of --firmware / --firmware-nodes (None without --firmware)."""
+    from gateway.emulator.engine import FirmwareSpec
+    from gateway.emulator.firmware_node import FirmwareError, build_harness, check_elf
+
+    if args.firmware is None:
+        if args.firmware_nodes is not None:
+            raise CommandError("--firmware-nodes needs --firmware PATH.elf")
+        return None
+    ids: frozenset[int] | None = None
+    if args.firmware_nodes is not None:
+        try:
+            ids = frozenset(int(x) for x in args.firmware_nodes.split(",") if x.strip())
+        except ValueError:
+            raise CommandError(
+                f"--firmware-nodes: expected node ids like 1,2, got {args.firmware_nodes!r}"
+            ) from None
+        if not ids:
+            raise CommandError("--firmware-nodes: no node ids given")
+    try:
+        spec = FirmwareSpec(check_elf(args.firmware), ids, build_harness())
+        spec.select(world)
+    except FirmwareError as exc:
+        raise CommandError(f"--firmware: {exc}") from None
+    except ValueError as exc:
+        raise CommandError(f"{'--firmware-nodes' if ids else '--firmware'}: {exc}") from None
+    return spec
 
 
 def run(args: argparse.Namespace) -> int:
     import json
 
     from gateway.emulator.beacons import calibration_observations, grid_measurements, write_json
-    from gateway.emulator.engine import Emulator
+    from gateway.emulator.engine import Emulator, firmware_in_the_loop
     from gateway.emulator.fast import WALL_EPOCH_NS, run_fast
+    from gateway.emulator.firmware_node import FirmwareError
     from gateway.emulator.pty import run_pty
     from gateway.emulator.scenarios import build, parse_override, scenario
     from gateway.io.capture import CaptureWriter
@@ -74,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         raise CommandError(str(exc).strip("'\"")) from None
     if args.fast and args.duration is None:
         raise CommandError("--fast needs --duration (simulated seconds)")
+    firmware = _firmware_spec(args, world)
     if args.calibration_obs:
         write_json(args.calibration_obs, calibration_observations(world, args.seed))
     if args.measurements:
@@ -91,6 +139,11 @@ def run(args: argparse.Namespace) -> int:
         "fast": bool(args.fast),
         "wall_epoch_ns": WALL_EPOCH_NS if args.fast else None,
     }
+    if firmware is not None:
+        meta["firmware"] = {
+            "elf": str(firmware.elf),
+            "nodes": sorted(c.node_id for c in firmware.select(world)),
+        }
     with ExitStack() as stack:
         try:
             cap = stack.enter_context(CaptureWriter(args.capture, meta)) if args.capture else None
@@ -98,16 +151,21 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise CommandError(f"cannot write {exc.filename}: {exc.strerror}") from None
         if args.fast:
-            run_fast(
-                params,
-                args.seed,
-                args.duration,
-                api_mode=args.api_mode,
-                baud=args.baud,
-                ao=args.ao,
-                capture=cap,
-                truth=truth,
-            )
+            if firmware is not None:  # run_fast builds its Emulator itself
+                stack.enter_context(firmware_in_the_loop(firmware))
+            try:
+                run_fast(
+                    params,
+                    args.seed,
+                    args.duration,
+                    api_mode=args.api_mode,
+                    baud=args.baud,
+                    ao=args.ao,
+                    capture=cap,
+                    truth=truth,
+                )
+            except FirmwareError as exc:
+                raise CommandError(f"firmware node failed: {exc}") from None
             if cap is not None:
                 print(f"wrote {cap.records} records to {args.capture}", file=sys.stderr)
             return 0
@@ -124,6 +182,11 @@ def run(args: argparse.Namespace) -> int:
             baud=args.baud,
             ao=args.ao,
             truth=sink if truth else False,
+            firmware=firmware,
         )
-        run_pty(emu, args.duration, capture=cap)
+        stack.enter_context(emu)
+        try:
+            run_pty(emu, args.duration, capture=cap)
+        except FirmwareError as exc:
+            raise CommandError(f"firmware node failed: {exc}") from None
     return 0

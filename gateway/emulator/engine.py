@@ -11,17 +11,35 @@ function of the scenario, the seed and the sequence of (time, bytes) written: th
 mode (gateway/emulator/pty.py) drives the very same object with wall-clock times, so a pty run
 and a fast run given the same inbound bytes at the same simulated times produce the same bytes.
 AT queries draw from their own random stream, so asking them never changes what nodes do.
+
+Firmware in the loop (`firmware=FirmwareSpec(elf)`): the scenario's camera nodes (or the ones
+`FirmwareSpec.node_ids` names) run as simavr instances of the real firmware
+(firmware_node.FirmwareCamera) instead of the Python model (node.py); the others, if any, stay
+Python. Each firmware node's PIXY frames come from the same camera model, its UART hears what
+its XBee would pass on (0x8A joined, 0x90 beacons, 0x8B statuses for its own 0x10s) and the
+0x10 frames it writes go through the same radio links and coordinator. The firmware runs in
+steps of FIRMWARE_STEP_US of simulated time, ahead of the event queue: no input can reach a
+node sooner than the XBee's turnaround plus one radio attempt after the event that causes it,
+so a step shorter than that never hands a node an input from its past (firmware_node checks).
+The harnesses of all firmware nodes run each step at the same time, one process each. Same
+seed, same inbound bytes: same outbound bytes, as with the Python nodes. Key-frame truth
+records come only from Python nodes (the firmware's sampling instants are not observable).
 """
 
 from __future__ import annotations
 
 import random
 from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from contextvars import ContextVar
 from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
 from typing import Any
 
 from gateway.emulator import radio
-from gateway.emulator.coordinator import PROCESS_US, Coordinator, byte_time_us
+from gateway.emulator.coordinator import MAX_PAYLOAD, PROCESS_US, Coordinator, byte_time_us
+from gateway.emulator.firmware_node import FirmwareCamera
 from gateway.emulator.node import CameraNode, NodeConfig
 from gateway.emulator.radio import Link
 from gateway.emulator.scenarios import ScenarioParams, World, build
@@ -34,21 +52,80 @@ COORDINATOR64 = 0x0013A20040B0C0DE
 PAN_ID = 0x0000000000001234
 CHANNEL = 0x11  # 2435 MHz, where the paper's packet analyser listened
 TRUTH_STEP_US = 10_000
+# The shortest way from an event to a node's UART input: the XBee's turnaround and one radio
+# attempt of an empty payload (a 0x8B after the node's own 0x10 takes longer still).
+MIN_INPUT_LEAD_US = PROCESS_US + radio.airtime_us(0)
+FIRMWARE_STEP_US = 1500
+assert FIRMWARE_STEP_US <= MIN_INPUT_LEAD_US
 
 
 def _rng(seed: int, what: str) -> random.Random:
     return random.Random(f"wmsn-emulator:{seed}:{what}")
 
 
+@dataclass(frozen=True, slots=True)
+class FirmwareSpec:
+    """Which nodes run as the real firmware: `elf` (an AVR ELF), on `node_ids` (None: every
+    camera node), with the simavr harness at `harness` (None: build firmware/arduino's)."""
+
+    elf: Path
+    node_ids: frozenset[int] | None = None
+    harness: Path | None = None
+
+    def select(self, world: World) -> list[NodeConfig]:
+        """The nodes of `world` to run as firmware; ValueError naming a node that cannot."""
+        cameras = [c for c in world.nodes if c.camera is not None and c.detections]
+        if self.node_ids is None:
+            if not cameras:
+                raise ValueError(
+                    f"scenario {world.params.name} has no camera nodes to run as firmware"
+                )
+            return cameras
+        known = {c.node_id: c for c in world.nodes}
+        for node_id in sorted(self.node_ids):
+            cfg = known.get(node_id)
+            if cfg is None:
+                raise ValueError(
+                    f"no node {node_id} in scenario {world.params.name} "
+                    f"(nodes {min(known, default=0)}..{max(known, default=0)})"
+                )
+            if cfg.camera is None or not cfg.detections:
+                raise ValueError(f"node {node_id} has no camera: it cannot run the firmware")
+        return [c for c in world.nodes if c.node_id in self.node_ids]
+
+
+_ambient_firmware: ContextVar[tuple[FirmwareSpec, list[Emulator]] | None] = ContextVar(
+    "wmsn_ambient_firmware", default=None
+)
+
+
+@contextmanager
+def firmware_in_the_loop(spec: FirmwareSpec) -> Iterator[list[Emulator]]:
+    """Inside, an Emulator built without `firmware=` runs `spec`; all are closed on exit.
+
+    For callers that build their Emulator themselves and have no `firmware` argument to pass
+    on (fast.run_fast); yields the list of the emulators built inside.
+    """
+    built: list[Emulator] = []
+    token = _ambient_firmware.set((spec, built))
+    try:
+        yield built
+    finally:
+        _ambient_firmware.reset(token)
+        for emu in built:
+            emu.close()
+
+
 @dataclass(slots=True)
 class NodeRuntime:
     cfg: NodeConfig
-    node: CameraNode
+    node: CameraNode | None  # the Python model, or None when the node runs as `firmware`
     up_link: Link
     down_link: Link
     rng_up: random.Random
     rng_down: random.Random
     joined: bool = False
+    firmware: FirmwareCamera | None = None
 
     @property
     def name(self) -> str:
@@ -66,7 +143,12 @@ class Emulator:
         baud: int = 115200,
         ao: int = 0,
         truth: bool | Callable[[dict[str, Any]], None] = True,
+        firmware: FirmwareSpec | None = None,
     ) -> None:
+        ambient = _ambient_firmware.get()
+        if firmware is None and ambient is not None:
+            firmware = ambient[0]
+            ambient[1].append(self)
         self.params = params
         self.seed = seed
         self.sim = Sim()
@@ -90,23 +172,16 @@ class Emulator:
         self.coordinator.send_to_node = self._downlink
         self._emitted = 0
         self.nodes: dict[int, NodeRuntime] = {}
-        for cfg in self.world.nodes:
-            rng_node = _rng(seed, f"node:{cfg.node_id}")
-            node = CameraNode(
-                self.sim, cfg, self.world.robots, rng_node, self._uplink, self._record
-            )
-            rt = NodeRuntime(
-                cfg,
-                node,
-                self.world.up_links[cfg.node_id],
-                self.world.down_links[cfg.node_id],
-                _rng(seed, f"up:{cfg.node_id}"),
-                _rng(seed, f"down:{cfg.node_id}"),
-            )
-            self.nodes[cfg.node_id] = rt
-            self.coordinator.nodes[cfg.address64] = rt
-            node.boot()
-            self.sim.at(cfg.join_us, self._joined, rt)
+        self.firmware_nodes: list[NodeRuntime] = []
+        as_firmware = {c.node_id for c in firmware.select(self.world)} if firmware else set()
+        try:
+            for cfg in self.world.nodes:
+                self._add_node(cfg, firmware if cfg.node_id in as_firmware else None)
+        except BaseException:
+            self.close()
+            raise
+        if self.firmware_nodes:
+            self.sim.at(0, self._firmware_step)
         for rec in self.world.node_truth:
             self._record(rec)
         if self.world.grid is not None:
@@ -115,10 +190,54 @@ class Emulator:
             self.sim.at(0, self._robot_truth)
         self.sim.at(0, self.coordinator.emit, X.ModemStatus(X.ModemStatusCode.COORDINATOR_STARTED))
 
+    def _add_node(self, cfg: NodeConfig, firmware: FirmwareSpec | None) -> None:
+        seed = self.seed
+        rng_node = _rng(seed, f"node:{cfg.node_id}")
+        rt = NodeRuntime(
+            cfg,
+            None,
+            self.world.up_links[cfg.node_id],
+            self.world.down_links[cfg.node_id],
+            _rng(seed, f"up:{cfg.node_id}"),
+            _rng(seed, f"down:{cfg.node_id}"),
+        )
+        self.nodes[cfg.node_id] = rt
+        self.coordinator.nodes[cfg.address64] = rt
+        if firmware is not None:
+            fc = FirmwareCamera(cfg, self.world.robots, rng_node, firmware.elf, firmware.harness)
+            rt.firmware = fc
+            self.firmware_nodes.append(rt)
+            # The node's XBee tells the sketch it has joined (0x8A status 2).
+            joined = X.ModemStatus(X.ModemStatusCode.JOINED_NETWORK)
+            fc.uart_in(cfg.join_us, X.encode_frame(joined, 2))
+        else:
+            rt.node = CameraNode(
+                self.sim, cfg, self.world.robots, rng_node, self._uplink, self._record
+            )
+            rt.node.boot()
+        self.sim.at(cfg.join_us, self._joined, rt)
+
     # --- public API ---------------------------------------------------------------------------
     @property
     def now_us(self) -> int:
         return self.sim.now_us
+
+    def close(self) -> None:
+        """Stop the firmware nodes' simulators (nothing to do without firmware nodes)."""
+        for rt in self.firmware_nodes:
+            assert rt.firmware is not None
+            rt.firmware.close()
+
+    def __enter__(self) -> Emulator:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
 
     def write(self, data: bytes, at_us: int | None = None) -> None:
         """Bytes the gateway writes to the coordinator's serial port at `at_us` (default: now)."""
@@ -172,6 +291,47 @@ class Emulator:
         if not rt.up_link.is_offline(self.sim.now_us):
             self.coordinator.joined(rt)
 
+    def _firmware_step(self) -> None:
+        """Run every firmware node FIRMWARE_STEP_US ahead; queue what they transmitted."""
+        to_us = self.sim.now_us + FIRMWARE_STEP_US
+        fcs = [rt.firmware for rt in self.firmware_nodes if rt.firmware is not None]
+        for fc in fcs:
+            fc.start_step(to_us)
+        for rt in self.firmware_nodes:
+            assert rt.firmware is not None
+            for t_done, frame in rt.firmware.finish_step():
+                self.sim.at(t_done, self._firmware_frame, rt, frame)
+        self.sim.at(to_us, self._firmware_step)
+
+    def _firmware_frame(self, rt: NodeRuntime, frame: X.Frame) -> None:
+        """A firmware node's XBee has read a whole API frame from the node's UART."""
+        fc = rt.firmware
+        assert fc is not None
+        if not isinstance(frame, X.TransmitRequest):
+            return  # the sketch sends nothing else; an XBee would answer AT frames, not needed
+        rf = frame.data
+        t = self.sim.now_us + PROCESS_US
+        retries = 0
+        if len(rf) > MAX_PAYLOAD:
+            status = X.DeliveryStatus.PAYLOAD_TOO_LARGE
+        elif frame.dest64 not in (0, COORDINATOR64):
+            status = X.DeliveryStatus.ADDRESS_NOT_FOUND
+        elif not rt.joined:
+            status = X.DeliveryStatus.NOT_JOINED
+        else:
+            outcome = radio.unicast(rt.up_link, t, len(rf), rt.rng_up)
+            for t_rx in outcome.deliveries:
+                self.sim.at(t_rx, self.coordinator.received, rt, rf)
+            t, retries = outcome.done_us, outcome.retries
+            status = (
+                X.DeliveryStatus.SUCCESS
+                if outcome.success
+                else X.DeliveryStatus.NETWORK_ACK_FAILURE
+            )
+        if frame.frame_id:
+            reply = X.TransmitStatus(frame.frame_id, 0x0000, min(retries, 255), status, 0)
+            fc.uart_in(t, X.encode_frame(reply, 2))
+
     def _uplink(self, node: CameraNode, rf: bytes) -> int:
         """The node writes a 0x10 to its XBee; returns when the node's UART is free again."""
         rt = self.nodes[node.cfg.node_id]
@@ -200,10 +360,16 @@ class Emulator:
         else:
             o = radio.unicast(rt.down_link, now, len(rf), rt.rng_down)
             deliveries, done, success, retries = o.deliveries, o.done_us, o.success, o.retries
-        rx_wire = len(X.encode_frame(X.ReceivePacket(COORDINATOR64, 0, 0x01, rf), 2))
+        rx_frame = X.encode_frame(X.ReceivePacket(COORDINATOR64, 0, 0x01, rf), 2)
         for t in deliveries:
+            if rt.firmware is not None:
+                rt.firmware.uart_in(t, rx_frame)
+                continue
+            assert rt.node is not None
             parsed = (
-                t + byte_time_us(rx_wire, rt.cfg.baud) + rt.cfg.clock.loop_delay_us(rt.rng_down)
+                t
+                + byte_time_us(len(rx_frame), rt.cfg.baud)
+                + rt.cfg.clock.loop_delay_us(rt.rng_down)
             )
             self.sim.at(parsed, rt.node.beacon_parsed, rf)
         if frame_id > 0:
@@ -273,6 +439,7 @@ class Emulator:
                     len(vparts),
                 )
             )
+        assert rt.node is not None  # grid nodes have no camera, so never run the firmware
         rt.node.extra_messages.extend(M.encode(m) for m in msgs)
         rt.node._loop()
         self.sim.at(self.sim.now_us + grid.period_us, self._grid_report, rt, entries, seen, rnd + 1)

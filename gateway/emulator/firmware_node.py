@@ -1,6 +1,6 @@
 """A camera node run as the real firmware: one simavr harness process per node.
 
-`FirmwareNode` starts `firmware/arduino/build-sim/harness` (built on first use with
+`FirmwareNode` starts `firmware/arduino/build-sim/harness` (built with
 `make -C firmware/arduino harness`, which needs libsimavr-dev and libelf-dev) on the ELF the
 Makefile builds (`build-uno/wmsn_node.elf`) and talks to it over a pipe. The harness runs the
 ATmega328P at 16 MHz, plays the XBee on the UART and the PIXY on SPI
@@ -22,42 +22,91 @@ times are integer microseconds of simulated (true) time since the node's reset.
   Non-decreasing `t_us` as well.
 - `advance_to(t_us)`: runs the firmware until `t_us` and returns what it transmitted since
   the last call, as `(t_us, bytes)` runs of consecutive bytes (each run stamped with the
-  time of its first byte).
+  time of its first byte). `start_run` / `finish_run` split it in two, so that several
+  nodes' harnesses run at the same time (one process each), and give every byte its time.
 - `rate_ppm`: the node's resonator error; its `millis()` runs fast by that much against
   simulated time, as a real UNO's does against the gateway.
+- The node id goes to EEPROM byte 0 before the CPU starts (harness `-n`), where the sketch
+  reads it: one ELF serves every node.
 
-The PIXY bytes come from `pixy_frame_bytes` (CMUcam5 SPI stream, words MSB first).
+`deliver` and `set_pixy_frame` do not wait for the harness's answer; the answers (and any
+error) are read by the next `finish_run` (or `advance_to`). The PIXY bytes come from
+`pixy_frame_bytes` (CMUcam5 SPI stream, words MSB first).
+
+`FirmwareCamera` is a FirmwareNode as a node of the emulator's world (gateway/emulator/
+engine.py): the emulator's own PIXY camera model (camera.py) fills every PIXY frame of the
+node, the node's XBee side is a time-ordered inbox, and what the node writes to its UART
+comes back as decoded API frames stamped with the time their last byte left the UART.
 """
 
 from __future__ import annotations
 
+import contextlib
+import heapq
+import random
 import shutil
 import subprocess
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
 
+from gateway.emulator.camera import detect
+from gateway.emulator.coordinator import byte_time_us
+from gateway.emulator.node import NodeConfig
+from gateway.emulator.world import Robot
+from protocol import layout as L
 from protocol import pixy
+from protocol import xbee as X
 from protocol.messages import Block
 
 FIRMWARE_DIR = Path(__file__).resolve().parents[2] / "firmware" / "arduino"
 DEFAULT_ELF = FIRMWARE_DIR / "build-uno" / "wmsn_node.elf"
 HARNESS = FIRMWARE_DIR / "build-sim" / "harness"
+CPU_HZ = 16_000_000
+EM_AVR = 83  # ELF e_machine of Atmel AVR
+PIXY_FRAME_US = L.PIXY_FRAME_PERIOD_MS * 1000
 
 
 class FirmwareError(RuntimeError):
     """The harness failed to start, rejected a command or the simulated CPU stopped."""
 
 
+def check_elf(path: Path | str) -> Path:
+    """`path` if it is a readable 32-bit AVR ELF file; FirmwareError saying what is wrong."""
+    p = Path(path)
+    try:
+        with p.open("rb") as f:
+            head = f.read(20)
+    except FileNotFoundError:
+        raise FirmwareError(
+            f"{p}: no such file (build it with `make -C firmware/arduino`)"
+        ) from None
+    except OSError as exc:
+        raise FirmwareError(f"{p}: cannot read: {exc.strerror}") from None
+    if len(head) < 20 or head[:4] != b"\x7fELF":
+        raise FirmwareError(f"{p}: not an ELF file (first bytes {head[:4].hex() or 'none'})")
+    machine = int.from_bytes(head[18:20], "little" if head[5] == 1 else "big")
+    if head[4] != 1 or machine != EM_AVR:
+        raise FirmwareError(
+            f"{p}: not an AVR ELF (class {head[4]}, e_machine {machine}; expected 1 and "
+            f"{EM_AVR}, as avr-gcc builds for the ATmega328P)"
+        )
+    return p
+
+
 def build_harness() -> Path:
-    """Build the simavr harness if it is missing; returns its path."""
-    if not HARNESS.exists():
-        if shutil.which("make") is None:
-            raise FirmwareError("make is needed to build the simavr harness")
-        subprocess.run(
-            ["make", "-s", "-C", str(FIRMWARE_DIR), "harness"],
-            check=True,
-            capture_output=True,
+    """Build the simavr harness (a no-op when it is up to date); returns its path."""
+    if not (FIRMWARE_DIR / "Makefile").exists():
+        raise FirmwareError(f"{FIRMWARE_DIR}: no firmware sources (run from a source checkout)")
+    if shutil.which("make") is None:
+        raise FirmwareError("make is needed to build the simavr harness")
+    result = subprocess.run(
+        ["make", "-s", "-C", str(FIRMWARE_DIR), "harness"], capture_output=True, text=True
+    )
+    if result.returncode != 0:
+        raise FirmwareError(
+            "cannot build the simavr harness (Debian packages simavr libsimavr-dev libelf-dev "
+            f"pkg-config):\n{result.stderr.strip() or result.stdout.strip()}"
         )
     return HARNESS
 
@@ -83,16 +132,18 @@ class FirmwareNode:
         *,
         rate_ppm: float = 0.0,
         pixy_phase_us: int = 0,
-        frame_period_us: int = 20_000,
+        frame_period_us: int = PIXY_FRAME_US,
         harness: Path | str | None = None,
     ) -> None:
         if not 1 <= node_id <= 254:
             raise ValueError(f"node_id must be 1..254, got {node_id}")
+        check_elf(elf)
         exe = Path(harness) if harness is not None else build_harness()
         self.node_id = node_id
         self.now_us = 0
         self._last_rx_us = 0
         self._last_pixy_us = 0
+        self._sent: list[str] = []  # commands written whose answer is not read yet
         cmd = [str(exe), str(elf), "-n", str(node_id), "-f", str(frame_period_us)]
         cmd += ["-r", repr(float(rate_ppm))]
         if pixy_phase_us:
@@ -117,19 +168,34 @@ class FirmwareNode:
             raise FirmwareError(f"harness for node {self.node_id} exited")
         return line.strip()
 
-    def _command(self, line: str) -> list[str]:
+    def _write(self, line: str) -> None:
         assert self._proc.stdin is not None
-        self._proc.stdin.write(line + "\n")
-        self._proc.stdin.flush()
+        try:
+            self._proc.stdin.write(line + "\n")
+        except BrokenPipeError:
+            raise FirmwareError(f"harness for node {self.node_id} exited") from None
+        self._sent.append(line)
+
+    def _answers(self) -> list[str]:
+        """Read the answers of every command written; the `tx` lines they printed."""
+        assert self._proc.stdin is not None
+        try:
+            self._proc.stdin.flush()
+        except BrokenPipeError:
+            raise FirmwareError(f"harness for node {self.node_id} exited") from None
         out: list[str] = []
-        while True:
-            reply = self._readline()
-            if reply.startswith("error"):
-                raise FirmwareError(f"node {self.node_id}: {reply} (after {line[:60]!r})")
-            if reply.startswith("ok"):
-                self.now_us = max(self.now_us, int(reply.split()[1]))
-                return out
-            out.append(reply)
+        for line in self._sent:
+            while True:
+                reply = self._readline()
+                if reply.startswith("error"):
+                    self._sent = []
+                    raise FirmwareError(f"node {self.node_id}: {reply} (after {line[:60]!r})")
+                if reply.startswith("ok"):
+                    self.now_us = max(self.now_us, int(reply.split()[1]))
+                    break
+                out.append(reply)
+        self._sent = []
+        return out
 
     def deliver(self, t_us: int, data: bytes) -> None:
         """Queue `data` for the node's UART RX from simulated time `t_us` on."""
@@ -137,7 +203,7 @@ class FirmwareNode:
             raise ValueError(f"deliver times must not decrease: {t_us} < {self._last_rx_us}")
         self._last_rx_us = t_us
         if data:
-            self._command(f"rx {t_us} {data.hex()}")
+            self._write(f"rx {t_us} {data.hex()}")
 
     def set_pixy_frame(self, t_us: int, blocks: Sequence[Block]) -> None:
         """From `t_us` on, each PIXY frame holds `blocks` (largest first, as the camera sends)."""
@@ -145,20 +211,36 @@ class FirmwareNode:
             raise ValueError(f"PIXY frame times must not decrease: {t_us} < {self._last_pixy_us}")
         self._last_pixy_us = t_us
         data = pixy_frame_bytes(blocks)
-        self._command(f"pixy {t_us} {data.hex() if data else '-'}")
+        self._write(f"pixy {t_us} {data.hex() if data else '-'}")
+
+    def start_run(self, t_us: int) -> None:
+        """Let the firmware run until `t_us` (returns at once; `finish_run` collects)."""
+        self._write(f"run {t_us}")
+        assert self._proc.stdin is not None
+        try:
+            self._proc.stdin.flush()
+        except BrokenPipeError:
+            raise FirmwareError(f"harness for node {self.node_id} exited") from None
+
+    def finish_run(self) -> list[tuple[int, int]]:
+        """Wait for the run; every byte the node wrote to its UART meanwhile, as (t_us, byte)."""
+        out = []
+        for line in self._answers():
+            _, t, byte = line.split()
+            out.append((int(t), int(byte, 16)))
+        return out
 
     def advance_to(self, t_us: int) -> list[tuple[int, bytes]]:
         """Run until `t_us`; the bytes the node sent meanwhile, as (time of first byte, run)."""
+        self.start_run(t_us)
         runs: list[tuple[int, bytearray]] = []
         last = -1
-        for line in self._command(f"run {t_us}"):
-            _, t, byte = line.split()
-            t_byte = int(t)
+        for t_byte, byte in self.finish_run():
             # Bytes written back to back (within two byte times at 9600 baud) form one run.
             if runs and t_byte - last <= 2_100:
-                runs[-1][1].append(int(byte, 16))
+                runs[-1][1].append(byte)
             else:
-                runs.append((t_byte, bytearray((int(byte, 16),))))
+                runs.append((t_byte, bytearray((byte,))))
             last = t_byte
         return [(t, bytes(b)) for t, b in runs]
 
@@ -172,6 +254,10 @@ class FirmwareNode:
             except (BrokenPipeError, subprocess.TimeoutExpired, OSError):
                 self._proc.kill()
                 self._proc.wait()
+        for stream in (self._proc.stdin, self._proc.stdout):
+            if stream is not None:
+                with contextlib.suppress(BrokenPipeError, OSError):
+                    stream.close()
 
     def __enter__(self) -> FirmwareNode:
         return self
@@ -183,3 +269,111 @@ class FirmwareNode:
         tb: TracebackType | None,
     ) -> None:
         self.close()
+
+
+class FirmwareCamera:
+    """A camera node of the emulated world run as the real firmware (see the module docstring).
+
+    Times here are true (gateway) microseconds; the harness counts from the node's reset at
+    `cfg.clock.boot_us`. The node's resonator error is `cfg.clock.rate_ppm`; the PIXY's frame
+    clock is the node's own (the harness ticks it on the CPU's cycle counter, first at
+    `cfg.pixy_phase_us`), so `cfg.pixy_rate_ppm` and `cfg.clock.jitter_us` (the Python model's
+    loop latency: the firmware has its own) are not used. Every PIXY frame gets the blocks
+    `detect` gives for the robots at the frame's start.
+    """
+
+    def __init__(
+        self,
+        cfg: NodeConfig,
+        robots: list[Robot],
+        rng: random.Random,
+        elf: Path | str,
+        harness: Path | str | None = None,
+    ) -> None:
+        if cfg.camera is None or not cfg.detections:
+            raise ValueError(f"node {cfg.node_id} has no camera: it cannot run the firmware")
+        self.cfg = cfg
+        self.robots = robots
+        self.rng = rng
+        self.boot_us = cfg.clock.boot_us
+        self.fw = FirmwareNode(
+            elf,
+            cfg.node_id,
+            rate_ppm=cfg.clock.rate_ppm,
+            pixy_phase_us=cfg.pixy_phase_us,
+            harness=harness,
+        )
+        # The harness's PIXY timer: first tick at the phase (0: one period), then every period,
+        # counted in CPU cycles at the nominal 16 MHz of a resonator off by rate_ppm.
+        self._cycles_per_us = CPU_HZ / 1e6 * (1.0 + cfg.clock.rate_ppm * 1e-6)
+        self._tick0 = (cfg.pixy_phase_us or PIXY_FRAME_US) * (CPU_HZ // 1_000_000)
+        self._tick_cycles = PIXY_FRAME_US * (CPU_HZ // 1_000_000)
+        self._tick = 0
+        self._blocks: tuple[Block, ...] = ()
+        self._inbox: list[tuple[int, int, bytes]] = []
+        self._inbox_seq = 0
+        self._ran_to_us = 0  # harness time of the last run's end
+        self._running = False
+        self.decoder = X.FrameDecoder(2)
+        self.pixy_frames = 0  # frames that showed at least one block
+
+    def uart_in(self, t_us: int, data: bytes) -> None:
+        """Bytes the node's XBee starts passing to the Arduino's UART at true time `t_us`."""
+        self._inbox_seq += 1
+        heapq.heappush(self._inbox, (t_us, self._inbox_seq, data))
+
+    def _blocks_at(self, t_us: float) -> tuple[Block, ...]:
+        cam = self.cfg.camera
+        assert cam is not None
+        t = t_us / 1e6
+        helmets = [(r.signature, r.position(t), r.helmet_radius) for r in self.robots]
+        blobs = detect(cam, helmets, self.cfg.blob_model, self.rng)
+        return tuple(Block(b.signature, b.x, b.y, b.width, b.height) for b in blobs)
+
+    def start_step(self, to_us: int) -> None:
+        """Hand over the inputs before `to_us` and let the firmware run to `to_us` (true time)."""
+        h = to_us - self.boot_us
+        if h <= self._ran_to_us:
+            return  # not powered yet (or already there)
+        while self._inbox and self._inbox[0][0] < to_us:
+            t, _, data = heapq.heappop(self._inbox)
+            ht = t - self.boot_us
+            if ht < 0:
+                continue  # the node is not powered yet: its UART hears nothing
+            if ht < self._ran_to_us:
+                raise FirmwareError(
+                    f"node {self.cfg.node_id}: input for {t} us came after the firmware ran to "
+                    f"{self._ran_to_us + self.boot_us} us (the engine's step is too long)"
+                )
+            self.fw.deliver(ht, data)
+        while True:
+            tick_h = (self._tick0 + self._tick * self._tick_cycles) / self._cycles_per_us
+            if tick_h > h:
+                break
+            self._tick += 1
+            blocks = self._blocks_at(self.boot_us + tick_h)
+            if blocks:
+                self.pixy_frames += 1
+            if blocks != self._blocks:
+                # Just before the tick, so that this frame (and not the one before) shows it.
+                self.fw.set_pixy_frame(max(0, int(tick_h) - 1), blocks)
+                self._blocks = blocks
+        self.fw.start_run(h)
+        self._ran_to_us = h
+        self._running = True
+
+    def finish_step(self) -> list[tuple[int, X.Frame]]:
+        """The API frames the node wrote during the step, each with the true time its last
+        byte had left the node's UART (when the node's XBee has the whole frame)."""
+        if not self._running:
+            return []
+        self._running = False
+        byte_us = byte_time_us(1, self.cfg.baud)
+        out: list[tuple[int, X.Frame]] = []
+        for ht, b in self.fw.finish_run():
+            for frame in self.decoder.feed(bytes((b,))):
+                out.append((self.boot_us + ht + byte_us, frame))
+        return out
+
+    def close(self) -> None:
+        self.fw.close()

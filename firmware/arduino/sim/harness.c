@@ -11,7 +11,8 @@
  * Control channel: commands on stdin, one per line; answers on stdout. Times are simulated
  * microseconds since reset.
  *   rx <t_us> <hex>       queue bytes for the node's UART RX, from time t_us on
- *   pixy <t_us> <hex|->   from t_us, the PIXY's frame is these bytes ('-': sees nothing)
+ *   pixy <t_us> <hex|->   from t_us, the PIXY's frame is these bytes ('-': sees nothing);
+ *                         at most MAX_CHANGES not yet applied at a time
  *   run <t_us>            run until simulated time t_us; prints "tx <t_us> <hex byte>" for
  *                         every byte the node sent, then "ok <now_us>"
  *   quit
@@ -275,12 +276,19 @@ int main(int argc, char **argv) {
       if (len < 0) {
         fprintf(out, "error bad hex\n");
       } else {
+        if (rxq_head == rxq_len) rxq_head = rxq_len = 0; /* all fed: reuse the queue */
         for (long i = 0; i < len; ++i) push_timed(&rxq, &rxq_len, &rxq_cap, t, buf[i]);
         fprintf(out, "ok %llu\n", (unsigned long long)now_us());
       }
       fflush(out);
     } else if (!strcmp(cmd, "pixy") && n == 3) {
       long len = parse_hex(arg, buf, PIXY_FRAME_MAX);
+      if (changes_len == MAX_CHANGES && changes_head > 0) {
+        /* Drop the changes already applied, so a long run never runs out of room. */
+        memmove(changes, changes + changes_head, (changes_len - changes_head) * sizeof(*changes));
+        changes_len -= changes_head;
+        changes_head = 0;
+      }
       if (len < 0 || changes_len == MAX_CHANGES) {
         fprintf(out, "error bad pixy frame\n");
       } else {
