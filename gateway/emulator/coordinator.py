@@ -5,8 +5,14 @@ packet a node's radio delivers (0x91 Explicit Rx Indicator when AO=1), duplicate
 0x8B Transmit Status for every 0x10 with a non-zero frame id, whose status is what happened on
 the link (0x00 delivered and acknowledged, 0x21 network ACK failure after all retries, 0x24
 address not found for a 64-bit address that never joined, 0x74 payload too large); 0x88 answers
-to AT AP AO BD SH SL MY NP VR HV ID CH NI and ND (one answer per joined node, spread over the
-discovery time); 0x95 Node Identification when a node joins.
+to AT AP AO BD SH SL MY NP VR HV ID CH NI NT NO AI OP and ND (one answer per joined node, spread
+over the discovery time NT); 0x95 Node Identification when a node joins.
+
+0x11 Explicit Addressing frames: RF data to a node is sent like a 0x10 (the nodes do not look
+at endpoints); a ZDO Node Descriptor request (profile 0, cluster 0x0002) addressed to the
+coordinator itself is answered with 0x8B and a 0x91 Node_Desc_rsp (cluster 0x8002) describing a
+coordinator, which is how digi-xbee learns the device's role when it opens the port; other ZDO
+requests to itself get a 0x91 with status 0x84 (not supported).
 
 Into the serial port: frames are decoded with `protocol.xbee.FrameDecoder` once their last byte
 has crossed the UART at the configured baud. Bytes leave the UART in order, 10 bits per byte,
@@ -40,6 +46,15 @@ PROCESS_US = 600  # the XBee's own turnaround between a frame in and its answer 
 MAX_PAYLOAD = 84
 PROFILE_DIGI = 0xC105
 MANUFACTURER_DIGI = 0x101E
+ND_TIMEOUT_DEFAULT = 0x3C  # NT, in 100 ms: 6 s
+ZDO_NODE_DESC_REQ = 0x0002
+ZDO_NOT_SUPPORTED = 0x84
+# Zigbee node descriptor of a coordinator (13 bytes, little-endian fields): logical type 0,
+# 2.4 GHz band, MAC capabilities 0x8F (alt. PAN coordinator, FFD, mains, rx on idle, allocate
+# address), manufacturer 0x101E, max buffer 82, max in/out transfer 82, server mask 0.
+COORDINATOR_NODE_DESCRIPTOR = bytes(
+    [0x00, 0x40, 0x8F, 0x1E, 0x10, 0x52, 0x52, 0x00, 0x00, 0x00, 0x52, 0x00, 0x00]
+)
 
 
 def byte_time_us(nbytes: int, baud: int) -> int:
@@ -70,6 +85,8 @@ class Coordinator:
         self.pan_id = pan_id
         self.channel = channel
         self.rng = rng  # AT answers only, so queries never change what the nodes do
+        self.nt = ND_TIMEOUT_DEFAULT
+        self.no = 0
         self.decoder = X.FrameDecoder(api_mode)
         self.out: list[tuple[int, bytes]] = []
         self._uart_out_free = 0
@@ -117,6 +134,8 @@ class Coordinator:
             self._transmit(f)
         elif isinstance(f, X.RemoteAtCommand):
             self._remote_at(f)
+        elif isinstance(f, X.UnknownFrame) and f.frame_type == 0x11:
+            self._explicit(f.payload)
 
     def _value(self, cmd: bytes) -> bytes | None:
         values = {
@@ -132,6 +151,10 @@ class Coordinator:
             b"ID": self.pan_id.to_bytes(8, "big"),
             b"CH": bytes([self.channel]),
             b"NI": b"COORDINATOR",
+            b"NT": bytes([self.nt]),
+            b"NO": bytes([self.no]),
+            b"AI": b"\x00",  # association indication: the network is up
+            b"OP": self.pan_id.to_bytes(8, "big"),  # operating PAN ID
         }
         return values.get(bytes(cmd).upper())
 
@@ -159,7 +182,15 @@ class Coordinator:
             if not 0x0B <= v <= 0x1A:
                 return X.AtStatus.INVALID_PARAMETER
             self.channel = v
-        elif c in (b"SH", b"SL", b"MY", b"NP", b"VR", b"HV"):
+        elif c == b"NT":
+            if not 0x20 <= v <= 0xFF:
+                return X.AtStatus.INVALID_PARAMETER
+            self.nt = v
+        elif c == b"NO":
+            if not 0 <= v <= 7:
+                return X.AtStatus.INVALID_PARAMETER
+            self.no = v
+        elif c in (b"SH", b"SL", b"MY", b"NP", b"VR", b"HV", b"AI", b"OP"):
             return X.AtStatus.ERROR  # read-only
         elif c == b"NI":
             pass
@@ -217,6 +248,35 @@ class Coordinator:
             )
             if frame_id:
                 self._later(d, X.AtCommandResponse(frame_id, b"ND", X.AtStatus.OK, data))
+
+    def _explicit(self, p: bytes) -> None:
+        """A 0x11 Explicit Addressing Command Frame (payload after the frame type byte)."""
+        if len(p) < 19:
+            return  # too short to hold its fixed fields: the real module ignores it too
+        fid = p[0]
+        dest64 = int.from_bytes(p[1:9], "big")
+        dest16 = int.from_bytes(p[9:11], "big")
+        cluster = int.from_bytes(p[13:15], "big")
+        profile = int.from_bytes(p[15:17], "big")
+        radius, options, data = p[17], p[18], p[19:]
+        if dest64 != self.address64 and not (dest64 == 0 and dest16 == 0):
+            self._transmit(X.TransmitRequest(fid, dest64, dest16, radius, options, data))
+            return
+        if fid:
+            self._later(PROCESS_US, X.TransmitStatus(fid, 0x0000, 0, X.DeliveryStatus.SUCCESS, 0))
+        if profile != 0 or not data:
+            return  # application data to itself: nothing listens on the coordinator
+        seq = data[0]
+        if cluster == ZDO_NODE_DESC_REQ:
+            answer = bytes([seq, 0x00]) + (0).to_bytes(2, "little") + COORDINATOR_NODE_DESCRIPTOR
+        else:
+            answer = bytes([seq, ZDO_NOT_SUPPORTED])
+        self._later(
+            PROCESS_US + 2000,
+            X.ExplicitRxIndicator(
+                self.address64, 0x0000, 0x00, 0x00, cluster | 0x8000, 0x0000, 0x01, answer
+            ),
+        )
 
     def _remote_at(self, f: X.RemoteAtCommand) -> None:
         n = self.nodes.get(f.dest64)

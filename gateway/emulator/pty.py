@@ -8,7 +8,7 @@ time has come. It is the same `Emulator` as in fast mode, so given the same inbo
 the same simulated times it produces the same bytes.
 
 Output the other side does not read is kept (never dropped) until the pty accepts it. Stops
-after `duration_s` (None: until SIGINT/SIGTERM).
+after `duration_s` (None: until SIGINT/SIGTERM, or until `stop` is set when it runs in a thread).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ import os
 import select
 import signal
 import sys
+import threading
 import time
 import tty
 from typing import TextIO
@@ -49,6 +50,7 @@ def run_pty(
     out: TextIO = sys.stdout,
     capture: CaptureWriter | None = None,
     link: PtyLink | None = None,
+    stop_event: threading.Event | None = None,
 ) -> None:
     link = link or PtyLink()
     print(link.path, file=out, flush=True)
@@ -58,11 +60,12 @@ def run_pty(
         nonlocal stop
         stop = True
 
-    old = signal.signal(signal.SIGTERM, _stop) if _main_thread() else None
+    in_main = threading.current_thread() is threading.main_thread()
+    old = signal.signal(signal.SIGTERM, _stop) if in_main else None
     start = time.monotonic_ns()
     pending = bytearray()
     try:
-        while not stop:
+        while not stop and not (stop_event is not None and stop_event.is_set()):
             now_us = (time.monotonic_ns() - start) // 1000
             if duration_s is not None and now_us >= duration_s * 1e6:
                 break
@@ -105,9 +108,3 @@ def _collect(emu: Emulator, t_us: int, pending: bytearray, capture: CaptureWrite
         pending += chunk
         if capture is not None:
             capture.write("rx", chunk)
-
-
-def _main_thread() -> bool:
-    import threading
-
-    return threading.current_thread() is threading.main_thread()

@@ -34,7 +34,23 @@ from protocol import xbee as X
 SEED = 7
 LIVE_S = 4.5  # real seconds of the live session: beacons at 1.5 s, ND at 2.2 s
 ND_AT_S = 2.2  # every node of paper-room1 has joined by 1.6 s (boot <= 1.0 s, join <= 0.6 s)
-AT_QUERIES = (b"AP", b"AO", b"BD", b"SH", b"SL", b"MY", b"NP", b"VR", b"HV", b"ID", b"CH")
+AT_QUERIES = (
+    b"AP",
+    b"AO",
+    b"BD",
+    b"SH",
+    b"SL",
+    b"MY",
+    b"NP",
+    b"VR",
+    b"HV",
+    b"ID",
+    b"CH",
+    b"NT",
+    b"NO",
+    b"AI",
+    b"OP",
+)
 ND_FRAME_ID = 0x40
 FAST_S = 30.0
 

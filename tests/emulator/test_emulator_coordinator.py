@@ -217,3 +217,42 @@ def test_invalid_and_read_only_at_commands_get_error_statuses() -> None:
         2: X.AtStatus.ERROR,
         3: X.AtStatus.INVALID_PARAMETER,
     }
+
+
+def _explicit(fid: int, dest64: int, dest16: int, cluster: int, profile: int, data: bytes) -> bytes:
+    """A 0x11 Explicit Addressing Command Frame (protocol has no type for it), AP=2 framing."""
+    body = (
+        bytes([0x11, fid])
+        + dest64.to_bytes(8, "big")
+        + dest16.to_bytes(2, "big")
+        + bytes([0x00, 0x00])
+        + cluster.to_bytes(2, "big")
+        + profile.to_bytes(2, "big")
+        + bytes([0x00, 0x00])
+        + data
+    )
+    return b"\x7e" + X.escape(len(body).to_bytes(2, "big") + body + bytes([X.checksum(body)]))
+
+
+def test_zdo_node_descriptor_request_to_itself_describes_a_coordinator() -> None:
+    emu = _emu()
+    emu.write(_explicit(9, 0x0013A20040B0C0DE, 0x0000, 0x0002, 0x0000, b"\x09\x00\x00"), 0)
+    out = list(X.FrameDecoder(2).feed(emu.advance(100_000)))
+    assert X.TransmitStatus(9, 0x0000, 0, X.DeliveryStatus.SUCCESS, 0) in out
+    (rsp,) = [f for f in out if isinstance(f, X.ExplicitRxIndicator)]
+    assert (rsp.src64, rsp.cluster_id, rsp.profile_id) == (0x0013A20040B0C0DE, 0x8002, 0)
+    assert rsp.data[:4] == b"\x09\x00\x00\x00"  # transaction 9, success, NWK address 0x0000
+    assert rsp.data[4] & 0x07 == 0  # logical type: coordinator
+    assert int.from_bytes(rsp.data[7:9], "little") == 0x101E  # Digi
+
+
+def test_explicit_addressing_data_reaches_the_node_like_a_0x10() -> None:
+    emu = _emu(**CLEAN)
+    got = _record_beacons(emu)
+    rt = emu.nodes[3]
+    emu.advance(2_000_000)
+    emu.write(_explicit(4, rt.cfg.address64, 0xFFFE, 0x0011, 0xC105, _beacon(3, 77, 2_000_000)))
+    out = list(X.FrameDecoder(2).feed(emu.advance(2_500_000)))
+    status = [f for f in out if isinstance(f, X.TransmitStatus)]
+    assert [(s.frame_id, s.delivery_status) for s in status] == [(4, X.DeliveryStatus.SUCCESS)]
+    assert got[3] == [77]

@@ -56,6 +56,10 @@ def test_every_at_query_of_the_issue_is_answered_once_with_its_value(live: LiveS
         b"NP": 84,
         b"ID": PAN_ID,
         b"CH": CHANNEL,
+        b"NT": 0x3C,  # node discovery time, 6 s in 100 ms units
+        b"NO": 0,
+        b"AI": 0,  # associated: the network is up
+        b"OP": PAN_ID,
     }
     for k, cmd in enumerate(AT_QUERIES, start=1):
         (a,) = answers[k]
