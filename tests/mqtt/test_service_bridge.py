@@ -1,14 +1,16 @@
-"""The live service over a real pty with the bridge beside its HTTP server, to a real Mosquitto.
+"""The live service with the bridge beside its HTTP server, to a real Mosquitto.
 
-The test plays the XBee coordinator: it writes real API frames into the pty master. The
-service and the bridge run on one asyncio loop, started the way `run` would start them
-(`asyncio.gather(service.run(stop), MqttBridge(settings.mqtt).run(service, stop))`). What the
-broker gets is compared with what the same service answers over real HTTP.
-"""
+The service and the bridge run on one asyncio loop, started the way `run` would start them
+(`asyncio.gather(service.run(stop), MqttBridge(settings.mqtt).run(service, stop))`). In the
+first test the test plays the XBee coordinator, writing real API frames into a pty; in the
+second the emulator does, as `demo` runs it (its own process behind a pty, cameras calibrated
+from its boards), so real fused poses flow. What the broker gets is compared with what the
+same service sends on its real WebSocket and answers over real HTTP."""
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import threading
@@ -16,6 +18,7 @@ import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -49,30 +52,13 @@ def report_frame(node: int, seq: int, t_ms: int, x: int) -> bytes:
 class Live:
     service: GatewayService
     bridge: MqttBridge
-    master: int
     base: str
 
 
-@pytest.fixture
-def live(tmp_path: Path, broker: Broker) -> Iterator[Live]:
-    master, slave = os.openpty()
-    port = os.ttyname(slave)
-    settings = load_settings(
-        None,
-        **{
-            "serial.port": port,
-            "sync.mode": "coarse",
-            "sync.period_s": 1.0,
-            "http.port": free_port(),
-            "database": tmp_path / "gw.sqlite3",
-            "mqtt.enabled": True,
-            "mqtt.port": broker.port,
-            "mqtt.topic_prefix": "site/room1",
-            "mqtt.groups": True,
-            "mqtt.reconnect_min_s": 0.1,
-            "mqtt.state_interval_s": 0.2,
-        },
-    )
+@contextlib.contextmanager
+def live_gateway(port: str, **options: Any) -> Iterator[Live]:
+    """GatewayService on `port` and the bridge, on one loop in a thread, as `run` starts them."""
+    settings = load_settings(None, **{"serial.port": port, "http.port": free_port(), **options})
     service = GatewayService(settings, port=port)
     bridge = MqttBridge(settings.mqtt)
     loop = asyncio.new_event_loop()
@@ -93,14 +79,33 @@ def live(tmp_path: Path, broker: Broker) -> Iterator[Live]:
 
     try:
         wait_until(http_up, "the HTTP server")
-        yield Live(service, bridge, master, base)
+        yield Live(service, bridge, base)
     finally:
         loop.call_soon_threadsafe(stop.set)
         thread.join(timeout=15)
         loop.close()
+    assert not thread.is_alive()
+
+
+def mqtt_options(broker: Broker, tmp_path: Path, prefix: str) -> dict[str, Any]:
+    return {
+        "database": tmp_path / "gw.sqlite3",
+        "mqtt.enabled": True,
+        "mqtt.port": broker.port,
+        "mqtt.topic_prefix": prefix,
+        "mqtt.reconnect_min_s": 0.1,
+        "mqtt.state_interval_s": 0.2,
+    }
+
+
+@pytest.fixture
+def pty() -> Iterator[tuple[int, str]]:
+    master, slave = os.openpty()
+    try:
+        yield master, os.ttyname(slave)
+    finally:
         os.close(master)
         os.close(slave)
-    assert not thread.is_alive()
 
 
 def beacon_time_ms(master: int, timeout: float = 5.0) -> int:
@@ -123,18 +128,28 @@ def beacon_time_ms(master: int, timeout: float = 5.0) -> int:
 
 
 def test_nodes_groups_and_health_of_the_live_service_reach_the_broker(
-    live: Live, subscribe: Callable[..., Subscriber]
+    broker: Broker,
+    pty: tuple[int, str],
+    tmp_path: Path,
+    subscribe: Callable[..., Subscriber],
 ) -> None:
-    sub = subscribe("site/room1/#")
+    master, port = pty
+    options = mqtt_options(broker, tmp_path, "site/room1")
+    options.update({"sync.mode": "coarse", "sync.period_s": 1.0, "mqtt.groups": True})
+    with live_gateway(port, **options) as live:
+        check_nodes_groups_and_health(live, master, subscribe("site/room1/#"))
+
+
+def check_nodes_groups_and_health(live: Live, master: int, sub: Subscriber) -> None:
     wait_until(lambda: live.bridge.connected, "the bridge to connect")
-    os.write(live.master, report_frame(1, 1, 0, 100))  # node 1 joins; the service beacons it
-    now_ms = beacon_time_ms(live.master)
+    os.write(master, report_frame(1, 1, 0, 100))  # node 1 joins; the service beacons it
+    now_ms = beacon_time_ms(master)
     ws_url = live.base.replace("http", "ws") + "/api/v1/ws"
     with websockets.sync.client.connect(ws_url) as ws:
         # Two nodes see the same two key-frame instants, one second ahead of now.
         k0 = (now_ms // 1000 + 1) * 1000
-        os.write(live.master, report_frame(1, 2, k0 + 3, 100))
-        os.write(live.master, report_frame(2, 1, k0 + 11, 140))
+        os.write(master, report_frame(1, 2, k0 + 3, 100))
+        os.write(master, report_frame(2, 1, k0 + 11, 140))
         ws_groups: dict[int, str] = {}
         while not {k0 // 500, k0 // 500 + 1} <= ws_groups.keys():
             text = ws.recv(timeout=15)
@@ -180,3 +195,44 @@ def test_nodes_groups_and_health_of_the_live_service_reach_the_broker(
     # Nothing the service published was dropped for the bridge.
     assert live.service.counters["events_dropped_slow_clients"] == 0
     assert live.bridge.stats()["dropped_oldest"] == 0
+
+
+def test_poses_of_the_emulated_room_reach_the_broker_as_the_websocket_sends_them(
+    broker: Broker, tmp_path: Path, subscribe: Callable[..., Subscriber]
+) -> None:
+    """The whole chain: the emulator behind a pty, cameras calibrated from its boards, fusion."""
+    from gateway.commands.demo import EmulatorProcess, calibrate
+
+    obs, cameras = tmp_path / "OBS.json", tmp_path / "CAMERAS.json"
+    emu = EmulatorProcess("paper-room1", 0, 2, 115200, "fine", calibration_obs=obs)
+    try:
+        calibrate(obs, cameras)
+        sub = subscribe("room/+/robots/+/pose")
+        options = {**mqtt_options(broker, tmp_path, "room/one"), "cameras": cameras}
+        with live_gateway(emu.path, **options) as live:
+            ws_url = live.base.replace("http", "ws") + "/api/v1/ws"
+            with websockets.sync.client.connect(ws_url) as ws:
+                ws_poses: dict[tuple[int, int], str] = {}
+                while len(ws_poses) < 3:
+                    text = ws.recv(timeout=30)
+                    assert isinstance(text, str)
+                    event = json.loads(text)
+                    if event["type"] == "pose":
+                        ws_poses[event["robot"], event["index"]] = text
+            mqtt_poses: dict[tuple[int, int], bytes] = {}
+            while not ws_poses.keys() <= mqtt_poses.keys():
+                msg = sub.next(timeout=15)
+                pose = json.loads(msg.payload)
+                assert msg.topic == f"room/one/robots/{pose['robot']}/pose"
+                mqtt_poses[pose["robot"], pose["index"]] = msg.payload
+            rest = {
+                robot: httpx.get(f"{live.base}/api/v1/robots/{robot}/poses").json()
+                for robot in {r for r, _ in mqtt_poses}
+            }
+    finally:
+        emu.close()
+    # Byte for byte the WebSocket's messages; and as REST keeps them (stored before sent).
+    for key, text in ws_poses.items():
+        assert mqtt_poses[key] == text.encode("utf-8")
+    stored = {(p["robot"], p["index"]): p for poses in rest.values() for p in poses}
+    assert {k: json.loads(v) for k, v in mqtt_poses.items()} == {k: stored[k] for k in mqtt_poses}
