@@ -256,3 +256,34 @@ def test_explicit_addressing_data_reaches_the_node_like_a_0x10() -> None:
     status = [f for f in out if isinstance(f, X.TransmitStatus)]
     assert [(s.frame_id, s.delivery_status) for s in status] == [(4, X.DeliveryStatus.SUCCESS)]
     assert got[3] == [77]
+
+
+def _reports(out: list[tuple[int, X.Frame]]) -> list[tuple[int, int, M.Message]]:
+    """(time, src64, message) of every 0x90 on the port."""
+    return [(t, f.src64, M.decode(f.data)) for t, f in out if isinstance(f, X.ReceivePacket)]
+
+
+def test_a_node_that_drops_out_goes_silent_is_left_out_of_nd_and_comes_back() -> None:
+    emu = _emu(**{**CLEAN, "dropouts": 1, "dropout_s": (4.0, 8.0)})
+    gone = next(rt for rt in emu.nodes.values() if rt.up_link.offline)
+    out = _run(emu, [(6_000_000, X.AtCommand(1, b"ND"))], 12_000_000)
+    times = [t for t, src, _ in _reports(out) if src == gone.cfg.address64]
+    assert any(t < 4_000_000 for t in times) and any(t > 8_000_000 for t in times)
+    assert not any(4_100_000 <= t < 8_000_000 for t in times)
+    nd = {
+        int.from_bytes(f.data[2:10], "big")
+        for _, f in out
+        if isinstance(f, X.AtCommandResponse) and f.frame_id == 1
+    }
+    assert nd == {rt.cfg.address64 for rt in emu.nodes.values()} - {gone.cfg.address64}
+
+
+def test_route_repair_delays_reorder_a_nodes_reports_and_lost_acks_duplicate_them() -> None:
+    emu = _emu(**{**CLEAN, "reorder_prob": 0.5, "reorder_ms": 1500.0, "ack_loss": 0.2})
+    out = _run(emu, [], 40_000_000)
+    by_node: dict[int, list[int]] = {}
+    for _, _, m in _reports(out):
+        if isinstance(m, M.DetectionReport):
+            by_node.setdefault(m.node_id, []).append(m.seq)
+    assert any(seqs != sorted(seqs) for seqs in by_node.values())  # reordered
+    assert any(len(seqs) != len(set(seqs)) for seqs in by_node.values())  # duplicated
