@@ -145,7 +145,9 @@ class FastRun:
     truth: list[dict[str, Any]]
 
 
-class _TruthList:
+class TextLines:
+    """A text sink (run_fast's truth=) that keeps the lines."""
+
     def __init__(self) -> None:
         self.lines: list[str] = []
 
@@ -161,7 +163,7 @@ def fast_capture(tmp_path_factory: pytest.TempPathFactory) -> FastRun:
 
     params = scenario("paper-room1")
     path = tmp_path_factory.mktemp("fast") / "room1.wcap"
-    truth = _TruthList()
+    truth = TextLines()
     meta = {"source": "emulator", "scenario": params.name, "seed": SEED, "api_mode": 2}
     with CaptureWriter(path, meta) as cap:
         run_fast(params, SEED, FAST_S, capture=cap, truth=truth)

@@ -6,6 +6,7 @@ import dataclasses
 import json
 
 import pytest
+from emu_live import TextLines
 
 from gateway.emulator.fast import run_fast
 from gateway.emulator.scenarios import SCENARIOS, ScenarioParams, build, parse_override, scenario
@@ -24,15 +25,6 @@ class _Rx:
     ) -> None:
         assert mono_ns is not None
         self.records.append((direction, mono_ns, data))
-
-
-class _Lines:
-    def __init__(self) -> None:
-        self.lines: list[str] = []
-
-    def write(self, text: str, /) -> int:
-        self.lines.append(text)
-        return len(text)
 
 
 def test_paper_room1_coarse_mixes_2_3_4_views_with_the_papers_t_u() -> None:
@@ -59,7 +51,7 @@ def test_paper_room1_coarse_mixes_2_3_4_views_with_the_papers_t_u() -> None:
 def test_same_seed_same_capture_and_truth_another_seed_another() -> None:
     runs = []
     for seed in (5, 5, 6):
-        rx, truth = _Rx(), _Lines()
+        rx, truth = _Rx(), TextLines()
         run_fast(scenario("paper-room1"), seed, 8.0, capture=rx, truth=truth)
         runs.append((rx.records, truth.lines))
     assert runs[0] == runs[1]
@@ -68,13 +60,13 @@ def test_same_seed_same_capture_and_truth_another_seed_another() -> None:
 
 def test_recording_the_truth_changes_nothing_the_port_outputs() -> None:
     with_truth, without = _Rx(), _Rx()
-    run_fast(scenario("paper-room1"), 4, 12.0, capture=with_truth, truth=_Lines())
+    run_fast(scenario("paper-room1"), 4, 12.0, capture=with_truth, truth=TextLines())
     run_fast(scenario("paper-room1"), 4, 12.0, capture=without)
     assert with_truth.records == without.records
 
 
 def test_truth_file_has_robot_keyframe_and_node_records_as_the_issue_defines() -> None:
-    truth = _Lines()
+    truth = TextLines()
     run_fast(scenario("paper-room1"), 2, 4.0, truth=truth)
     recs = [json.loads(line) for line in truth.lines]
     robots = [r for r in recs if r["type"] == "robot"]
