@@ -81,6 +81,10 @@ class TimesyncConfig:
     beacon_spacing_ms: int = 20  # unicast beacons of one round are spread this far apart
     radio_one_way_ms: float = 2.0  # prior for the radio hop before any 0x8B timing
     ack_return_ms: float = 0.35  # the MAC acknowledgement's way back (turnaround + ACK frame)
+    # mean time from the 0x90's last byte at the node to the millis() reading that stamps the
+    # beacon: the firmware's main-loop latency (the emulator's paper-room1 draws it uniformly
+    # in 0..3 ms). Neither end can see it; unmodelled, every estimate is this much early.
+    node_rx_ms: float = 1.5
     fit_pairs: int = 8  # FTSP keeps 8 pairs
     outlier_ms: float = 2.0  # a pair further than this (and 4 MADs) from the line is dropped
     reset_ms: float = 50.0  # a pair this far off the model restarts it (SPEC.md 5.2 step 2)
@@ -265,6 +269,7 @@ class TimeSync:
 
     __slots__ = (
         "_beacons",
+        "_broadcast_radio",
         "_by_frame_id",
         "_frame_id",
         "_next_round_ms",
@@ -286,6 +291,7 @@ class TimeSync:
         self._next_round_ms: float | None = None
         self._pending: list[tuple[float, int, int, int]] = []  # (due_ms, node, dest64, dest16)
         self._uart_free_ms = -math.inf  # when the gateway's UART finishes what was written
+        self._broadcast_radio: deque[float] = deque(maxlen=self.config.rtt_samples)
         self.stats = TimesyncStats()
 
     # --- state ---------------------------------------------------------------------------
@@ -334,24 +340,33 @@ class TimeSync:
     def _uart_ms(self, nbytes: int) -> float:
         return nbytes * 10_000.0 / self.config.baud
 
-    def _radio_one_way_ms(self, ns: _NodeSync | None) -> float:
-        """The typical radio hop of a node: median of its recent clean 0x8B timings."""
-        if ns is None or not ns.rtt_radio:
+    def _radio_one_way_ms(self, node_id: int) -> float:
+        """The typical radio hop to a node (or of a broadcast): median of recent clean 0x8B
+        timings."""
+        ns = self._nodes.get(node_id)
+        samples = (
+            self._broadcast_radio
+            if node_id == L.SB_NODE_BROADCAST
+            else (ns.rtt_radio if ns is not None else None)
+        )
+        if not samples:
             return self.config.radio_one_way_ms
-        s = sorted(ns.rtt_radio)
+        s = sorted(samples)
         return s[len(s) // 2]
 
     def latency_estimate_ms(self, rec: BeaconRecord) -> float:
-        """One-way latency of beacon `rec`: write -> the node has parsed the whole 0x90.
+        """One-way latency of beacon `rec`: write -> the node's millis() stamps it.
 
         The coordinator reports 0x8B once the acknowledgement of the attempt that got
-        through is back, so this beacon's own radio time is its round trip less the two
-        UART transfers and the acknowledgement's return; without a 0x8B, the node's median.
+        through is back (a broadcast: once it went on air), so this beacon's own radio time
+        is its round trip less the two UART transfers and the acknowledgement's return;
+        without a 0x8B, the node's median. Then the 0x90's UART time at the node and the
+        node's mean receive latency (`node_rx_ms`).
         """
-        one_way = self._radio_one_way_ms(self._nodes.get(rec.node_id))
+        one_way = self._radio_one_way_ms(rec.node_id)
         if rec.rtt_ms is not None and rec.delivered:
             one_way = max(0.0, self._radio_ms(rec, rec.rtt_ms))
-        return rec.uart_tx_ms + one_way + rec.uart_node_ms
+        return rec.uart_tx_ms + one_way + rec.uart_node_ms + self.config.node_rx_ms
 
     def _radio_ms(self, rec: BeaconRecord, rtt_ms: float) -> float:
         status = self._uart_ms(_STATUS_FRAME_BYTES)
@@ -400,12 +415,8 @@ class TimeSync:
         latency_us = 0
         if cfg.mode == "fine":
             flags = L.SB_FLAG_FINE | L.SB_FLAG_LATENCY
-            ns = self._nodes.get(node_id)
             probe = self._model_record(node_id, now_ms, 0)
-            latency_us = min(
-                0xFFFF,
-                round(1000 * (probe.uart_tx_ms + self._radio_one_way_ms(ns) + probe.uart_node_ms)),
-            )
+            latency_us = min(0xFFFF, round(1000 * self.latency_estimate_ms(probe)))
         slots = max(1, cfg.report_period_ms // cfg.slot_length_ms)
         slot = L.SB_SLOT_DERIVE
         if node_id != L.SB_NODE_BROADCAST and node_id in ranks:
@@ -490,9 +501,11 @@ class TimeSync:
         delivered = status.delivery_status == 0
         new = replace(rec, rtt_ms=rtt, retries=status.retries, delivered=delivered)
         self._beacons[key] = new
-        if delivered and status.retries == 0 and rec.node_id != L.SB_NODE_BROADCAST:
+        if delivered and status.retries == 0:
             radio = self._radio_ms(rec, rtt)
-            if radio >= 0:
+            if radio >= 0 and rec.node_id == L.SB_NODE_BROADCAST:
+                self._broadcast_radio.append(radio)
+            elif radio >= 0:
                 self._node(rec.node_id).rtt_radio.append(radio)
         return new
 

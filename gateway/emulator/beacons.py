@@ -1,16 +1,23 @@
-"""A minimal stand-in gateway for `--fast` captures: it only sends the paper's sync beacons.
+"""A minimal stand-in gateway for `--fast` captures: it only sends the sync beacons.
 
 In `--fast` mode no gateway process runs, yet nodes must be synchronised for the capture to be
-useful, so this sender plays the gateway's part of the paper's scheme with nothing but
+useful, so this sender plays the gateway's part of the sync scheme with nothing but
 `protocol`: it learns nodes from what the port outputs (0x95 joins and the node id inside 0x90
-RF data), and every `sync_period` it writes one unicast 0x10 SyncBeacon per known node, in node
-order, one write each as soon as the previous frame has left the UART, each stamped with the
-gateway time of its own write. Its writes
-are recorded as tx records exactly like a real gateway's would be.
+RF data), and every `sync_period` it writes a beacon round, stamped with the gateway time of
+its write. Its writes are recorded as tx records exactly like a real gateway's would be.
 
-In fine mode the beacons carry FINE and LATENCY, with `latency_us` from nominal figures: the
-frame's own UART time, the XBee turnaround, one radio
-attempt per hop plus the nominal hop latency, and the node-side UART time of the 0x90.
+Coarse mode (the paper's): one unicast 0x10 SyncBeacon per known node, in node order, one
+write each as soon as the previous frame has left the UART.
+
+Fine mode: one broadcast SyncBeacon per round, with FINE and LATENCY. A broadcast is a single
+MAC transmission without acknowledgement or retries, so every node of the hop hears it at the
+same instant and the nodes' clocks differ only by what happens after the antenna (UART, main
+loop, millis() resolution): the reference-broadcast principle. Unicast beacons each take
+their own random radio delay and MAC retries, which the node cannot tell from its clock
+error: with unicast beacons the nodes' offsets scatter by that delay (docs/timesync.md,
+"Where the spread comes from"). `latency_us` comes from nominal figures: the frame's own UART
+time, the XBee turnaround, the airtime per hop, and the node-side UART time of the 0x90
+(unicast: plus the nominal hop latency).
 
 Also here: the OBS.json writer (camera-calibration boards seen by each emulated camera) and the
 MEAS.json writer of the thesis grid.
@@ -63,19 +70,20 @@ class BeaconSender:
                 if digits.isdigit() and 1 <= int(digits) <= 254:
                     self.nodes[int(digits)] = f.src64
 
-    def _latency_us(self, wire_len: int, rf_len: int) -> int:
+    def _latency_us(self, wire_len: int, rf_len: int, broadcast: bool) -> int:
         p = self.params
         gw_uart = byte_time_us(wire_len, self.baud)
-        air = (airtime_us(rf_len) + int(p.latency_ms * 1000)) * p.hops
+        air = (airtime_us(rf_len) + (0 if broadcast else int(p.latency_ms * 1000))) * p.hops
         node_uart = byte_time_us(rf_len + 16, p.node_baud)
         return min(0xFFFF, gw_uart + PROCESS_US + air + node_uart)
 
     def round(self, now_us: int) -> list[tuple[int, bytes]]:
         """The writes (time, frame) of the beacon round due at `now_us`, and plan the next.
 
-        One write per node, each after the previous frame has left the UART (like a writer
-        that drains the port between frames), stamped with its own write time, so a node's
-        beacon does not carry the queueing delay of the frames before it.
+        Fine: one broadcast. Coarse: one write per node, each after the previous frame has
+        left the UART (like a writer that drains the port between frames), stamped with its
+        own write time, so a node's beacon does not carry the queueing delay of the frames
+        before it.
         """
         self.next_round_us = now_us + self.period_us
         if not self.nodes:
@@ -83,7 +91,10 @@ class BeaconSender:
         self.beacon_seq = self.beacon_seq % 0xFFFF + 1
         out = []
         t = now_us
-        for node_id, addr in sorted(self.nodes.items()):
+        targets = sorted(self.nodes.items())
+        if self.fine:
+            targets = [(L.SB_NODE_BROADCAST, X.BROADCAST64)]
+        for node_id, addr in targets:
             self.frame_id = self.frame_id % 255 + 1
             flags = (L.SB_FLAG_FINE | L.SB_FLAG_LATENCY) if self.fine else 0
             beacon = M.SyncBeacon(
@@ -95,7 +106,8 @@ class BeaconSender:
             )
             wire = self._wire(beacon, addr)
             if self.fine:
-                lat = self._latency_us(len(wire), len(M.encode(beacon)))
+                broadcast = node_id == L.SB_NODE_BROADCAST
+                lat = self._latency_us(len(wire), len(M.encode(beacon)), broadcast)
                 wire = self._wire(M.SyncBeacon(**{**_fields(beacon), "latency_us": lat}), addr)
             out.append((t, wire))
             t += byte_time_us(len(wire), self.baud) + WRITE_GAP_US

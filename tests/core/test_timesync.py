@@ -90,9 +90,34 @@ def test_transmit_status_times_the_beacon_round_trip() -> None:
     assert ts.stats.statuses_matched == 1 and ts.stats.statuses_unmatched == 1
     got = ts._beacons[(2, beacon.beacon_seq)]
     assert got.rtt_ms == pytest.approx(12.5)
-    # the latency is write -> node parsed: both UART transfers plus the forward radio hop
+    # the latency is write -> node's stamp: both UART transfers, the forward radio hop and
+    # the node's mean receive latency
     radio = 12.5 - rec.uart_tx_ms - 11 * 10_000 / 115200 - 0.35
-    assert ts.latency_estimate_ms(got) == pytest.approx(rec.uart_tx_ms + radio + rec.uart_node_ms)
+    assert ts.latency_estimate_ms(got) == pytest.approx(
+        rec.uart_tx_ms + radio + rec.uart_node_ms + ts.config.node_rx_ms
+    )
+
+
+def test_a_broadcast_status_times_the_next_broadcast_latency() -> None:
+    ts = TimeSync(TimesyncConfig(mode="fine", broadcast=True))
+    (frame,) = ts.due_beacons(10.0, [])
+    first = decode(frame.data)
+    assert isinstance(first, SyncBeacon) and first.node_id == L.SB_NODE_BROADCAST
+    rec = ts.on_beacon_sent(10.0, frame, first)
+    # the broadcast's 0x8B: 7.5 ms after the write, no retries
+    assert ts.on_transmit_status(10.0075, TransmitStatus(frame.frame_id, 0xFFFD, 0, 0, 0))
+    radio = 7.5 - rec.uart_tx_ms - 11 * 10_000 / 115200 - ts.config.ack_return_ms
+    (frame2,) = ts.due_beacons(15.0, [])
+    second = decode(frame2.data)
+    assert isinstance(second, SyncBeacon) and second.beacon_seq == 2
+    # both beacons' latency is UART + radio + node UART + node receive latency; only the
+    # radio hop changed: from the prior to the broadcast's measured one
+    change_us = second.latency_us - first.latency_us
+    assert change_us == pytest.approx(1000 * (radio - ts.config.radio_one_way_ms), abs=1)
+    assert ts.latency_estimate_ms(ts._beacons[(255, 1)]) == pytest.approx(
+        rec.uart_tx_ms + radio + rec.uart_node_ms + ts.config.node_rx_ms
+    )
+    assert ts.sizes()["nodes"] == 0  # a broadcast is nobody's node
 
 
 def _errors(fine_nodes: bool, gateway: str, warmup_s: float) -> list[float]:

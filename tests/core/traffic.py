@@ -19,6 +19,7 @@ from protocol.xbee import ReceivePacket, TransmitRequest, TransmitStatus, encode
 
 BAUD = 115200
 RETURN_MS = 0.35  # MAC ACK back to the coordinator
+LOOP_MAX_MS = 3.0  # node main loop: a beacon is stamped 0..3 ms after its last byte (uniform)
 
 
 def uart_ms(nbytes: int) -> float:
@@ -132,6 +133,7 @@ def make_traffic(
     signatures: tuple[int, ...] = (1, 2),
 ) -> Traffic:
     rng = random.Random(seed)
+    loop_rng = random.Random(f"loop:{seed}")  # its own stream: the other draws stay as they were
     start = start_s * 1000.0
     end = start + duration_s * 1000.0
     nodes = [
@@ -174,7 +176,9 @@ def make_traffic(
             frame = TransmitRequest(fid, 0x0013A20040000000 + n.node_id, 0xFFFE, 0, 0, encode(b))
             items.append((tb / 1000.0, "tx", frame))
             radio = 2.0 + rng.expovariate(1.0)
-            arrival = tb + uart_ms(len(encode_frame(frame))) + radio + rx_ms
+            arrival = (tb + uart_ms(len(encode_frame(frame))) + radio + rx_ms) + loop_rng.uniform(
+                0.0, LOOP_MAX_MS
+            )
             status_t = tb + uart_ms(len(encode_frame(frame))) + radio + RETURN_MS + uart_ms(11)
             items.append(
                 (status_t / 1000.0, "rx", TransmitStatus(fid, 0x1000 + n.node_id, 0, 0, 0))
