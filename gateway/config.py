@@ -55,7 +55,7 @@ class MqttSettings(BaseModel):
     (`WMSN_MQTT__USERNAME`, `WMSN_MQTT__PASSWORD`) rather than the file."""
 
     enabled: bool = Field(default=False, description="publish events to an MQTT broker")
-    host: str = Field(default="127.0.0.1", description="broker address")
+    host: str = Field(default="127.0.0.1", min_length=1, description="broker address")
     port: int = Field(default=1883, ge=1, le=65535, description="broker TCP port")
     topic_prefix: str = Field(default="wmsn", description="first level(s) of every topic")
     client_id: str | None = Field(

@@ -90,6 +90,7 @@ class MqttBridge:
             "dropped_oldest": 0,
             "publish_errors": 0,
             "bad_events": 0,
+            "bridge_errors": 0,
         }
         self.last_error: str | None = None
         self._stream: deque[tuple[str, bytes]] = deque()
@@ -128,24 +129,34 @@ class MqttBridge:
         for a broker problem: those are logged, counted and retried."""
         loop = self._loop = asyncio.get_running_loop()
         self._wake = asyncio.Event()
-        queue = runtime.subscribe()
-        client = self._make_client()
         s = self.settings
-        client.connect_async(s.host, s.port, keepalive=s.keepalive_s)
-        client.loop_start()
+        try:
+            client = self._make_client()
+            client.connect_async(s.host, s.port, keepalive=s.keepalive_s)
+            client.loop_start()
+        except Exception as exc:  # a setting paho refuses: say so, and keep out of the way
+            self.last_error = f"cannot start the MQTT client for {s.host}:{s.port}: {exc}"
+            log.error("MQTT bridge not started: %s", self.last_error)
+            await stop.wait()
+            return
         log.info("MQTT bridge to %s:%d, prefix %s", s.host, s.port, s.topic_prefix)
+        queue = runtime.subscribe()
         pump = asyncio.create_task(self._pump(runtime, queue))
         stopper = asyncio.create_task(stop.wait())
         stopper.add_done_callback(lambda _: self._wake.set())
         try:
             next_state = loop.time()
             while not stop.is_set():
-                if self._refresh_now or loop.time() >= next_state:
-                    self._refresh_now = False
-                    self._snapshot(runtime)
-                    next_state = loop.time() + s.state_interval_s
-                if self.connected:
-                    self._flush(client)
+                try:
+                    if self._refresh_now or loop.time() >= next_state:
+                        self._refresh_now = False
+                        self._snapshot(runtime)
+                        next_state = loop.time() + s.state_interval_s
+                    if self.connected:
+                        self._flush(client)
+                except Exception:  # a bug here must not take the service down with it
+                    self.counters["bridge_errors"] += 1
+                    log.exception("MQTT bridge error; going on")
                 self._wake.clear()
                 with contextlib.suppress(TimeoutError):
                     await asyncio.wait_for(self._wake.wait(), max(0.0, next_state - loop.time()))
@@ -273,7 +284,12 @@ class MqttBridge:
             if info.rc == MQTTErrorCode.MQTT_ERR_SUCCESS:
                 self._inflight.add(info.mid)
             elif info.rc == MQTTErrorCode.MQTT_ERR_NO_CONN:
-                undo(item)  # the callback saying so is on its way; send it after reconnect
+                # The connection just dropped (its callback is on the way). paho-mqtt keeps a
+                # QoS 1/2 publication and sends it after reconnecting; a QoS 0 one we keep.
+                if self.settings.qos == 0:
+                    undo(item)
+                else:
+                    self._inflight.add(info.mid)
                 return
             else:
                 self.counters["publish_errors"] += 1
@@ -318,7 +334,7 @@ class MqttBridge:
             return
         self.connected = True
         self.counters["connects"] += 1
-        self._inflight.clear()
+        self._forget_lost_inflight()
         self._status_pending = True
         self._refresh_now = True
         log.info("MQTT connected to %s", self.stats()["broker"])
@@ -327,10 +343,16 @@ class MqttBridge:
     def _on_disconnect(self, reason: str) -> None:
         if self.connected and not self._closing:
             self.counters["disconnects"] += 1
+            self.last_error = f"disconnected: {reason}"
             log.warning("MQTT broker %s went away: %s", self.stats()["broker"], reason)
         self.connected = False
-        self._inflight.clear()
-        self.last_error = f"disconnected: {reason}"
+        self._forget_lost_inflight()
+
+    def _forget_lost_inflight(self) -> None:
+        """QoS 0 publications in flight die with the connection; paho-mqtt sends QoS 1/2
+        ones again after reconnecting, and their acknowledgements still come."""
+        if self.settings.qos == 0:
+            self._inflight.clear()
 
     def _on_connect_fail(self) -> None:
         self.counters["connect_failures"] += 1

@@ -49,6 +49,7 @@ class Broker:
     workdir: Path
     persistence: bool = False
     port: int = field(default_factory=free_port)
+    users: dict[str, str] | None = None  # when set: no anonymous clients, these passwords
     proc: subprocess.Popen[bytes] | None = None
     host: str = "127.0.0.1"
 
@@ -56,11 +57,22 @@ class Broker:
         conf = self.workdir / "mosquitto.conf"
         lines = [
             f"listener {self.port} 127.0.0.1",
-            "allow_anonymous true",
             "user root",  # run as root stays root, so it can write its files in tmp_path
             f"log_dest file {self.workdir / 'mosquitto.log'}",
             "log_type all",
         ]
+        if self.users is None:
+            lines.append("allow_anonymous true")
+        else:
+            passwd = self.workdir / "passwd"
+            passwd.write_text("")
+            for user, password in self.users.items():
+                subprocess.run(
+                    ["mosquitto_passwd", "-b", str(passwd), user, password],
+                    check=True,
+                    capture_output=True,
+                )
+            lines += ["allow_anonymous false", f"password_file {passwd}"]
         if self.persistence:
             lines += ["persistence true", f"persistence_location {self.workdir}/"]
         else:

@@ -17,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+import pytest
 from bridge_runtime import BridgeThread, RecordRuntime, node_record, pose_record
 from conftest import Broker, Subscriber, free_port, wait_until
 
@@ -320,3 +321,32 @@ def test_stops_cleanly_while_the_broker_is_away(tmp_path: Path) -> None:
     # BridgeThread.close asserted that run() returned without raising.
     assert rt.queues == set()  # it unsubscribed
     assert b.bridge.stats()["connected"] is False
+
+
+def test_credentials_from_the_environment_and_a_refusal_that_is_retried(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from gateway.config import load_settings
+
+    broker = Broker(tmp_path / "auth", users={"gateway": "right-pw"})
+    broker.workdir.mkdir()
+    broker.start()
+    try:
+        monkeypatch.setenv("WMSN_MQTT__USERNAME", "gateway")
+        monkeypatch.setenv("WMSN_MQTT__PASSWORD", "wrong-pw")
+        base = settings(broker, "gw11").model_dump()
+        options = {f"mqtt.{k}": v for k, v in base.items() if k not in ("username", "password")}
+        refused = load_settings(None, **options).mqtt
+        assert refused.username == "gateway"
+        with BridgeThread(refused, RecordRuntime()) as b:
+            wait_until(lambda: b.stats()["connect_failures"] >= 2, "two refused attempts")
+            stats = b.stats()
+        assert stats["connected"] is False and stats["connects"] == 0
+        assert "refused" in stats["last_error"] and "authori" in stats["last_error"].lower()
+
+        monkeypatch.setenv("WMSN_MQTT__PASSWORD", "right-pw")
+        accepted = load_settings(None, **options).mqtt
+        with BridgeThread(accepted, RecordRuntime()) as b:
+            wait_until(connected(b), "the bridge to connect with the right password")
+    finally:
+        broker.stop()
