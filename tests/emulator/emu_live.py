@@ -5,7 +5,7 @@ uniquely named module, since `conftest` is ambiguous across test folders).
 
 The live session runs `run_pty` (the code behind `wmsn-gateway emulate`) in a thread on a real
 pseudo-terminal; the test's own thread is the gateway: it opens the pty with pyserial, asks the
-coordinator AT questions, sends ND once every node has joined, and plays the paper's sync
+coordinator AT questions, sends ND once every node has joined (its 0x95 came), and plays the paper's sync
 beacons with the stand-in gateway's BeaconSender (protocol only). Everything the emulator was
 given (time, bytes) is recorded by a thin subclass, so other tests can rebuild the same run.
 """
@@ -29,11 +29,12 @@ from gateway.emulator.fast import run_fast
 from gateway.emulator.pty import PtyLink, run_pty
 from gateway.emulator.scenarios import ScenarioParams, scenario
 from gateway.io.capture import CaptureWriter
+from protocol import layout as L
+from protocol import messages as M
 from protocol import xbee as X
 
 SEED = 7
-LIVE_S = 4.5  # real seconds of the live session: beacons at 1.5 s, ND at 2.2 s
-ND_AT_S = 2.2  # every node of paper-room1 has joined by 1.6 s (boot <= 1.0 s, join <= 0.6 s)
+LIVE_MAX_S = 60.0  # a safety stop only: the session ends when it has what the tests need
 AT_QUERIES = (
     b"AP",
     b"AO",
@@ -89,50 +90,92 @@ class LiveSession:
         return list(X.FrameDecoder(2).feed(self.received))
 
 
-def _drain(port: serial.Serial, sink: bytearray, sender: BeaconSender | None) -> None:
-    data = port.read(4096)
-    if data:
-        sink += data
-        if sender is not None:
-            sender.observe(data)
+class _Progress:
+    """What the session has seen so far, to know when every check has its material."""
+
+    def __init__(self, nodes: int) -> None:
+        self.nodes = nodes
+        self.decoder = X.FrameDecoder(2)
+        self.joined: set[int] = set()
+        self.answers: dict[int, int] = {}
+        self.statuses: set[int] = set()
+        self.synced_blocks = 0
+
+    def feed(self, data: bytes) -> None:
+        for f in self.decoder.feed(data):
+            if isinstance(f, X.NodeIdentification):
+                self.joined.add(f.src64)
+            elif isinstance(f, X.AtCommandResponse):
+                self.answers[f.frame_id] = self.answers.get(f.frame_id, 0) + 1
+            elif isinstance(f, X.TransmitStatus):
+                self.statuses.add(f.frame_id)
+            elif isinstance(f, X.ReceivePacket):
+                m = M.decode(f.data)
+                if isinstance(m, M.DetectionReport) and m.flags & L.DR_FLAG_SYNCED:
+                    self.synced_blocks += sum(len(kf.blocks) for kf in m.valid_key_frames)
+
+    def complete(self, tx_ids: list[int]) -> bool:
+        return (
+            all(k in self.answers for k in range(1, len(AT_QUERIES) + 1))
+            and self.answers.get(ND_FRAME_ID, 0) >= self.nodes
+            and bool(tx_ids)
+            and all(i in self.statuses for i in tx_ids)
+            and self.synced_blocks >= 3
+        )
 
 
 @pytest.fixture(scope="session")
 def live() -> Iterator[LiveSession]:
+    """The live session; it ends once every check has its material (at most LIVE_MAX_S)."""
     params = scenario("paper-room1")
     emu = RecordingEmulator(params, seed=SEED, api_mode=2, baud=115200, truth=True)
     link = HeldLink()
     port = serial.Serial(link.path, 115200, timeout=0.02)  # open before any byte is written
+    stop = threading.Event()
     runner = threading.Thread(
-        target=run_pty, args=(emu, LIVE_S), kwargs={"out": io.StringIO(), "link": link}
+        target=run_pty,
+        args=(emu, LIVE_MAX_S),
+        kwargs={"out": io.StringIO(), "link": link, "stop_event": stop},
     )
     sender = BeaconSender(params, 2, 115200)
+    progress = _Progress(len(emu.nodes))
     got = bytearray()
     sent: list[bytes] = []
+    tx_ids: list[int] = []
 
-    def send(frame: X.Frame) -> None:
-        wire = X.encode_frame(frame, 2)
+    def send(wire: bytes) -> None:
         sent.append(wire)
+        tx_ids.extend(
+            f.frame_id for f in X.FrameDecoder(2).feed(wire) if isinstance(f, X.TransmitRequest)
+        )
         port.write(wire)
+
+    def drain() -> None:
+        data = port.read(4096)
+        if data:
+            got.extend(data)
+            sender.observe(data)
+            progress.feed(data)
 
     runner.start()
     t0 = time.monotonic()
     for k, cmd in enumerate(AT_QUERIES, start=1):
-        send(X.AtCommand(k, cmd))
+        send(X.encode_frame(X.AtCommand(k, cmd), 2))
     nd_sent = False
     while runner.is_alive():
-        _drain(port, got, sender)
-        now_us = int((time.monotonic() - t0) * 1e6)
-        if not nd_sent and now_us >= ND_AT_S * 1e6:
-            send(X.AtCommand(ND_FRAME_ID, b"ND"))
+        drain()
+        if not nd_sent and len(progress.joined) == len(emu.nodes):
+            send(X.encode_frame(X.AtCommand(ND_FRAME_ID, b"ND"), 2))
             nd_sent = True
+        now_us = int((time.monotonic() - t0) * 1e6)
         if now_us >= sender.next_round_us:
             for _, wire in sender.round(now_us):
-                sent.append(wire)
-                port.write(wire)
+                send(wire)
+        if progress.complete(tx_ids):
+            stop.set()
     runner.join()
-    _drain(port, got, None)  # what run_pty wrote before it returned
-    _drain(port, got, None)
+    drain()  # what run_pty wrote before it returned
+    drain()
     port.close()
     link.really_close()
     yield LiveSession(params, emu, bytes(got), sent, link.path)

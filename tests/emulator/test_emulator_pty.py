@@ -103,12 +103,7 @@ def test_every_0x10_sent_gets_exactly_one_0x8b(live: LiveSession) -> None:
     status = collections.Counter(
         f.frame_id for f in live.frames() if isinstance(f, X.TransmitStatus)
     )
-    # A 0x8B whose frame may still have been in flight when the session ended is allowed
-    # to be missing only for the last round; every earlier 0x10 must have its answer.
-    answered = [i for i in tx_ids if status[i] == 1]
-    assert len(answered) >= len(tx_ids) - 4
-    assert all(status[i] <= 1 for i in tx_ids)
-    assert set(status) <= set(tx_ids)
+    assert sorted(status.elements()) == sorted(tx_ids)
 
 
 def _expected_centre(cam: CameraModel, centre: tuple[float, float, float], radius: float) -> tuple:
