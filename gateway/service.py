@@ -75,8 +75,8 @@ class SerialLink:
         baud: int,
         rtscts: bool,
         reconnect_s: float,
-        on_chunk: Callable[[float, bytes], None],
-        clock: Callable[[], float],
+        on_chunk: Callable[[int, bytes], None],
+        clock: Callable[[], int],
     ) -> None:
         self.port, self.baud, self.rtscts, self.reconnect_s = port, baud, rtscts, reconnect_s
         self._on_chunk = on_chunk
@@ -162,7 +162,11 @@ class GatewayService:
     def __init__(self, settings: Settings, port: str | None = None) -> None:
         self.settings = settings
         self.port = port or settings.serial.port
-        self.t0 = time.monotonic()
+        # Gateway time is kept in integer nanoseconds since start: the pipeline gets ns / 1e9
+        # and a capture records the same ns, so `replay` hands the pipeline the very same
+        # floats the live service did.
+        self.t0_ns = time.monotonic_ns()
+        self.t0 = self.t0_ns / 1e9
         self.store = Store(settings.database)
         self._cameras: dict[str, Any] | None = None
         models = None
@@ -198,8 +202,11 @@ class GatewayService:
         }
         self.link: SerialLink | None = None
 
+    def now_ns(self) -> int:
+        return time.monotonic_ns() - self.t0_ns
+
     def now(self) -> float:
-        return time.monotonic() - self.t0
+        return self.now_ns() / 1e9
 
     # --- Runtime interface --------------------------------------------------------------
     def health(self) -> dict[str, Any]:
@@ -308,16 +315,17 @@ class GatewayService:
             except asyncio.QueueFull:
                 self.counters["events_dropped_slow_clients"] += 1
 
-    def on_chunk(self, rx_time: float, data: bytes) -> None:
+    def on_chunk(self, rx_ns: int, data: bytes) -> None:
         """Reader thread -> loop."""
         loop = self._loop
         if loop is not None:
-            loop.call_soon_threadsafe(self._process_chunk, rx_time, data)
+            loop.call_soon_threadsafe(self._process_chunk, rx_ns, data)
 
-    def _process_chunk(self, rx_time: float, data: bytes) -> None:
+    def _process_chunk(self, rx_ns: int, data: bytes) -> None:
         self.counters["chunks"] += 1
         if self.capture is not None:
-            self.capture.write("rx", data)
+            self.capture.write("rx", data, mono_ns=rx_ns)
+        rx_time = rx_ns / 1e9
         for frame in self.decoder.feed(data):
             self._handle(self.pipeline.feed_received(rx_time, frame))
 
@@ -336,10 +344,10 @@ class GatewayService:
         if isinstance(ev, SendFrame):
             raw = encode_frame(ev.frame, api_mode=self.settings.serial.api_mode)
             if self.link is not None and self.link.write(raw):
-                t = self.now()
+                t_ns = self.now_ns()
                 if self.capture is not None:
-                    self.capture.write("tx", raw)
-                self._handle(self.pipeline.feed_sent(t, ev.frame))
+                    self.capture.write("tx", raw, mono_ns=t_ns)
+                self._handle(self.pipeline.feed_sent(t_ns / 1e9, ev.frame))
         elif isinstance(ev, GroupClosed):
             rec = group_record(ev.group)
             self.counters["groups"] += 1
@@ -366,14 +374,24 @@ class GatewayService:
         if self.settings.capture_dir is not None:
             self.settings.capture_dir.mkdir(parents=True, exist_ok=True)
             stamp = time.strftime("%Y%m%dT%H%M%S")
-            self.capture = CaptureWriter(self.settings.capture_dir / f"capture-{stamp}.wcap")
+            meta = {
+                "source": "gateway",
+                "version": __version__,
+                "port": self.port,
+                "api_mode": self.settings.serial.api_mode,
+                "baud": self.settings.serial.baud,
+                "sync": self.settings.sync.mode,
+                "time_base": "mono_ns = gateway time in ns since the service started",
+                "started_wall_ns": time.time_ns(),
+            }
+            self.capture = CaptureWriter(self.settings.capture_dir / f"capture-{stamp}.wcap", meta)
         self.link = SerialLink(
             self.port,
             self.settings.serial.baud,
             self.settings.serial.rtscts,
             self.settings.serial.reconnect_s,
             self.on_chunk,
-            self.now,
+            self.now_ns,
         )
         self.link.start()
         server_task = None
