@@ -6,11 +6,16 @@ to the truth file's key frames (node, index) and prints, per mode:
 
   - t^u (spread of claimed timestamps within a group), mean and p99
   - |t_est - t_true|, mean and p99, over all views and after the first two sync periods
-  - the true spread within groups (max - min t_true), mean and p99
+  - the true spread within groups (max - min t_true), mean and p99, and its mean after the
+    first 20 s (two sync periods: before the second beacon a node has no rate)
   - clustering throughput in key frames per second, and its ratio to the decode-only baseline
     (the same capture through FrameDecoder + protocol.messages.decode, in the same process)
 
-    python bench/bench_timesync.py [--duration 120] [--seed 1]
+With `--seeds N` it runs seeds 1..N (each a different room history: clock rates, boot times,
+link qualities) and adds the mean over the seeds; one seed's figures move by a few tenths
+of a millisecond with the radio's bursts.
+
+    python bench/bench_timesync.py [--duration 120] [--seed 1 | --seeds N]
 """
 
 from __future__ import annotations
@@ -88,7 +93,7 @@ def evaluate(groups: list[GroupClosed], truth_path: Path, warmup_s: float) -> di
     final: dict[tuple[int, int], object] = {}
     for e in groups:  # the last revision of each group counts
         final[(e.group.index, e.group.signature)] = e.group
-    tu, spread, err, err_w = [], [], [], []
+    tu, spread, spread_w, err, err_w = [], [], [], [], []
     t_first = min((g.instant for g in final.values()), default=0.0)  # type: ignore[attr-defined]
     for g in final.values():
         views = [v for v in g.views if (v.node_id, v.index) in truth]  # type: ignore[attr-defined]
@@ -97,6 +102,8 @@ def evaluate(groups: list[GroupClosed], truth_path: Path, warmup_s: float) -> di
         if len(views) >= 2:
             tt = [truth[(v.node_id, v.index)] for v in views]
             spread.append((max(tt) - min(tt)) * 1000.0)
+            if g.instant - t_first >= 2 * warmup_s:  # type: ignore[attr-defined]
+                spread_w.append(spread[-1])
         for v in views:
             e = abs(v.t_est - truth[(v.node_id, v.index)]) * 1000.0
             err.append(e)
@@ -112,38 +119,64 @@ def evaluate(groups: list[GroupClosed], truth_path: Path, warmup_s: float) -> di
         "errw_p99": pct(err_w, 0.99),
         "spread_mean": statistics.fmean(spread),
         "spread_p99": pct(spread, 0.99),
+        "spreadw_mean": statistics.fmean(spread_w),
     }
+
+
+def run_seed(workdir: Path, duration: float, seed: int) -> dict[str, dict[str, float]]:
+    results = {}
+    for sync in ("coarse", "fine"):
+        cap, truth = emulate(workdir, sync, duration, seed)
+        groups, dt, kfs, _ = replay(cap, sync)
+        base = decode_only(cap)
+        r = evaluate(groups, truth, warmup_s=10.0)
+        r["kf_per_s"] = kfs / dt
+        r["vs_decode"] = dt / base
+        results[sync] = r
+    return results
+
+
+def print_row(label: str, r: dict[str, float]) -> None:
+    print(
+        f"{label:12s} {r['groups']:6.0f}  {r['tu_mean']:6.2f} / {r['tu_p99']:6.2f}   "
+        f"{r['err_mean']:6.3f} / {r['err_p99']:6.3f} ({r['errw_mean']:.3f} / {r['errw_p99']:.3f})"
+        f"   {r['spread_mean']:6.2f} / {r['spread_p99']:6.2f} ({r['spreadw_mean']:5.2f})"
+        f"   {r['kf_per_s']:9.0f}    x{r['vs_decode']:.1f}"
+    )
 
 
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=120.0)
     ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--seeds", type=int, default=0, help="run seeds 1..N and average")
     args = ap.parse_args()
-    results = {}
+    seeds = list(range(1, args.seeds + 1)) if args.seeds > 0 else [args.seed]
+    runs = []
     with tempfile.TemporaryDirectory() as d:
-        for sync in ("coarse", "fine"):
-            cap, truth = emulate(Path(d), sync, args.duration, args.seed)
-            groups, dt, kfs, _ = replay(cap, sync)
-            base = decode_only(cap)
-            r = evaluate(groups, truth, warmup_s=10.0)
-            r["kf_per_s"] = kfs / dt
-            r["vs_decode"] = dt / base
-            results[sync] = r
-    print(f"paper-room1, {args.duration:.0f} s emulated, seed {args.seed}")
+        for seed in seeds:
+            runs.append(run_seed(Path(d), args.duration, seed))
+    print(f"paper-room1, {args.duration:.0f} s emulated, seed(s) {', '.join(map(str, seeds))}")
     print(
-        "mode    groups  t^u mean/p99 ms   |t_est-t_true| mean/p99 ms (after 10 s)   "
-        "true spread mean/p99 ms   key frames/s  time vs decode-only"
+        "mode/seed    groups  t^u mean/p99 ms   |t_est-t_true| mean/p99 ms (after 10 s)"
+        "   true spread mean/p99 ms (after 20 s)   key frames/s  time vs decode-only"
     )
-    for sync, r in results.items():
+    for sync in ("coarse", "fine"):
+        for seed, res in zip(seeds, runs, strict=True):
+            print_row(f"{sync} {seed}", res[sync])
+        if len(seeds) > 1:
+            keys = runs[0][sync].keys()
+            mean = {k: statistics.fmean(res[sync][k] for res in runs) for k in keys}
+            print_row(f"{sync} mean", mean)
+    for seed, res in zip(seeds, runs, strict=True):
+        ratio = res["fine"]["spread_mean"] / res["coarse"]["spread_mean"]
+        print(f"seed {seed}: fine / coarse mean true spread {ratio:.3f}")
+    if len(seeds) > 1:
+        fine = statistics.fmean(res["fine"]["spread_mean"] for res in runs)
+        coarse = statistics.fmean(res["coarse"]["spread_mean"] for res in runs)
         print(
-            f"{sync:7s} {r['groups']:6.0f}  {r['tu_mean']:6.2f} / {r['tu_p99']:6.2f}   "
-            f"{r['err_mean']:6.3f} / {r['err_p99']:6.3f} ({r['errw_mean']:.3f} / {r['errw_p99']:.3f})"
-            f"        {r['spread_mean']:6.2f} / {r['spread_p99']:6.2f}      "
-            f"{r['kf_per_s']:9.0f}    x{r['vs_decode']:.1f}"
+            f"mean over seeds: fine / coarse mean true spread {fine / coarse:.3f} (must be <= 0.2)"
         )
-    ratio = results["fine"]["spread_mean"] / results["coarse"]["spread_mean"]
-    print(f"fine / coarse mean true spread: {ratio:.3f} (must be <= 0.2)")
     return 0
 
 
