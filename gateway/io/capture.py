@@ -28,7 +28,6 @@ MB per hour).
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
@@ -314,27 +313,71 @@ def _looks_like_xctu(blob: bytes) -> bool:
     return any(True for _ in _xctu_rows(text))
 
 
-def _parse_time(cell: str) -> int | None:
+def _time_format(cells: list[str]) -> str | None:
+    """The first known format that parses every time cell of the file (one format per file,
+    so 02-05-2015 and 13-05-2015 are not read day-first on one line and month-first on another)."""
     for fmt in _XCTU_FORMATS:
-        with contextlib.suppress(ValueError):
-            dt = datetime.strptime(cell, fmt).replace(tzinfo=timezone.utc)  # noqa: UP017
-            if fmt.startswith("%H"):
-                dt = dt.replace(year=1970, month=1, day=1)
-            return int(dt.timestamp() * 1_000_000) * 1000
+        try:
+            for cell in cells:
+                datetime.strptime(cell, fmt)
+        except ValueError:
+            continue
+        return fmt
     return None
 
 
+def _parse_time(cell: str, fmt: str) -> int | None:
+    try:
+        dt = datetime.strptime(cell, fmt).replace(tzinfo=timezone.utc)  # noqa: UP017
+    except ValueError:
+        return None
+    if fmt.startswith("%H"):
+        dt = dt.replace(year=1970, month=1, day=1)
+    return int(dt.timestamp() * 1_000_000) * 1000
+
+
+def _is_unescaped_frame(data: bytes) -> bool:
+    """One whole AP=1 frame: delimiter, length that matches, valid checksum."""
+    return (
+        len(data) >= 5
+        and data[0] == 0x7E
+        and int.from_bytes(data[1:3], "big") == len(data) - 4
+        and sum(data[3:]) & 0xFF == 0xFF
+    )
+
+
 def _read_xctu(blob: bytes) -> Capture:
+    """An XCTU console log (Digi's "Console log files"): a session record
+    `date,-,API|API2|AT|Serial,"description"`, then data records `date,id,SENT|RECV,HEX`.
+
+    meta["api_mode"]: 1 when every data record is one whole unescaped frame (which an AP=1
+    decoder reads right whatever the module's mode), else 2 for an API2 session, 1 for API.
+    """
     text = blob.decode("utf-8-sig", errors="replace")
     records: list[CaptureRecord] = []
     damages: list[CaptureDamage] = []
-    first: int | None = None
+    meta: dict[str, Any] = {}
     line_offsets = [0]
     for line in text.splitlines(keepends=True):
         line_offsets.append(line_offsets[-1] + len(line.encode("utf-8", errors="replace")))
-    for lineno, cells in _xctu_rows(text):
+    for row in csv.reader(io.StringIO(text)):
+        cells = [c.strip() for c in row]
+        if (
+            len(cells) >= 3
+            and cells[1] == "-"
+            and cells[2].upper() in ("API", "API2", "AT", "SERIAL")
+        ):
+            meta["xctu_session"] = cells[2].upper()
+            meta["xctu_description"] = ",".join(cells[3:])
+            break
+    rows = list(_xctu_rows(text))
+    kinds = [
+        next(i for i, c in enumerate(cells) if c.upper() in ("SENT", "RECV")) for _, cells in rows
+    ]
+    fmt = _time_format([cells[0] for (_, cells), k in zip(rows, kinds, strict=True) if k > 0])
+    first: int | None = None
+    for (lineno, cells), k in zip(rows, kinds, strict=True):
         where = line_offsets[min(lineno - 1, len(line_offsets) - 1)]
-        k = next(i for i, c in enumerate(cells) if c.upper() in ("SENT", "RECV"))
         direction: Direction = "tx" if cells[k].upper() == "SENT" else "rx"
         hexpart = "".join(cells[k + 1 :]).replace(" ", "").replace("-", "").replace(":", "")
         try:
@@ -344,10 +387,14 @@ def _read_xctu(blob: bytes) -> Capture:
                 CaptureDamage(where, len(records), f"line {lineno}: not hex: {hexpart[:40]!r}")
             )
             continue
-        wall = _parse_time(cells[0]) if k > 0 else None
+        wall = _parse_time(cells[0], fmt) if k > 0 and fmt is not None else None
         if wall is None:
             wall = records[-1].wall_ns if records else 0
         if first is None:
             first = wall
         records.append(CaptureRecord(direction, wall - first, wall, data))
-    return Capture(records, "xctu", damages[0] if damages else None, {}, damages)
+    if records and all(_is_unescaped_frame(r.data) for r in records):
+        meta["api_mode"] = 1
+    elif meta.get("xctu_session") in ("API", "API2"):
+        meta["api_mode"] = 2 if meta["xctu_session"] == "API2" else 1
+    return Capture(records, "xctu", damages[0] if damages else None, meta, damages)

@@ -162,3 +162,42 @@ def test_record_crc_is_zlib_crc32_of_the_record_bytes(tmp_path: Path) -> None:
     rec = blob[offsets[0] : -4]
     assert int.from_bytes(blob[-4:], "big") == zlib.crc32(rec)
     assert rec[0] == 1 and int.from_bytes(rec[1:5], "big") == len(RECORDS[0].data)
+
+
+def test_xctu_log_with_session_record_and_unescaped_frames_is_read_in_ap1(tmp_path: Path) -> None:
+    """Digi's documented layout: a session record, then data records (one frame each).
+
+    The 0x90 here carries 0x7D and 0x11 bytes unescaped: an AP=2 decoder would misread it, so
+    the reader must say api_mode 1 even though the session is API2.
+    """
+    from protocol import xbee as X
+
+    rx = X.ReceivePacket(0x0013A20040A00001, 0x7D11, 0x01, b"\x7d\x11\x13\x7e")
+    wire = X.encode_frame(rx, api_mode=1)
+    p = tmp_path / "session.csv"
+    p.write_text(
+        '02-05-2015 11:44:56.017,-,API2,"A,0013A2004031A8D7,ZigBee Coordinator API,21A7,'
+        'COM4 - 115200/8/N/1/N,0"\n'
+        "02-05-2015 11:44:58.857,0,SENT,7E000408764944F4\n"
+        f"13-05-2015 11:44:59.000,1,RECV,{wire.hex().upper()}\n"
+    )
+    cap = read_capture(p)
+    assert cap.format == "xctu" and cap.damage is None
+    assert cap.meta["api_mode"] == 1 and cap.meta["xctu_session"] == "API2"
+    assert list(X.FrameDecoder(1).feed(cap.records[1].data)) == [rx]
+    # one day-first format for the whole file: 13-05 is the 13th of May, 11 days later
+    assert cap.records[1].mono_ns == 11 * 86400 * 10**9 + 143_000_000
+
+
+def test_xctu_line_that_is_not_hex_is_reported_and_skipped(tmp_path: Path) -> None:
+    p = tmp_path / "bad.csv"
+    p.write_text(
+        "2024-03-01 10:00:00.000,1,RECV,7E0002 8A06 6F\n"
+        "2024-03-01 10:00:00.100,2,RECV,7E00ZZ\n"
+        "2024-03-01 10:00:00.200,3,RECV,7E00028A066F\n"
+    )
+    cap = read_capture(p)
+    assert len(cap.records) == 2
+    assert cap.damage is not None and cap.damage.record_index == 1
+    assert cap.damage.offset == len("2024-03-01 10:00:00.000,1,RECV,7E0002 8A06 6F\n")
+    assert "line 2: not hex" in cap.damage.reason
