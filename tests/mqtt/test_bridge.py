@@ -19,12 +19,15 @@ from typing import Any
 
 import pytest
 from bridge_runtime import BridgeThread, RecordRuntime, node_record, pose_record
-from conftest import Broker, Subscriber, free_port, wait_until
+from mqtt_broker import MOSQUITTO, Broker, Subscriber, free_port, wait_until
 
 from gateway.config import MqttSettings
 from gateway.mqtt import encode_event
 
 HERE = Path(__file__).resolve().parent
+pytestmark = pytest.mark.skipif(
+    MOSQUITTO is None, reason="mosquitto is not installed (Debian package `mosquitto`)"
+)
 
 
 def settings(broker: Broker, prefix: str, **kw: Any) -> MqttSettings:

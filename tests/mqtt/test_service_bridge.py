@@ -23,7 +23,7 @@ from typing import Any
 import httpx
 import pytest
 import websockets.sync.client
-from conftest import Broker, Subscriber, free_port, wait_until
+from mqtt_broker import Broker, Subscriber, free_port, wait_until
 
 from gateway.config import load_settings
 from gateway.mqtt import MqttBridge
