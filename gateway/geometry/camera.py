@@ -144,6 +144,28 @@ class CameraModel:
             image_size=image_size,
         )
 
+    @classmethod
+    def looking_at(
+        cls,
+        center: ArrayLike,
+        target: ArrayLike,
+        fc: tuple[float, float],
+        cc: tuple[float, float],
+        kc: ArrayLike = (0.0, 0.0, 0.0, 0.0, 0.0),
+        image_size: tuple[int, int] | None = None,
+    ) -> CameraModel:
+        """A camera at `center` (3,) metres whose optical axis passes through `target` (3,),
+        image x horizontal (perpendicular to world Z) and y pointing down. Not for a camera
+        looking straight up or down."""
+        c = np.asarray(center, dtype=np.float64).reshape(3)
+        z = np.asarray(target, dtype=np.float64).reshape(3) - c
+        z = z / np.linalg.norm(z)
+        x = np.cross(z, [0.0, 0.0, 1.0])
+        x = x / np.linalg.norm(x)
+        R = np.stack([x, np.cross(z, x), z])
+        k = np.asarray(kc, dtype=np.float64).reshape(5)
+        return cls(fc, cc, 0.0, (k[0], k[1], k[2], k[3], k[4]), R, -R @ c, image_size)
+
     def with_extrinsics(self, R: ArrayLike, t: ArrayLike) -> CameraModel:
         return CameraModel(self.fc, self.cc, self.alpha_c, self.kc, R, t, self.image_size)  # type: ignore[arg-type]
 

@@ -17,13 +17,7 @@ SIZE = (320, 200)
 
 
 def _camera(center: tuple[float, float, float], kc: tuple[float, ...]) -> CameraModel:
-    c = np.array(center)
-    z = np.array([1.8, 2.25, 0.7]) - c
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    return CameraModel((F, F), (160.0, 100.0), 0.0, kc, R, -R @ c, SIZE)  # type: ignore[arg-type]
+    return CameraModel.looking_at(center, (1.8, 2.25, 0.7), (F, F), (160.0, 100.0), kc, (320, 200))
 
 
 CAMERAS = {

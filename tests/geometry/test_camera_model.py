@@ -135,3 +135,16 @@ def test_rejects_a_matrix_that_is_not_a_rotation() -> None:
         CameraModel(
             (300.0, 300.0), (160.0, 100.0), 0.0, (0.0,) * 5, np.diag([1.0, 1.0, -1.0]), np.zeros(3)
         )
+
+
+def test_looking_at_puts_the_target_on_the_principal_point_with_the_image_upright() -> None:
+    center, target = np.array([0.15, 4.35, 2.3]), np.array([1.8, 2.25, 0.7])
+    cam = CameraModel.looking_at(
+        center, target, (277.0, 279.0), (161.0, 99.0), (-0.2, 0.05, 0, 0, 0)
+    )
+    assert np.allclose(cam.center, center, atol=1e-12)
+    assert np.allclose(cam.R @ cam.R.T, np.eye(3), atol=1e-12) and np.linalg.det(cam.R) > 0
+    assert abs(cam.R[0, 2]) < 1e-12  # image x is horizontal
+    assert np.allclose(cam.project(target[None]), [[161.0, 99.0]], atol=1e-9)
+    above = cam.project((target + np.array([0.0, 0.0, 0.3]))[None])[0]
+    assert above[1] < 99.0  # world up is image up

@@ -22,17 +22,12 @@ F = 160.0 / np.tan(np.radians(30.0))
 ROBOT = np.array([1.6, 2.0, 0.75])
 
 
-def _camera(center: tuple[float, float, float]) -> CameraModel:
-    c = np.array(center)
-    z = np.array([1.8, 2.25, 0.7]) - c
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    return CameraModel((F, F), (160.0, 100.0), 0.0, (-0.2, 0.05, 0, 0, 0), R, -R @ c, (320, 200))
+def _camera(center: tuple[float, float, float], kc: tuple[float, ...]) -> CameraModel:
+    return CameraModel.looking_at(center, (1.8, 2.25, 0.7), (F, F), (160.0, 100.0), kc, (320, 200))
 
 
-CAMERAS = {1: _camera((0.15, 0.15, 2.3)), 2: _camera((3.45, 0.15, 2.3))}
+KC = (-0.2, 0.05, 0.0, 0.0, 0.0)
+CAMERAS = {1: _camera((0.15, 0.15, 2.3), KC), 2: _camera((3.45, 0.15, 2.3), KC)}
 
 
 def _cameras_json(path: Path) -> Path:
