@@ -46,12 +46,12 @@ from pathlib import Path
 import numpy as np
 
 from gateway.calibration.camera_files import load_cameras
+from gateway.commands.replay import CaptureFeeder
 from gateway.core.events import PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.geometry.camera import CameraModel
 from gateway.geometry.triangulation import METHODS, Method
 from gateway.io.capture import read_capture
-from protocol.xbee import FrameDecoder
 
 PAPER_RLS_MM = {
     ("paper-room1", "circle"): 88.53,
@@ -131,19 +131,8 @@ def replay(
         edge_correction=edge_correction,
     )
     p = Pipeline(cfg)
-    rx, tx = FrameDecoder(2), FrameDecoder(2)
-    out: list[PoseEstimated] = []
-    for rec in capture.records:
-        t = rec.mono_ns / 1e9
-        evs = p.tick(t)
-        if rec.direction == "rx":
-            for f in rx.feed(rec.data):
-                evs += p.feed_received(t, f)
-        else:
-            for f in tx.feed(rec.data):
-                evs += p.feed_sent(t, f)
-        out += [e for e in evs if isinstance(e, PoseEstimated)]
-    out += [e for e in p.finish() if isinstance(e, PoseEstimated)]
+    events = CaptureFeeder(p, int(capture.meta.get("api_mode", 2))).replay(capture.records)
+    out = [e for e in events if isinstance(e, PoseEstimated)]
     return out, p
 
 

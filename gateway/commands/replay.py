@@ -16,6 +16,7 @@ import argparse
 import json
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
 from typing import IO, Any
 
@@ -24,7 +25,7 @@ from gateway.commands import CommandError
 from gateway.core.events import Event, GroupClosed, PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
 from gateway.geometry.triangulation import METHODS
-from gateway.io.capture import CaptureError, read_capture
+from gateway.io.capture import CaptureError, CaptureRecord, read_capture
 from protocol.xbee import FrameDecoder
 
 
@@ -54,6 +55,34 @@ def register(sub: Any) -> None:
         "--api-mode", type=int, choices=(1, 2), default=None, help="XBee AP mode (capture's or 2)"
     )
     p.set_defaults(func=run)
+
+
+class CaptureFeeder:
+    """Feeds capture records into a pipeline in file order, the one replay loop (the command,
+    bench/ and tests use it): `tick` before each record, rx records through one FrameDecoder
+    into `feed_received`, tx records through another into `feed_sent`, times from `mono_ns`."""
+
+    def __init__(self, pipeline: Pipeline, api_mode: int) -> None:
+        self.pipeline = pipeline
+        self.rx, self.tx = FrameDecoder(api_mode), FrameDecoder(api_mode)
+
+    def feed(self, rec: CaptureRecord) -> list[Event]:
+        t = rec.mono_ns / 1e9
+        events = self.pipeline.tick(t)
+        if rec.direction == "rx":
+            for frame in self.rx.feed(rec.data):
+                events += self.pipeline.feed_received(t, frame)
+        else:
+            for frame in self.tx.feed(rec.data):
+                events += self.pipeline.feed_sent(t, frame)
+        return events
+
+    def replay(self, records: Iterable[CaptureRecord]) -> list[Event]:
+        """Every event of the records and of the end of input (`finish`)."""
+        events: list[Event] = []
+        for rec in records:
+            events += self.feed(rec)
+        return events + self.pipeline.finish()
 
 
 def _dumps(record: dict[str, object]) -> str:
@@ -120,7 +149,8 @@ def run(args: argparse.Namespace) -> int:
             args.sync, generate_beacons=False, cameras=cameras, method=args.method
         )
     )
-    rx, tx = FrameDecoder(api_mode), FrameDecoder(api_mode)
+    feeder = CaptureFeeder(pipeline, api_mode)
+    rx, tx = feeder.rx, feeder.tx
     groups_out = open(args.groups, "w", encoding="utf-8") if args.groups else None  # noqa: SIM115
     poses_out = open(args.out, "w", encoding="utf-8") if args.out else None  # noqa: SIM115
     progress = _Progress(len(capture.records), sys.stderr)
@@ -153,13 +183,7 @@ def run(args: argparse.Namespace) -> int:
                 delay = (t - t0) / args.speed - (time.monotonic() - wall0)
                 if delay > 0:
                     time.sleep(delay)
-            emit(pipeline.tick(t))
-            if rec.direction == "rx":
-                for frame in rx.feed(rec.data):
-                    emit(pipeline.feed_received(t, frame))
-            else:
-                for frame in tx.feed(rec.data):
-                    emit(pipeline.feed_sent(t, frame))
+            emit(feeder.feed(rec))
             progress.update(i + 1, n_groups)
         emit(pipeline.finish())
     finally:

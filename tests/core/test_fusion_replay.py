@@ -12,10 +12,10 @@ import pytest
 
 from gateway.calibration.camera_files import load_cameras
 from gateway.cli import main
+from gateway.commands.replay import CaptureFeeder
 from gateway.core.events import GroupClosed, PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.io.capture import read_capture
-from protocol.xbee import FrameDecoder
 
 DURATION_S = "30"
 
@@ -74,15 +74,7 @@ def test_replay_poses_are_close_to_the_truth_and_byte_identical(
 def test_each_pose_follows_its_group_closed_event(run: dict[str, Path]) -> None:
     cameras = load_cameras(run["cams"])
     p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False, cameras=cameras))
-    rx, tx = FrameDecoder(2), FrameDecoder(2)
-    events = []
-    for rec in read_capture(run["cap"]).records:
-        t = rec.mono_ns / 1e9
-        events += p.tick(t)
-        dec, feed = (rx, p.feed_received) if rec.direction == "rx" else (tx, p.feed_sent)
-        for frame in dec.feed(rec.data):
-            events += feed(t, frame)
-    events += p.finish()
+    events = CaptureFeeder(p, 2).replay(read_capture(run["cap"]).records)
     poses = 0
     for i, ev in enumerate(events):
         if isinstance(ev, PoseEstimated):
