@@ -89,28 +89,40 @@ def test_emulate_with_an_unknown_parameter_is_one_clear_error(
 def test_record_writes_a_capture_of_a_live_pty(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
+    """`record` on the emulator's pty, while the emulator captures its own side of the port.
+
+    Both are captures of one byte stream: what `record` read must appear, in one piece, in
+    what the emulator wrote (it may miss the start: opening a port flushes its input).
+    """
     emu = Emulator(scenario("paper-room1"), seed=SEED)
     link = HeldLink()
-    runner = threading.Thread(
-        target=run_pty, args=(emu, 3.0), kwargs={"link": link, "out": io.StringIO()}
-    )
-    runner.start()
-    out = tmp_path / "live.wcap"
-    try:
-        code = main(["record", "--serial", link.path, "--out", str(out), "--duration", "2.5"])
-    finally:
-        runner.join()
-        link.really_close()
+    own = tmp_path / "emulator_side.wcap"
+    with CaptureWriter(own, {"source": "emulator"}) as cap_own:
+        runner = threading.Thread(
+            target=run_pty,
+            args=(emu, 3.0),
+            kwargs={"link": link, "out": io.StringIO(), "capture": cap_own},
+        )
+        runner.start()
+        out = tmp_path / "live.wcap"
+        try:
+            code = main(["record", "--serial", link.path, "--out", str(out), "--duration", "2.5"])
+        finally:
+            runner.join()
+            link.really_close()
     assert code == 0
     cap = read_capture(out)
     assert cap.damage is None and cap.meta["port"] == link.path
     assert {r.direction for r in cap.records} == {"rx"}
     monos = [r.mono_ns for r in cap.records]
     assert monos == sorted(monos)
-    frames = list(X.FrameDecoder(2).feed(b"".join(r.data for r in cap.records)))
+    recorded = b"".join(r.data for r in cap.records)
+    frames = list(X.FrameDecoder(2).feed(recorded))
     rx = [M.decode(f.data) for f in frames if isinstance(f, X.ReceivePacket)]
     assert any(isinstance(m, M.NodeStatus) for m in rx)
     assert "recorded" in capsys.readouterr().err
+    emitted = b"".join(r.data for r in read_capture(own).records if r.direction == "rx")
+    assert len(recorded) > 500 and recorded in emitted
 
 
 def test_emulate_prints_a_pty_path_that_pyserial_opens(tmp_path: Path) -> None:
