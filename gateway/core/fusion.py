@@ -15,7 +15,8 @@ node's adjacent key frame of the same signature (index - 1 or + 1: the one on th
 when both are known), in pixel space, by the fraction (t - t_est) / (t_neighbour - t_est).
 Both key frames of a report arrive together, so the partner of the pair is always at hand;
 the other side only when the earlier report did arrive. `observe` keeps the last
-`history` key frames per (node, signature), and at most `max_tracks` of those keys.
+`history` key frames per (node, signature), and at most `max_tracks` of those keys; trackers
+are kept for the `max_robots` signatures seen most recently.
 
 Blobs cut by the image border (``robust`` by default; `edge_correction` forces it): the PIXY
 reports only the part of a blob inside the image, so the centre of a helmet's box at the
@@ -103,28 +104,38 @@ def block_pixel(
 
 
 class _Track:
-    """One robot's tracker over time-sorted measurements (see module note)."""
+    """One robot's tracker over time-sorted measurements (see module note). A measurement of
+    an index already in the window (a revised group) replaces the earlier one."""
 
     __slots__ = ("checkpoint", "size", "window")
 
     def __init__(self, size: int, accel_std: float) -> None:
         self.checkpoint = RobotTracker(accel_std=accel_std)
-        self.window: list[tuple[float, tuple[float, float, float], np.ndarray]] = []
+        # (t, index, position, covariance), sorted by t
+        self.window: list[tuple[float, int, tuple[float, float, float], np.ndarray]] = []
         self.size = size
 
-    def update(self, t: float, position: np.ndarray, cov: np.ndarray) -> tuple[TrackedState, bool]:
-        """Add a measurement; returns the tracked state at t and whether it was out of order."""
+    def update(
+        self, t: float, index: int, position: np.ndarray, cov: np.ndarray
+    ) -> tuple[TrackedState, bool]:
+        """Add a measurement; returns the tracked state at t and whether it was out of order.
+
+        A measurement older than the whole window goes to the checkpoint tracker, which
+        rejects it as out of order and returns its last state."""
+        self.window = [w for w in self.window if w[1] != index]
         late = bool(self.window) and t < self.window[-1][0]
-        item = (t, _triple(position), np.array(cov, dtype=np.float64))
+        item = (t, index, _triple(position), np.array(cov, dtype=np.float64))
         keys = [w[0] for w in self.window]
         self.window.insert(bisect.bisect_right(keys, t), item)
-        if len(self.window) > self.size:
-            t0, p0, c0 = self.window.pop(0)
-            self.checkpoint.update(t0, p0, c0)
-        tracker = copy.deepcopy(self.checkpoint)
         mine: TrackedState | None = None
+        if len(self.window) > self.size:
+            t0, _, p0, c0 = oldest = self.window.pop(0)
+            st = self.checkpoint.update(t0, p0, c0)
+            if oldest is item:
+                mine = st
+        tracker = copy.deepcopy(self.checkpoint)
         for w in self.window:
-            st = tracker.update(w[0], w[1], w[2])
+            st = tracker.update(w[0], w[2], w[3])
             if w is item:
                 mine = st
         assert mine is not None
@@ -140,6 +151,7 @@ class Fusion:
         "compensate",
         "edges",
         "history",
+        "max_robots",
         "max_tracks",
         "method",
         "replay_window",
@@ -157,6 +169,7 @@ class Fusion:
         max_tracks: int = 4096,
         replay_window: int = 8,
         accel_std: float = 0.5,
+        max_robots: int = 256,
     ) -> None:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
@@ -166,13 +179,14 @@ class Fusion:
         self.edges = method == "robust" if edge_correction is None else edge_correction
         self.replay_window = replay_window
         self.accel_std = accel_std
+        self.max_robots = max_robots
         self.history = history
         self.max_tracks = max_tracks
         self.stats = FusionStats()
         # (node, signature) -> {index: (pixel, t_est)}, oldest key first
         self._recent: OrderedDict[tuple[int, int], dict[int, tuple[tuple[float, float], float]]]
         self._recent = OrderedDict()
-        self._trackers: dict[int, _Track] = {}
+        self._trackers: OrderedDict[int, _Track] = OrderedDict()
 
     def observe(self, views: Sequence[View]) -> None:
         """Remember the views' key frames, for motion compensation of later groups."""
@@ -251,8 +265,12 @@ class Fusion:
         track = self._trackers.get(g.signature)
         if track is None:
             track = self._trackers[g.signature] = _Track(self.replay_window, self.accel_std)
+            while len(self._trackers) > self.max_robots:
+                self._trackers.popitem(last=False)
+        else:
+            self._trackers.move_to_end(g.signature)
         cov = pose.covariance if np.all(np.isfinite(pose.covariance)) else np.eye(3)
-        state, late = track.update(g.t, pose.position, cov)
+        state, late = track.update(g.t, g.index, pose.position, cov)
         if late:
             self.stats.out_of_order += 1
         if not state.accepted:

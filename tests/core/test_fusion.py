@@ -143,7 +143,7 @@ def test_out_of_order_groups_are_tracked_as_if_they_had_come_in_order() -> None:
     cov = np.eye(3) * 1e-4
     order = [0, 1, 2, 4, 3, 5, 6, 9, 7, 8, *range(10, 20)]
     track = _Track(8, 0.5)
-    results = {k: track.update(ts[k], xs[k], cov) for k in order}
+    results = {k: track.update(ts[k], k, xs[k], cov) for k in order}
     assert sum(late for _, late in results.values()) == 3  # 3, 7 and 8
     reference = RobotTracker()
     for k in range(20):
@@ -165,3 +165,36 @@ def test_fusion_is_deterministic() -> None:
         runs.append([p.pose_record() if p else None for p in out])
         rng = np.random.default_rng(9)
     assert runs[0] == runs[1]
+
+
+def test_a_revised_group_replaces_its_first_measurement_in_the_track() -> None:
+    cov = np.eye(3) * 1e-4
+    xs = [np.array([1.0 + 0.05 * k, 2.0, 0.75]) for k in range(6)]
+    revised, reference = _Track(8, 0.5), _Track(8, 0.5)
+    for k in range(6):
+        if k == 3:
+            revised.update(1.5, 3, xs[3] + [0.2, 0.0, 0.0], cov)  # first revision, a bad view
+        last, _ = revised.update(0.5 * k, k, xs[k], cov)
+        ref, _ = reference.update(0.5 * k, k, xs[k], cov)
+    assert len(revised.window) == 6
+    assert np.array_equal(last.position, ref.position)
+
+
+def test_a_measurement_older_than_the_whole_window_does_not_break_the_track() -> None:
+    cov = np.eye(3) * 1e-4
+    track = _Track(4, 0.5)
+    for k in range(1, 8):
+        track.update(0.5 * k, k, np.array([0.1 * k, 0.0, 0.75]), cov)
+    old, late = track.update(0.0, 0, np.array([0.0, 0.0, 0.75]), cov)
+    assert late and not old.accepted
+    assert np.array_equal(old.position, track.checkpoint.predict(old.t)[0][:3])
+
+
+def test_memory_is_bounded_whatever_signatures_arrive() -> None:
+    X = np.array([1.9, 2.1, 0.75])
+    fusion = Fusion(CAMERAS, max_robots=5, max_tracks=12)
+    for sig in range(1, 40):
+        views = [_view(n, sig, X, 0.5 * sig, sig=sig) for n in (1, 2)]
+        fusion.observe(views)
+        assert fusion.on_group(_group(views)) is not None
+    assert fusion.sizes() == {"tracks": 12, "robots": 5}
