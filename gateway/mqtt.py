@@ -166,7 +166,10 @@ class MqttBridge:
             with contextlib.suppress(asyncio.CancelledError):
                 await pump
             runtime.unsubscribe(queue)
-            await self._close(client)
+            try:
+                await self._close(client)
+            except Exception:  # stopping must not fail the service's shutdown
+                log.exception("MQTT bridge: error while disconnecting")
 
     def _make_client(self) -> mqtt.Client:
         s = self.settings
