@@ -17,17 +17,22 @@ Firmware in the loop (`firmware=FirmwareSpec(elf)`): the scenario's camera nodes
 (firmware_node.FirmwareCamera) instead of the Python model (node.py); the others, if any, stay
 Python. Each firmware node's PIXY frames come from the same camera model, its UART hears what
 its XBee would pass on (0x8A joined, 0x90 beacons, 0x8B statuses for its own 0x10s) and the
-0x10 frames it writes go through the same radio links and coordinator. The firmware runs in
-steps of FIRMWARE_STEP_US of simulated time, ahead of the event queue: no input can reach a
-node sooner than the XBee's turnaround plus one radio attempt after the event that causes it,
-so a step shorter than that never hands a node an input from its past (firmware_node checks).
-The harnesses of all firmware nodes run each step at the same time, one process each. Same
-seed, same inbound bytes: same outbound bytes, as with the Python nodes. Key-frame truth
-records come only from Python nodes (the firmware's sampling instants are not observable).
+0x10 frames it writes go through the same radio links and coordinator. The firmware runs ahead
+of the event queue, in steps the harnesses of all firmware nodes take at the same time (one
+process each): the queue only runs up to where every node's output is known, and a node only
+runs as far as no input can reach it unseen. Inputs come from the gateway's frames, through
+the coordinator, at least DOWNLINK_LEAD_US (the XBee's turnaround and one radio attempt) after
+the coordinator's next event, and from the node's own frames (0x8B), at least the turnaround
+after them (firmware_node.FirmwareCamera says how it keeps to that, and checks it). So a fast
+run takes steps of up to a fast-mode step, not of a radio attempt. Same seed, same inbound
+bytes: same outbound bytes (two events at the very same microsecond may swap places between
+differently chunked runs, pty against --fast). Key-frame truth records come only from Python
+nodes (the firmware's sampling instants are not observable).
 """
 
 from __future__ import annotations
 
+import heapq
 import random
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -39,7 +44,7 @@ from typing import Any
 
 from gateway.emulator import radio
 from gateway.emulator.coordinator import MAX_PAYLOAD, PROCESS_US, Coordinator, byte_time_us
-from gateway.emulator.firmware_node import FirmwareCamera
+from gateway.emulator.firmware_node import FirmwareCamera, build_harness
 from gateway.emulator.node import CameraNode, NodeConfig
 from gateway.emulator.radio import Link
 from gateway.emulator.scenarios import ScenarioParams, World, build
@@ -52,11 +57,9 @@ COORDINATOR64 = 0x0013A20040B0C0DE
 PAN_ID = 0x0000000000001234
 CHANNEL = 0x11  # 2435 MHz, where the paper's packet analyser listened
 TRUTH_STEP_US = 10_000
-# The shortest way from an event to a node's UART input: the XBee's turnaround and one radio
-# attempt of an empty payload (a 0x8B after the node's own 0x10 takes longer still).
-MIN_INPUT_LEAD_US = PROCESS_US + radio.airtime_us(0)
-FIRMWARE_STEP_US = 1500
-assert FIRMWARE_STEP_US <= MIN_INPUT_LEAD_US
+# The shortest way from a coordinator event to a node's UART: the XBee's turnaround and one
+# radio attempt of an empty payload.
+DOWNLINK_LEAD_US = PROCESS_US + radio.airtime_us(0)
 
 
 def _rng(seed: int, what: str) -> random.Random:
@@ -158,8 +161,10 @@ class Emulator:
             self._truth_sink: Callable[[dict[str, Any]], None] | None = truth
         else:
             self._truth_sink = self.truth.append if truth else None
+        self._coordinator_events: list[int] = []  # heap: when the coordinator acts next
+        self.firmware_nodes: list[NodeRuntime] = []
         self.coordinator = Coordinator(
-            self.sim.at,
+            self._coordinator_at,
             lambda: self.sim.now_us,
             api_mode,
             baud,
@@ -172,16 +177,15 @@ class Emulator:
         self.coordinator.send_to_node = self._downlink
         self._emitted = 0
         self.nodes: dict[int, NodeRuntime] = {}
-        self.firmware_nodes: list[NodeRuntime] = []
         as_firmware = {c.node_id for c in firmware.select(self.world)} if firmware else set()
+        if firmware is not None and firmware.harness is None:
+            firmware = FirmwareSpec(firmware.elf, firmware.node_ids, build_harness())
         try:
             for cfg in self.world.nodes:
                 self._add_node(cfg, firmware if cfg.node_id in as_firmware else None)
         except BaseException:
             self.close()
             raise
-        if self.firmware_nodes:
-            self.sim.at(0, self._firmware_step)
         for rec in self.world.node_truth:
             self._record(rec)
         if self.world.grid is not None:
@@ -248,7 +252,7 @@ class Emulator:
 
     def advance_chunks(self, to_us: int) -> list[tuple[int, bytes]]:
         """Run to `to_us`; the frames the port output, each with the time its last byte left."""
-        self.sim.run_until(to_us)
+        self._run_until(to_us)
         out = self.coordinator.out
         k = self._emitted
         n = len(out)
@@ -271,7 +275,12 @@ class Emulator:
         return out[self._emitted][0] if self._emitted < len(out) else None
 
     def next_event_us(self) -> int | None:
-        return self.sim.next_time()
+        """When something next happens: an event, or the firmware nodes need to run on."""
+        t = self.sim.next_time()
+        if self.firmware_nodes:
+            known = min(rt.firmware.reached_us for rt in self.firmware_nodes if rt.firmware)
+            t = known if t is None else min(t, known)
+        return t
 
     # --- wiring -------------------------------------------------------------------------------
     def _record(self, rec: dict[str, Any]) -> None:
@@ -291,32 +300,54 @@ class Emulator:
         if not rt.up_link.is_offline(self.sim.now_us):
             self.coordinator.joined(rt)
 
-    def _firmware_step(self) -> None:
-        """Run every firmware node FIRMWARE_STEP_US ahead; queue what they transmitted."""
-        to_us = self.sim.now_us + FIRMWARE_STEP_US
-        fcs = [rt.firmware for rt in self.firmware_nodes if rt.firmware is not None]
-        for fc in fcs:
-            fc.start_step(to_us)
-        for rt in self.firmware_nodes:
-            assert rt.firmware is not None
-            for t_done, frame in rt.firmware.finish_step():
-                self.sim.at(t_done, self._firmware_frame, rt, frame)
-        self.sim.at(to_us, self._firmware_step)
+    def _coordinator_at(self, t_us: int, fn: Callable[..., None], *args: Any) -> None:
+        if self.firmware_nodes:
+            heapq.heappush(self._coordinator_events, t_us)
+        self.sim.at(t_us, fn, *args)
 
-    def _firmware_frame(self, rt: NodeRuntime, frame: X.Frame) -> None:
-        """A firmware node's XBee has read a whole API frame from the node's UART."""
+    def _next_coordinator_event_us(self) -> int:
+        """The coordinator's next event (a frame from the gateway parsed, ...); only its events
+        can send anything to a node (they are all it does besides answering the radio)."""
+        ev = self._coordinator_events
+        while ev and ev[0] < self.sim.now_us:
+            heapq.heappop(ev)
+        return ev[0] if ev else 1 << 62
+
+    def _run_until(self, to_us: int) -> None:
+        """sim.run_until with the firmware nodes run ahead of it (module docstring)."""
+        fws = [(rt, rt.firmware) for rt in self.firmware_nodes if rt.firmware is not None]
+        if not fws:
+            self.sim.run_until(to_us)
+            return
+        while True:
+            bound = min(to_us, self._next_coordinator_event_us()) + DOWNLINK_LEAD_US
+            started = [(rt, fc) for rt, fc in fws if fc.start_step(bound)]
+            for rt, fc in started:
+                for t_done, frame in fc.finish_step():
+                    self._firmware_frame(rt, frame, t_done)
+            known = min(fc.reached_us for _, fc in fws)
+            self.sim.run_until(min(to_us, known))
+            if self.sim.now_us >= to_us:
+                return
+
+    def _firmware_frame(self, rt: NodeRuntime, frame: X.Frame, t_done: int) -> None:
+        """A firmware node's XBee has read a whole API frame from the node's UART at `t_done`.
+
+        Handled as soon as the frame is known (before the queue reaches `t_done`): its radio
+        link and its random stream are the node's own, so nothing else changes its outcome.
+        """
         fc = rt.firmware
         assert fc is not None
         if not isinstance(frame, X.TransmitRequest):
             return  # the sketch sends nothing else; an XBee would answer AT frames, not needed
         rf = frame.data
-        t = self.sim.now_us + PROCESS_US
+        t = t_done + PROCESS_US
         retries = 0
         if len(rf) > MAX_PAYLOAD:
             status = X.DeliveryStatus.PAYLOAD_TOO_LARGE
         elif frame.dest64 not in (0, COORDINATOR64):
             status = X.DeliveryStatus.ADDRESS_NOT_FOUND
-        elif not rt.joined:
+        elif t_done < rt.cfg.join_us:  # (what rt.joined will say at t_done)
             status = X.DeliveryStatus.NOT_JOINED
         else:
             outcome = radio.unicast(rt.up_link, t, len(rf), rt.rng_up)

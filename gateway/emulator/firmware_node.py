@@ -51,7 +51,7 @@ from pathlib import Path
 from types import TracebackType
 
 from gateway.emulator.camera import detect
-from gateway.emulator.coordinator import byte_time_us
+from gateway.emulator.coordinator import PROCESS_US, byte_time_us
 from gateway.emulator.node import NodeConfig
 from gateway.emulator.world import Robot
 from protocol import layout as L
@@ -65,6 +65,8 @@ HARNESS = FIRMWARE_DIR / "build-sim" / "harness"
 CPU_HZ = 16_000_000
 EM_AVR = 83  # ELF e_machine of Atmel AVR
 PIXY_FRAME_US = L.PIXY_FRAME_PERIOD_MS * 1000
+# The soonest the node's XBee answers a frame (0x8B) after its last byte: its turnaround.
+STATUS_LEAD_US = PROCESS_US
 
 
 class FirmwareError(RuntimeError):
@@ -96,6 +98,9 @@ def check_elf(path: Path | str) -> Path:
 
 def build_harness() -> Path:
     """Build the simavr harness (a no-op when it is up to date); returns its path."""
+    source = FIRMWARE_DIR / "sim" / "harness.c"
+    if HARNESS.exists() and source.exists() and HARNESS.stat().st_mtime >= source.stat().st_mtime:
+        return HARNESS  # what make would decide, without reading arduino-mk's makefiles
     if not (FIRMWARE_DIR / "Makefile").exists():
         raise FirmwareError(f"{FIRMWARE_DIR}: no firmware sources (run from a source checkout)")
     if shutil.which("make") is None:
@@ -213,9 +218,10 @@ class FirmwareNode:
         data = pixy_frame_bytes(blocks)
         self._write(f"pixy {t_us} {data.hex() if data else '-'}")
 
-    def start_run(self, t_us: int) -> None:
-        """Let the firmware run until `t_us` (returns at once; `finish_run` collects)."""
-        self._write(f"run {t_us}")
+    def start_run(self, t_us: int, stop_on_tx: bool = False) -> None:
+        """Let the firmware run until `t_us`, or with `stop_on_tx` until it has written a byte
+        (returns at once; `finish_run` collects, and `now_us` then says where it stopped)."""
+        self._write(f"run {t_us} stop" if stop_on_tx else f"run {t_us}")
         assert self._proc.stdin is not None
         try:
             self._proc.stdin.flush()
@@ -280,6 +286,15 @@ class FirmwareCamera:
     `cfg.pixy_phase_us`), so `cfg.pixy_rate_ppm` and `cfg.clock.jitter_us` (the Python model's
     loop latency: the firmware has its own) are not used. Every PIXY frame gets the blocks
     `detect` gives for the robots at the frame's start.
+
+    Stepping (driven by the engine, `start_step` then `finish_step`): everything the node
+    wrote before `reached_us` is known. An input (`uart_in`) reaches the harness before the
+    firmware gets to its time, in time order: `start_step(bound)` hands over the inputs no
+    later input can precede (those before `reached_us + STATUS_LEAD_US`, the soonest an answer
+    to a frame not yet written could come, and before `bound`, the soonest the engine can
+    produce anything else), then runs the firmware to `bound` but never past the next input
+    not handed over; outside a frame it stops at the node's first UART byte, and inside one it
+    moves STATUS_LEAD_US at a time, so that the 0x8B for the frame cannot fall behind it.
     """
 
     def __init__(
@@ -310,17 +325,17 @@ class FirmwareCamera:
         self._tick_cycles = PIXY_FRAME_US * (CPU_HZ // 1_000_000)
         self._tick = 0
         self._blocks: tuple[Block, ...] = ()
-        self._inbox: list[tuple[int, int, bytes]] = []
-        self._inbox_seq = 0
-        self._ran_to_us = 0  # harness time of the last run's end
+        self._inbox: list[tuple[int, bytes]] = []  # heap of (true time, bytes)
         self._running = False
+        self.reached_us = 0
+        self.mid_frame = False  # the node has started an API frame it has not finished
         self.decoder = X.FrameDecoder(2)
         self.pixy_frames = 0  # frames that showed at least one block
+        self.steps = 0
 
     def uart_in(self, t_us: int, data: bytes) -> None:
         """Bytes the node's XBee starts passing to the Arduino's UART at true time `t_us`."""
-        self._inbox_seq += 1
-        heapq.heappush(self._inbox, (t_us, self._inbox_seq, data))
+        heapq.heappush(self._inbox, (t_us, data))  # same time: ordered by content, not by call
 
     def _blocks_at(self, t_us: float) -> tuple[Block, ...]:
         cam = self.cfg.camera
@@ -330,26 +345,12 @@ class FirmwareCamera:
         blobs = detect(cam, helmets, self.cfg.blob_model, self.rng)
         return tuple(Block(b.signature, b.x, b.y, b.width, b.height) for b in blobs)
 
-    def start_step(self, to_us: int) -> None:
-        """Hand over the inputs before `to_us` and let the firmware run to `to_us` (true time)."""
-        h = to_us - self.boot_us
-        if h <= self._ran_to_us:
-            return  # not powered yet (or already there)
-        while self._inbox and self._inbox[0][0] < to_us:
-            t, _, data = heapq.heappop(self._inbox)
-            ht = t - self.boot_us
-            if ht < 0:
-                continue  # the node is not powered yet: its UART hears nothing
-            if ht < self._ran_to_us:
-                raise FirmwareError(
-                    f"node {self.cfg.node_id}: input for {t} us came after the firmware ran to "
-                    f"{self._ran_to_us + self.boot_us} us (the engine's step is too long)"
-                )
-            self.fw.deliver(ht, data)
+    def _show_pixy_frames(self, until_h: float) -> None:
+        """Give the harness the blocks of every PIXY frame that starts by `until_h`."""
         while True:
             tick_h = (self._tick0 + self._tick * self._tick_cycles) / self._cycles_per_us
-            if tick_h > h:
-                break
+            if tick_h > until_h:
+                return
             self._tick += 1
             blocks = self._blocks_at(self.boot_us + tick_h)
             if blocks:
@@ -358,9 +359,37 @@ class FirmwareCamera:
                 # Just before the tick, so that this frame (and not the one before) shows it.
                 self.fw.set_pixy_frame(max(0, int(tick_h) - 1), blocks)
                 self._blocks = blocks
-        self.fw.start_run(h)
-        self._ran_to_us = h
+
+    def start_step(self, bound_us: int) -> bool:
+        """Start the firmware towards `bound_us` (see the class docstring); False if it
+        cannot move now. No input the engine makes later may be due before `bound_us`."""
+        if bound_us <= self.boot_us:  # not powered yet: nothing to run, nothing written
+            self.reached_us = max(self.reached_us, bound_us)
+            return False
+        reached = max(self.reached_us, self.boot_us)
+        safe = min(reached + STATUS_LEAD_US, bound_us)
+        while self._inbox and self._inbox[0][0] < safe:
+            t, data = heapq.heappop(self._inbox)
+            if t < self.boot_us:
+                continue  # the node was not powered: its UART heard nothing
+            if t < reached:
+                raise FirmwareError(
+                    f"node {self.cfg.node_id}: input for {t} us came after the firmware ran to "
+                    f"{reached} us (the engine stepped too far ahead)"
+                )
+            self.fw.deliver(t - self.boot_us, data)
+        target = bound_us
+        if self.mid_frame:
+            target = min(target, reached + STATUS_LEAD_US)
+        if self._inbox:
+            target = min(target, self._inbox[0][0])
+        if target <= reached:
+            return False
+        self._show_pixy_frames(target - self.boot_us)
+        self.fw.start_run(target - self.boot_us, stop_on_tx=not self.mid_frame)
         self._running = True
+        self.steps += 1
+        return True
 
     def finish_step(self) -> list[tuple[int, X.Frame]]:
         """The API frames the node wrote during the step, each with the true time its last
@@ -371,8 +400,12 @@ class FirmwareCamera:
         byte_us = byte_time_us(1, self.cfg.baud)
         out: list[tuple[int, X.Frame]] = []
         for ht, b in self.fw.finish_run():
+            if b == X.START_DELIMITER:  # AP=2 escapes it everywhere else
+                self.mid_frame = True
             for frame in self.decoder.feed(bytes((b,))):
                 out.append((self.boot_us + ht + byte_us, frame))
+                self.mid_frame = False
+        self.reached_us = self.boot_us + self.fw.now_us
         return out
 
     def close(self) -> None:

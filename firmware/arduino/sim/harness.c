@@ -13,8 +13,9 @@
  *   rx <t_us> <hex>       queue bytes for the node's UART RX, from time t_us on
  *   pixy <t_us> <hex|->   from t_us, the PIXY's frame is these bytes ('-': sees nothing);
  *                         at most MAX_CHANGES not yet applied at a time
- *   run <t_us>            run until simulated time t_us; prints "tx <t_us> <hex byte>" for
- *                         every byte the node sent, then "ok <now_us>"
+ *   run <t_us> [stop]     run until simulated time t_us (with "stop": or until the node has
+ *                         written a byte); prints "tx <t_us> <hex byte>" for every byte the
+ *                         node sent, then "ok <now_us>"
  *   quit
  * On start it prints "ready". simavr's own chatter goes to stderr.
  *
@@ -172,7 +173,9 @@ static long parse_hex(const char *s, uint8_t *buf, size_t cap) {
   return s[0] ? -1 : (long)n;
 }
 
-static void run_until(uint64_t t_us) {
+/* stop_on_tx: return as soon as the node has written a byte (the caller then knows a frame
+ * has started and can hand over its answer in time). */
+static void run_until(uint64_t t_us, int stop_on_tx) {
   while (now_us() < t_us) {
     feed_uart();
     int st = avr_run(avr);
@@ -180,6 +183,7 @@ static void run_until(uint64_t t_us) {
       fprintf(out, "error cpu stopped state %d at %llu\n", st, (unsigned long long)now_us());
       break;
     }
+    if (stop_on_tx && txq_len) break;
   }
   for (size_t i = 0; i < txq_len; ++i)
     fprintf(out, "tx %llu %02x\n", (unsigned long long)txq[i].t_us, txq[i].b);
@@ -270,7 +274,7 @@ int main(int argc, char **argv) {
     if (n < 1) continue;
     if (!strcmp(cmd, "quit")) break;
     if (!strcmp(cmd, "run") && n >= 2) {
-      run_until(t);
+      run_until(t, n == 3 && !strcmp(arg, "stop"));
     } else if (!strcmp(cmd, "rx") && n == 3) {
       long len = parse_hex(arg, buf, sizeof(buf));
       if (len < 0) {
