@@ -198,3 +198,16 @@ def test_memory_is_bounded_whatever_signatures_arrive() -> None:
         fusion.observe(views)
         assert fusion.on_group(_group(views)) is not None
     assert fusion.sizes() == {"tracks": 12, "robots": 5}
+
+
+def test_a_failure_inside_the_solver_is_counted_not_raised(monkeypatch: pytest.MonkeyPatch) -> None:
+    import gateway.core.fusion as fusion_module
+
+    def broken(*args: object, **kwargs: object) -> None:
+        raise np.linalg.LinAlgError("singular matrix")
+
+    monkeypatch.setattr(fusion_module, "triangulate", broken)
+    X = np.array([1.9, 2.1, 0.75])
+    fusion = Fusion(CAMERAS)
+    assert fusion.on_group(_group([_view(n, 1, X, 0.5) for n in (1, 2)])) is None
+    assert fusion.stats.errors == 1 and fusion.stats.poses == 0
