@@ -14,12 +14,16 @@ Modes.
   in the FTSP manner: a least-squares line through the recent (node local receipt time,
   true gateway arrival time) pairs, with outlier rejection. The arrival time of a beacon is
   its send time plus a one-way latency estimate: the UART time of the 0x10 frame at the
-  gateway, the radio hop (half of the radio round trip that the 0x8B Transmit Status
-  measures, less the UART time of the 0x8B itself) and the UART time of the 0x90 frame at
-  the node. A key frame's claimed timestamp is inverted exactly the way the node computed
-  it (beacon `gateway_time_ms`, `latency_us`, the report's `beacon_local_ms` and
-  `skew_ppm`) to get the node's local reading, which the clock model maps to gateway time
-  with an uncertainty.
+  gateway, the radio hop (the round trip that the 0x8B Transmit Status times, less both UART
+  transfers and the acknowledgement's way back), the UART time of the 0x90 frame at the
+  node and the node's mean receive latency (`node_rx_ms`, its main loop; nothing observes
+  it). Fine mode wants `broadcast=True`: one transmission reaches every node of the hop at
+  the same instant, so the nodes' own clocks, which stamp the key-frame instants, do not
+  scatter by each unicast beacon's random radio delay (docs/timesync.md, "Where the spread
+  comes from"); this side's estimates are good either way. A key frame's claimed timestamp
+  is inverted exactly the way the node computed it (beacon `gateway_time_ms`, `latency_us`,
+  the report's `beacon_local_ms` and `skew_ppm`) to get the node's local reading, which the
+  clock model maps to gateway time with an uncertainty.
 
 Guarantees. Pure and deterministic: every input carries its time, nothing reads a clock.
 Memory is bounded: beacon records, pairs per node and round-trip samples are kept in
