@@ -24,6 +24,7 @@ from gateway.calibration.camera_files import CameraFileError, load_cameras
 from gateway.commands import CommandError
 from gateway.core.events import Event, GroupClosed, PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
+from gateway.core.timesync import SyncMode
 from gateway.geometry.triangulation import METHODS
 from gateway.io.capture import CaptureError, CaptureRecord, read_capture
 from protocol.xbee import FrameDecoder
@@ -49,7 +50,10 @@ def register(sub: Any) -> None:
     )
     p.add_argument("--groups", type=Path, help="write closed view groups as JSON lines here")
     p.add_argument(
-        "--sync", choices=("coarse", "fine"), default="fine", help="time-sync scheme (fine)"
+        "--sync",
+        choices=("coarse", "fine"),
+        default=None,
+        help="time-sync scheme of the gateway (default: the capture's, as its nodes ran; else fine)",
     )
     p.add_argument(
         "--api-mode", type=int, choices=(1, 2), default=None, help="XBee AP mode (capture's or 2)"
@@ -144,10 +148,10 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise CommandError(f"cannot read cameras file {args.cameras}: {exc.strerror}") from None
     api_mode = args.api_mode or int(capture.meta.get("api_mode", 2))
+    meta_sync = capture.meta.get("sync")
+    sync: SyncMode = args.sync or ("coarse" if meta_sync == "coarse" else "fine")
     pipeline = Pipeline(
-        PipelineConfig.for_mode(
-            args.sync, generate_beacons=False, cameras=cameras, method=args.method
-        )
+        PipelineConfig.for_mode(sync, generate_beacons=False, cameras=cameras, method=args.method)
     )
     feeder = CaptureFeeder(pipeline, api_mode)
     rx, tx = feeder.rx, feeder.tx
@@ -195,7 +199,7 @@ def run(args: argparse.Namespace) -> int:
     cs = pipeline.clusterer.stats
     mean_tu = sum(t_u) / len(t_u) if t_u else 0.0
     print(
-        f"replayed {len(capture.records)} records ({capture.format}): "
+        f"replayed {len(capture.records)} records ({capture.format}, {sync} sync): "
         f"{st.frames_received} frames in, {st.frames_sent} out, {st.reports} reports, "
         f"{n_groups} groups (mean t_u {mean_tu:.3f} ms), {cs.duplicates} duplicates, "
         f"{cs.late} late, {st.payload_errors} bad payloads, "

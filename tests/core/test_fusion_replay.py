@@ -108,3 +108,16 @@ def test_a_missing_or_invalid_cameras_file_is_a_clear_error(
     err = capsys.readouterr().err
     assert "bad.json" in err or "CAMERAS.json" in err
     assert "P" in err
+
+
+def test_replay_follows_the_capture_s_sync_mode_unless_told(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cap = tmp_path / "coarse.wcap"
+    args = ["emulate", "--scenario", "paper-room1", "--fast", "--duration", "8"]
+    assert main([*args, "--sync", "coarse", "--capture", str(cap)]) == 0
+    capsys.readouterr()
+    assert main(["replay", str(cap)]) == 0
+    assert "coarse sync" in capsys.readouterr().out
+    assert main(["replay", str(cap), "--sync", "fine"]) == 0
+    assert "fine sync" in capsys.readouterr().out
