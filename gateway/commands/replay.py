@@ -52,8 +52,8 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--sync",
         choices=("coarse", "fine"),
-        default=None,
-        help="time-sync scheme of the gateway (default: the capture's, as its nodes ran; else fine)",
+        default="fine",
+        help="time-sync scheme of the gateway (fine)",
     )
     p.add_argument(
         "--api-mode", type=int, choices=(1, 2), default=None, help="XBee AP mode (capture's or 2)"
@@ -148,8 +148,14 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise CommandError(f"cannot read cameras file {args.cameras}: {exc.strerror}") from None
     api_mode = args.api_mode or int(capture.meta.get("api_mode", 2))
+    sync: SyncMode = args.sync
     meta_sync = capture.meta.get("sync")
-    sync: SyncMode = args.sync or ("coarse" if meta_sync == "coarse" else "fine")
+    if meta_sync in ("coarse", "fine") and meta_sync != sync:
+        print(
+            f"wmsn-gateway replay: note: the capture's nodes ran {meta_sync} sync and the "
+            f"gateway replays in {sync} mode (--sync {meta_sync} to match them)",
+            file=sys.stderr,
+        )
     pipeline = Pipeline(
         PipelineConfig.for_mode(sync, generate_beacons=False, cameras=cameras, method=args.method)
     )

@@ -110,14 +110,16 @@ def test_a_missing_or_invalid_cameras_file_is_a_clear_error(
     assert "P" in err
 
 
-def test_replay_follows_the_capture_s_sync_mode_unless_told(
+def test_replay_notes_when_the_capture_s_nodes_ran_another_sync_mode(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     cap = tmp_path / "coarse.wcap"
     args = ["emulate", "--scenario", "paper-room1", "--fast", "--duration", "8"]
     assert main([*args, "--sync", "coarse", "--capture", str(cap)]) == 0
     capsys.readouterr()
-    assert main(["replay", str(cap)]) == 0
-    assert "coarse sync" in capsys.readouterr().out
-    assert main(["replay", str(cap), "--sync", "fine"]) == 0
-    assert "fine sync" in capsys.readouterr().out
+    assert main(["replay", str(cap)]) == 0  # fine is the gateway's default (issue 4)
+    out = capsys.readouterr()
+    assert "fine sync" in out.out and "nodes ran coarse sync" in out.err
+    assert main(["replay", str(cap), "--sync", "coarse"]) == 0
+    out = capsys.readouterr()
+    assert "coarse sync" in out.out and "nodes ran" not in out.err
