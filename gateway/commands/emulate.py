@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import sys
-from contextlib import ExitStack
+from contextlib import ExitStack, closing
 from typing import TYPE_CHECKING, Any
 
 from gateway.commands import CommandError
@@ -175,17 +175,17 @@ def run(args: argparse.Namespace) -> int:
                 truth.write(json.dumps(rec, separators=(",", ":")) + "\n")
                 truth.flush()
 
-        emu = Emulator(
-            params,
-            seed=args.seed,
-            api_mode=args.api_mode,
-            baud=args.baud,
-            ao=args.ao,
-            truth=sink if truth else False,
-            firmware=firmware,
-        )
-        stack.enter_context(emu)
         try:
+            emu = Emulator(
+                params,
+                seed=args.seed,
+                api_mode=args.api_mode,
+                baud=args.baud,
+                ao=args.ao,
+                truth=sink if truth else False,
+                firmware=firmware,
+            )
+            stack.enter_context(closing(emu))
             run_pty(emu, args.duration, capture=cap)
         except FirmwareError as exc:
             raise CommandError(f"firmware node failed: {exc}") from None

@@ -39,7 +39,6 @@ from contextlib import contextmanager
 from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 from gateway.emulator import radio
@@ -231,17 +230,6 @@ class Emulator:
         for rt in self.firmware_nodes:
             assert rt.firmware is not None
             rt.firmware.close()
-
-    def __enter__(self) -> Emulator:
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     def write(self, data: bytes, at_us: int | None = None) -> None:
         """Bytes the gateway writes to the coordinator's serial port at `at_us` (default: now)."""
