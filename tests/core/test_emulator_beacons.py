@@ -1,9 +1,10 @@
 """The emulator's stand-in gateway (`emulate --fast`): its beacon rounds, and what they do.
 
 Fine mode sends one broadcast per round (a single MAC transmission that every node of the hop
-hears at the same instant), coarse mode the paper's unicast per node; the run below checks
-that nodes synchronised by broadcasts sample their key-frame instants within a few
-milliseconds of each other, against the emulator's truth.
+hears at the same instant), coarse mode the paper's unicast per node; the runs below check,
+against the emulator's truth, that nodes synchronised by broadcasts sample their key-frame
+instants within a few milliseconds of each other, and that the gateway, replaying the
+capture, estimates those instants within a millisecond.
 """
 
 from __future__ import annotations
@@ -11,12 +12,16 @@ from __future__ import annotations
 import io
 import json
 import statistics
+from pathlib import Path
 
+from gateway.core.events import GroupClosed
+from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.emulator.beacons import BeaconSender
 from gateway.emulator.coordinator import PROCESS_US, byte_time_us
 from gateway.emulator.fast import run_fast
 from gateway.emulator.radio import airtime_us
 from gateway.emulator.scenarios import scenario
+from gateway.io.capture import CaptureWriter, read_capture
 from protocol import layout as L
 from protocol import xbee as X
 from protocol.messages import SyncBeacon, decode, encode
@@ -82,3 +87,40 @@ def test_broadcast_beacons_keep_the_nodes_sampling_instants_within_milliseconds(
     spreads = [(max(ts) - min(ts)) * 1000.0 for ts in by_index.values() if len(ts) >= 2]
     assert len(spreads) >= 30
     assert statistics.fmean(spreads) <= 2.5, spreads
+
+
+def test_gateway_estimates_broadcast_synced_instants_within_a_millisecond_on_average(
+    tmp_path: Path,
+) -> None:
+    cap_path = tmp_path / "fine.wcap"
+    truth = io.StringIO()
+    with CaptureWriter(cap_path, {"source": "emulator"}) as cap:
+        run_fast(scenario("paper-room1", sync="fine"), 2, 60.0, capture=cap, truth=truth)
+    true_s = {
+        (r["node"], r["index"]): r["t_true"]
+        for r in map(json.loads, truth.getvalue().splitlines())
+        if r["type"] == "keyframe"
+    }
+    p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
+    rx, tx = X.FrameDecoder(2), X.FrameDecoder(2)
+    events = []
+    for rec in read_capture(cap_path).records:
+        t = rec.mono_ns / 1e9
+        events += p.tick(t)
+        if rec.direction == "rx":
+            for f in rx.feed(rec.data):
+                events += p.feed_received(t, f)
+        else:
+            for f in tx.feed(rec.data):
+                events += p.feed_sent(t, f)
+    events += p.finish()
+    errors = [
+        abs(v.t_est - true_s[(v.node_id, v.index)]) * 1000.0
+        for e in events
+        # from the fourth sync period on, when the clock models have their first four pairs
+        if isinstance(e, GroupClosed) and e.group.instant >= 20.0
+        for v in e.group.views
+    ]
+    assert len(errors) >= 100
+    assert statistics.fmean(errors) <= 1.0
+    assert max(errors) <= 5.0
