@@ -181,7 +181,7 @@ def test_same_seed_gives_the_same_bytes(tmp_path: Path, firmware_elf: Path, harn
 
 def test_emulate_on_the_pty_runs_the_firmware(firmware_elf: Path, harness: Path) -> None:
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    emulate = ["emulate", "--duration", "4", "--seed", "2", "--firmware", str(firmware_elf)]
+    emulate = ["emulate", "--duration", "6", "--seed", "2", "--firmware", str(firmware_elf)]
     proc = subprocess.Popen(
         [sys.executable, "-m", "gateway.cli", *emulate, "--firmware-nodes", "2"],
         stdout=subprocess.PIPE,
