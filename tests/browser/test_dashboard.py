@@ -82,8 +82,12 @@ def test_dashboard_shows_the_nodes_and_draws_live_poses(
       return JSON.stringify(got) === JSON.stringify(want) ? got : null;"""
     shown = wait_for(lambda: chrome.execute_script(snapshot), "the robots table to match")
     robots = [int(r[0]) for r in shown]
-    rest = {p["robot"] for p in get_json(gateway.base + "/api/v1/robots")}
-    assert set(robots) == rest and robots
+    assert robots
+    # REST serves what the service has committed (every 0.5 s): the same robots, soon.
+    wait_for(
+        lambda: {p["robot"] for p in get_json(gateway.base + "/api/v1/robots")} == set(robots),
+        "REST to list the same robots",
+    )
 
     # The canvas has each robot's dot in its colour and the four node squares (8 x 8 px,
     # 7 x 7 of them exactly the colour at a fractional position).

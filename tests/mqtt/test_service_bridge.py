@@ -219,20 +219,28 @@ def test_poses_of_the_emulated_room_reach_the_broker_as_the_websocket_sends_them
                     event = json.loads(text)
                     if event["type"] == "pose":
                         ws_poses[event["robot"], event["index"]] = text
-            mqtt_poses: dict[tuple[int, int], bytes] = {}
+            # (A key frame's pose may come again when a late view revises its group.)
+            mqtt_poses: dict[tuple[int, int], list[bytes]] = {}
             while not ws_poses.keys() <= mqtt_poses.keys():
                 msg = sub.next(timeout=15)
                 pose = json.loads(msg.payload)
                 assert msg.topic == f"room/one/robots/{pose['robot']}/pose"
-                mqtt_poses[pose["robot"], pose["index"]] = msg.payload
-            rest = {
-                robot: httpx.get(f"{live.base}/api/v1/robots/{robot}/poses").json()
-                for robot in {r for r, _ in mqtt_poses}
-            }
+                mqtt_poses.setdefault((pose["robot"], pose["index"]), []).append(msg.payload)
+
+            # REST reads what the service has committed (every 0.5 s): wait for it.
+            def stored_poses() -> dict[tuple[int, int], list[object]]:
+                out: dict[tuple[int, int], list[object]] = {}
+                for robot in {r for r, _ in mqtt_poses}:
+                    for p in httpx.get(f"{live.base}/api/v1/robots/{robot}/poses").json():
+                        out.setdefault((p["robot"], p["index"]), []).append(p)
+                return out
+
+            wait_until(lambda: mqtt_poses.keys() <= stored_poses().keys(), "REST to keep them")
+            stored = stored_poses()
     finally:
         emu.close()
     # Byte for byte the WebSocket's messages; and as REST keeps them (stored before sent).
     for key, text in ws_poses.items():
-        assert mqtt_poses[key] == text.encode("utf-8")
-    stored = {(p["robot"], p["index"]): p for poses in rest.values() for p in poses}
-    assert {k: json.loads(v) for k, v in mqtt_poses.items()} == {k: stored[k] for k in mqtt_poses}
+        assert text.encode("utf-8") in mqtt_poses[key]
+    for key, payloads in mqtt_poses.items():
+        assert all(json.loads(payload) in stored[key] for payload in payloads)
