@@ -29,7 +29,7 @@ import pytest
 import serial
 
 from gateway import cli
-from gateway.emulator.engine import FirmwareSpec, firmware_in_the_loop
+from gateway.emulator.engine import Emulator, FirmwareSpec, firmware_in_the_loop
 from gateway.emulator.fast import run_fast
 from gateway.emulator.firmware_node import FirmwareCamera, FirmwareError, FirmwareNode
 from gateway.emulator.scenarios import build, scenario
@@ -279,3 +279,52 @@ def test_firmware_in_the_loop_closes_every_harness_it_started(
         (fc,) = [rt.firmware for rt in emu.firmware_nodes]
         assert fc is not None and fc.fw._proc.poll() is None
     assert built == [emu] and fc.fw._proc.poll() == 0
+
+
+class _Records:
+    """What run_fast needs of a capture: (direction, bytes, time) in memory."""
+
+    def __init__(self) -> None:
+        self.records: list[tuple[str, bytes, int]] = []
+
+    def write(
+        self, direction: str, data: bytes, mono_ns: int | None = None, wall_ns: int | None = None
+    ) -> None:
+        assert mono_ns is not None
+        self.records.append((direction, bytes(data), mono_ns // 1000))
+
+
+def test_output_does_not_depend_on_how_the_run_is_chunked(
+    firmware_elf: Path, harness: Path
+) -> None:
+    # The pty advances the emulator to wall-clock instants, --fast in 50 ms steps (and to the
+    # beacon rounds): given the same writes at the same times, the bytes must be the same.
+    params = scenario("paper-room1", sync="fine", sync_period_s=2.0)
+    spec = FirmwareSpec(firmware_elf, frozenset({1, 2}), harness)
+    fast = _Records()
+    with firmware_in_the_loop(spec):
+        run_fast(params, 4, 3.0, capture=fast)
+    writes = [(t, data) for d, data, t in fast.records if d == "tx"]
+    want = b"".join(data for d, data, _ in fast.records if d == "rx")
+    senders = {
+        f.src64 - NODE64_BASE
+        for f in X.FrameDecoder(2).feed(want)
+        if isinstance(f, X.ReceivePacket)
+    }
+    assert writes and {1, 2} <= senders
+
+    rng = random.Random(11)
+    got = bytearray()
+    emu = Emulator(params, seed=4, firmware=spec)
+    try:
+        t = 0
+        while t < 3_000_000:
+            t = min(3_000_000, t + rng.choice((1, 37, 600, 1_900, 7_000, 33_000)))
+            if writes and writes[0][0] <= t:
+                t = writes[0][0]
+            got += emu.advance(t)
+            while writes and writes[0][0] == t:
+                emu.write(writes.pop(0)[1], t)
+    finally:
+        emu.close()
+    assert bytes(got) == want
