@@ -90,7 +90,7 @@ class TimesyncConfig:
     # in 0..3 ms). Neither end can see it; unmodelled, every estimate is this much early.
     node_rx_ms: float = 1.5
     fit_pairs: int = 8  # FTSP keeps 8 pairs
-    outlier_ms: float = 2.0  # a pair further than this (and 4 MADs) from the line is dropped
+    outlier_ms: float = 2.0  # a pair further than this (and 5 residual RMS) from the line goes
     reset_ms: float = 50.0  # a pair this far off the model restarts it (SPEC.md 5.2 step 2)
     rtt_samples: int = 16
     beacons_kept: int = 2048  # beacon records (node, seq) kept for reconstruction
