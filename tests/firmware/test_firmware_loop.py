@@ -303,7 +303,7 @@ def test_output_does_not_depend_on_how_the_run_is_chunked(
     spec = FirmwareSpec(firmware_elf, frozenset({1, 2}), harness)
     fast = _Records()
     with firmware_in_the_loop(spec):
-        run_fast(params, 4, 3.0, capture=fast)
+        run_fast(params, 7, 4.0, capture=fast)
     writes = [(t, data) for d, data, t in fast.records if d == "tx"]
     want = b"".join(data for d, data, _ in fast.records if d == "rx")
     senders = {
@@ -311,15 +311,15 @@ def test_output_does_not_depend_on_how_the_run_is_chunked(
         for f in X.FrameDecoder(2).feed(want)
         if isinstance(f, X.ReceivePacket)
     }
-    assert writes and {1, 2} <= senders
+    assert len(writes) == 2 and {1, 2} <= senders
 
     rng = random.Random(11)
     got = bytearray()
-    emu = Emulator(params, seed=4, firmware=spec)
+    emu = Emulator(params, seed=7, firmware=spec)
     try:
         t = 0
-        while t < 3_000_000:
-            t = min(3_000_000, t + rng.choice((1, 37, 600, 1_900, 7_000, 33_000)))
+        while t < 4_000_000:
+            t = min(4_000_000, t + rng.choice((1, 37, 600, 1_900, 7_000, 33_000)))
             if writes and writes[0][0] <= t:
                 t = writes[0][0]
             got += emu.advance(t)
