@@ -118,7 +118,8 @@ class MqttBridge:
             "broker": f"{self.settings.host}:{self.settings.port}",
             "connected": self.connected,
             **self.counters,
-            "queued": len(self._stream) + len(self._state),
+            "queued": len(self._stream),
+            "state_pending": len(self._state) + self._status_pending,
             "inflight": len(self._inflight),
             "last_error": self.last_error,
         }

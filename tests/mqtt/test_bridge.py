@@ -56,7 +56,11 @@ def connected(b: BridgeThread, connects: int = 1) -> Callable[[], bool]:
 
 
 def drained(b: BridgeThread) -> Callable[[], bool]:
-    return lambda: (s := b.stats())["connected"] and s["queued"] == 0 and s["inflight"] == 0
+    def done() -> bool:
+        s = b.stats()
+        return s["connected"] and s["queued"] == s["state_pending"] == s["inflight"] == 0
+
+    return done
 
 
 def test_events_reach_their_topics_with_the_websocket_payloads(
@@ -222,8 +226,12 @@ def test_a_frozen_broker_makes_the_bridge_drop_the_oldest_and_count_them(
         wait_until(drained(b), "the first snapshot to be sent")
         broker.pause()
         try:
-            for k in range(40):
+            for k in range(5):  # one by one, each in flight before the next comes
                 b.call(rt.publish, pose_record(1, k))
+                wait_until(lambda k=k: b.stats()["inflight"] == k + 1, f"pose {k} in flight")
+            for k in range(5, 40):
+                b.call(rt.publish, pose_record(1, k))
+            wait_until(lambda: b.stats()["dropped_oldest"] == 25, "25 dropped")
             stats = b.stats()
             assert (stats["inflight"], stats["queued"], stats["dropped_oldest"]) == (5, 10, 25)
             assert b.call(lambda: "the loop answers") == "the loop answers"
@@ -247,7 +255,7 @@ def test_starts_without_a_broker_and_connects_when_one_appears(
             wait_until(lambda: b.stats()["connect_failures"] >= 2, "two failed attempts")
             b.call(rt.publish, pose_record(4, 1))
             assert b.stats()["connected"] is False
-            assert b.stats()["queued"] == 2  # the health record and the pose
+            assert (b.stats()["queued"], b.stats()["state_pending"]) == (1, 1)  # pose, health
             broker.start()
             sub = subscribe("gw8/robots/#")
             wait_until(connected(b), "the bridge to connect to the new broker")
