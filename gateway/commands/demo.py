@@ -22,7 +22,6 @@ import argparse
 import bisect
 import json
 import math
-import os
 import subprocess
 import sys
 import tempfile
@@ -132,6 +131,7 @@ class Truth:
     """Robot positions the emulator wrote (`--truth`), by robot, in simulated seconds."""
 
     def __init__(self, path: Path) -> None:
+        self.path = path
         self.times: dict[int, list[float]] = {}
         self.positions: dict[int, list[list[float]]] = {}
         if not path.exists():
@@ -279,5 +279,8 @@ def _summary(service: Any, poses: list[dict[str, Any]], truth: Truth, offset: fl
         )
     elif c["poses"] == 0:
         print("  no poses: no group had two calibrated views (see the log above)")
-    db = service.settings.database
-    print(f"  results kept in {db} ({os.path.getsize(db)} bytes)")
+    store = service.store
+    print(
+        f"  results kept in {service.settings.database} ({store.count('poses')} poses, "
+        f"{store.count('groups')} groups); truth in {truth.path}"
+    )

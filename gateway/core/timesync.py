@@ -406,9 +406,14 @@ class TimeSync:
         return out
 
     def beacon_now(self, now_s: float, node_id: int, src64: int, src16: int) -> TransmitRequest:
-        """An immediate beacon of the current round (a node that just joined)."""
-        if self._seq == 0:
-            self._seq = 1
+        """An immediate beacon for a node that just joined, with a sequence number of its own.
+
+        A report names its beacon by sequence number only, so no node may ever get two
+        different beacons with the same number: a node that joins twice in one round (its boot
+        NodeStatus, then its first report) would otherwise report a receipt time that the
+        gateway pairs with the wrong send time, off by the time between the two beacons.
+        """
+        self._seq = self._seq % 0xFFFF + 1
         return self._beacon_frame(now_s * 1000.0, node_id, src64, src16, {node_id: 0})
 
     def _beacon_frame(
