@@ -106,7 +106,7 @@ def firmware_in_the_loop(spec: FirmwareSpec) -> Iterator[list[Emulator]]:
     """Inside, an Emulator built without `firmware=` runs `spec`; all are closed on exit.
 
     For callers that build their Emulator themselves and have no `firmware` argument to pass
-    on (fast.run_fast); yields the list of the emulators built inside.
+    on: fast.run_fast, until it takes one. Yields the list of the emulators built inside.
     """
     built: list[Emulator] = []
     token = _ambient_firmware.set((spec, built))
