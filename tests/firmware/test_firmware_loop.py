@@ -131,8 +131,11 @@ def test_every_frame_the_firmware_nodes_sent_decodes(firmware_run: Run) -> None:
     for node_id, rs in reports.items():
         # One report a second from about 1 s after boot, less what the bursty links lose.
         assert len(rs) >= SIM_S // 2, (node_id, len(rs))
-        seqs = [r.seq for r in rs]
-        assert seqs == sorted(set(seqs)), seqs
+        by_seq: dict[int, M.DetectionReport] = {}
+        for r in rs:  # a lost ACK delivers a report twice: then the same report
+            assert by_seq.setdefault(r.seq, r) == r
+        by_time = sorted(by_seq.values(), key=lambda r: r.key_frames[0].time_ms)
+        assert [r.seq for r in by_time] == sorted(by_seq), "seq must count the periods up"
         assert any(r.flags & L.DR_FLAG_FINE for r in rs)
     # The boot NodeStatus goes out right after the join, often into the links' first burst.
     assert statuses
