@@ -124,6 +124,7 @@ class Subscriber:
     def __init__(self, broker: Broker, topic: str, client_id: str = "", clean: bool = True):
         self.messages: queue.Queue[mqtt.MQTTMessage] = queue.Queue()
         self.seen: list[mqtt.MQTTMessage] = []
+        self._backlog: list[mqtt.MQTTMessage] = []
         self.subscribed = False
         self.client = mqtt.Client(
             CallbackAPIVersion.VERSION2, client_id=client_id, clean_session=clean
@@ -140,7 +141,11 @@ class Subscriber:
         self.subscribed = True
 
     def next(self, topic: str | None = None, timeout: float = WAIT_S) -> mqtt.MQTTMessage:
-        """The next message (on `topic`, skipping others), or fail after `timeout`."""
+        """The next message not yet returned (on `topic`: messages on other topics stay
+        for later calls), or fail after `timeout`."""
+        for i, msg in enumerate(self._backlog):
+            if topic is None or msg.topic == topic:
+                return self._backlog.pop(i)
         end = time.monotonic() + timeout
         while True:
             try:
@@ -150,6 +155,17 @@ class Subscriber:
             self.seen.append(msg)
             if topic is None or msg.topic == topic:
                 return msg
+            self._backlog.append(msg)
+
+    def received(self) -> list[mqtt.MQTTMessage]:
+        """Every message received so far, returned by next() or not."""
+        while True:
+            try:
+                msg = self.messages.get_nowait()
+            except queue.Empty:
+                return list(self.seen)
+            self.seen.append(msg)
+            self._backlog.append(msg)
 
     def close(self) -> None:
         with contextlib.suppress(Exception):

@@ -104,7 +104,7 @@ def test_events_reach_their_topics_with_the_websocket_payloads(
         }
         stats = b.stats()
     # Groups are off by default: nothing was sent for the group event.
-    assert not [m for m in live.seen if "/group" in m.topic]
+    assert not [m for m in live.received() if "/group" in m.topic]
     assert stats["published"] >= 13 and stats["dropped_oldest"] == 0
     assert stats["bad_events"] == 0 and stats["publish_errors"] == 0
 
@@ -244,11 +244,14 @@ def test_a_frozen_broker_makes_the_bridge_drop_the_oldest_and_count_them(
     assert stats["dropped_oldest"] == 25
 
 
-def test_starts_without_a_broker_and_connects_when_one_appears(
-    tmp_path: Path, subscribe: Callable[..., Subscriber]
-) -> None:
-    broker = Broker(tmp_path / "late", port=free_port())
+def test_starts_without_a_broker_and_connects_when_one_appears(tmp_path: Path) -> None:
+    # The subscriber's session is made first and kept by a persistent broker, so the pose
+    # that waited in the bridge waits for the subscriber there, whoever connects first.
+    broker = Broker(tmp_path / "late", persistence=True)
     broker.workdir.mkdir()
+    broker.start()
+    Subscriber(broker, "gw8/robots/#", client_id="gw8-sub", clean=False).close()
+    broker.stop()
     rt = RecordRuntime()
     try:
         with BridgeThread(settings(broker, "gw8"), rt) as b:
@@ -257,13 +260,17 @@ def test_starts_without_a_broker_and_connects_when_one_appears(
             assert b.stats()["connected"] is False
             assert (b.stats()["queued"], b.stats()["state_pending"]) == (1, 1)  # pose, health
             broker.start()
-            sub = subscribe("gw8/robots/#")
             wait_until(connected(b), "the bridge to connect to the new broker")
             wait_until(drained(b), "the waiting pose to be sent")
             assert b.stats()["published"] == 3  # online, health, the pose
+        sub = Subscriber(broker, "gw8/robots/#", client_id="gw8-sub", clean=False)
+        try:
+            msg = sub.next()
+        finally:
+            sub.close()
     finally:
         broker.stop()
-    assert sub.seen == [] or sub.seen[0].topic == "gw8/robots/4/pose"
+    assert (msg.topic, msg.payload) == ("gw8/robots/4/pose", encode_event(pose_record(4, 1)))
 
 
 def test_bad_events_are_counted_and_skipped(
