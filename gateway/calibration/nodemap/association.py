@@ -2,7 +2,8 @@
 
 `associate_thesis` is the thesis' algorithm: centroids aligned, rotation searched in 1-degree
 steps, the reflected ID map tried too, the smaller sum of squared closest-pair distances wins
-(pre-registration), then ICP (rotation + translation on closest pairs) refines it.
+(pre-registration), then ICP (rotation + translation on closest pairs) refines it. Both maps
+are compared over the disc they both cover (see the function).
 
 `associate_anchored` is ours: the node itself is at the origin of its vision map and is a known
 member of its ID map, so the maps are registered about that fixed point instead of the
@@ -99,25 +100,44 @@ def _icp(
 def associate_thesis(
     id_xy: FloatArray, vis: FloatArray, self_index: int = 0, unit: float = 1.0
 ) -> IntArray:
-    """Thesis 3.1.3: id_xy (M, 2) ID map, vis (K, 2) vision map -> (K,) ID-map indices or -1."""
+    """Thesis 3.1.3: id_xy (M, 2) ID map, vis (K, 2) vision map -> (K,) ID-map indices or -1.
+
+    Step 1 aligns the centroids of the two maps, so both must cover the same area: the thesis
+    leaves implicit which points enter the centroid. We use the disc both maps cover, radius
+    the smaller of the farthest blob and the farthest ID-map member from the node, and count
+    the node itself in both (it is the centre of its own omnidirectional image). Comparing the
+    whole 2-hop ID map (radius up to 2 x 1.95 r) with a 3.1 r vision map, or a 4.1 r vision
+    map with the 2-hop ID map, shifts the centroids by about half a spacing, enough for a
+    rotated grid to fit better than the right pose. The registration found on the disc then
+    gives IDs to all blobs (see below).
+    """
     if vis.shape[0] == 0 or id_xy.shape[0] < 2:
         return np.full(vis.shape[0], -1, dtype=np.int64)
-    # The ID map covers the 2-hop neighbourhood, the vision map only the vision range: compare
-    # the part of the ID map the camera could see (the thesis leaves this implicit).
-    reach = float(np.linalg.norm(vis, axis=1).max()) + 0.5 * unit
-    near = np.flatnonzero(np.linalg.norm(id_xy - id_xy[self_index], axis=1) <= reach)
-    id_xy = id_xy[near]
-    self_index = int(np.flatnonzero(near == self_index)[0])
-    centred = id_xy - id_xy.mean(axis=0) + vis.mean(axis=0)
-    c = vis.mean(axis=0)
-    moved = (centred - c)[None, :, :] @ _ROT_1DEG.transpose(0, 2, 1) + c  # (R, M, 2)
-    d2 = ((vis[None, :, None, :] - moved[:, None, :, :]) ** 2).sum(axis=3)  # (R, K, M)
+    id_dist = np.linalg.norm(id_xy - id_xy[self_index], axis=1)
+    vis_dist = np.linalg.norm(vis, axis=1)
+    reach = min(float(vis_dist.max()), float(id_dist.max()))
+    near = np.flatnonzero(id_dist <= reach)
+    shown = vis_dist <= reach
+    if len(near) < 2 or not shown.any():
+        return np.full(vis.shape[0], -1, dtype=np.int64)
+    sub = id_xy[near]
+    pts = np.vstack([np.zeros((1, 2)), vis[shown]])  # the node itself at the origin
+    # Step 1: centroids overlapped, rotation in 1-degree steps, then the reflected ID map
+    # (x -> -x) in 1-degree steps; the smaller sum of squared closest-pair distances wins.
+    c = pts.mean(axis=0)
+    moved = (sub - sub.mean(axis=0))[None, :, :] @ _ROT_1DEG.transpose(0, 2, 1) + c  # (R, M, 2)
+    d2 = ((pts[None, :, None, :] - moved[:, None, :, :]) ** 2).sum(axis=3)  # (R, K+1, M)
     cost = d2.min(axis=2).sum(axis=1)
     best = moved[int(np.argmin(cost))]
-    refined = _icp(best, vis, iterations=30, gate=np.inf)
-    d, nn = cKDTree(refined).query(vis)
-    out = _unique_assignment(d, nn.astype(np.int64), np.inf, self_index)
-    return np.where(out >= 0, near[np.maximum(out, 0)], -1).astype(np.int64)
+    # Step 2: ICP (rotation and translation on closest pairs).
+    refined = _icp(best, pts, iterations=30, gate=np.inf)
+    # The IDs: closest pairs between every blob and the whole ID map moved by the same
+    # transform, so a blob at the rim whose member fell just outside the disc still finds it.
+    # A blob farther than half a spacing from every member is none of them (the thesis leaves
+    # unmatched blobs implicit): it stays unassociated instead of taking a neighbour's ID.
+    t = fit_transform(sub, refined, scale=False, reflection=True)
+    d, nn = cKDTree(t.apply(id_xy)).query(vis)
+    return _unique_assignment(d, nn.astype(np.int64), 0.5 * unit, self_index)
 
 
 def associate_anchored(

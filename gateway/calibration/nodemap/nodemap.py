@@ -100,6 +100,29 @@ def estimate_unit(meas: Measurements, graph: RangeGraph) -> float:
     return float(np.median(mins))
 
 
+def build_local_map(
+    meas: Measurements,
+    graph: RangeGraph,
+    k: int,
+    associate: Associate,
+    unit: float,
+    *,
+    refine: bool,
+) -> LocalMap | None:
+    """ID map + vision map + association of node k (thesis 3.1): its local map (node first, at
+    the origin, heading along +x, the vision map's metric coordinates) or None when it saw or
+    heard nothing usable."""
+    vis = vision_map(meas.vision[k])
+    if vis.shape[0] == 0 or graph.neighbours(k).shape[0] == 0:
+        return None
+    idm = build_id_map(graph, k, refine=refine)
+    assoc = associate(idm.xy, vis, 0, unit)
+    hit = assoc >= 0
+    ids = np.concatenate([[k], idm.members[assoc[hit]]]).astype(np.int64)
+    xy = np.vstack([np.zeros((1, 2)), vis[hit]])
+    return LocalMap(ids=ids, xy=xy)
+
+
 def build_local_maps(
     meas: Measurements,
     graph: RangeGraph,
@@ -108,21 +131,8 @@ def build_local_maps(
     *,
     refine: bool,
 ) -> list[LocalMap | None]:
-    """ID map + vision map + association for every node: its local map (node first, at the
-    origin, heading along +x) or None when it saw or heard nothing usable."""
-    maps: list[LocalMap | None] = []
-    for k in range(meas.n):
-        vis = vision_map(meas.vision[k])
-        if vis.shape[0] == 0 or graph.neighbours(k).shape[0] == 0:
-            maps.append(None)
-            continue
-        idm = build_id_map(graph, k, refine=refine)
-        assoc = associate(idm.xy, vis, 0, unit)
-        hit = assoc >= 0
-        ids = np.concatenate([[k], idm.members[assoc[hit]]]).astype(np.int64)
-        xy = np.vstack([np.zeros((1, 2)), vis[hit]])
-        maps.append(LocalMap(ids=ids, xy=xy))
-    return maps
+    """build_local_map for every node."""
+    return [build_local_map(meas, graph, k, associate, unit, refine=refine) for k in range(meas.n)]
 
 
 def range_residuals(meas: Measurements, positions: FloatArray) -> FloatArray:

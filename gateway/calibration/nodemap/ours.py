@@ -1,13 +1,17 @@
 """Our node map: the thesis' pipeline, then what it leaves on the table.
 
-1. Local maps: ID map with SMACOF refinement against the measured ranges; association about
-   the node itself (it is the origin of its own vision map), robust 5-degree search, gated ICP.
-   Local map coordinates are the vision map's metric positions, not the distorted MDS ones.
+1. Local maps on request (thesis 2.2 step 5: the merge "requests the local map from the node
+   selected"), so only the maps the merge uses are built, not one per node: ID map with SMACOF
+   refinement against the measured ranges; association about the node itself (it is the
+   origin of its own vision map), robust 5-degree search, gated ICP. Local map coordinates are
+   the vision map's metric positions, not the distorted MDS ones.
 2. Validation against independent measurements: every range measured between two members of a
    local map must match their distance in it; contradicting IDs are pruned (validation.py).
-3. Merging as in the thesis but with rigid transforms (vision maps are metric and not mirrored)
-   fitted robustly, heap-driven so the merge is O(N log N) (merge.py). A merged node's heading
-   is the rotation of its transform.
+3. Growing (thesis 3.3 with rigid transforms: vision maps are metric and never mirrored):
+   the next map requested is that of the placed node with the most unplaced nodes within two
+   radio hops (lazy max-heap), fitted robustly on its placed IDs (gate 0.3 r, >= 3 inliers and
+   at least half of the common IDs); its unplaced IDs are added and its heading is the
+   rotation of its transform.
 4. Recovery: nodes left out are placed by multilateration from placed radio neighbours; a
    node's heading, when not known from merging, comes from registering its vision map to the
    global map about its position (1-degree vote over range-compatible pairs, then a circular
@@ -15,32 +19,37 @@
 5. Global least squares over all positions and headings: every range (sigma = range_sigma * d),
    every vision observation re-associated to the current map (2D, sigma = vision_sigma * rho),
    compass readings when given (sigma = compass_sigma); soft-L1 loss against wrong
-   associations; analytic sparse Jacobian, scipy.optimize.least_squares(trf, lsmr). Three rounds
-   of re-association and adjustment; vision that matched nothing before can match a recovered
-   node in the next round.
+   associations by iteratively reweighted Gauss-Newton (Levenberg-Marquardt damping), each
+   step solved by Jacobi-preconditioned conjugate gradients on the sparse normal equations.
+   Three rounds of re-association and adjustment; vision that matched nothing before can
+   match a recovered node in the next round.
 6. Anchors (>= 3) move the result into the world frame.
 
-Cost: steps 1-2 are per node on neighbourhood-sized matrices, 3 is O(N log N), 4-5 use a k-d
-tree and a sparse problem with O(N) unknowns and residuals: linear in N at fixed density.
+Cost: each local map is O(1) work on neighbourhood-sized matrices and about one node in ten
+asks for one; growing is O(N log N) with the heap; recovery and the adjustment use a k-d tree
+and sparse matrices with O(N) unknowns and residuals. The conjugate-gradient solves grow
+faster than N (the long-wave bending the growth leaves needs more iterations on a wider map),
+about N^1.5, and dominate at 10,000 nodes.
 """
 
 from __future__ import annotations
 
+import heapq
 import math
 
 import numpy as np
 import numpy.typing as npt
-from scipy.optimize import least_squares
-from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse import coo_matrix, csr_matrix, diags
+from scipy.sparse.linalg import cg
 from scipy.spatial import cKDTree
 
 from gateway.calibration.nodemap.association import associate_anchored
 from gateway.calibration.nodemap.idmap import RangeGraph
 from gateway.calibration.nodemap.measurements import Measurements
-from gateway.calibration.nodemap.merge import LocalMap, choose_base, merge_maps
+from gateway.calibration.nodemap.merge import LocalMap, fit_transform
 from gateway.calibration.nodemap.nodemap import (
     NodeMap,
-    build_local_maps,
+    build_local_map,
     estimate_unit,
     range_residuals,
     to_world,
@@ -141,6 +150,73 @@ def fill_headings(
     return head
 
 
+def place_by_vision(
+    meas: Measurements, graph: RangeGraph, pos: FloatArray, head: FloatArray, unit: float
+) -> FloatArray:
+    """Place nodes that multilateration cannot (fewer than three placed radio neighbours, as
+    at a sparse border) where the blobs that oriented nodes see but the map does not explain
+    meet their ranges.
+
+    A free blob is an observation (visionmap.py relation) landing farther than 0.35 r from
+    every placed node. An unplaced node with at least one placed radio neighbour goes to the
+    mean of the free blobs, from at least two observers, within 0.3 r of a free blob that fits
+    all its placed ranges d within 0.15 r + 5 % d; the best fit wins. pos is not modified.
+    """
+    pos = pos.copy()
+    placed = _placed(pos)
+    oriented = placed & np.isfinite(head)
+    todo = [u for u in np.flatnonzero(~placed) if placed[graph.neighbours(int(u))].any()]
+    if not todo or not oriented.any():
+        return pos
+    obs = [(k, vision_map(meas.vision[k])) for k in np.flatnonzero(oriented)]
+    obs = [(k, v) for k, v in obs if v.shape[0]]
+    if not obs:
+        return pos
+    oi = np.concatenate([np.full(v.shape[0], k, dtype=np.int64) for k, v in obs])
+    ov = np.vstack([v for _, v in obs])
+    c, s = np.cos(head[oi]), np.sin(head[oi])
+    q = pos[oi] + np.column_stack([c * ov[:, 0] - s * ov[:, 1], s * ov[:, 0] + c * ov[:, 1]])
+    d, _ = cKDTree(pos[placed]).query(q)
+    free = d > 0.35 * unit
+    q, oi = q[free], oi[free]
+    if len(q) == 0:
+        return pos
+    tree = cKDTree(q)
+    used = np.zeros(len(q), dtype=bool)
+    w = graph.weights
+    for u in todo:
+        nb = w.indices[w.indptr[u] : w.indptr[u + 1]]
+        dist = w.data[w.indptr[u] : w.indptr[u + 1]]
+        ok = placed[nb]
+        nb, dist = nb[ok], dist[ok]
+        cand = np.unique(
+            np.concatenate(
+                [
+                    tree.query_ball_point(pos[j], r + 0.5 * unit)
+                    for j, r in zip(nb, dist, strict=True)
+                ]
+            ).astype(np.int64)
+        )
+        cand = cand[~used[cand]]
+        best, best_fit = None, math.inf
+        for ci in cand:
+            fit = np.abs(np.linalg.norm(pos[nb] - q[ci], axis=1) - dist) - (
+                0.15 * unit + 0.05 * dist
+            )
+            if fit.max() > 0.0:
+                continue
+            group = np.asarray(tree.query_ball_point(q[ci], 0.3 * unit), dtype=np.int64)
+            group = group[~used[group]]
+            if len(np.unique(oi[group])) < 2:
+                continue
+            if fit.max() < best_fit:
+                best, best_fit = group, float(fit.max())
+        if best is not None:
+            pos[u] = q[best].mean(axis=0)
+            used[best] = True
+    return pos
+
+
 def associate_vision(
     meas: Measurements, pos: FloatArray, head: FloatArray, gate: float
 ) -> tuple[IntArray, IntArray, FloatArray]:
@@ -175,6 +251,115 @@ def associate_vision(
     return oi[first], tj[first], ov[first]
 
 
+def _solve_spd(a: csr_matrix, b: FloatArray, inv_diag: FloatArray) -> FloatArray:
+    """Solve a x = b for a sparse symmetric positive definite a: conjugate gradients with a
+    Jacobi preconditioner. A sparse direct solve (SuperLU) of the 30,000-unknown system of a
+    10,000-node map takes 30-50 s; this takes a few seconds."""
+    x, _ = cg(a, b, rtol=1e-7, maxiter=20 * len(b), M=diags(inv_diag))
+    return np.asarray(x, dtype=np.float64)
+
+
+def grow_map(
+    meas: Measurements, graph: RangeGraph, unit: float, *, gate: float, min_new: int = 6
+) -> tuple[FloatArray, FloatArray, int | None]:
+    """Steps 1-3 of the module comment. Returns positions (N, 2) (NaN = unplaced), headings
+    (N,) (NaN = unknown) in the base node's frame, and the base node (None: no good map)."""
+    n = meas.n
+    w = graph.weights
+    pos = np.full((n, 2), np.nan)
+    head = np.full(n, np.nan)
+    placed = np.zeros(n, dtype=bool)
+    tried = np.zeros(n, dtype=bool)
+
+    def local(k: int) -> LocalMap | None:
+        tried[k] = True
+        raw = build_local_map(meas, graph, k, associate_anchored, unit, refine=True)
+        if raw is None:
+            return None
+        kept, ok = prune_by_ranges(raw, graph, unit=unit)
+        return kept if ok else None
+
+    def two_hop(k: int) -> IntArray:
+        nb = w.indices[w.indptr[k] : w.indptr[k + 1]]
+        rows = [w.indices[w.indptr[j] : w.indptr[j + 1]] for j in nb]
+        return np.unique(np.concatenate([nb, *rows])) if len(nb) else nb.astype(np.int64)
+
+    # Base (thesis 2.2 steps 2-3): the lowest index with a good map, else the next one found
+    # breadth first through radio neighbours.
+    base: int | None = None
+    base_map: LocalMap | None = None
+    seen = np.zeros(n, dtype=bool)
+    for start in range(n):
+        if seen[start] or base is not None:
+            continue
+        queue = [start]
+        seen[start] = True
+        while queue and base is None:
+            k = queue.pop(0)
+            base_map = local(k)
+            if base_map is not None:
+                base = k
+                break
+            for j in graph.neighbours(k):
+                if not seen[j]:
+                    seen[j] = True
+                    queue.append(int(j))
+    if base is None or base_map is None:
+        return pos, head, None
+
+    # Growth as a disc about the base: the next map requested is the placed node nearest the
+    # base with at least min_new unplaced nodes within two radio hops (then, once none is
+    # left, with at least one). Growing where the most nodes are unknown (the thesis' rule)
+    # sends out arms that meet later with the drift of their separate chains between them: a
+    # seam of wrong vision associations that no adjustment repairs (13 % of the nodes of a
+    # 10,000-node map); a disc's frontier is always tied to its recent interior.
+    heap: list[tuple[float, int]] = []  # (distance from the base, at the origin; node)
+
+    def unplaced_near(k: int) -> int:
+        return int((~placed[two_hop(k)]).sum())
+
+    def place(ids: IntArray, xy: FloatArray) -> None:
+        pos[ids] = xy
+        placed[ids] = True
+        for x in ids:
+            if not tried[x]:
+                heapq.heappush(heap, (float(np.hypot(pos[x, 0], pos[x, 1])), int(x)))
+
+    head[base] = 0.0
+    place(base_map.ids, base_map.xy)
+    deferred: list[tuple[float, int]] = []
+    for threshold in (min_new, 1):
+        if threshold == 1:
+            heap.extend(deferred)
+            heapq.heapify(heap)
+        while heap:
+            dist, k = heapq.heappop(heap)
+            if tried[k]:
+                continue
+            unknown = unplaced_near(k)
+            if unknown == 0:
+                continue
+            if unknown < threshold:
+                deferred.append((dist, k))
+                continue
+            lm = local(k)
+            if lm is None:
+                continue
+            mask = placed[lm.ids]
+            if mask.sum() < 3:
+                continue
+            src, dst = lm.xy[mask], pos[lm.ids[mask]]
+            t = fit_transform(src, dst, scale=False, reflection=False)
+            inl = np.linalg.norm(t.apply(src) - dst, axis=1) < gate
+            if inl.sum() < 3 or inl.sum() < 0.5 * len(inl):
+                continue
+            t = fit_transform(src[inl], dst[inl], scale=False, reflection=False)
+            head[k] = t.angle
+            if (~mask).any():
+                place(lm.ids[~mask], t.apply(lm.xy[~mask]))
+    return pos, head, base
+
+
 def adjust(
     meas: Measurements,
     pos: FloatArray,
@@ -186,106 +371,156 @@ def adjust(
     range_sigma: float,
     vision_sigma: float,
     compass_sigma: float,
+    f_scale: float = 3.0,
+    iterations: int = 10,
 ) -> tuple[FloatArray, FloatArray]:
-    """Global least squares over positions and headings of placed nodes (see module comment)."""
+    """Global least squares over positions and headings of placed nodes (step 5).
+
+    Unknowns: x, y of every placed node, the heading of every placed node that has vision
+    observations or a compass reading. Residuals, each divided by its sigma: ranges
+    |p_a - p_b| - d; vision p_j - p_i - R(h_i) v (observer i, target j, v in i's frame, the
+    relation of visionmap.py); compass wrap(h - c); the gauge (base x, y, and its heading
+    without a compass). Loss soft-L1 with scale f_scale (in sigmas), by reweighting.
+    """
     placed = _placed(pos)
     idx = np.flatnonzero(placed)
     n = len(idx)
     col = np.full(meas.n, -1, dtype=np.int64)
     col[idx] = np.arange(n)
+    oi, tj, ov = vis
+    has_c = np.isfinite(meas.compass) & placed
+    oriented = np.zeros(meas.n, dtype=bool)
+    oriented[oi] = True
+    oriented |= has_c
+    hidx = np.flatnonzero(oriented)
+    hcol = np.full(meas.n, -1, dtype=np.int64)
+    hcol[hidx] = 2 * n + np.arange(len(hidx))
+    nx = 2 * n + len(hidx)
+
     a, b = meas.edges[:, 0], meas.edges[:, 1]
     ok = placed[a] & placed[b]
     ra, rb, rd = col[a[ok]], col[b[ok]], meas.dist[ok]
     rs = range_sigma * rd + 0.005 * unit
-    oi, tj, ov = vis
-    vi, vj = col[oi], col[tj]
+    vi, vj, vh = col[oi], col[tj], hcol[oi]
     vs = vision_sigma * np.linalg.norm(ov, axis=1) + 0.01 * unit
-    has_c = np.isfinite(meas.compass) & placed
-    ci = col[np.flatnonzero(has_c)]
-    cval = meas.compass[has_c]
+    cidx = np.flatnonzero(has_c)
+    ch, cval = hcol[cidx], meas.compass[cidx]
     g = int(col[gauge])
-    gauge_heading = not has_c.any()
-    nr, nv, nc = len(ra), len(vi), len(ci)
+    gauge_heading = not has_c.any() and hcol[gauge] >= 0
+    nr, nv, nc = len(ra), len(vi), len(ch)
+    gcols = [g, n + g] + ([int(hcol[gauge])] if gauge_heading else [])
+    ng = len(gcols)
+    gsig = 1e-3 * unit
 
-    h0 = np.where(np.isfinite(head[idx]), head[idx], 0.0)
-    x0 = np.concatenate([pos[idx, 0], pos[idx, 1], h0])
-    anchor = x0[[g, n + g, 2 * n + g]].copy()
+    x = np.concatenate([pos[idx, 0], pos[idx, 1], np.nan_to_num(head[hidx])])
+    anchor = x[gcols].copy()
 
-    # Fixed sparsity structure; the values are filled per call.
-    rows = [
-        np.repeat(np.arange(nr), 4),
-        np.repeat(nr + 2 * np.arange(nv), 5) + np.tile([0, 0, 0, 0, 0], nv),
-        np.repeat(nr + 2 * np.arange(nv) + 1, 5),
-        nr + 2 * nv + np.arange(nc),
-        nr + 2 * nv + nc + np.arange(3),
-    ]
-    cols = [
-        np.column_stack([ra, n + ra, rb, n + rb]).ravel(),
-        np.column_stack([vj, vi, 2 * n + vi, n + vj, n + vi]).ravel(),  # x rows: dx_j, dx_i, dh_i
-        np.column_stack([n + vj, n + vi, 2 * n + vi, vj, vi]).ravel(),  # y rows: dy_j, dy_i, dh_i
-        2 * n + ci,
-        np.array([g, n + g, 2 * n + g]),
-    ]
-    row_all = np.concatenate(rows)
-    col_all = np.concatenate(cols)
-    m_total = nr + 2 * nv + nc + 3
+    # Sparsity structure, fixed; the values are filled per iteration.
+    rows = np.concatenate(
+        [
+            np.repeat(np.arange(nr), 4),
+            np.repeat(nr + 2 * np.arange(nv), 3),
+            np.repeat(nr + 2 * np.arange(nv) + 1, 3),
+            nr + 2 * nv + np.arange(nc),
+            nr + 2 * nv + nc + np.arange(ng),
+        ]
+    )
+    cols = np.concatenate(
+        [
+            np.column_stack([ra, n + ra, rb, n + rb]).ravel(),
+            np.column_stack([vj, vi, vh]).ravel(),
+            np.column_stack([n + vj, n + vi, vh]).ravel(),
+            ch,
+            np.array(gcols, dtype=np.int64),
+        ]
+    )
+    m_total = nr + 2 * nv + nc + ng
 
-    def split(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        return x[:n], x[n : 2 * n], x[2 * n :]
+    def residuals(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        px, py, h = x[:n], x[n : 2 * n], x[2 * n :]
+        hv = h[vh - 2 * n]
+        c, s = np.cos(hv), np.sin(hv)
+        r_range = (np.hypot(px[ra] - px[rb], py[ra] - py[rb]) - rd) / rs
+        ex = (px[vj] - px[vi] - (c * ov[:, 0] - s * ov[:, 1])) / vs
+        ey = (py[vj] - py[vi] - (s * ov[:, 0] + c * ov[:, 1])) / vs
+        r_comp = wrap_angle(h[ch - 2 * n] - cval) / compass_sigma
+        r_gauge = (x[gcols] - anchor) / gsig
+        return r_range, ex, ey, np.concatenate([r_comp, r_gauge])
 
-    def fun(x: FloatArray) -> FloatArray:
-        px, py, h = split(x)
-        dx, dy = px[ra] - px[rb], py[ra] - py[rb]
-        r_range = (np.hypot(dx, dy) - rd) / rs
-        c, s = np.cos(h[vi]), np.sin(h[vi])
-        ex = px[vj] - px[vi] - (c * ov[:, 0] - s * ov[:, 1])
-        ey = py[vj] - py[vi] - (s * ov[:, 0] + c * ov[:, 1])
-        r_vis = np.column_stack([ex / vs, ey / vs]).ravel()
-        r_comp = wrap_angle(h[ci] - cval) / compass_sigma
-        r_gauge = (x[[g, n + g, 2 * n + g]] - anchor) / (1e-3 * unit)
-        if not gauge_heading:
-            r_gauge[2] = 0.0
-        return np.concatenate([r_range, r_vis, r_comp, r_gauge])
+    def weights(
+        r_range: FloatArray, ex: FloatArray, ey: FloatArray, rest: FloatArray
+    ) -> tuple[FloatArray, float]:
+        # soft-L1: rho(z) = 2 (sqrt(1 + z) - 1), z = (r / f)^2; IRLS weight rho'(z).
+        z_r = (r_range / f_scale) ** 2
+        z_v = (ex**2 + ey**2) / f_scale**2
+        wv = 1.0 / np.sqrt(1.0 + z_v)
+        wr = 1.0 / np.sqrt(1.0 + z_r)
+        w = np.concatenate([wr, np.repeat(wv, 2), np.ones(len(rest))])
+        cost = float(
+            2.0 * (np.sqrt(1.0 + z_r) - 1.0).sum()
+            + 2.0 * (np.sqrt(1.0 + z_v) - 1.0).sum()
+            + (rest**2).sum() / f_scale**2
+        )
+        return w, cost
 
-    def jac(x: FloatArray) -> csr_matrix:
-        px, py, h = split(x)
+    def jacobian(x: FloatArray) -> csr_matrix:
+        px, py, h = x[:n], x[n : 2 * n], x[2 * n :]
         dx, dy = px[ra] - px[rb], py[ra] - py[rb]
         dist = np.maximum(np.hypot(dx, dy), 1e-12)
         ux, uy = dx / dist / rs, dy / dist / rs
-        d_range = np.column_stack([ux, uy, -ux, -uy]).ravel()
-        c, s = np.cos(h[vi]), np.sin(h[vi])
-        # d/dh of -(R(h) v): -(-s vx - c vy, c vx - s vy)
-        dhx = (s * ov[:, 0] + c * ov[:, 1]) / vs
-        dhy = (-c * ov[:, 0] + s * ov[:, 1]) / vs
+        hv = h[vh - 2 * n]
+        c, s = np.cos(hv), np.sin(hv)
         inv = 1.0 / vs
-        zero = np.zeros(nv)
-        d_vx = np.column_stack([inv, -inv, dhx, zero, zero]).ravel()
-        d_vy = np.column_stack([inv, -inv, dhy, zero, zero]).ravel()
-        d_comp = np.full(nc, 1.0 / compass_sigma)
-        d_gauge = np.full(3, 1.0 / (1e-3 * unit))
-        if not gauge_heading:
-            d_gauge[2] = 0.0
-        data = np.concatenate([d_range, d_vx, d_vy, d_comp, d_gauge])
-        return coo_matrix((data, (row_all, col_all)), shape=(m_total, 3 * n)).tocsr()
+        # d/dh of -R(h) v = -(-s vx - c vy, c vx - s vy)
+        dhx = (s * ov[:, 0] + c * ov[:, 1]) * inv
+        dhy = (-c * ov[:, 0] + s * ov[:, 1]) * inv
+        data = np.concatenate(
+            [
+                np.column_stack([ux, uy, -ux, -uy]).ravel(),
+                np.column_stack([inv, -inv, dhx]).ravel(),
+                np.column_stack([inv, -inv, dhy]).ravel(),
+                np.full(nc, 1.0 / compass_sigma),
+                np.full(ng, 1.0 / gsig),
+            ]
+        )
+        return coo_matrix((data, (rows, cols)), shape=(m_total, nx)).tocsr()
 
-    sol = least_squares(
-        fun,
-        x0,
-        jac=jac,
-        method="trf",
-        tr_solver="lsmr",
-        loss="soft_l1",
-        f_scale=3.0,
-        max_nfev=25,
-        xtol=1e-10,
-        ftol=1e-10,
-    )
-    px, py, h = split(sol.x)
+    def interleave(
+        r_range: FloatArray, ex: FloatArray, ey: FloatArray, rest: FloatArray
+    ) -> FloatArray:
+        return np.concatenate([r_range, np.column_stack([ex, ey]).ravel(), rest])
+
+    parts = residuals(x)
+    wts, cost = weights(*parts)
+    mu = 1e-6
+    for _ in range(iterations):
+        jm = jacobian(x)
+        r = interleave(*parts)
+        jw = diags(wts) @ jm
+        normal = (jm.T @ jw).tocsr()
+        grad = jw.T @ r
+        d = np.maximum(normal.diagonal(), 1e-12)
+        while True:
+            damped = normal + diags(mu * d)
+            step = _solve_spd(damped, -grad, 1.0 / ((1.0 + mu) * d))
+            x_new = x + step
+            parts_new = residuals(x_new)
+            wts_new, cost_new = weights(*parts_new)
+            if cost_new <= cost or mu > 1e6:
+                break
+            mu *= 10.0
+        if cost_new > cost:
+            break
+        x, parts, wts = x_new, parts_new, wts_new
+        improvement = cost - cost_new
+        cost = cost_new
+        mu = max(mu / 10.0, 1e-9)
+        if np.abs(step).max() < 1e-6 * unit or improvement < 1e-9 * max(cost, 1.0):
+            break
     new_pos = pos.copy()
-    new_pos[idx] = np.column_stack([px, py])
+    new_pos[idx] = np.column_stack([x[:n], x[n : 2 * n]])
     new_head = head.copy()
-    oriented = np.isfinite(head[idx])
-    new_head[idx[oriented]] = wrap_angle(h[oriented])
+    new_head[hidx] = wrap_angle(x[2 * n :])
     return new_pos, new_head
 
 
@@ -300,29 +535,17 @@ def calibrate_ours(
     """Our calibration (module comment); sigmas are relative (range, vision) or radians."""
     graph = RangeGraph.from_measurements(meas)
     unit = estimate_unit(meas, graph)
-    raw = build_local_maps(meas, graph, associate_anchored, unit, refine=True)
-    maps: list[LocalMap | None] = []
-    good = np.zeros(meas.n, dtype=bool)
-    for k, lm in enumerate(raw):
-        if lm is None:
-            maps.append(None)
-            continue
-        kept, ok = prune_by_ranges(lm, graph, unit=unit)
-        maps.append(kept)
-        good[k] = ok
-    neighbours = [graph.neighbours(k) for k in range(meas.n)]
-    base = choose_base(good, neighbours)
-    pos = np.full((meas.n, 2), np.nan)
-    head = np.full(meas.n, np.nan)
+    pos, head, base = grow_map(meas, graph, unit, gate=0.3 * unit)
     if base is None:
-        return NodeMap("relative", "ours", unit, meas.ids, pos, head, good, np.full(meas.n, np.nan))
-    merged = merge_maps(maps, good, base, scale=False, reflection=False, gate=0.3 * unit)
-    pos = merged.positions
-    for k, t in merged.transforms.items():
-        head[k] = t.angle
+        nothing = np.zeros(meas.n, dtype=bool)
+        return NodeMap(
+            "relative", "ours", unit, meas.ids, pos, head, nothing, np.full(meas.n, np.nan)
+        )
     reach = max((float(v[:, 0].max()) for v in meas.vision if v.shape[0]), default=unit) + unit
     for _ in range(rounds):
         pos = place_by_ranges(meas, graph, pos)
+        head = fill_headings(meas, pos, head, unit, reach)
+        pos = place_by_vision(meas, graph, pos, head, unit)
         head = fill_headings(meas, pos, head, unit, reach)
         vis = associate_vision(meas, pos, head, gate=0.35 * unit)
         pos, head = adjust(

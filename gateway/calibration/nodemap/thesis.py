@@ -34,22 +34,31 @@ from gateway.calibration.nodemap.nodemap import (
 from gateway.calibration.nodemap.validation import validate_procrustes
 
 
-def calibrate_thesis(meas: Measurements, *, good_mse: float = 1.0) -> NodeMap:
-    """Run the thesis' algorithm; good_mse is the validation threshold in r^2."""
+def calibrate_thesis(meas: Measurements, *, good_mse: float = 1.0, refine: bool = True) -> NodeMap:
+    """Run the thesis' algorithm; good_mse is the validation threshold in r^2, refine runs the
+    optional least-squares refinement of the ID map (thesis 3.1.2 step 4)."""
     graph = RangeGraph.from_measurements(meas)
     unit = estimate_unit(meas, graph)
-    maps = build_local_maps(meas, graph, associate_thesis, unit, refine=True)
+    maps = build_local_maps(meas, graph, associate_thesis, unit, refine=refine)
     good = validate_procrustes(maps, graph, threshold=good_mse * unit**2)
     neighbours = [graph.neighbours(k) for k in range(meas.n)]
     base = choose_base(good, neighbours)
     positions = np.full((meas.n, 2), np.nan)
     headings = np.full(meas.n, np.nan)
     if base is not None:
-        merged = merge_maps(maps, good, base, scale=True, reflection=True)
+        merged = merge_maps(maps, good, base, scale=False, reflection=True)
         positions = merged.positions
-        for k, t in merged.transforms.items():
-            if not t.reflected:
-                headings[k] = t.angle
+        rots = [t.rot for t in merged.transforms.values()]
+        # Symmetry (thesis 4.2.2): a local map merged through a reflection has a mirrored ID
+        # association (a camera image is never mirrored). When such maps outnumber the others,
+        # the base map was the mirrored one: mirror the global map back.
+        if sum(bool(np.linalg.det(r) < 0.0) for r in rots) > len(rots) / 2:
+            flip = np.diag([1.0, -1.0])
+            positions = positions @ flip.T
+            rots = [flip @ r for r in rots]
+        for k, r in zip(merged.transforms, rots, strict=True):
+            if np.linalg.det(r) > 0.0:
+                headings[k] = float(np.arctan2(r[1, 0], r[0, 0]))
     has_compass = np.isfinite(meas.compass)
     if has_compass.any():
         headings = np.where(has_compass, meas.compass, np.nan)
