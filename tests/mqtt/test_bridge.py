@@ -204,7 +204,8 @@ def test_retained_state_is_sent_again_to_a_broker_that_forgot_it(
     broker: Broker, subscribe: Callable[..., Subscriber]
 ) -> None:
     rt = runtime_with_nodes()
-    with BridgeThread(settings(broker, "gw6"), rt) as b:
+    # No periodic refresh in this test: only the snapshot taken on reconnecting can do it.
+    with BridgeThread(settings(broker, "gw6", state_interval_s=3600.0), rt) as b:
         wait_until(drained(b), "the first snapshot to be sent")
         broker.restart()  # no persistence: every retained record is gone
         wait_until(connected(b, 2), "the bridge to reconnect")
