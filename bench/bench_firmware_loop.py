@@ -21,7 +21,7 @@ import os
 import resource
 import time
 
-from gateway.emulator.engine import FirmwareSpec, firmware_in_the_loop
+from gateway.emulator.engine import FirmwareSpec
 from gateway.emulator.fast import run_fast
 from gateway.emulator.firmware_node import build_firmware, build_harness
 from gateway.emulator.scenarios import scenario
@@ -55,9 +55,8 @@ def main() -> None:
         spec = FirmwareSpec(elf, frozenset(range(1, n + 1)), harness)
         cpu0 = children_cpu_s()
         t0 = time.perf_counter()
-        with firmware_in_the_loop(spec):
-            emu = run_fast(params, args.seed, args.duration)
-            steps = sum(rt.firmware.steps for rt in emu.firmware_nodes if rt.firmware)
+        emu = run_fast(params, args.seed, args.duration, firmware=spec)
+        steps = sum(rt.firmware.steps for rt in emu.firmware_nodes if rt.firmware)
         wall = time.perf_counter() - t0
         cpu = children_cpu_s() - cpu0
         speed = args.duration / wall

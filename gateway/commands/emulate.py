@@ -101,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from gateway.emulator.beacons import calibration_observations, grid_measurements, write_json
-    from gateway.emulator.engine import Emulator, firmware_in_the_loop
+    from gateway.emulator.engine import Emulator
     from gateway.emulator.fast import WALL_EPOCH_NS, run_fast
     from gateway.emulator.firmware_node import FirmwareError
     from gateway.emulator.pty import run_pty
@@ -151,8 +151,6 @@ def run(args: argparse.Namespace) -> int:
         except OSError as exc:
             raise CommandError(f"cannot write {exc.filename}: {exc.strerror}") from None
         if args.fast:
-            if firmware is not None:  # run_fast builds its Emulator itself
-                stack.enter_context(firmware_in_the_loop(firmware))
             try:
                 run_fast(
                     params,
@@ -163,6 +161,7 @@ def run(args: argparse.Namespace) -> int:
                     ao=args.ao,
                     capture=cap,
                     truth=truth,
+                    firmware=firmware,
                 )
             except FirmwareError as exc:
                 raise CommandError(f"firmware node failed: {exc}") from None

@@ -35,8 +35,6 @@ from __future__ import annotations
 import heapq
 import random
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
-from contextvars import ContextVar
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -96,28 +94,6 @@ class FirmwareSpec:
         return [c for c in world.nodes if c.node_id in self.node_ids]
 
 
-_ambient_firmware: ContextVar[tuple[FirmwareSpec, list[Emulator]] | None] = ContextVar(
-    "wmsn_ambient_firmware", default=None
-)
-
-
-@contextmanager
-def firmware_in_the_loop(spec: FirmwareSpec) -> Iterator[list[Emulator]]:
-    """Inside, an Emulator built without `firmware=` runs `spec`; all are closed on exit.
-
-    For callers that build their Emulator themselves and have no `firmware` argument to pass
-    on: fast.run_fast, until it takes one. Yields the list of the emulators built inside.
-    """
-    built: list[Emulator] = []
-    token = _ambient_firmware.set((spec, built))
-    try:
-        yield built
-    finally:
-        _ambient_firmware.reset(token)
-        for emu in built:
-            emu.close()
-
-
 @dataclass(slots=True)
 class NodeRuntime:
     cfg: NodeConfig
@@ -147,10 +123,6 @@ class Emulator:
         truth: bool | Callable[[dict[str, Any]], None] = True,
         firmware: FirmwareSpec | None = None,
     ) -> None:
-        ambient = _ambient_firmware.get()
-        if firmware is None and ambient is not None:
-            firmware = ambient[0]
-            ambient[1].append(self)
         self.params = params
         self.seed = seed
         self.sim = Sim()

@@ -13,7 +13,7 @@ from collections import deque
 from typing import Any, Literal, Protocol
 
 from gateway.emulator.beacons import BeaconSender
-from gateway.emulator.engine import Emulator
+from gateway.emulator.engine import Emulator, FirmwareSpec
 from gateway.emulator.scenarios import ScenarioParams
 
 
@@ -47,14 +47,39 @@ def run_fast(
     ao: int = 0,
     capture: RecordSink | None = None,
     truth: TextSink | None = None,
+    firmware: FirmwareSpec | None = None,
 ) -> Emulator:
+    """Run and return the emulator; with `firmware`, its simulators are stopped at the end
+    (the returned emulator still holds the run's state and counters)."""
+
     def sink(rec: dict[str, Any]) -> None:
         assert truth is not None
         truth.write(json.dumps(rec, separators=(",", ":")) + "\n")
 
     emu = Emulator(
-        params, seed=seed, api_mode=api_mode, baud=baud, ao=ao, truth=sink if truth else False
+        params,
+        seed=seed,
+        api_mode=api_mode,
+        baud=baud,
+        ao=ao,
+        truth=sink if truth else False,
+        firmware=firmware,
     )
+    try:
+        _run(emu, params, api_mode, baud, duration_s, capture)
+    finally:
+        emu.close()
+    return emu
+
+
+def _run(
+    emu: Emulator,
+    params: ScenarioParams,
+    api_mode: int,
+    baud: int,
+    duration_s: float,
+    capture: RecordSink | None,
+) -> None:
     sender = BeaconSender(params, api_mode, baud) if params.beacons else None
     end = int(duration_s * 1e6)
     writes: deque[tuple[int, bytes]] = deque()
@@ -78,4 +103,3 @@ def run_fast(
                 capture.write("tx", wire, tw * 1000, WALL_EPOCH_NS + tw * 1000)
             emu.write(wire, tw)
         t = nxt
-    return emu

@@ -244,7 +244,7 @@ def test_raw_dump_replays_the_same_frames_as_the_capture_it_came_from(
     dump.write_bytes(b"".join(r.data for r in cap.records if r.direction == "rx"))
     code, out, err = _replay(capsys, dump, tmp_path / "g_raw.jsonl")
     assert code == 0 and err == ""
-    assert "(raw)" in out
+    assert "(raw," in out
     _, out_wcap, _ = _replay(capsys, fast_capture.path, tmp_path / "g_wcap.jsonl")
     rx_in, _, reports = _counts(out_wcap)
     assert _counts(out) == (rx_in, 0, reports)  # no tx side in a dump
@@ -266,7 +266,7 @@ def test_xctu_console_log_replays_both_directions(
             w.writerow([stamp, i, kind, " ".join(f"{b:02X}" for b in r.data)])
     code, out, err = _replay(capsys, log, tmp_path / "g_xctu.jsonl")
     assert code == 0 and err == ""
-    assert "(xctu)" in out
+    assert "(xctu," in out
     _, out_wcap, _ = _replay(capsys, fast_capture.path, tmp_path / "g_wcap.jsonl")
     assert _counts(out) == _counts(out_wcap)
     assert (tmp_path / "g_xctu.jsonl").read_text().count('"type":"group"') >= 20

@@ -29,7 +29,7 @@ import pytest
 import serial
 
 from gateway import cli
-from gateway.emulator.engine import Emulator, FirmwareSpec, firmware_in_the_loop
+from gateway.emulator.engine import Emulator, FirmwareSpec
 from gateway.emulator.fast import run_fast
 from gateway.emulator.firmware_node import FirmwareCamera, FirmwareError, FirmwareNode
 from gateway.emulator.scenarios import build, scenario
@@ -273,15 +273,11 @@ def test_the_harness_never_runs_out_of_room_for_pixy_frames(
         assert node.now_us >= 85_000
 
 
-def test_firmware_in_the_loop_closes_every_harness_it_started(
-    firmware_elf: Path, harness: Path
-) -> None:
+def test_a_fast_run_stops_every_harness_it_started(firmware_elf: Path, harness: Path) -> None:
     spec = FirmwareSpec(firmware_elf, frozenset({1}), harness)
-    with firmware_in_the_loop(spec) as built:
-        emu = run_fast(scenario("paper-room1"), SEED, 0.2)
-        (fc,) = [rt.firmware for rt in emu.firmware_nodes]
-        assert fc is not None and fc.fw._proc.poll() is None
-    assert built == [emu] and fc.fw._proc.poll() == 0
+    emu = run_fast(scenario("paper-room1"), SEED, 0.2, firmware=spec)
+    (fc,) = [rt.firmware for rt in emu.firmware_nodes]
+    assert fc is not None and fc.fw._proc.poll() == 0  # told to quit, and it did
 
 
 class _Records:
@@ -305,8 +301,7 @@ def test_output_does_not_depend_on_how_the_run_is_chunked(
     params = scenario("paper-room1", sync="fine", sync_period_s=2.0)
     spec = FirmwareSpec(firmware_elf, frozenset({1, 2}), harness)
     fast = _Records()
-    with firmware_in_the_loop(spec):
-        run_fast(params, 7, 4.0, capture=fast)
+    run_fast(params, 7, 4.0, capture=fast, firmware=spec)
     writes = [(t, data) for d, data, t in fast.records if d == "tx"]
     want = b"".join(data for d, data, _ in fast.records if d == "rx")
     senders = {
