@@ -11,18 +11,39 @@ nodes at the same density, `ours` only (calibration time from parsed measurement
     python bench/bench_nodemap.py --quick            # 3 seeds, 10 % and 25 %, vision 3.1
     python bench/bench_nodemap.py                    # full: 20 seeds, all errors and ranges
     python bench/bench_nodemap.py --scale-only
+
+One core: BLAS threads are limited to one before numpy loads (the machine is shared, and a
+multi-threaded BLAS on the small per-node matrices is several times slower under load).
+Columns: correct = mean share of nodes within r/2 of truth after the best rigid alignment;
+maps ok = seeds where every node is; good = mean share of good nodes; MSE med = median map
+MSE over seeds; MSE ok = mean MSE over the maps ok; <=.002 / <=.005 = maps ok with MSE at most
+that; head = median over seeds of the median heading error; time = mean seconds per run.
 """
 
 from __future__ import annotations
 
-import argparse
-import time
+import os
 
-import numpy as np
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
 
-from gateway.calibration.nodemap import calibrate_nodes, parse_measurements
-from gateway.calibration.nodemap.metrics import score_map
-from gateway.emulator.grid_world import generate_grid
+import argparse  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from gateway.calibration.nodemap import calibrate_nodes, parse_measurements  # noqa: E402
+from gateway.calibration.nodemap.metrics import score_map  # noqa: E402
+from gateway.emulator.grid_world import generate_grid  # noqa: E402
+
+# Thesis Table 7 (vision 3.1 r): global-map MSE and outcome per placement error.
+THESIS_TABLE7 = {
+    0.05: "0.03 correct",
+    0.10: "0.031 correct",
+    0.15: "0.033 correct",
+    0.20: "0.046 correct",
+    0.25: "2.38 incorrect",
+}
 
 
 def run_setting(method: str, err: float, vr: float, seeds: int) -> dict[str, float]:
@@ -47,6 +68,7 @@ def run_setting(method: str, err: float, vr: float, seeds: int) -> dict[str, flo
         "mse_ok": float(a[ok, 3].mean()) if ok.any() else float("nan"),
         "ok_le_002": int((ok & (a[:, 3] <= 0.002)).sum()),
         "ok_le_005": int((ok & (a[:, 3] <= 0.005)).sum()),
+        "ok_002_1deg": int((ok & (a[:, 3] <= 0.002) & (a[:, 4] <= 1.0)).sum()),
         "heading": float(np.nanmedian(a[:, 4])),
         "time": float(a[:, 5].mean()),
     }
@@ -63,6 +85,12 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="3 seeds, errors 0.10,0.25, vision 3.1")
     ap.add_argument("--scale-only", action="store_true")
     ap.add_argument("--no-scale", action="store_true")
+    ap.add_argument(
+        "--scale",
+        type=lambda v: [int(x) for x in v.split(",")],
+        default=[10, 32, 100],
+        help="grid sides of the scale runs (default 10,32,100: 100, 1,024, 10,000 nodes)",
+    )
     args = ap.parse_args()
     if args.quick:
         args.seeds, args.errors, args.vision = 3, "0.10,0.25", "3.1"
@@ -72,7 +100,9 @@ def main() -> None:
     if not args.scale_only:
         print(
             f"{'method':7} {'err':>4} {'Rv':>4} {'correct':>8} {'maps ok':>8} {'good':>5} "
-            f"{'MSE med':>8} {'MSE ok':>8} {'<=.002':>6} {'<=.005':>6} {'head deg':>8} {'time s':>7}"
+            f"{'MSE med':>8} {'MSE ok':>8} {'<=.002':>6} {'<=.005':>6} {'+1deg':>5} {'head deg':>8} "
+            f"{'time s':>7}  thesis Table 7",
+            flush=True,
         )
         for vr in visions:
             for err in errors:
@@ -84,7 +114,8 @@ def main() -> None:
                         f"{method:7} {err:4.2f} {vr:4.1f} {r['correct']:8.3f} "
                         f"{r['maps_ok']:>4}/{args.seeds:<3} {r['good']:5.2f} {r['mse_median']:8.4f} "
                         f"{r['mse_ok']:8.4f} {r['ok_le_002']:>6} {r['ok_le_005']:>6} "
-                        f"{r['heading']:8.3f} {r['time']:7.2f}",
+                        f"{r['ok_002_1deg']:>5} {r['heading']:8.3f} {r['time']:7.2f}  "
+                        f"{THESIS_TABLE7.get(err, '-') if vr == 3.1 else '-'}",
                         flush=True,
                     )
                 if "thesis" in res and "ours" in res:
@@ -93,7 +124,7 @@ def main() -> None:
                     )
     if not args.no_scale:
         base = None
-        for n in (10, 32, 100):
+        for n in args.scale:
             w = generate_grid(0, n=n, placement_error=0.10)
             meas = parse_measurements(w.measurements())
             t0 = time.perf_counter()
