@@ -40,16 +40,34 @@ def test_ours_at_thirty_percent_still_correct() -> None:
     assert s.map_correct and s.mse_r2 < 0.005
 
 
-def test_thesis_method_global_map_at_ten_percent() -> None:
-    # Seed 6 is one where the thesis' method succeeds; it fails on most seeds (BENCHMARKS.md).
-    w = generate_grid(6, placement_error=0.10)
+@pytest.mark.parametrize(("seed", "error"), [(0, 0.10), (3, 0.10), (1, 0.20)])
+def test_thesis_method_global_map(seed: int, error: float) -> None:
+    w = generate_grid(seed, placement_error=error)
     nm = calibrate_nodes(w.measurements(), method="thesis")
     s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
     assert s.share_placed == 1.0
     # Every ID lands on its own grid place.
     assert s.map_correct
-    # Same order as the thesis' Table 7 (0.031 at 10 %).
-    assert 0.005 < s.mse_r2 < 0.1
+    # Same order as the thesis' Table 7 (0.031 at 10 %, 0.046 at 20 %).
+    assert 0.002 < s.mse_r2 < 0.1
+
+
+def test_ours_places_a_node_with_two_radio_neighbours_by_vision() -> None:
+    # Seed 1 at 30 %: node 92 has only two radio neighbours, too few to multilaterate; the
+    # blobs its neighbours see and the map does not explain put it in place.
+    w = generate_grid(1, placement_error=0.30)
+    assert sum(92 in (int(r[0]), int(r[1])) for r in w.ranges) == 2
+    nm = calibrate_nodes(w.measurements())
+    s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
+    assert s.map_correct and s.share_placed == 1.0
+
+
+def test_ours_on_a_thousand_nodes() -> None:
+    w = generate_grid(4, n=32, placement_error=0.10)
+    nm = calibrate_nodes(w.measurements())
+    s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
+    assert s.map_correct and s.mse_r2 < 0.002 and s.heading_median_deg < 1.0
+    assert nm.good.mean() > 0.99
 
 
 def test_anchors_give_world_frame_and_compass_is_fused(tmp_path: Path) -> None:

@@ -1,19 +1,26 @@
 """The thesis' location calibration (chapters 2.2 and 3), reproduced as written.
 
-1. Local maps (3.1): ID map by classical MDS over 2-hop shortest-path distances, with the
-   "optional refinement step" that 3.1.2 lists as step 4 of ID map generation (SMACOF here),
-   vision map, ID association by 1-degree pre-registration with reflection, then ICP.
+1. Local maps (3.1): ID map by classical MDS over the distance matrix of the 2-hop
+   neighbourhood (every range measured between two of its members, shortest paths for the
+   rest, eq. 15-16), with the "optional refinement step" that 3.1.2 lists as step 4 of ID
+   map generation (SMACOF here); vision map; ID association by centroid alignment and a
+   1-degree rotation search with the reflected ID map tried too, then ICP.
 2. Validation (3.2): Procrustes against neighbours' maps, good when the MSE < 1 r^2.
 3. Merging (3.3): base = lowest id that validates (else the nearest good neighbour); merge the
-   good map with the most unknown IDs and >= 3 common IDs by the best similarity transform
-   (rotation or reflection, scale, translation), until nothing is left to add.
+   good map with the most unknown IDs and >= 3 common IDs by the best transform of 3.3 step 3,
+   "R a combination of the rotation and reflection factor and T the translation factor" (no
+   scale: the local maps are the vision maps' metric coordinates; with a fitted scale, which
+   shrinks a little at each merge, seed 1 at 10 % ended 0.28 r off truth in median and 2 % of
+   its nodes off their grid place), until nothing is left to add.
 
 Headings: the thesis takes them from a compass (assumption 2). With compass readings they are
 reported as given; without, a merged node's heading is the rotation of its merge transform
 (its local map is in its own orientation) and is unknown (NaN) for nodes never merged or
 merged through a reflection. Nodes in no good local map stay unplaced (NaN), as in the thesis.
-Choices the thesis leaves open are named where they are made: median over neighbours in
-validation, breadth-first instead of random base fallback, closest-point conflicts by distance.
+Choices the thesis leaves open are named where they are made: which points enter the
+centroids of the association (association.py), the worst neighbour decides in validation,
+breadth-first instead of random base fallback, closest-point conflicts by distance, and a
+vote on the global map's chirality (below).
 """
 
 from __future__ import annotations

@@ -3,8 +3,9 @@
 `validate_procrustes` is the thesis' rule (3.2): a node compares its local map with each radio
 neighbour's on their common IDs by Procrustes (rotation, reflection, scaling, translation) and
 is good when the mean squared error is below a threshold (1 r; the thesis writes "1r units"
-and compares squared errors with it, so the threshold is in r^2). We take the median over the
-neighbours with at least three common IDs, so one neighbour's wrong map does not condemn a node.
+and compares squared errors with it, so the threshold is in r^2). Every neighbour with at
+least three common IDs must agree (the worst MSE decides; the thesis compares "the node and its
+neighbor" without saying how several neighbours combine).
 
 `prune_by_ranges` is ours: a local map puts IDs at metric positions (the vision map), so every
 range measured between two of its members must match the distance between their positions.
@@ -38,7 +39,7 @@ def validate_procrustes(
     threshold: float,
     min_common: int = 3,
 ) -> BoolArray:
-    """Thesis 3.2: good[k] when the median Procrustes MSE against neighbours' maps < threshold."""
+    """Thesis 3.2: good[k] when the worst Procrustes MSE against neighbours' maps < threshold."""
     n = len(maps)
     good = np.zeros(n, dtype=bool)
     for k, lm in enumerate(maps):
