@@ -39,9 +39,16 @@ class SyncSettings(BaseModel):
         default="fine", description="time-sync scheme (SPEC.md 5)"
     )
     period_s: float = Field(default=5.0, description="interval between sync beacons")
-    broadcast: bool = Field(
-        default=False, description="one broadcast beacon instead of one per node"
+    broadcast: bool | None = Field(
+        default=None,
+        description="one broadcast beacon per round instead of one per node; unset: broadcast "
+        "in fine mode (every node hears the same transmission, so the radio delay drops out of "
+        "the spread between nodes, docs/timesync.md), unicast in coarse mode as the paper does",
     )
+
+    @property
+    def use_broadcast(self) -> bool:
+        return self.mode == "fine" if self.broadcast is None else self.broadcast
 
 
 class HttpSettings(BaseModel):

@@ -46,6 +46,7 @@ from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
 from gateway.core.timesync import TimesyncConfig
 from gateway.io.capture import CaptureWriter
 from gateway.io.store import Store
+from gateway.mqtt import MqttBridge
 from protocol.xbee import FrameDecoder, encode_frame
 
 log = logging.getLogger("wmsn.service")
@@ -179,7 +180,7 @@ class GatewayService:
                 timesync=TimesyncConfig(
                     mode=settings.sync.mode,
                     sync_period_ms=round(settings.sync.period_s * 1000),
-                    broadcast=settings.sync.broadcast,
+                    broadcast=settings.sync.use_broadcast,
                     baud=settings.serial.baud,
                     api_mode=settings.serial.api_mode,
                 ),
@@ -201,6 +202,7 @@ class GatewayService:
             "events_dropped_slow_clients": 0,
         }
         self.link: SerialLink | None = None
+        self.mqtt: MqttBridge | None = MqttBridge(settings.mqtt) if settings.mqtt.enabled else None
 
     def now_ns(self) -> int:
         return time.monotonic_ns() - self.t0_ns
@@ -217,6 +219,7 @@ class GatewayService:
             "status": "ok" if ok else "degraded",
             "version": __version__,
             "uptime_s": round(self.now(), 3),
+            "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
             "serial": {
                 "port": self.port,
                 "connected": ok,
@@ -397,6 +400,7 @@ class GatewayService:
         server_task = None
         if serve_http:
             server_task = asyncio.create_task(self._serve_http(stop))
+        mqtt_task = asyncio.create_task(self.mqtt.run(self, stop)) if self.mqtt else None
         sd_notify("READY=1")
         next_flush = self.now() + FLUSH_S
         try:
@@ -418,6 +422,8 @@ class GatewayService:
                 self.capture.close()
             if server_task is not None:
                 await server_task
+            if mqtt_task is not None:
+                await mqtt_task
 
     async def _serve_http(self, stop: asyncio.Event) -> None:
         import uvicorn

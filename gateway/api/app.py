@@ -236,7 +236,7 @@ def create_app(runtime: Runtime, token: str | None = None) -> FastAPI:
                 with contextlib.suppress(asyncio.CancelledError, WebSocketDisconnect, RuntimeError):
                     await task
             runtime.unsubscribe(queue)
-            with contextlib.suppress(RuntimeError):
+            with contextlib.suppress(RuntimeError, WebSocketDisconnect):
                 await ws.close()
 
     @app.get("/", include_in_schema=False)

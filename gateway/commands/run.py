@@ -24,10 +24,10 @@ def add_gateway_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument("--sync", choices=("coarse", "fine"), help="time-sync scheme (default fine)")
     p.add_argument(
-        "--broadcast-beacons",
-        action="store_true",
-        default=None,
-        help="one broadcast beacon per round",
+        "--beacons",
+        choices=("broadcast", "unicast"),
+        help="one broadcast beacon per round, or one per node (default: broadcast in fine "
+        "mode, unicast in coarse mode)",
     )
     p.add_argument("--cameras", type=Path, help="CAMERAS.json from `calibrate cameras`")
     p.add_argument("--method", choices=("ls", "rls", "ta", "taa", "robust"), help="fusion method")
@@ -38,6 +38,11 @@ def add_gateway_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--host", help="HTTP bind address (default 127.0.0.1)")
     p.add_argument("--port", type=int, help="HTTP port (default 8080)")
     p.add_argument("--log-level", help="DEBUG, INFO, WARNING, ERROR")
+    p.add_argument(
+        "--mqtt",
+        metavar="HOST[:PORT]",
+        help="publish poses and node state to this MQTT broker (docs/mqtt.md)",
+    )
 
 
 def settings_from_args(args: argparse.Namespace) -> Any:
@@ -50,7 +55,7 @@ def settings_from_args(args: argparse.Namespace) -> Any:
         "serial.baud": args.baud,
         "serial.api_mode": args.api_mode,
         "sync.mode": args.sync,
-        "sync.broadcast": args.broadcast_beacons,
+        "sync.broadcast": None if args.beacons is None else args.beacons == "broadcast",
         "cameras": args.cameras,
         "method": args.method,
         "database": args.db,
@@ -59,6 +64,13 @@ def settings_from_args(args: argparse.Namespace) -> Any:
         "http.port": args.port,
         "log_level": args.log_level,
     }
+    if args.mqtt:
+        host, _, port = args.mqtt.rpartition(":") if ":" in args.mqtt else (args.mqtt, "", "")
+        if port and not port.isdigit():
+            raise CommandError(f"--mqtt wants HOST or HOST:PORT, got {args.mqtt!r}")
+        overrides.update({"mqtt.enabled": True, "mqtt.host": host})
+        if port:
+            overrides["mqtt.port"] = int(port)
     try:
         return load_settings(args.config, **overrides)
     except FileNotFoundError as exc:
@@ -115,9 +127,15 @@ def serve(settings: Any, port: str, on_started: Any = None, duration: float | No
     """Run the service until SIGINT/SIGTERM or `duration` seconds; returns the service."""
     import serial
 
+    from gateway.calibration.camera_files import CameraFileError
     from gateway.service import GatewayService
 
-    service = GatewayService(settings, port=port)
+    try:
+        service = GatewayService(settings, port=port)
+    except CameraFileError as exc:
+        raise CommandError(f"cannot use the cameras file: {exc}") from None
+    except OSError as exc:
+        raise CommandError(f"cannot open {exc.filename}: {exc.strerror}") from None
 
     async def main() -> None:
         stop = asyncio.Event()

@@ -129,6 +129,11 @@ class Clusterer:
         start = (index * cfg.keyframe_period_ms // cfg.report_period_ms) * cfg.report_period_ms
         return start + 2 * cfg.report_period_ms + cfg.allowed_delay_ms
 
+    def seen(self, node_id: int, seq: int, crc: int) -> bool:
+        """True if (node, seq, crc) was seen recently (remembers nothing)."""
+        seen = self._seen.get(node_id)
+        return seen is not None and (seq, crc) in seen
+
     def is_duplicate(self, node_id: int, seq: int, crc: int) -> bool:
         """True if (node, seq, crc) was seen recently; else remembers it."""
         seen = self._seen.get(node_id)

@@ -225,19 +225,22 @@ class Pipeline:
             self.stats.ignored_frames += 1
             return []
         out: list[Event] = []
-        first = bool(msg.flags & L.DR_FLAG_FIRST) if isinstance(msg, DetectionReport) else False
-        if self.registry.note(msg.node_id, src64, src16, t) or (first and msg.seq == 0):
-            rebooted = (
-                msg.node_id in self.registry.nodes and self.registry.nodes[msg.node_id].messages > 1
-            )
+        crc = int.from_bytes(data[-2:], "big")
+        is_new = self.registry.note(msg.node_id, src64, src16, t)
+        rebooted = not is_new and self._restarted(msg, crc)
+        if is_new or rebooted:
+            node = self.registry.nodes[msg.node_id]
+            node.reports_at_start = node.reports
             if rebooted:
-                self.registry.nodes[msg.node_id].reboots += 1
+                node.reboots += 1
             out.append(NodeJoined(t, msg.node_id, src64, src16, rebooted))
-            if self.config.generate_beacons and not self.config.timesync.broadcast:
+            # A (re)started node gets a beacon at once, whatever the round schedule, so it
+            # reports synchronised key frames from its first report period on.
+            if self.config.generate_beacons:
                 tx = self.timesync.beacon_now(t, msg.node_id, src64, src16)
                 out.append(SendFrame(tx, "beacon"))
         if isinstance(msg, DetectionReport):
-            out.extend(self._report(t, msg, int.from_bytes(data[-2:], "big")))
+            out.extend(self._report(t, msg, crc))
         elif isinstance(msg, NodeStatus):
             self.registry.nodes[msg.node_id].statuses += 1
             self.registry.nodes[msg.node_id].status = msg
@@ -246,6 +249,20 @@ class Pipeline:
             self.registry.keep_measurement(msg)
             out.append(MeasurementReceived(t, msg))
         return out
+
+    def _restarted(
+        self, msg: DetectionReport | NodeStatus | RangingReport | VisionReport, crc: int
+    ) -> bool:
+        """Did a known node restart? Its boot NodeStatus (seq 0, not a copy of the last one),
+        or a first report (FIRST, seq 0, not a duplicate) after reports since its last start;
+        the boot status and the first report of one start count once."""
+        node = self.registry.nodes[msg.node_id]
+        if isinstance(msg, NodeStatus):
+            return msg.seq == 0 and node.status is not None and msg != node.status
+        if isinstance(msg, DetectionReport) and msg.flags & L.DR_FLAG_FIRST and msg.seq == 0:
+            fresh = not self.clusterer.seen(msg.node_id, msg.seq, crc)
+            return fresh and node.reports > node.reports_at_start
+        return False
 
     def _report(self, t: float, r: DetectionReport, crc: int) -> list[Event]:
         node = self.registry.nodes[r.node_id]

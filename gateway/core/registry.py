@@ -32,6 +32,7 @@ class NodeRecord:
     duplicates: int = 0
     statuses: int = 0
     reboots: int = 0
+    reports_at_start: int = 0  # `reports` when the node was last seen to (re)start
     beacons_sent: int = 0
     beacons_delivered: int = 0
     beacons_failed: int = 0

@@ -70,3 +70,45 @@ def test_two_join_beacons_in_one_round_have_different_numbers(mode: str) -> None
     if mode == "fine":
         est = p.timesync.estimate(1, 1000, 2030)
         assert abs(est.t_est_ms - 1000) < 30  # not 1000 - (2030 - 815)
+
+
+def _status(seq: int, uptime_ms: int) -> NodeStatus:
+    return NodeStatus(1, seq, L.DR_FLAG_PIXY_OK, 1, 0, uptime_ms, 900, L.PIXY_CMUCAM5, 0)
+
+
+def _first_report(beacon_seq: int, x: int) -> DetectionReport:
+    kf = (KeyFrame(1000, (Block(1, x, 80, 10, 12),)), KeyFrame(1500, ()))
+    flags = L.DR_FLAG_PIXY_OK | L.DR_FLAG_SYNCED | L.DR_FLAG_KF0_VALID | L.DR_FLAG_FIRST
+    return DetectionReport(1, 0, beacon_seq, 235, flags, kf)
+
+
+def test_boot_status_then_first_report_is_one_start_and_a_later_boot_is_a_reboot() -> None:
+    p = Pipeline(PipelineConfig.for_mode("fine"))
+    joins = []
+    for t, msg in [
+        (0.8, _status(0, 800)),
+        (1.0, _first_report(1, 100)),
+        (1.01, _first_report(1, 100)),  # a MAC-retry duplicate of it
+        (5.0, _status(0, 800)),  # a duplicate of the boot status, not a reboot
+        (9.0, _status(0, 700)),  # the node restarted
+        (10.0, _first_report(3, 140)),  # ... and this first report belongs to that restart
+    ]:
+        joins += [ev for ev in p.feed_received(t, _rx(msg)) if type(ev).__name__ == "NodeJoined"]
+    assert [(ev.time, ev.rebooted) for ev in joins] == [(0.8, False), (9.0, True)]  # type: ignore[attr-defined]
+    assert p.registry.nodes[1].reboots == 1
+
+
+def test_a_first_report_after_reports_without_a_status_is_a_reboot() -> None:
+    p = Pipeline(PipelineConfig.for_mode("coarse"))
+    p.feed_received(1.0, _rx(_first_report(1, 100)))
+    p.feed_received(
+        2.0,
+        _rx(
+            DetectionReport(
+                1, 1, 1, 235, L.DR_FLAG_SYNCED, (KeyFrame(2000, ()), KeyFrame(2500, ()))
+            )
+        ),
+    )
+    events = p.feed_received(3.0, _rx(_first_report(1, 120)))
+    assert any(getattr(ev, "rebooted", False) for ev in events)
+    assert p.registry.nodes[1].reboots == 1
