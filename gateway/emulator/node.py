@@ -43,6 +43,15 @@ def cdiv(a: int, b: int) -> int:
     return q if (a >= 0) == (b >= 0) else -q
 
 
+def rdiv(num: int, den: int) -> int:
+    """num / den (den > 0) rounded half away from zero, SPEC.md 5.3: the half span takes the
+    sign of the numerator, so a block moving left or up rounds exactly like one moving right
+    or down (rdiv(-n, d) == -rdiv(n, d)); a fixed +half truncated toward zero would pull every
+    negative quotient up by as much as 1."""
+    half = den // 2
+    return cdiv(num + half if num >= 0 else num - half, den)
+
+
 def s32(v: int) -> int:
     v &= 0xFFFFFFFF
     return v - (1 << 32) if v & 0x80000000 else v
@@ -119,7 +128,6 @@ def interpolate(
     if not prev or span <= 0 or span > L.INTERP_MAX_GAP_MS:
         return None
     part = s32(K - t_prev)
-    half = span // 2
     out = []
     for n in cur:
         best = None
@@ -133,8 +141,8 @@ def interpolate(
         if best is None:
             out.append(n)
             continue
-        x = best.x + cdiv((n.x - best.x) * part + half, span)
-        y = best.y + cdiv((n.y - best.y) * part + half, span)
+        x = best.x + rdiv((n.x - best.x) * part, span)
+        y = best.y + rdiv((n.y - best.y) * part, span)
         out.append(M.Block(n.signature, max(0, x), max(0, y), n.width, n.height, n.angle))
     return out
 

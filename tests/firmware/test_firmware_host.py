@@ -15,6 +15,7 @@ from digi.xbee.packets.common import TransmitPacket
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from gateway.emulator.node import interpolate as emulator_interpolate
 from protocol import layout as L
 from protocol import xbee
 from protocol.messages import (
@@ -422,10 +423,16 @@ def _spec_interp(
             continue
         p = min(partners, key=lambda b: abs(n.x - b.x) + abs(n.y - b.y))
         h = span // 2
-        x = p.x + _trunc_div((n.x - p.x) * (k - tp) + h, span)
-        y = p.y + _trunc_div((n.y - p.y) * (k - tp) + h, span)
+        nx, ny = (n.x - p.x) * (k - tp), (n.y - p.y) * (k - tp)
+        x = p.x + _trunc_div(nx + h if nx >= 0 else nx - h, span)
+        y = p.y + _trunc_div(ny + h if ny >= 0 else ny - h, span)
         out.append(Block(n.signature, x, y, n.width, n.height, n.angle))
     return out
+
+
+def _interp_line(prev: list[Block], tp: int, cur: list[Block], tn: int, k: int) -> str:
+    head = f"interp {tp} {tn} {k} {len(prev)}"
+    return " ".join([head, *map(_block_args, prev), str(len(cur)), *map(_block_args, cur)])
 
 
 @FAST
@@ -441,17 +448,43 @@ def test_interpolation_matches_spec(
 ) -> None:
     tn = tp + span
     k = tp + min(part, max(span, 0))
-    line = " ".join(
-        [
-            f"interp {tp} {tn} {k} {len(prev)}",
-            *map(_block_args, prev),
-            str(len(cur)),
-            *map(_block_args, cur),
-        ]
-    )
     want = _spec_interp(prev, tp, cur, tn, k)
-    got = host.one(line)
+    got = host.one(_interp_line(prev, tp, cur, tn, k))
     if want is None:
         assert got == "none"
     else:
         assert got == " ".join(["ok", *map(_block_args, want)])
+
+
+def test_interpolation_equals_the_emulator_node_in_both_directions(host: HostDriver) -> None:
+    # Every span and part the node can meet, and every motion of up to 64 px left, right, up
+    # and down: the C++ gives exactly what gateway/emulator/node.py gives (which
+    # tests/emulator/test_interpolation.py checks against exact rationals), negated motion
+    # gives the negated offset, and the rounding cases the old `+ h` rule got wrong are hit.
+    sigs = (1, 2, 3)
+    base = (160, 100)
+    moves = range(-64, 65)  # 129 moves, three blocks per line
+    checked = old_rule_wrong = 0
+    for span in range(1, L.INTERP_MAX_GAP_MS + 1):
+        for part in range(span + 1):
+            offsets: dict[int, int] = {}
+            for i in range(0, len(moves), len(sigs)):
+                ds = moves[i : i + len(sigs)]
+                prev = [Block(s, *base, 5, 5, 0) for s in sigs]
+                # x moves by d, y by the mirror motion -d: each block tests both at once.
+                cur = [
+                    Block(s, base[0] + d, base[1] - d, 6, 7, 8)
+                    for s, d in zip(sigs, ds, strict=True)
+                ]
+                want = emulator_interpolate(prev, 1000, cur, 1000 + span, 1000 + part)
+                assert want is not None
+                got = host.one(_interp_line(prev, 1000, cur, 1000 + span, 1000 + part))
+                assert got == " ".join(["ok", *map(_block_args, want)]), (span, part, ds)
+                for d, b in zip(ds, want, strict=True):
+                    assert b.y - base[1] == -(b.x - base[0])
+                    offsets[d] = b.x - base[0]
+                    old_rule_wrong += offsets[d] != _trunc_div(d * part + span // 2, span)
+                checked += len(ds)
+            assert all(offsets[-d] == -offsets[d] for d in moves)
+    assert checked == len(moves) * sum(span + 1 for span in range(1, L.INTERP_MAX_GAP_MS + 1))
+    assert old_rule_wrong > checked // 3  # nearly every leftward move with part > 0

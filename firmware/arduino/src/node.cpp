@@ -20,6 +20,14 @@ Beacon default_schedule() {
   b.latency_us = 0;
   return b;
 }
+
+// num / den (den > 0) rounded half away from zero (SPEC.md 5.3): the half span takes the sign
+// of the numerator, so motion left/up rounds as motion right/down does; a fixed +half with C's
+// truncation toward zero would bias every negative quotient by up to +1 px.
+int32_t round_div(int32_t num, int32_t den) {
+  const int32_t half = den / 2;
+  return (num >= 0 ? num + half : num - half) / den;
+}
 }  // namespace
 
 Node::Node(const NodeHal& hal, uint8_t node_id, uint8_t reset_cause)
@@ -175,7 +183,6 @@ bool interpolate_key_frame(const PixyBlock* prev, uint8_t nprev, uint32_t t_prev
   const int32_t span = static_cast<int32_t>(t_new - t_prev);
   if (nprev == 0 || span <= 0 || span > WMSN_INTERP_MAX_GAP_MS) return false;
   const int32_t part = static_cast<int32_t>(K - t_prev);
-  const int32_t half = span / 2;
   for (uint8_t i = 0; i < ncur; ++i) {
     const PixyBlock& n = cur[i];
     out[i] = n;
@@ -192,8 +199,8 @@ bool interpolate_key_frame(const PixyBlock* prev, uint8_t nprev, uint32_t t_prev
       }
     }
     if (!best) continue;  // no partner: sent as read
-    const int32_t x = best->x + ((static_cast<int32_t>(n.x) - best->x) * part + half) / span;
-    const int32_t y = best->y + ((static_cast<int32_t>(n.y) - best->y) * part + half) / span;
+    const int32_t x = best->x + round_div((static_cast<int32_t>(n.x) - best->x) * part, span);
+    const int32_t y = best->y + round_div((static_cast<int32_t>(n.y) - best->y) * part, span);
     out[i].x = static_cast<uint16_t>(x < 0 ? 0 : x);
     out[i].y = static_cast<uint16_t>(y < 0 ? 0 : y);
   }

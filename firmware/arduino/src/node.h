@@ -40,7 +40,8 @@ struct NodeHal {
 
 // Fine-mode interpolation of a frame read at t_new to the instant K (SPEC.md 5.3): each block
 // of cur whose signature occurs in prev (the prev block of that signature nearest in
-// |dx| + |dy|) gets x, y interpolated linearly; width, height, angle come from cur.
+// |dx| + |dy|) gets x, y interpolated linearly, rounded half away from zero; width, height,
+// angle come from cur.
 // Returns false (out untouched) when prev is missing or further than INTERP_MAX_GAP_MS back.
 bool interpolate_key_frame(const PixyBlock* prev, uint8_t nprev, uint32_t t_prev,
                            const PixyBlock* cur, uint8_t ncur, uint32_t t_new, uint32_t K,
