@@ -270,22 +270,46 @@ def grow_map(
     head = np.full(n, np.nan)
     placed = np.zeros(n, dtype=bool)
     tried = np.zeros(n, dtype=bool)
+    cache: dict[int, LocalMap | None] = {}
+
+    def build(k: int) -> LocalMap | None:
+        if k not in cache:
+            raw = build_local_map(meas, graph, k, associate_anchored, unit, refine=True)
+            cache[k] = None
+            if raw is not None:
+                kept, ok = prune_by_ranges(raw, graph, unit=unit)
+                cache[k] = kept if ok else None
+        return cache[k]
 
     def local(k: int) -> LocalMap | None:
         tried[k] = True
-        raw = build_local_map(meas, graph, k, associate_anchored, unit, refine=True)
-        if raw is None:
-            return None
-        kept, ok = prune_by_ranges(raw, graph, unit=unit)
-        return kept if ok else None
+        return build(k)
 
     def two_hop(k: int) -> IntArray:
         nb = w.indices[w.indptr[k] : w.indptr[k + 1]]
         rows = [w.indices[w.indptr[j] : w.indptr[j + 1]] for j in nb]
         return np.unique(np.concatenate([nb, *rows])) if len(nb) else nb.astype(np.int64)
 
-    # Base (thesis 2.2 steps 2-3): the lowest index with a good map, else the next one found
-    # breadth first through radio neighbours.
+    def agrees(a: LocalMap, b: LocalMap) -> bool | None:
+        """Whether two maps fit by a rigid motion on their common IDs (None: < 3 common)."""
+        _, ia, ib = np.intersect1d(a.ids, b.ids, assume_unique=True, return_indices=True)
+        if len(ia) < 3:
+            return None
+        t = fit_transform(b.xy[ib], a.xy[ia], scale=False, reflection=False)
+        inl = np.linalg.norm(t.apply(b.xy[ib]) - a.xy[ia], axis=1) < gate
+        return bool(inl.sum() >= 3 and inl.sum() >= 0.5 * len(inl))
+
+    def confirmed(k: int, lm: LocalMap) -> bool:
+        """A base must agree with most of its radio neighbours' good maps. The range check
+        cannot see a mirrored or rotated association that a near-regular grid fits as well
+        as the right one (distances are the same; at 5 % placement error 2 seeds in 20 of a
+        corner base), but its neighbours' maps, mostly right, do not fit it rigidly."""
+        votes = [agrees(lm, m) for j in graph.neighbours(k) if (m := build(int(j))) is not None]
+        yes, no = sum(v is True for v in votes), sum(v is False for v in votes)
+        return yes >= 2 and yes > no
+
+    # Base (thesis 2.2 steps 2-3): the lowest index with a good, confirmed map, else the next
+    # one found breadth first through radio neighbours.
     base: int | None = None
     base_map: LocalMap | None = None
     seen = np.zeros(n, dtype=bool)
@@ -296,9 +320,10 @@ def grow_map(
         seen[start] = True
         while queue and base is None:
             k = queue.pop(0)
-            base_map = local(k)
-            if base_map is not None:
-                base = k
+            candidate = build(k)
+            if candidate is not None and confirmed(k, candidate):
+                base, base_map = k, candidate
+                tried[k] = True
                 break
             for j in graph.neighbours(k):
                 if not seen[j]:
