@@ -33,6 +33,15 @@ def test_ours_at_ten_percent_is_exact_to_the_thesis_standard(seed: int) -> None:
     assert nm.frame == "relative"
 
 
+def test_ours_base_map_is_confirmed_by_its_neighbours() -> None:
+    # Seed 7 at 5 %: the corner node's map (lowest id) is mirrored (a reflection fits truth),
+    # which no range can tell; taken as base, 100 % of the nodes ended wrong.
+    w = generate_grid(7, placement_error=0.05)
+    nm = calibrate_nodes(w.measurements())
+    s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
+    assert s.map_correct and s.mse_r2 < 0.002 and s.heading_median_deg < 1.0
+
+
 def test_ours_at_thirty_percent_still_correct() -> None:
     w = generate_grid(2, placement_error=0.30)
     nm = calibrate_nodes(w.measurements())
