@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
                     poses_out.write(_dumps(ev.pose_record()) + "\n")
             elif isinstance(ev, GroupClosed):
                 n_groups += 1
-                if not ev.group.late:
+                if not ev.group.late and len(ev.group.views) >= 2:  # t^u needs two views
                     t_u.append(ev.group.t_u_ms)
                 if groups_out is not None:
                     groups_out.write(_dumps(group_record(ev.group)) + "\n")
@@ -207,7 +207,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"replayed {len(capture.records)} records ({capture.format}, {sync} sync): "
         f"{st.frames_received} frames in, {st.frames_sent} out, {st.reports} reports, "
-        f"{n_groups} groups (mean t_u {mean_tu:.3f} ms), {cs.duplicates} duplicates, "
+        f"{n_groups} groups (mean t_u {mean_tu:.3f} ms over {len(t_u)} with 2+ views), {cs.duplicates} duplicates, "
         f"{cs.late} late, {st.payload_errors} bad payloads, "
         f"{rx.stats.checksum_errors + tx.stats.checksum_errors} frame checksum errors"
     )
