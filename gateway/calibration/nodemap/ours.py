@@ -8,11 +8,13 @@
 2. Validation against independent measurements: every range measured between two members of a
    local map must match their distance in it; contradicting IDs are pruned (validation.py).
 3. Growing (thesis 3.3 with rigid transforms: vision maps are metric and never mirrored):
-   the next map requested is that of the placed node with the most unplaced nodes within two
-   radio hops (lazy max-heap), fitted robustly on its placed IDs (gate 0.3 r, >= 3 inliers and
-   at least half of the common IDs); its unplaced IDs are added and its heading is the
-   rotation of its transform.
-4. Recovery: nodes left out are placed by multilateration from placed radio neighbours; a
+   the base is the lowest index whose map is good and agrees rigidly with most of its radio
+   neighbours' maps; then the next map requested is that of the placed node nearest the base
+   with unplaced nodes within two radio hops (a disc, see grow_map), fitted robustly on its
+   placed IDs (gate 0.3 r, >= 3 inliers and at least half of the common IDs); its unplaced IDs
+   are added and its heading is the rotation of its transform.
+4. Recovery: nodes left out are placed by multilateration from placed radio neighbours, or,
+   with fewer than three of those, where free blobs of several observers meet its ranges; a
    node's heading, when not known from merging, comes from registering its vision map to the
    global map about its position (1-degree vote over range-compatible pairs, then a circular
    mean over the matched points).
@@ -25,8 +27,8 @@
    match a recovered node in the next round.
 6. Anchors (>= 3) move the result into the world frame.
 
-Cost: each local map is O(1) work on neighbourhood-sized matrices and about one node in ten
-asks for one; growing is O(N log N) with the heap; recovery and the adjustment use a k-d tree
+Cost: each local map is O(1) work on neighbourhood-sized matrices and about one node in five
+asks for one; growing is O(N log N) with a heap; recovery and the adjustment use a k-d tree
 and sparse matrices with O(N) unknowns and residuals. The conjugate-gradient solves grow
 faster than N (the long-wave bending the growth leaves needs more iterations on a wider map),
 about N^1.5, and dominate at 10,000 nodes.
