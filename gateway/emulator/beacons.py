@@ -26,11 +26,13 @@ MEAS.json writer of the thesis grid.
 from __future__ import annotations
 
 import json
+import math
 import random
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from gateway.emulator.camera import CameraModel
+from gateway.emulator.camera import CameraModel, Vec3
 from gateway.emulator.coordinator import PROCESS_US, byte_time_us
 from gateway.emulator.radio import airtime_us
 from gateway.emulator.scenarios import ScenarioParams, World
@@ -124,55 +126,147 @@ def _fields(b: M.SyncBeacon) -> dict[str, Any]:
 
 # --- OBS.json: calibration boards as the paper places them ------------------------------------
 
+# The boards, in every room (section 3.1 and 4: "we manually deploy the two calibration boards at
+# the centers of the rooms"; "two calibration planes" seen by the room's cameras at once):
+# A lies flat on a table at the room's centre, B stands upright on a stand above it. Sizes are
+# inner corners (nx, ny) and the square side (m); BOARD_BORDER is the margin of the physical
+# board around its outer corners, which hides what lies behind it.
+TABLE_HEIGHT = 0.75  # board A's plane, m (the height of the robots' helmets too)
+BOARD_A = (8, 6, 0.10)  # 0.7 x 0.5 m of corners
+BOARD_B = (8, 6, 0.12)  # 0.84 x 0.6 m of corners
+BOARD_B_BOTTOM = 1.0  # its lowest row of corners, m: clear of every ray from a camera to A
+BOARD_BORDER = 0.05
 
-def _board(
-    name: str,
-    origin: tuple[float, float, float],
-    ex: tuple[float, float, float],
-    ey: tuple[float, float, float],
-    nx: int,
-    ny: int,
-    square: float,
-) -> dict[str, Any]:
-    pts = []
-    for j in range(ny):
-        for i in range(nx):
-            pts.append([origin[k] + (i * ex[k] + j * ey[k]) * square for k in range(3)])
-    return {"name": name, "points": pts}
+
+@dataclass(frozen=True, slots=True)
+class _Board:
+    name: str
+    origin: Vec3  # the first corner point
+    ex: Vec3  # unit vector along a row of corners
+    ey: Vec3  # unit vector along a column
+    nx: int
+    ny: int
+    square: float
+
+    def points(self) -> list[list[float]]:
+        return [
+            [self.origin[k] + (i * self.ex[k] + j * self.ey[k]) * self.square for k in range(3)]
+            for j in range(self.ny)
+            for i in range(self.nx)
+        ]
+
+    def blocks(self, eye: Vec3, p: Vec3) -> bool:
+        """Whether the physical board (its corners plus BOARD_BORDER) hides p from eye."""
+        ex, ey = self.ex, self.ey
+        n = (
+            ex[1] * ey[2] - ex[2] * ey[1],
+            ex[2] * ey[0] - ex[0] * ey[2],
+            ex[0] * ey[1] - ex[1] * ey[0],
+        )
+        d = tuple(p[k] - eye[k] for k in range(3))
+        den = sum(n[k] * d[k] for k in range(3))
+        if abs(den) < 1e-12:
+            return False
+        s = sum(n[k] * (self.origin[k] - eye[k]) for k in range(3)) / den
+        if not 1e-9 < s < 1.0 - 1e-9:
+            return False
+        q = tuple(eye[k] + s * d[k] - self.origin[k] for k in range(3))
+        a = sum(q[k] * ex[k] for k in range(3))
+        b = sum(q[k] * ey[k] for k in range(3))
+        m = BOARD_BORDER
+        return (
+            -m <= a <= (self.nx - 1) * self.square + m
+            and -m <= b <= (self.ny - 1) * self.square + m
+        )
+
+
+def _room_of(world: World, position: Vec3) -> int | None:
+    for r, room in enumerate(world.rooms):
+        x0, y0 = room.origin
+        if x0 <= position[0] <= x0 + room.size[0] and y0 <= position[1] <= y0 + room.size[1]:
+            return r
+    return None
+
+
+def _room_boards(world: World, r: int) -> list[_Board]:
+    """Board A flat at TABLE_HEIGHT and board B upright above it, both centred on room r's
+    centre. B's plane runs along X or along Y, whichever is seen least obliquely by the room's
+    worst-placed camera (X for the four corner cameras; Y once a camera looks from the middle
+    of a long wall, which would see a board along X edge-on). B is printed on both faces, as
+    the cameras stand on both sides of it."""
+    room = world.rooms[r]
+    cx, cy = room.centre
+    suffix = "" if r == 0 else str(r + 1)
+    nx, ny, sq = BOARD_A
+    a = _Board(
+        "A" + suffix,
+        (cx - (nx - 1) * sq / 2, cy - (ny - 1) * sq / 2, TABLE_HEIGHT),
+        (1.0, 0.0, 0.0),
+        (0.0, 1.0, 0.0),
+        nx,
+        ny,
+        sq,
+    )
+    cams = [c.camera.position for c in world.nodes if c.camera is not None]
+    cams = [c for c in cams if _room_of(world, c) == r]
+
+    def worst_sine(axis: tuple[float, float]) -> float:
+        """The smallest |sin| of the angle between the board's plane and a camera's sight."""
+        out = 1.0
+        for c in cams:
+            dx, dy = cx - c[0], cy - c[1]
+            h = math.hypot(dx, dy)
+            if h > 1e-9:
+                out = min(out, abs(axis[0] * dy - axis[1] * dx) / h)
+        return out
+
+    along = max(((1.0, 0.0), (0.0, 1.0)), key=worst_sine)
+    nx, ny, sq = BOARD_B
+    w = (nx - 1) * sq
+    b = _Board(
+        "B" + suffix,
+        (cx - along[0] * w / 2, cy - along[1] * w / 2, BOARD_B_BOTTOM),
+        (along[0], along[1], 0.0),
+        (0.0, 0.0, 1.0),
+        nx,
+        ny,
+        sq,
+    )
+    return [a, b]
 
 
 def calibration_observations(world: World, seed: int, noise_px: float = 0.3) -> dict[str, Any]:
-    """OBS.json (issue 5): two boards per room seen by every camera of the room.
+    """OBS.json (issue 5): two boards per room, seen by every camera of the room.
 
-    The paper calibrates each room's cameras together from two calibration planes (section 3.1):
-    here a horizontal board on the floor at the room's centre (A) and a vertical board standing
-    across the room's centre line (B), 8 x 6 inner corners of 0.1 m (0.12 m for B).
+    Each camera observes the boards of its own room only (walls hide the others): a corner
+    is seen when it projects inside the image and no board hides it (`_Board.blocks`), with
+    Gaussian noise of `noise_px` per coordinate. With the defaults every camera of
+    paper-room1, paper-room2 and paper-two-rooms sees all 48 corners of both its boards.
     """
     rng = random.Random(f"wmsn-emulator:{seed}:obs")
-    boards = []
-    for r, room in enumerate(world.rooms):
-        cx, cy = room.centre
-        suffix = "" if r == 0 else str(r + 1)
-        boards.append(
-            _board("A" + suffix, (cx - 0.35, cy - 0.25, 0.0), (1, 0, 0), (0, 1, 0), 8, 6, 0.1)
-        )
-        boards.append(_board("B" + suffix, (cx - 0.42, cy, 0.3), (1, 0, 0), (0, 0, 1), 8, 6, 0.12))
+    per_room = [_room_boards(world, r) for r in range(len(world.rooms))]
+    boards = [b for rb in per_room for b in rb]
+    board_points = {b.name: b.points() for b in boards}
     cameras = []
     for cfg in world.nodes:
         cam = cfg.camera
         if cam is None:
             continue
+        r = _room_of(world, cam.position)
         observations = []
-        for b in boards:
+        for b in per_room[r] if r is not None else []:
             pix: list[list[float] | None] = []
-            for p in b["points"]:
-                uv = cam.project((p[0], p[1], p[2]))
-                if uv is None or not (0 <= uv[0] < cam.width and 0 <= uv[1] < cam.height):
+            for q in board_points[b.name]:
+                p = (q[0], q[1], q[2])
+                uv = cam.project(p)
+                inside = uv is not None and 0 <= uv[0] < cam.width and 0 <= uv[1] < cam.height
+                hidden = any(o is not b and o.blocks(cam.position, p) for o in per_room[r or 0])
+                if uv is None or not inside or hidden:
                     pix.append(None)
                 else:
                     pix.append([uv[0] + rng.gauss(0, noise_px), uv[1] + rng.gauss(0, noise_px)])
             if any(q is not None for q in pix):
-                observations.append({"board": b["name"], "pixels": pix})
+                observations.append({"board": b.name, "pixels": pix})
         cameras.append(
             {
                 "id": cfg.node_id,
@@ -181,7 +275,10 @@ def calibration_observations(world: World, seed: int, noise_px: float = 0.3) -> 
                 "observations": observations,
             }
         )
-    return {"boards": boards, "cameras": cameras}
+    return {
+        "boards": [{"name": b.name, "points": board_points[b.name]} for b in boards],
+        "cameras": cameras,
+    }
 
 
 def intrinsics_json(cam: CameraModel) -> dict[str, Any]:
