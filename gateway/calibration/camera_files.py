@@ -200,6 +200,7 @@ def _rows(a: FloatArray) -> list[Any]:
 def camera_entry(cal: CameraCalibration) -> dict[str, Any]:
     """One camera's CAMERAS.json object."""
     cam = cal.camera
+    kn = {} if cam.Kn is None else {"Kn": _rows(cam.Kn)}
     return {
         "id": cal.camera_id,
         "image_size": list(cam.image_size) if cam.image_size else None,
@@ -208,6 +209,7 @@ def camera_entry(cal: CameraCalibration) -> dict[str, Any]:
         "kc": list(cam.kc),
         "R": _rows(cam.R),
         "t": _rows(cam.t),
+        **kn,
         "center": _rows(cam.center),
         "viewing_direction": _rows(cam.viewing_direction),
         "rms_px": cal.rms_px,
@@ -263,6 +265,9 @@ def _camera_from_entry(co: dict[str, Any], cid: int, where: str) -> CameraModel:
         K = _matrix(co["K"], 3, 3, f"{where}.K")
         R = _matrix(co["R"], 3, 3, f"{where}.R")
         t = np.array(_vector(co["t"], 3, f"{where}.t"))
+        Kn = _matrix(co["Kn"], 3, 3, f"{where}.Kn") if "Kn" in co else None
+        if Kn is not None and (np.any(Kn[[1, 2, 2], [0, 0, 1]] != 0) or Kn[2, 2] != 1):
+            raise CameraFileError(f"{where}.Kn: expected [[a, b, c], [0, d, e], [0, 0, 1]]")
         if K[1, 0] != 0 or K[2, 0] != 0 or K[2, 1] != 0 or K[2, 2] != 1:
             raise CameraFileError(f"{where}.K: expected [[fx, s, cx], [0, fy, cy], [0, 0, 1]]")
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
@@ -276,6 +281,7 @@ def _camera_from_entry(co: dict[str, Any], cid: int, where: str) -> CameraModel:
                 R,
                 t,
                 size,
+                Kn,
             )
         except ValueError as exc:
             raise CameraFileError(f"{where}.K: {exc}") from exc
@@ -283,7 +289,9 @@ def _camera_from_entry(co: dict[str, Any], cid: int, where: str) -> CameraModel:
             a = P / np.linalg.norm(P)
             b = cam.P / np.linalg.norm(cam.P)
             if min(np.linalg.norm(a - b), np.linalg.norm(a + b)) > 1e-6:
-                raise CameraFileError(f"{where}.P: is not K [R | t] (up to scale)")
+                raise CameraFileError(
+                    f"{where}.P: is not K [R | t] (up to scale; K Kn [R | t] with Kn)"
+                )
     elif P is not None:
         try:
             cam = CameraModel.from_projection_matrix(P, kc=kc, image_size=size)

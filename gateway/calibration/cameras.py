@@ -5,8 +5,10 @@ world coordinates serves every camera: the paper's "collaborative" calibration):
 
 - ``paper``: eq. 5-11. The projection matrix M (3 x 4, m34 = 1) by linear least squares from
   the normalized image coordinates (pixels undistorted with the given intrinsics) and the
-  world coordinates. Without intrinsics the same least squares runs on pixels and M is
-  decomposed into K, R, t with zero distortion.
+  world coordinates. M is kept as it is, as the paper uses it in eq. 12-14: its 11 unknowns
+  are more than a pose's 6, so the camera carries M ~ Kn [R | t] (RQ; `CameraModel.Kn`, the
+  map of the normalized plane that a rigid pose cannot express). Without intrinsics the same
+  least squares runs on pixels and M is decomposed into K, R, t with zero distortion.
 - ``refined`` (ours, the default): a Hartley-normalised DLT start, RQ decomposition into
   K, R, t and the centre, then scipy.optimize.least_squares (Levenberg-Marquardt) on the
   reprojection error in pixels. With intrinsics given only R and t are refined unless
@@ -38,6 +40,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import scipy.linalg
 import scipy.optimize
 from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
@@ -53,6 +56,7 @@ FEW_POINTS = 20
 MIN_COVERAGE = 0.2
 MAX_RMS_PX = 1.0
 MAX_CENTER_STD_M = 0.05
+MAX_KN_OFF = 0.1  # largest |Kn - I| entry of a `paper` camera before it is called non-rigid
 
 
 class CalibrationError(ValueError):
@@ -130,6 +134,35 @@ def projection_matrix_ls(world: ArrayLike, image: ArrayLike) -> FloatArray:
     B = x.reshape(-1)
     m, *_ = np.linalg.lstsq(A, B, rcond=None)
     return np.append(m, 1.0).reshape(3, 4)
+
+
+def camera_from_normalized_projection(
+    M: ArrayLike, intrinsics: Intrinsics, world: ArrayLike, image_size: tuple[int, int] | None
+) -> CameraModel:
+    """The camera whose normalized projection is M (3 x 4, any scale and sign) exactly:
+    M ~ Kn [R | t] by RQ (Kn upper triangular, Kn[2, 2] = 1), with the given intrinsics and
+    distortion applied after it (eq. 1-4). The sign of M is the one that puts the world
+    points in front; when that leaves det M[:, :3] < 0 the fitted M is a mirrored camera, and
+    Kn gets a negative Kn[0, 0] (it still reproduces M exactly)."""
+    Mm = np.asarray(M, dtype=np.float64).reshape(3, 4)
+    X = np.asarray(world, dtype=np.float64).reshape(-1, 3)
+    if np.median(X @ Mm[2, :3] + Mm[2, 3]) < 0:
+        Mm = -Mm
+    Kn, R = scipy.linalg.rq(Mm[:, :3])
+    D = np.diag(np.sign(np.diag(Kn)))
+    Kn, R = Kn @ D, D @ R
+    if np.linalg.det(R) < 0:
+        Kn[:, 0], R[0] = -Kn[:, 0], -R[0]
+    scale = Kn[2, 2]
+    Kn = Kn / scale
+    t = np.linalg.solve(Kn, Mm[:, 3] / scale)
+    Kn[np.tril_indices(3, -1)] = 0.0  # exact zeros below the diagonal
+    cam = CameraModel(
+        intrinsics.fc, intrinsics.cc, intrinsics.alpha_c, intrinsics.kc, R, t, image_size, Kn
+    )
+    if np.median(cam.depth(X)) <= 0:
+        raise CalibrationError("the board points come out behind the camera")
+    return cam
 
 
 def extrinsics_from_normalized_projection(
@@ -344,7 +377,11 @@ def calibrate_camera(
         )
     center_std = float("nan")
     try:
-        if method == "paper":
+        if method == "paper" and obs.intrinsics is not None:
+            xn = obs.intrinsics.camera(np.eye(3), np.zeros(3), obs.image_size).undistort(obs.pixels)
+            M = projection_matrix_ls(obs.world, xn)  # eq. 7
+            cam = camera_from_normalized_projection(M, obs.intrinsics, obs.world, obs.image_size)
+        elif method == "paper":
             cam = _linear_camera(obs, projection_matrix_ls, skew=True)
         elif method == "refined":
             if obs.intrinsics is None and not intr:
@@ -384,6 +421,12 @@ def calibrate_camera(
     boards = tuple(sorted(set(obs.boards)))
     estimated = obs.intrinsics is None or bool(refine_intrinsics and method == "refined")
     warnings = _warnings(obs, rms, boards, center_std, estimated)
+    if cam.Kn is not None and float(np.max(np.abs(cam.Kn - np.eye(3)))) > MAX_KN_OFF:
+        off = float(np.max(np.abs(cam.Kn - np.eye(3))))
+        warnings += (
+            f"M is far from a rigid camera (Kn differs from I by up to {off:.2f}): the boards "
+            "constrain its 11 unknowns poorly, so it is unreliable away from them",
+        )
     return CameraCalibration(
         camera_id=cid,
         camera=cam,

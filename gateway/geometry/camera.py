@@ -11,6 +11,14 @@ pixel grid through the focal lengths fc, the skew alpha_c and the principal poin
 Guarantees: `project` and `undistort` are vectorised over N points and agree with
 cv2.projectPoints and cv2.undistortPoints (run to convergence) to 1e-6 px / 1e-6 (OpenCV ignores
 the skew, so that comparison holds for alpha_c = 0; with skew, `undistort` inverts `project`).
+A camera may also carry `Kn`, an upper-triangular (3, 3) map of the normalized plane with
+Kn[2] = (0, 0, 1): normalized coordinates are then those of Kn Xc, so that the paper's
+projection matrix of eq. 5-11, a general 3 x 4 matrix fitted by least squares (11 unknowns,
+not the 6 of a pose), is represented exactly: M ~ Kn [R | t] by RQ. Kn is the identity (None)
+for every camera of `refined` calibration, and ideally near it for `paper` ones (a negative Kn[0, 0] marks a
+fitted M that is a mirrored camera); R, t, the centre and the depth keep their meaning (Kn
+changes neither the null space of M nor Zc).
+
 `undistort` is the fixed-point iteration of Bouguet's comp_distortion_oulu (which OpenCV also
 uses), run until the step is below 1e-14 or 100 iterations: it does not converge for distortion
 so strong that the model folds over inside the image, and nothing here detects that case.
@@ -45,6 +53,8 @@ class CameraModel:
     """One calibrated camera. fc, cc in pixels; R (3, 3) world->camera rotation; t (3,) metres.
 
     `image_size` is (width, height) in pixels when known (the PIXY gives 320 x 200).
+    `Kn` (3, 3): the map of the normalized plane of a general (paper) projection matrix, see
+    the module note; None for a rigid camera.
     """
 
     fc: tuple[float, float]
@@ -54,6 +64,7 @@ class CameraModel:
     R: FloatArray
     t: FloatArray
     image_size: tuple[int, int] | None = None
+    Kn: FloatArray | None = None
     _K: FloatArray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -80,6 +91,13 @@ class CameraModel:
         )
         K.setflags(write=False)
         object.__setattr__(self, "_K", K)
+        if self.Kn is not None:
+            Kn = _frozen(self.Kn, (3, 3), "Kn")
+            if np.any(Kn[[1, 2, 2], [0, 0, 1]] != 0.0) or Kn[2, 2] != 1.0:
+                raise ValueError("Kn must be upper triangular with Kn[2, 2] = 1")
+            if Kn[0, 0] == 0 or Kn[1, 1] <= 0:
+                raise ValueError("Kn must be invertible with Kn[1, 1] > 0")
+            object.__setattr__(self, "Kn", None if np.array_equal(Kn, np.eye(3)) else Kn)
 
     # -- derived matrices -------------------------------------------------------------------
 
@@ -94,9 +112,15 @@ class CameraModel:
         return np.hstack([self.R, self.t[:, None]])
 
     @property
+    def normalized_projection(self) -> FloatArray:
+        """(3, 4) Kn [R | t]: world points to homogeneous normalized coordinates."""
+        Rt = self.Rt
+        return Rt if self.Kn is None else self.Kn @ Rt
+
+    @property
     def P(self) -> FloatArray:
-        """(3, 4) projection matrix K [R | t] to undistorted pixels."""
-        return self._K @ self.Rt
+        """(3, 4) projection matrix K Kn [R | t] to undistorted pixels (Kn = I when None)."""
+        return self._K @ self.normalized_projection
 
     @property
     def M(self) -> FloatArray:
@@ -104,8 +128,8 @@ class CameraModel:
 
         Undefined (division by ~0) when the world origin lies in the camera's focal plane.
         """
-        Rt = self.Rt
-        out: FloatArray = Rt / float(Rt[2, 3])
+        Mn = self.normalized_projection
+        out: FloatArray = Mn / float(Mn[2, 3])
         return out
 
     @property
@@ -167,7 +191,8 @@ class CameraModel:
         return cls(fc, cc, 0.0, (k[0], k[1], k[2], k[3], k[4]), R, -R @ c, image_size)
 
     def with_extrinsics(self, R: ArrayLike, t: ArrayLike) -> CameraModel:
-        return CameraModel(self.fc, self.cc, self.alpha_c, self.kc, R, t, self.image_size)  # type: ignore[arg-type]
+        """The same intrinsics (and Kn) with another pose."""
+        return CameraModel(self.fc, self.cc, self.alpha_c, self.kc, R, t, self.image_size, self.Kn)  # type: ignore[arg-type]
 
     # -- forward model ----------------------------------------------------------------------
 
@@ -208,14 +233,19 @@ class CameraModel:
 
         Points at or behind the focal plane give inf/nan or mirrored pixels; check `depth`.
         """
-        Xc = self.world_to_camera(points)
+        q = self._normalized_homogeneous(points)
         with np.errstate(divide="ignore", invalid="ignore"):
-            xn = Xc[:, :2] / Xc[:, 2:3]
+            xn = q[:, :2] / q[:, 2:3]
         return self.normalized_to_pixels(xn)
+
+    def _normalized_homogeneous(self, points: ArrayLike) -> FloatArray:
+        """(N, 3) Kn Xc; its third coordinate is Zc."""
+        Xc = self.world_to_camera(points)
+        return Xc if self.Kn is None else Xc @ self.Kn.T
 
     def project_with_jacobian(self, points: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """points: (N, 3) -> pixels (N, 2) and d pixel / d point (N, 2, 3) in px per metre."""
-        Xc = self.world_to_camera(points)
+        Xc = self._normalized_homogeneous(points)
         z = Xc[:, 2]
         x = Xc[:, 0] / z
         y = Xc[:, 1] / z
@@ -238,7 +268,7 @@ class CameraModel:
         Jn[:, 0, 2] = -x / z
         Jn[:, 1, 2] = -y / z
         A = self._K[:2, :2]
-        J = A @ Jd @ Jn @ self.R
+        J = A @ Jd @ Jn @ (self.R if self.Kn is None else self.Kn @ self.R)
         pix = np.stack(
             [self.fc[0] * (xd + self.alpha_c * yd) + self.cc[0], self.fc[1] * yd + self.cc[1]],
             axis=1,
@@ -280,9 +310,17 @@ class CameraModel:
 
     def rays(self, pixels: ArrayLike) -> FloatArray:
         """pixels: (N, 2) -> (N, 3) unit ray directions in world coordinates."""
-        xn = self.undistort(pixels)
-        d = np.hstack([xn, np.ones((len(xn), 1))]) @ self.R
+        d = self.directions(self.undistort(pixels))
         out: FloatArray = d / np.linalg.norm(d, axis=1, keepdims=True)
+        return out
+
+    def directions(self, xn: ArrayLike) -> FloatArray:
+        """xn: (N, 2) normalized -> (N, 3) world directions (not unit) of their rays."""
+        x = np.asarray(xn, dtype=np.float64).reshape(-1, 2)
+        h: FloatArray = np.hstack([x, np.ones((len(x), 1))])
+        if self.Kn is not None:
+            h = np.asarray(np.linalg.solve(self.Kn, h.T).T, dtype=np.float64)
+        out: FloatArray = h @ self.R
         return out
 
 

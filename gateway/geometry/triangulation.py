@@ -209,8 +209,7 @@ def _pairwise_midpoints(
 ) -> list[tuple[tuple[int, int], FloatArray]]:
     rays = []
     for v, cam in enumerate(cameras):
-        d = np.concatenate([xn[v], np.ones((xn.shape[1], 1))], axis=1) @ cam.R
-        rays.append(d)
+        rays.append(cam.directions(xn[v]))
     out = []
     for a, b in itertools.combinations(range(len(cameras)), 2):
         out.append(
@@ -324,7 +323,7 @@ def _robust(
 ) -> tuple[FloatArray, BoolArray]:
     N, V = avail.shape
     xn = _normalized_views(cameras, pixels)
-    Rts = [cam.Rt for cam in cameras]
+    Rts = [cam.normalized_projection for cam in cameras]
     n_avail = avail.sum(axis=1)
     best_X = np.full((N, 3), np.nan)
     best_used = np.zeros((N, V), dtype=bool)

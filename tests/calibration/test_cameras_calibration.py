@@ -164,3 +164,29 @@ def test_too_few_points_is_an_error_naming_the_camera() -> None:
 
 def test_pixy_focal_length_matches_60_degrees() -> None:
     assert 2 * np.degrees(np.arctan(160 / F)) == pytest.approx(60.0)
+
+
+def test_the_papers_camera_keeps_the_least_squares_m_as_it_is() -> None:
+    """Under noise, M of eq. 7 is no rigid pose: the camera carries it exactly (M ~ Kn [R|t])."""
+    rng = np.random.default_rng(8)
+    for cid, cam in ROOM_CAMERAS.items():
+        obs = observe(cid, cam, BOARDS, rng, noise_px=0.5)
+        M = projection_matrix_ls(obs.world, cam.undistort(obs.pixels))
+        cal = calibrate_camera(obs, "paper")
+        assert cal.camera.Kn is not None
+        assert np.allclose(cal.camera.M, M, atol=1e-9, rtol=0)
+        h = np.hstack([obs.world, np.ones((len(obs.world), 1))]) @ M.T
+        pix = cam.normalized_to_pixels(h[:, :2] / h[:, 2:])
+        rms = float(np.sqrt(np.mean(np.sum((pix - obs.pixels) ** 2, axis=1))))
+        assert cal.rms_px == pytest.approx(rms, rel=1e-9)
+
+
+def test_a_papers_m_far_from_a_rigid_camera_is_flagged() -> None:
+    rng = np.random.default_rng(9)
+    cam = ROOM_CAMERAS[1]
+    far = observe(1, cam, boards(scale=0.3), rng, noise_px=0.5)  # small boards: M ill-posed
+    cal = calibrate_camera(far, "paper")
+    assert cal.camera.Kn is not None
+    assert any("far from a rigid camera" in w for w in cal.warnings)
+    near = calibrate_camera(observe(1, cam, BOARDS), "paper")  # noise-free: M is exact
+    assert not any("rigid" in w for w in near.warnings)

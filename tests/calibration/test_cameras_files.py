@@ -215,3 +215,24 @@ def test_bad_cameras_json_errors_name_the_field_and_camera(edit: Any, message: s
     with pytest.raises(CameraFileError) as info:
         parse_cameras(doc)
     assert message in str(info.value)
+
+
+def test_a_papers_camera_round_trips_through_cameras_json_with_its_kn(tmp_path: Path) -> None:
+    obs_path = tmp_path / "OBS.json"
+    out = tmp_path / "CAMERAS.json"
+    obs_path.write_text(json.dumps(obs_document(noise_px=0.5)))
+    assert (
+        main(["calibrate", "cameras", str(obs_path), "--out", str(out), "--method", "paper"]) == 0
+    )
+    doc = json.loads(out.read_text())
+    cams = load_cameras(out)
+    for entry in doc["cameras"]:
+        cam = cams[entry["id"]]
+        assert cam.Kn is not None and np.allclose(cam.Kn, entry["Kn"], atol=0)
+        P, K, Kn = np.array(entry["P"]), np.array(entry["K"]), np.array(entry["Kn"])
+        assert np.allclose(P, K @ Kn @ np.column_stack([entry["R"], entry["t"]]), atol=1e-12)
+        assert np.allclose(cam.P, P, atol=1e-12)
+    entry = doc["cameras"][0]
+    entry["Kn"][2][0] = 0.5
+    with pytest.raises(CameraFileError, match=r"cameras\[0\] \(id 1\)\.Kn: expected"):
+        parse_cameras(doc)

@@ -148,3 +148,53 @@ def test_looking_at_puts_the_target_on_the_principal_point_with_the_image_uprigh
     assert np.allclose(cam.project(target[None]), [[161.0, 99.0]], atol=1e-9)
     above = cam.project((target + np.array([0.0, 0.0, 0.3]))[None])[0]
     assert above[1] < 99.0  # world up is image up
+
+
+def _with_kn(cam: CameraModel, Kn: np.ndarray) -> CameraModel:
+    return CameraModel(cam.fc, cam.cc, cam.alpha_c, cam.kc, cam.R, cam.t, cam.image_size, Kn)
+
+
+KN = np.array([[1.04, -0.03, 0.02], [0.0, 0.97, -0.01], [0.0, 0.0, 1.0]])
+
+
+def test_a_camera_with_kn_projects_through_the_general_matrix_kn_rt() -> None:
+    rng = np.random.default_rng(15)
+    rigid = random_camera(rng, TARGET, skew=True)
+    cam = _with_kn(rigid, KN)
+    X = _points_in_view(rng, rigid, 50)
+    Mn = KN @ np.hstack([rigid.R, rigid.t[:, None]])
+    h = np.hstack([X, np.ones((len(X), 1))]) @ Mn.T
+    xn = h[:, :2] / h[:, 2:]
+    assert np.allclose(cam.project(X), rigid.normalized_to_pixels(xn), atol=1e-12)
+    assert np.allclose(cam.undistort(cam.project(X)), xn, atol=1e-12)
+    assert np.allclose(cam.M, Mn / Mn[2, 3], atol=1e-14)
+    assert np.allclose(cam.P, rigid.K @ Mn, atol=1e-9)
+    # Kn changes neither the centre (the null space of M) nor the depth
+    assert np.allclose(Mn @ np.append(cam.center, 1.0), 0.0, atol=1e-12)
+    assert np.allclose(cam.depth(X), rigid.depth(X), atol=1e-15)
+    d = cam.rays(cam.project(X))
+    assert np.max(np.linalg.norm(np.cross(X - cam.center, d), axis=1)) < 1e-9
+
+
+def test_a_camera_with_kn_has_the_jacobian_of_its_projection() -> None:
+    rng = np.random.default_rng(16)
+    rigid = random_camera(rng, TARGET, skew=True)
+    cam = _with_kn(rigid, KN)
+    X = _points_in_view(rng, rigid, 50)
+    pix, J = cam.project_with_jacobian(X)
+    assert np.allclose(pix, cam.project(X), atol=1e-12)
+    h = 1e-6
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = h
+        num = (cam.project(X + e) - cam.project(X - e)) / (2 * h)
+        assert np.max(np.abs(J[:, :, i] - num)) < 1e-4
+
+
+def test_kn_must_be_upper_triangular_with_a_unit_corner() -> None:
+    cam = random_camera(np.random.default_rng(17), TARGET)
+    with pytest.raises(ValueError, match="upper triangular"):
+        _with_kn(cam, np.array([[1.0, 0.0, 0.0], [0.1, 1.0, 0.0], [0.0, 0.0, 1.0]]))
+    with pytest.raises(ValueError, match="upper triangular"):
+        _with_kn(cam, np.diag([1.0, 1.0, 2.0]))
+    assert _with_kn(cam, np.eye(3)).Kn is None  # the identity is a rigid camera

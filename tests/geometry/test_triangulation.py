@@ -239,3 +239,20 @@ def test_robust_finds_the_outlier_among_three_views() -> None:
     # depth along their diagonal is weakly constrained: centimetres, not millimetres)
     clean = triangulate_points(pix[[0, 2]], [CAMERAS[0], CAMERAS[2]], "robust")
     assert np.allclose(res.positions, clean.positions, atol=1e-9)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_noise_free_views_of_general_projection_matrices_give_the_points(method: str) -> None:
+    """Cameras as the paper's calibration returns them (M ~ Kn [R | t], not a rigid pose)."""
+    rng = np.random.default_rng(21)
+    cams = []
+    for cam in CAMERAS:
+        Kn = np.eye(3)
+        Kn[0, :] += [rng.uniform(-0.1, 0.1), rng.uniform(-0.05, 0.05), rng.uniform(-0.05, 0.05)]
+        Kn[1, 1:] += [rng.uniform(-0.1, 0.1), rng.uniform(-0.05, 0.05)]
+        cams.append(
+            CameraModel(cam.fc, cam.cc, cam.alpha_c, cam.kc, cam.R, cam.t, cam.image_size, Kn)
+        )
+    X = points_in_room(rng, 100)
+    res = triangulate_points(_views(X, cams), cams, method)
+    assert np.max(np.abs(res.positions - X)) < 1e-9
