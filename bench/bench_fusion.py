@@ -1,10 +1,28 @@
-"""3D fusion against the emulator's truth (issue 5), every method under coarse and fine sync.
+"""3D fusion against the emulator's truth (issue 5): the paper's chain against ours, and
+every method under coarse and fine sync.
 
 For each case (room, trajectory, robots) and each sync mode, this runs
 `wmsn-gateway emulate --fast` (nodes in that sync mode, with --truth and --calibration-obs),
-calibrates the cameras from the OBS.json (`calibrate cameras`, refined), then replays the
-capture in-process through the Pipeline in the same sync mode once per fusion method, and
-compares every pose with the truth.
+calibrates the cameras from the OBS.json with `calibrate cameras` (refined; and, for the coarse
+run, also `--method paper`), then replays the capture in-process through the Pipeline in the
+same sync mode once per fusion method, and compares every pose with the truth.
+
+Two tables:
+
+- The paper's chain against ours, on the same emulated room, trajectory and seed. "paper":
+  cameras from `--method paper` (M of eq. 5-11 by least squares on the normalized coordinates,
+  used as it is), the paper's fusion ls / rls / ta / taa (eq. 12-18 and Bouguet's
+  triangulation) on the raw block centres (no border correction, no motion compensation),
+  nodes and gateway in coarse sync (the paper's beacons). "ours": refined calibration, robust
+  fusion (border correction, motion compensation, reprojection fit), fine sync. Must hold 3 is
+  read on this table: ours <= 1/3 of paper rls, and paper rls below paper ta.
+- Every method on our (refined) cameras under coarse and fine sync, to separate what the
+  calibration, the sync and the fusion each contribute.
+
+Between the two, two diagnostics without the emulated radio: the paper's cameras on noise-free
+pixels of points at growing distance from the boards (what M's 11 unknowns cost away from
+them), and eq. 14's per-view weights (Zc / t_z)^2 on the true cameras, which make ls, and so
+rls, barely better than two-view ta.
 
 Truth: the robot's position (truth file, 10 ms steps, linearly interpolated) at the pose's
 time `t`, the group's instant in gateway time (the mean of its views' estimated sampling
@@ -50,7 +68,13 @@ from gateway.commands.replay import CaptureFeeder
 from gateway.core.events import PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.geometry.camera import CameraModel
-from gateway.geometry.triangulation import METHODS, Method
+from gateway.geometry.triangulation import (
+    METHODS,
+    Method,
+    ls_system,
+    solve_ls,
+    triangulate_points,
+)
 from gateway.io.capture import read_capture
 
 PAPER_RLS_MM = {
@@ -82,8 +106,13 @@ class Case:
         return f"{self.scenario.removeprefix('paper-')} {self.trajectory} x{self.robots}{fast}"
 
 
-VARIANTS: dict[str, tuple[Method, bool | None]] = {m: (m, None) for m in METHODS}
+# Our cameras: ls is left out (eq. 15-18 started from the LS optimum give LS; the paper
+# chain shows both).
+VARIANTS: dict[str, tuple[Method, bool | None]] = {m: (m, None) for m in METHODS if m != "ls"}
 VARIANTS.update({"rls+edges": ("rls", True), "ta+edges": ("ta", True)})
+# The paper's chain: its four methods on raw block centres (no border correction; no motion
+# compensation, the default for them).
+PAPER_METHODS: tuple[Method, ...] = ("ls", "rls", "ta", "taa")
 
 
 def cases(quick: bool) -> list[Case]:
@@ -100,8 +129,9 @@ def run(cmd: list[str]) -> None:
 
 
 def emulate(d: Path, case: Case, sync: str, duration: float, seed: int) -> tuple[Path, Path, Path]:
+    """(capture, truth, OBS.json) of one emulated run."""
     stem = d / f"{case.scenario}-{case.trajectory}-{case.robots}-{case.speed}-{sync}"
-    cap, truth, obs, cams = (Path(f"{stem}.{e}") for e in ("wcap", "truth", "obs", "cams"))
+    cap, truth, obs = (Path(f"{stem}.{e}") for e in ("wcap", "truth", "obs"))
     cmd = ["emulate", "--scenario", case.scenario, "--fast", "--duration", str(duration)]
     cmd += ["--sync", sync, "--seed", str(seed), "--capture", str(cap), "--truth", str(truth)]
     cmd += ["--calibration-obs", str(obs), "--set", f"trajectory={case.trajectory}"]
@@ -109,8 +139,24 @@ def emulate(d: Path, case: Case, sync: str, duration: float, seed: int) -> tuple
     if case.speed is not None:
         cmd += ["--set", f"speed={case.speed}"]
     run(cmd)
-    run(["calibrate", "cameras", str(obs), "--out", str(cams)])
-    return cap, truth, cams
+    return cap, truth, obs
+
+
+def calibrate(obs: Path, method: str) -> Path:
+    cams = obs.with_suffix(f".{method}.cams")
+    run(["calibrate", "cameras", str(obs), "--out", str(cams), "--method", method])
+    return cams
+
+
+def centre_errors_mm(cameras: dict[int, CameraModel], truth_path: Path) -> list[float]:
+    """Distance of each calibrated camera centre from the node's true position."""
+    out = []
+    for line in truth_path.read_text().splitlines():
+        r = json.loads(line)
+        if r["type"] == "node" and r["node"] in cameras:
+            c = cameras[r["node"]].center
+            out.append(1000.0 * float(np.linalg.norm(c - np.array(r["position"]))))
+    return out
 
 
 def replay(
@@ -188,6 +234,77 @@ def evaluate(poses: list[PoseEstimated], truth: Truth) -> dict[str, float]:
     }
 
 
+def true_cameras(scenario: str, seed: int) -> tuple[list[CameraModel], tuple[float, float]]:
+    """The emulator's cameras of the scenario's first room (as gateway models), its centre."""
+    from gateway.emulator.scenarios import build
+    from gateway.emulator.scenarios import scenario as make_scenario
+
+    world = build(make_scenario(scenario), seed)
+    cams = []
+    for cfg in world.nodes:
+        c = cfg.camera
+        assert c is not None
+        R = np.array(c.rotation)
+        cams.append(CameraModel((c.fx, c.fy), (c.cx, c.cy), c.alpha, c.kc, R, -R @ c.position))
+    return cams, world.rooms[0].centre
+
+
+def paper_cameras_by_radius(scenario: str, seed: int, paper_cams: dict[int, CameraModel]) -> None:
+    """How the paper's cameras (M of eq. 5-11) degrade away from the boards: ls on noise-free
+    pixels of the true cameras, 64 points on circles of radius r at 0.75 m around the centre."""
+    true, (cx, cy) = true_cameras(scenario, seed)
+    out = []
+    for r in (0.0, 0.25, 0.5, 0.75, 1.0):
+        a = np.linspace(0.0, 2.0 * np.pi, 64, endpoint=False)
+        X = np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a), np.full(len(a), 0.75)])
+        pix = np.stack([c.project(X) for c in true])
+        res = triangulate_points(pix, [paper_cams[i + 1] for i in range(len(true))], "ls")
+        out.append(
+            f"r {r:.2f} m: {1000.0 * np.mean(np.linalg.norm(res.positions - X, axis=1)):.1f}"
+        )
+    print(f"  {scenario}: " + ", ".join(out) + " mm")
+
+
+def ls_weighting(scenario: str, seed: int, noise_px: float = 0.8) -> None:
+    """Why eq. 14 (and so rls) is barely better than two-view ta: each view's rows of eq. 12-13
+    are its normalized-coordinate error times Zc / t_z (t_z: the depth of the world origin, the
+    m34 before scaling to 1), so eq. 14 weights the views by (Zc / t_z)^2, set by where the
+    origin lies rather than by the noise. The emulator's true cameras, 2000 points on the circle
+    trajectory, Gaussian pixel noise of `noise_px`: ls, ta, taa, robust, and eq. 14 with each
+    view's rows divided by its Zc / t_z at the ls estimate."""
+    cams, (cx, cy) = true_cameras(scenario, seed)
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(0.0, 2.0 * np.pi, 2000)
+    X = np.column_stack([cx + np.cos(a), cy + np.sin(a), np.full(len(a), 0.75)])
+    pix = np.stack([c.project(X) for c in cams]) + rng.normal(0.0, noise_px, (len(cams), len(X), 2))
+    tz = [float(c.t[2]) for c in cams]
+    w = [float(np.mean(c.depth(X))) / z for c, z in zip(cams, tz, strict=True)]
+    errs = {}
+    for m in ("ls", "ta", "taa", "robust"):
+        res = triangulate_points(pix, cams, m)  # type: ignore[arg-type]
+        errs[m] = 1000.0 * float(np.mean(np.linalg.norm(res.positions - X, axis=1)))
+    A, B = ls_system(
+        [c.M for c in cams], np.stack([c.undistort(pix[v]) for v, c in enumerate(cams)])
+    )
+    X0 = solve_ls(A, B)
+    inv = np.repeat(
+        np.stack([z / c.depth(X0) for c, z in zip(cams, tz, strict=True)], axis=1), 2, 1
+    )
+    X1 = solve_ls(A * inv[..., None], B * inv)
+    errs["ls reweighted"] = 1000.0 * float(np.mean(np.linalg.norm(X1 - X, axis=1)))
+    print(
+        f"  {scenario}: t_z {', '.join(f'{z:.2f}' for z in tz)} m; Zc/t_z "
+        f"{', '.join(f'{x:.2f}' for x in w)}; mean error (mm, {noise_px} px noise, 4 views, "
+        f"true cameras): " + ", ".join(f"{k} {v:.1f}" for k, v in errs.items())
+    )
+
+
+def pooled_mean(rs: list[dict[str, float]]) -> float:
+    """Mean error over every pose of several runs (each run's mean weighted by its poses)."""
+    n = sum(r["poses"] for r in rs)
+    return sum(r["mean"] * r["poses"] for r in rs) / n if n else float("nan")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=120.0, help="emulated seconds per run")
@@ -197,45 +314,107 @@ def main() -> int:
     duration = 30.0 if args.quick else args.duration
     t0 = time.perf_counter()
     rows: list[tuple[Case, str, str, dict[str, float]]] = []
+    paper: dict[tuple[str, str], dict[str, float]] = {}
+    paper_cams_of: dict[str, dict[int, CameraModel]] = {}
+    centres: dict[tuple[str, str], list[float]] = {}
     with tempfile.TemporaryDirectory() as d:
         for case in cases(args.quick):
             for sync in ("coarse", "fine"):
-                cap, truth_path, cams = emulate(Path(d), case, sync, duration, args.seed)
+                cap, truth_path, obs = emulate(Path(d), case, sync, duration, args.seed)
                 truth = Truth(truth_path)
-                cameras = load_cameras(cams)
+                cameras = load_cameras(calibrate(obs, "refined"))
+                centres.setdefault((case.name, "refined"), []).extend(
+                    centre_errors_mm(cameras, truth_path)
+                )
                 for name, (method, edges) in VARIANTS.items():
                     poses, _ = replay(cap, sync, cameras, method, edges)
                     rows.append((case, sync, name, evaluate(poses, truth)))
+                if sync != "coarse":
+                    continue
+                paper_cams = load_cameras(calibrate(obs, "paper"))
+                paper_cams_of.setdefault(case.scenario, paper_cams)
+                centres[(case.name, "paper")] = centre_errors_mm(paper_cams, truth_path)
+                for method in PAPER_METHODS:
+                    poses, _ = replay(cap, sync, paper_cams, method, False)
+                    paper[(case.name, method)] = evaluate(poses, truth)
+    by = {(c.name, s, m): r for c, s, m, r in rows}
+    all_cases = list(dict.fromkeys(c for c, _, _, _ in rows))
     print(f"{duration:.0f} s emulated per run, seed {args.seed}; 3D error in mm vs truth at t")
+    print()
+    print(
+        "The paper's chain (paper cameras, raw centres, coarse sync) vs ours (refined, robust, fine)"
+    )
+    print(
+        "case                      cat       poses  paper ls  paper rls  paper ta  paper taa"
+        "   ours   ours/rls  rls<ta  cam centre err mm paper / refined  paper RLS reported"
+    )
+    ok_all = True
+    n_ratio = n_rls_ta = 0
+    for case in all_cases:
+        pr = {m: paper[(case.name, m)] for m in PAPER_METHODS}
+        ours = by[(case.name, "fine", "robust")]
+        ratio = ours["mean"] / pr["rls"]["mean"]
+        rls_ta = pr["rls"]["mean"] < pr["ta"]["mean"]
+        ok_all &= ratio <= 1.0 / 3.0 and rls_ta
+        n_ratio += ratio <= 1.0 / 3.0
+        n_rls_ta += rls_ta
+        reported = PAPER_RLS_MM.get((case.scenario, case.trajectory))
+        rtxt = f"{reported:.2f}" if reported is not None and case.category == "easy" else ""
+        cp = statistics.fmean(centres[(case.name, "paper")])
+        cr = statistics.fmean(centres[(case.name, "refined")])
+        print(
+            f"{case.name:25s} {case.category:9s} {pr['rls']['poses']:5.0f} "
+            + " ".join(f"{pr[m]['mean']:9.1f}" for m in PAPER_METHODS)
+            + f"  {ours['mean']:6.1f}   {ratio:6.3f}   {rls_ta!s:5s}"
+            + f"   {cp:10.0f} / {cr:4.1f}   {rtxt}"
+        )
+    main_cases = [c for c in all_cases if c.category != "extra"]
+    p_rls = pooled_mean([paper[(c.name, "rls")] for c in main_cases])
+    p_ta = pooled_mean([paper[(c.name, "ta")] for c in main_cases])
+    o_all = pooled_mean([by[(c.name, "fine", "robust")] for c in main_cases])
+    print(
+        f"overall (every pose of the paper's cases): paper rls {p_rls:.1f}, paper ta {p_ta:.1f}, "
+        f"ours {o_all:.1f} mm; ours / paper rls = {o_all / p_rls:.3f}"
+    )
+    easy = [c for c in main_cases if c.category == "easy"]
+    reported = [PAPER_RLS_MM[(c.scenario, c.trajectory)] for c in easy]
+    if len(reported) == len(PAPER_RLS_MM):
+        e_rls = pooled_mean([paper[(c.name, "rls")] for c in easy])
+        e_ours = pooled_mean([by[(c.name, "fine", "robust")] for c in easy])
+        print(
+            f"easy cases: paper chain rls {e_rls:.1f} mm (the paper reports "
+            f"{statistics.fmean(reported):.1f}, the mean of its four), ours {e_ours:.1f} mm"
+        )
+    print()
+    print("The paper's cameras away from the boards: paper ls on noise-free pixels, 4 views")
+    for sc, pcams in paper_cams_of.items():
+        paper_cameras_by_radius(sc, args.seed, pcams)
+    print()
+    print("Why rls is barely better than ta: the per-view weights of eq. 12-14")
+    for sc in dict.fromkeys(c.scenario for c in all_cases):
+        ls_weighting(sc, args.seed)
+    print()
+    print("Every method on our (refined) cameras, coarse and fine sync")
     print(
         "case                      cat       sync    method     poses   mean  median    p90"
         "   mean@sampling  tracked  paper RLS mean"
     )
     for case, sync, method, r in rows:
         easy = case.category == "easy"
-        paper = PAPER_RLS_MM.get((case.scenario, case.trajectory)) if easy else None
-        ptxt = f"{paper:.2f}" if paper is not None and method == "rls" else ""
+        reported = PAPER_RLS_MM.get((case.scenario, case.trajectory)) if easy else None
+        ptxt = f"{reported:.2f}" if reported is not None and method == "rls" else ""
         print(
             f"{case.name:25s} {case.category:9s} {sync:7s} {method:10s} {r['poses']:5.0f} "
             f"{r['mean']:7.1f} {r['median']:7.1f} {r['p90']:7.1f}  {r['mean_sampling']:10.1f}"
             f"   {r['tracked_mean']:7.1f}  {ptxt}"
         )
-    print("must hold 3 (per case): robust+fine mean <= 1/3 rls+coarse mean; rls beats ta")
-    by = {(c.name, s, m): r for c, s, m, r in rows}
-    ok_all = True
-    for case in dict.fromkeys(c for c, _, _, _ in rows):
-        rf = by[(case.name, "fine", "robust")]["mean"]
-        rc = by[(case.name, "coarse", "rls")]["mean"]
-        rls_ta = all(
-            by[(case.name, s, "rls")]["mean"] < by[(case.name, s, "ta")]["mean"]
-            for s in ("coarse", "fine")
-        )
-        ok = rf <= rc / 3.0 and rls_ta
-        ok_all &= ok
-        print(
-            f"  {case.name:25s} robust+fine / rls+coarse = {rf / rc:.3f}; "
-            f"rls < ta (both syncs): {rls_ta}  {'ok' if ok else 'NOT MET'}"
-        )
+    print()
+    print("must hold 3 on the paper's chain vs ours (every case): ours <= 1/3 paper rls; rls < ta")
+    n = len(all_cases)
+    print(
+        f"  ours <= 1/3 paper rls in {n_ratio} of {n} cases; paper rls < paper ta in {n_rls_ta} of {n}"
+    )
+    print(f"  {'met' if ok_all else 'NOT MET'}")
     print(f"total {time.perf_counter() - t0:.1f} s")
     return 0 if ok_all or args.quick else 1
 
