@@ -289,15 +289,29 @@ class GatewayService:
     def recompute_nodemap(self, method: str) -> dict[str, Any]:
         from gateway.calibration.nodemap import calibrate_nodes
 
-        meas = measurements_from_registry(self.pipeline.registry)
+        # FastAPI runs this in a worker thread: read the registry on the loop that owns it.
+        meas = self._on_loop(lambda: measurements_from_registry(self.pipeline.registry))
         if len(meas["nodes"]) < 3 or not meas["ranges"]:
             raise ValueError("not enough ranging measurements for a node map (need 3 nodes)")
         result = calibrate_nodes(meas, method=method).to_json()
         self._nodemap = result
         self.store.put_document("nodemap", result, self.now())
         self.store.flush()
-        self._publish({"type": "nodemap", **result})
+        event = {"type": "nodemap", **result}
+        self._on_loop(lambda: self._publish(event))
         return result
+
+    def _on_loop(self, fn: Callable[[], Any]) -> Any:
+        """Run `fn` on the service's loop thread (at once when already there) and return its
+        result: the pipeline's state and the subscriber queues belong to that thread."""
+        loop = self._loop
+        if loop is None or not loop.is_running() or _running_loop() is loop:
+            return fn()
+
+        async def call() -> Any:
+            return fn()
+
+        return asyncio.run_coroutine_threadsafe(call(), loop).result(timeout=30)
 
     def cameras(self) -> dict[str, Any] | None:
         return self._cameras
@@ -480,3 +494,10 @@ def measurements_from_registry(registry: Any) -> dict[str, Any]:
     if compass:
         out["compass"] = compass
     return out
+
+
+def _running_loop() -> asyncio.AbstractEventLoop | None:
+    try:
+        return asyncio.get_running_loop()
+    except RuntimeError:
+        return None
