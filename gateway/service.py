@@ -347,7 +347,10 @@ class GatewayService:
             self._handle(self.pipeline.feed_received(rx_time, frame))
 
     def _tick(self) -> None:
-        self._handle(self.pipeline.tick(self.now()))
+        t_ns = self.now_ns()
+        if self.capture is not None:
+            self.capture.write("tick", b"", mono_ns=t_ns)  # replay ticks where we did
+        self._handle(self.pipeline.tick(t_ns / 1e9))
 
     def _handle(self, events: list[Event]) -> None:
         for ev in events:

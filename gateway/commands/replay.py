@@ -63,20 +63,24 @@ def register(sub: Any) -> None:
 
 class CaptureFeeder:
     """Feeds capture records into a pipeline in file order, the one replay loop (the command,
-    bench/ and tests use it): `tick` before each record, rx records through one FrameDecoder
-    into `feed_received`, tx records through another into `feed_sent`, times from `mono_ns`."""
+    bench/ and tests use it): rx records through one FrameDecoder into `feed_received`, tx
+    records through another into `feed_sent`, times from `mono_ns`. The pipeline's timer ticks
+    where the live service ticked when the capture recorded it (`recorded_ticks`: its tick
+    records), else before each record."""
 
-    def __init__(self, pipeline: Pipeline, api_mode: int) -> None:
+    def __init__(self, pipeline: Pipeline, api_mode: int, recorded_ticks: bool = False) -> None:
         self.pipeline = pipeline
         self.rx, self.tx = FrameDecoder(api_mode), FrameDecoder(api_mode)
+        self.recorded_ticks = recorded_ticks
 
     def feed(self, rec: CaptureRecord) -> list[Event]:
         t = rec.mono_ns / 1e9
-        events = self.pipeline.tick(t)
+        ticks_here = rec.direction == "tick" or not self.recorded_ticks
+        events = self.pipeline.tick(t) if ticks_here else []
         if rec.direction == "rx":
             for frame in self.rx.feed(rec.data):
                 events += self.pipeline.feed_received(t, frame)
-        else:
+        elif rec.direction == "tx":
             for frame in self.tx.feed(rec.data):
                 events += self.pipeline.feed_sent(t, frame)
         return events
@@ -159,7 +163,8 @@ def run(args: argparse.Namespace) -> int:
     pipeline = Pipeline(
         PipelineConfig.for_mode(sync, generate_beacons=False, cameras=cameras, method=args.method)
     )
-    feeder = CaptureFeeder(pipeline, api_mode)
+    ticks = any(r.direction == "tick" for r in capture.records)
+    feeder = CaptureFeeder(pipeline, api_mode, recorded_ticks=ticks)
     rx, tx = feeder.rx, feeder.tx
     groups_out = open(args.groups, "w", encoding="utf-8") if args.groups else None  # noqa: SIM115
     poses_out = open(args.out, "w", encoding="utf-8") if args.out else None  # noqa: SIM115

@@ -6,7 +6,11 @@ feeds it through the same pipeline with the recorded receive times. The format i
 docs/emulator.md ("Capture format"); in short::
 
     header : magic b"\\x89WCAP\\r\\n\\x1a" | version u16 | meta_len u32 | meta (JSON) | crc32 u32
-    record : direction u8 (1 rx, 2 tx) | length u32 | mono_ns i64 | wall_ns i64 | data | crc32 u32
+    record : direction u8 (1 rx, 2 tx, 3 tick) | length u32 | mono_ns i64 | wall_ns i64 | data
+             | crc32 u32
+
+A tick record (no data) is the live service's timer driving its pipeline at mono_ns; replay
+ticks exactly there when a capture has them, so it repeats the live run step for step.
 
 Big-endian; each CRC-32 (zlib) covers every byte of its header or record before it.
 
@@ -52,15 +56,15 @@ __all__ = [
     "read_capture",
 ]
 
-Direction = Literal["rx", "tx"]
+Direction = Literal["rx", "tx", "tick"]
 
 MAGIC = b"\x89WCAP\r\n\x1a"
 VERSION = 1
 _HEAD = struct.Struct(">HI")  # version, meta length
 _REC = struct.Struct(">BIqq")  # direction, length, mono_ns, wall_ns
 _CRC = struct.Struct(">I")
-_DIR_CODE: dict[str, int] = {"rx": 1, "tx": 2}
-_CODE_DIR: dict[int, Direction] = {1: "rx", 2: "tx"}
+_DIR_CODE: dict[str, int] = {"rx": 1, "tx": 2, "tick": 3}
+_CODE_DIR: dict[int, Direction] = {1: "rx", 2: "tx", 3: "tick"}
 MAX_RECORD = 1 << 20  # a record longer than this is treated as corruption
 
 
@@ -142,7 +146,9 @@ class CaptureWriter:
     ) -> None:
         code = _DIR_CODE.get(direction)
         if code is None:
-            raise ValueError(f"direction must be 'rx' or 'tx', got {direction!r}")
+            raise ValueError(f"direction must be 'rx', 'tx' or 'tick', got {direction!r}")
+        if direction == "tick" and data:
+            raise ValueError("a tick record carries no data")
         if len(data) > MAX_RECORD:
             raise ValueError(f"a record holds at most {MAX_RECORD} bytes, got {len(data)}")
         mono = time.monotonic_ns() if mono_ns is None else mono_ns
@@ -238,7 +244,7 @@ def _record_at(blob: bytes, pos: int) -> tuple[tuple[CaptureRecord, int] | None,
     code, length, mono, wall = _REC.unpack_from(blob, pos)
     direction = _CODE_DIR.get(code)
     if direction is None:
-        return None, f"bad direction byte 0x{code:02X} (expected 0x01 rx or 0x02 tx)"
+        return None, f"bad direction byte 0x{code:02X} (expected 0x01 rx, 0x02 tx or 0x03 tick)"
     if length > MAX_RECORD:
         return None, f"record length {length} exceeds the {MAX_RECORD}-byte limit"
     stop = pos + _REC.size + length
@@ -255,8 +261,8 @@ def _resync(blob: bytes, start: int) -> int | None:
     n = len(blob)
     pos = start
     while pos + _REC.size + 4 <= n:
-        # Candidates start with a direction byte; skip ahead with find() over both codes.
-        cands = [p for p in (blob.find(b"\x01", pos), blob.find(b"\x02", pos)) if p >= 0]
+        # Candidates start with a direction byte; skip ahead with find() over the codes.
+        cands = [p for p in (blob.find(bytes([c]), pos) for c in _CODE_DIR) if p >= 0]
         if not cands:
             return None
         pos = min(cands)

@@ -201,3 +201,18 @@ def test_xctu_line_that_is_not_hex_is_reported_and_skipped(tmp_path: Path) -> No
     assert cap.damage is not None and cap.damage.record_index == 1
     assert cap.damage.offset == len("2024-03-01 10:00:00.000,1,RECV,7E0002 8A06 6F\n")
     assert "line 2: not hex" in cap.damage.reason
+
+
+def test_tick_records_round_trip_and_carry_no_data(tmp_path: Path) -> None:
+    p = tmp_path / "t.wcap"
+    with CaptureWriter(p, {}) as w:
+        w.write("tick", b"", 100, 200)
+        w.write("rx", b"\x7e", 150, 250)
+        with pytest.raises(ValueError, match="no data"):
+            w.write("tick", b"x", 300, 400)
+    cap = read_capture(p)
+    assert [(r.direction, r.mono_ns, r.data) for r in cap.records] == [
+        ("tick", 100, b""),
+        ("rx", 150, b"\x7e"),
+    ]
+    assert cap.damage is None
