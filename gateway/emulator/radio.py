@@ -6,8 +6,11 @@ link's current loss probability; links follow a Gilbert-Elliott model (a good st
 `loss` and a bad state, interference bursts, with loss `burst_loss`; the bad state lasts
 `burst_mean_ms` on average and takes `burst_fraction` of the time), because independent
 per-attempt loss is almost always hidden by the retries while real interference (the paper's
-neighbouring Wi-Fi) loses whole packets. An attempt that arrives may have its acknowledgement
-lost (`ack_loss`): the sender retries and the packet is delivered twice. Delivery latency is
+neighbouring Wi-Fi) loses whole packets. A link starts as a chain that has long been running
+would: bad with probability `burst_fraction`, for an exponential residual time with that
+state's mean (both states are memoryless); so a boot NodeStatus is no likelier to meet a burst
+than any later packet. An attempt that arrives may have its acknowledgement lost (`ack_loss`):
+the sender retries and the packet is delivered twice. Delivery latency is
 `latency_ms` per hop plus an exponential jitter of mean `jitter_ms`, and with probability
 `reorder_prob` a route-repair delay of up to `reorder_ms`, so packets from different nodes, or
 successive packets of one node, can arrive out of order.
@@ -39,6 +42,7 @@ class Link:
     jitter_ms: float = 2.0
     reorder_prob: float = 0.0
     reorder_ms: float = 80.0
+    _started: bool = False  # the burst state is drawn at the first attempt, from the link's rng
     _bad: bool = False
     _state_until_us: int = 0
     offline: list[tuple[int, int]] = field(default_factory=list)  # (from_us, to_us) drop-outs
@@ -49,15 +53,24 @@ class Link:
     def _loss_at(self, t_us: int, rng: random.Random) -> float:
         if self.burst_fraction <= 0.0:
             return self.loss
+        if self.burst_fraction >= 1.0:
+            return self.burst_loss
+        if not self._started:  # the state at time 0, drawn from the stationary distribution
+            self._started = True
+            self._bad = rng.random() < self.burst_fraction
+            self._state_until_us = self._sojourn_us(rng)
         while t_us >= self._state_until_us:
-            if self._bad:
-                mean = self.burst_mean_ms * (1.0 - self.burst_fraction) / self.burst_fraction
-            else:
-                mean = self.burst_mean_ms
             self._bad = not self._bad
-            start = self._state_until_us
-            self._state_until_us = start + max(1, int(rng.expovariate(1.0 / (mean * 1000.0))))
+            self._state_until_us += self._sojourn_us(rng)
         return self.burst_loss if self._bad else self.loss
+
+    def _sojourn_us(self, rng: random.Random) -> int:
+        """A time in the current state: bursts last `burst_mean_ms` on average, good spells so
+        long that the bad state takes `burst_fraction` of the time."""
+        mean_ms = self.burst_mean_ms
+        if not self._bad:
+            mean_ms *= (1.0 - self.burst_fraction) / self.burst_fraction
+        return max(1, int(rng.expovariate(1.0 / (mean_ms * 1000.0))))
 
 
 @dataclass(frozen=True, slots=True)
