@@ -88,6 +88,7 @@ __all__ = [
     "DecoderStats",
     "DeliveryStatus",
     "DiscoveryStatus",
+    "ExplicitAddressingCommand",
     "ExplicitRxIndicator",
     "Frame",
     "FrameDecoder",
@@ -188,7 +189,7 @@ class ReceiveOptions(IntEnum):
 
 
 class TransmitOptions(IntEnum):
-    """Bits of the transmit options byte of 0x10 (and 0x17 uses 0x02 = apply changes)."""
+    """Bits of the transmit options byte of 0x10 and 0x11 (0x17 uses 0x02 = apply changes)."""
 
     DISABLE_RETRIES = 0x01
     APPLY_CHANGES = 0x02
@@ -228,6 +229,7 @@ def _check_bytes(frame: object, name: str, value: bytes, size: int | None = None
 # Header layouts: type byte plus fixed fields; a variable-length tail (data, parameter) follows.
 _S_AT: Final = struct.Struct(">BB2s")  # 0x08, 0x09
 _S_TX: Final = struct.Struct(">BBQHBB")  # 0x10
+_S_EXA: Final = struct.Struct(">BBQHBBHHBB")  # 0x11
 _S_RAT: Final = struct.Struct(">BBQHB2s")  # 0x17
 _S_ATR: Final = struct.Struct(">BB2sB")  # 0x88
 _S_MS: Final = struct.Struct(">BB")  # 0x8A
@@ -298,6 +300,56 @@ class TransmitRequest:
     def frame_data(self) -> bytes:
         head = _S_TX.pack(
             self.frame_type, self.frame_id, self.dest64, self.dest16, self.radius, self.options
+        )
+        return head + self.data
+
+
+@dataclass(frozen=True, slots=True)
+class ExplicitAddressingCommand:
+    """0x11 Explicit Addressing Command: a 0x10 that also names endpoints, cluster and profile.
+
+    Layout (Zigbee user guide; digi-xbee's ExplicitAddressingPacket): frame id, dest64, dest16,
+    source endpoint, destination endpoint, cluster id (2), profile id (2), broadcast radius,
+    transmit options (TransmitOptions bits), RF data. Profile 0 with endpoints 0 is the Zigbee
+    Device Object (ZDO): digi-xbee sends its requests this way when it opens a port.
+    """
+
+    frame_type: ClassVar[int] = 0x11
+    frame_id: int
+    dest64: int
+    dest16: int
+    src_endpoint: int
+    dest_endpoint: int
+    cluster_id: int
+    profile_id: int
+    broadcast_radius: int
+    options: int
+    data: bytes
+
+    def __post_init__(self) -> None:
+        _check_uint(self, "frame_id", self.frame_id, 8)
+        _check_uint(self, "dest64", self.dest64, 64)
+        _check_uint(self, "dest16", self.dest16, 16)
+        _check_uint(self, "src_endpoint", self.src_endpoint, 8)
+        _check_uint(self, "dest_endpoint", self.dest_endpoint, 8)
+        _check_uint(self, "cluster_id", self.cluster_id, 16)
+        _check_uint(self, "profile_id", self.profile_id, 16)
+        _check_uint(self, "broadcast_radius", self.broadcast_radius, 8)
+        _check_uint(self, "options", self.options, 8)
+        _check_bytes(self, "data", self.data)
+
+    def frame_data(self) -> bytes:
+        head = _S_EXA.pack(
+            self.frame_type,
+            self.frame_id,
+            self.dest64,
+            self.dest16,
+            self.src_endpoint,
+            self.dest_endpoint,
+            self.cluster_id,
+            self.profile_id,
+            self.broadcast_radius,
+            self.options,
         )
         return head + self.data
 
@@ -549,6 +601,7 @@ Frame: TypeAlias = (
     AtCommand
     | AtCommandQueue
     | TransmitRequest
+    | ExplicitAddressingCommand
     | RemoteAtCommand
     | AtCommandResponse
     | ModemStatus
@@ -646,6 +699,22 @@ _LAYOUTS: Final[dict[int, tuple[type[Frame], struct.Struct, _Fields, bool]]] = {
         TransmitRequest,
         _S_TX,
         ((1, "frame_id"), (2, "dest64"), (10, "dest16"), (12, "radius"), (13, "options")),
+        True,
+    ),
+    0x11: (
+        ExplicitAddressingCommand,
+        _S_EXA,
+        (
+            (1, "frame_id"),
+            (2, "dest64"),
+            (10, "dest16"),
+            (12, "src_endpoint"),
+            (13, "dest_endpoint"),
+            (14, "cluster_id"),
+            (16, "profile_id"),
+            (18, "broadcast_radius"),
+            (19, "options"),
+        ),
         True,
     ),
     0x17: (

@@ -19,7 +19,7 @@ from digi.xbee.models.mode import OperatingMode
 from digi.xbee.models.status import ATCommandStatus, DiscoveryStatus, TransmitStatus
 from digi.xbee.models.status import ModemStatus as DigiModemStatus
 from digi.xbee.packets import common
-from digi.xbee.packets.base import XBeeAPIPacket
+from digi.xbee.packets.base import DictKeys, XBeeAPIPacket
 from digi.xbee.packets.factory import build_frame
 
 from protocol import xbee
@@ -83,6 +83,34 @@ def make_tx(rng: random.Random) -> tuple[Any, Frame]:
     return (
         common.TransmitPacket(fid, addr64(d64), addr16(d16), radius, opts, bytearray(data)),
         xbee.TransmitRequest(fid, d64, d16, radius, opts, data),
+    )
+
+
+def make_explicit_addressing(rng: random.Random) -> tuple[Any, Frame]:
+    fid, d64, d16 = rng.getrandbits(8), u64(rng), rng.getrandbits(16)
+    sep, dep, cluster, profile = (
+        rng.getrandbits(8),
+        rng.getrandbits(8),
+        rng.getrandbits(16),
+        rng.getrandbits(16),
+    )
+    radius, opts, data = rng.getrandbits(8), rng.getrandbits(8), payload(rng)
+    return (
+        common.ExplicitAddressingPacket(
+            fid,
+            addr64(d64),
+            addr16(d16),
+            sep,
+            dep,
+            cluster,
+            profile,
+            radius,
+            opts,
+            bytearray(data) or None,
+        ),
+        xbee.ExplicitAddressingCommand(
+            fid, d64, d16, sep, dep, cluster, profile, radius, opts, data
+        ),
     )
 
 
@@ -164,6 +192,7 @@ MAKERS: dict[str, Maker] = {
     "0x08": make_at,
     "0x09": make_at_queue,
     "0x10": make_tx,
+    "0x11": make_explicit_addressing,
     "0x17": make_remote_at,
     "0x88": make_at_response,
     "0x8A": make_modem_status,
@@ -207,6 +236,31 @@ def test_digi_xbee_fields_match_ours_for_receive_packets() -> None:
         assert int.from_bytes(parsed.x16bit_source_addr.address, "big") == frame.src16
         assert parsed.receive_options == frame.options
         assert bytes(parsed.rf_data or b"") == frame.data
+
+
+def test_digi_xbee_fields_match_ours_for_explicit_addressing_commands() -> None:
+    # Fields as digi-xbee parsed them from our bytes, read from to_dict(): in 1.5.0 the
+    # ExplicitAddressingPacket.source_endpoint property returns the destination endpoint.
+    rng = random.Random("oracle-fields-0x11")
+    for _ in range(EXAMPLES):
+        _, frame = make_explicit_addressing(rng)
+        assert isinstance(frame, xbee.ExplicitAddressingCommand)
+        for mode in (1, 2):
+            wire = encode_frame(frame, mode)
+            raw = XBeeAPIPacket.unescape_data(wire) if mode == 2 else bytearray(wire)
+            parsed = build_frame(raw, OperatingMode.API_MODE)
+            assert isinstance(parsed, common.ExplicitAddressingPacket)
+            assert parsed.frame_id == frame.frame_id
+            api = parsed.to_dict()[DictKeys.FRAME_SPEC_DATA][DictKeys.API_DATA]
+            assert int.from_bytes(api[DictKeys.X64BIT_ADDR], "big") == frame.dest64
+            assert int.from_bytes(api[DictKeys.X16BIT_ADDR], "big") == frame.dest16
+            assert api[DictKeys.SOURCE_ENDPOINT] == frame.src_endpoint
+            assert api[DictKeys.DEST_ENDPOINT] == frame.dest_endpoint
+            assert api[DictKeys.CLUSTER_ID] == frame.cluster_id
+            assert api[DictKeys.PROFILE_ID] == frame.profile_id
+            assert api[DictKeys.BROADCAST_RADIUS] == frame.broadcast_radius
+            assert api[DictKeys.TRANSMIT_OPTIONS] == frame.options
+            assert bytes(api[DictKeys.RF_DATA] or b"") == frame.data
 
 
 def node_identification_from_guide(rng: random.Random) -> tuple[bytes, xbee.NodeIdentification]:

@@ -24,6 +24,7 @@ FRAMES: list[st.SearchStrategy[Frame]] = [
     st.builds(xbee.AtCommand, u8, command, st.binary(max_size=20)),
     st.builds(xbee.AtCommandQueue, u8, command, st.binary(max_size=20)),
     st.builds(xbee.TransmitRequest, u8, u64, u16, u8, u8, data),
+    st.builds(xbee.ExplicitAddressingCommand, u8, u64, u16, u8, u8, u16, u16, u8, u8, data),
     st.builds(xbee.RemoteAtCommand, u8, u64, u16, u8, command, st.binary(max_size=20)),
     st.builds(xbee.AtCommandResponse, u8, command, u8, st.binary(max_size=20)),
     st.builds(xbee.ModemStatus, u8),

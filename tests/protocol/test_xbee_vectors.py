@@ -11,6 +11,7 @@ from protocol.xbee import (
     AtCommandQueue,
     AtCommandResponse,
     DeliveryStatus,
+    ExplicitAddressingCommand,
     ExplicitRxIndicator,
     Frame,
     FrameDecoder,
@@ -173,6 +174,34 @@ def test_node_identification_layout_from_the_user_guide() -> None:
         assert FrameDecoder(mode).feed(encode_frame(frame, mode)) == [frame]
 
 
+def test_zdo_node_descriptor_request_layout_from_the_user_guide() -> None:
+    # What digi-xbee sends when it opens a port: a ZDO Node_Desc_req (profile 0, cluster
+    # 0x0002, endpoints 0) to the coordinator itself (its SH/SL, 16-bit 0x0000); ZDO payload:
+    # transaction sequence 0x09, NWK address of interest 0x0000 (little-endian).
+    data = hx("11 09 00 13 A2 00 40 B0 C0 DE 00 00 00 00 00 02 00 00 00 00 09 00 00")
+    frame = parse_frame_data(data)
+    assert frame == ExplicitAddressingCommand(
+        frame_id=0x09,
+        dest64=0x0013A20040B0C0DE,
+        dest16=0x0000,
+        src_endpoint=0x00,
+        dest_endpoint=0x00,
+        cluster_id=0x0002,
+        profile_id=0x0000,
+        broadcast_radius=0x00,
+        options=0x00,
+        data=b"\x09\x00\x00",
+    )
+    assert frame.frame_data() == data
+    # AP=2 escapes the type byte itself (0x11 is XON) and the 0x13 (XOFF) of the address.
+    assert encode_frame(frame, 2) == hx(
+        "7E 00 17 7D 31 09 00 7D 33 A2 00 40 B0 C0 DE 00 00 00 00 00 02 00 00 00 00 09 00 00 97"
+    )
+    assert checksum(data) == 0x97
+    for mode in (1, 2):
+        assert FrameDecoder(mode).feed(encode_frame(frame, mode)) == [frame]
+
+
 def test_unknown_type_keeps_its_bytes() -> None:
     wire = encode_frame(UnknownFrame(0xA1, b"\x01\x02\x7e"), api_mode=1)
     (frame,) = FrameDecoder(1).feed(wire)
@@ -187,6 +216,11 @@ def test_unknown_type_keeps_its_bytes() -> None:
         (
             hx("10 01 00 13 A2 00 40 0A 01 27 FF FE"),
             r"TransmitRequest \(0x10\) too short: field radius at offset 12 needs 14 bytes",
+        ),
+        (
+            hx("11 01 00 13 A2 00 40 B0 C0 DE 00 00 00 00 00 02 00"),
+            r"ExplicitAddressingCommand \(0x11\) too short: field profile_id at offset 16 "
+            r"needs 20 bytes",
         ),
         (hx("8A"), r"ModemStatus \(0x8A\) too short: field status at offset 1"),
         (hx("8A 00 00"), r"ModemStatus \(0x8A\) too long: unexpected bytes at offset 2"),
@@ -230,6 +264,14 @@ def test_too_short_known_type_is_counted_and_returned_as_unknown() -> None:
         ),
         (lambda: ReceivePacket(0, 0, -1, b""), r"ReceivePacket.options must be in 0..255, got -1"),
         (lambda: ReceivePacket(0, 0, 0, "text"), r"ReceivePacket.data must be bytes"),  # type: ignore[arg-type]
+        (
+            lambda: ExplicitAddressingCommand(1, 0, 0, 0, 256, 0, 0, 0, 0, b""),
+            r"ExplicitAddressingCommand.dest_endpoint must be in 0..255, got 256",
+        ),
+        (
+            lambda: ExplicitAddressingCommand(1, 0, 0, 0, 0, 0x10000, 0, 0, 0, b""),
+            r"ExplicitAddressingCommand.cluster_id must be in 0..65535, got 65536",
+        ),
         (lambda: ModemStatus(1.0), r"ModemStatus.status must be an int"),  # type: ignore[arg-type]
         (
             lambda: NodeIdentification(0, 0, 0, 0, 0, "a\x00b", 0, 0, 0, 0, 0),
