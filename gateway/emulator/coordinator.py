@@ -134,8 +134,8 @@ class Coordinator:
             self._transmit(f)
         elif isinstance(f, X.RemoteAtCommand):
             self._remote_at(f)
-        elif isinstance(f, X.UnknownFrame) and f.frame_type == 0x11:
-            self._explicit(f.payload)
+        elif isinstance(f, X.ExplicitAddressingCommand):
+            self._explicit(f)
 
     def _value(self, cmd: bytes) -> bytes | None:
         values = {
@@ -249,18 +249,18 @@ class Coordinator:
             if frame_id:
                 self._later(d, X.AtCommandResponse(frame_id, b"ND", X.AtStatus.OK, data))
 
-    def _explicit(self, p: bytes) -> None:
-        """A 0x11 Explicit Addressing Command Frame (payload after the frame type byte)."""
-        if len(p) < 19:
-            return  # too short to hold its fixed fields: the real module ignores it too
-        fid = p[0]
-        dest64 = int.from_bytes(p[1:9], "big")
-        dest16 = int.from_bytes(p[9:11], "big")
-        cluster = int.from_bytes(p[13:15], "big")
-        profile = int.from_bytes(p[15:17], "big")
-        radius, options, data = p[17], p[18], p[19:]
-        if dest64 != self.address64 and not (dest64 == 0 and dest16 == 0):
-            self._transmit(X.TransmitRequest(fid, dest64, dest16, radius, options, data))
+    def _explicit(self, f: X.ExplicitAddressingCommand) -> None:
+        """A 0x11 Explicit Addressing Command. One too short for its fixed fields never gets
+        here: the decoder counts it as a parse error and gives an UnknownFrame, which is
+        ignored, as the real module ignores it."""
+        fid, dest64, dest16 = f.frame_id, f.dest64, f.dest16
+        cluster, profile, data = f.cluster_id, f.profile_id, f.data
+        # Itself: its own 64-bit address (digi-xbee's ZDO requests use SH/SL and MY 0x0000) or
+        # COORDINATOR64 (the guide pairs it with 0xFFFE), whatever the 16-bit address.
+        if dest64 not in (self.address64, X.COORDINATOR64):
+            self._transmit(
+                X.TransmitRequest(fid, dest64, dest16, f.broadcast_radius, f.options, data)
+            )
             return
         if fid:
             self._later(PROCESS_US, X.TransmitStatus(fid, 0x0000, 0, X.DeliveryStatus.SUCCESS, 0))
