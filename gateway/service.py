@@ -416,7 +416,17 @@ class GatewayService:
         self.link.start()
         server_task = None
         if serve_http:
-            server_task = asyncio.create_task(self._serve_http(stop))
+            server = self._http_server()
+            server_task = asyncio.create_task(self._serve_http(server, stop))
+            # READY=1 means the API answers: wait for uvicorn to listen (or fail to).
+            while not server.started and not server_task.done():
+                await asyncio.sleep(0.01)
+            if not server.started:
+                self.link.close()
+                http = self.settings.http
+                raise OSError(
+                    f"nothing could listen on {http.host}:{http.port} (in use by another program?)"
+                )
         mqtt_task = asyncio.create_task(self.mqtt.run(self, stop)) if self.mqtt else None
         sd_notify("READY=1")
         next_flush = self.now() + FLUSH_S
@@ -442,7 +452,7 @@ class GatewayService:
             if mqtt_task is not None:
                 await mqtt_task
 
-    async def _serve_http(self, stop: asyncio.Event) -> None:
+    def _http_server(self) -> Any:
         import uvicorn
 
         from gateway.api.app import create_app
@@ -455,11 +465,21 @@ class GatewayService:
             log_level="warning",
             lifespan="off",
         )
-        server = uvicorn.Server(config)
-        server_task = asyncio.create_task(server.serve())
-        await stop.wait()
+        return uvicorn.Server(config)
+
+    async def _serve_http(self, server: Any, stop: asyncio.Event) -> None:
+        """Serve until `stop`; returns early when uvicorn cannot start (port in use)."""
+
+        async def serve() -> None:
+            with contextlib.suppress(SystemExit):  # uvicorn's answer to a failed startup
+                await server.serve()
+
+        serving = asyncio.create_task(serve())
+        stopping = asyncio.create_task(stop.wait())
+        await asyncio.wait({serving, stopping}, return_when=asyncio.FIRST_COMPLETED)
         server.should_exit = True
-        await server_task
+        await serving
+        stopping.cancel()
 
 
 def _clock_fields(clock: Any) -> dict[str, Any]:

@@ -71,3 +71,14 @@ def test_run_on_the_emulator_serves_nodes_and_stops_cleanly_on_sigterm(tmp_path:
         _, err = proc.communicate(timeout=20)
     assert proc.returncode == 0, err
     assert "Traceback" not in err
+
+
+def test_an_http_port_in_use_is_one_clear_error_and_the_emulator_stops(tmp_path: Path) -> None:
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        done = _run("--serial", "emulator", "--port", str(port), "--db", str(tmp_path / "d.db"))
+    assert done.returncode == 2
+    assert f"nothing could listen on 127.0.0.1:{port}" in done.stderr
+    assert "Traceback" not in done.stderr

@@ -115,6 +115,10 @@ def _report(node: int, seq: int, t_ms: int, x: int) -> ReceivePacket:
     return ReceivePacket(NODES[node], 0x1000 + node, 0x01, encode(report))
 
 
+def _groups_from(events: list[dict[str, object]], index: int) -> list[dict[str, object]]:
+    return [e for e in events if e["type"] == "group" and int(e["index"]) >= index]  # type: ignore[call-overload]
+
+
 def test_service_sends_beacons_groups_reports_and_serves_them(running: Running) -> None:
     # A first report makes node 1 known; the service then beacons it on the pty.
     running.send(_report(1, 1, 0, 100))
@@ -134,10 +138,12 @@ def test_service_sends_beacons_groups_reports_and_serves_them(running: Running) 
         running.send(_report(2, 1, k0 + 11, 140))
         events = []
         end = time.monotonic() + 8
-        while time.monotonic() < end and len([e for e in events if e["type"] == "group"]) < 2:
+        while time.monotonic() < end and len(_groups_from(events, k0 // 500)) < 2:
             with contextlib.suppress(TimeoutError):
                 events.append(json.loads(ws.recv(timeout=0.5)))
-    groups = [e for e in events if e["type"] == "group"]
+    # The first report's own key frames (index 0 and 1) may close while the socket is open
+    # (their watermark passes on the service's clock, which a loaded machine makes late).
+    groups = _groups_from(events, k0 // 500)
     assert len(groups) >= 2
     first = min(groups, key=lambda g: g["index"])
     assert first["index"] == k0 // 500

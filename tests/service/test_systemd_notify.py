@@ -1,0 +1,55 @@
+"""The service speaks systemd's notify protocol (deploy/wmsn-gateway.service is Type=notify with
+WatchdogSec): READY=1 once the port and HTTP server are up, WATCHDOG=1 while the serial reader
+lives, STOPPING=1 on SIGTERM. The test plays systemd: a real AF_UNIX datagram socket."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def test_ready_watchdog_and_stopping_reach_the_notify_socket(tmp_path: Path) -> None:
+    sock_path = tmp_path / "notify.sock"
+    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+    sock.bind(str(sock_path))
+    sock.settimeout(0.5)
+    port = _free_port()
+    env = {**os.environ, "NOTIFY_SOCKET": str(sock_path)}
+    cmd = [sys.executable, "-m", "gateway", "run", "--serial", "emulator", "--port", str(port)]
+    cmd += ["--db", str(tmp_path / "gw.sqlite3")]
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    got: list[str] = []
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not ("READY=1" in got and "WATCHDOG=1" in got):
+            with contextlib.suppress(TimeoutError):
+                got.append(sock.recv(256).decode())
+        assert "READY=1" in got and "WATCHDOG=1" in got, got
+        # READY means what it says: the HTTP server answers
+        assert httpx.get(f"http://127.0.0.1:{port}/api/v1/health", timeout=2).status_code == 200
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=20)
+    while True:
+        try:
+            got.append(sock.recv(256).decode())
+        except (TimeoutError, BlockingIOError):
+            break
+    sock.close()
+    assert proc.returncode == 0, err
+    assert got.index("READY=1") < got.index("WATCHDOG=1")
+    assert got[-1] == "STOPPING=1"
