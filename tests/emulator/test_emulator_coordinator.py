@@ -9,6 +9,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import pytest
+
 from gateway.emulator.engine import Emulator
 from gateway.emulator.scenarios import scenario
 from protocol import messages as M
@@ -220,7 +222,9 @@ def test_invalid_and_read_only_at_commands_get_error_statuses() -> None:
 
 
 def _explicit(fid: int, dest64: int, dest16: int, cluster: int, profile: int, data: bytes) -> bytes:
-    """A 0x11 Explicit Addressing Command Frame (protocol has no type for it), AP=2 framing."""
+    """A 0x11 Explicit Addressing Command Frame, AP=2 framing, built byte by byte from Digi's
+    layout (independently of protocol.xbee.ExplicitAddressingCommand, which the coordinator
+    decodes it with)."""
     body = (
         bytes([0x11, fid])
         + dest64.to_bytes(8, "big")
@@ -234,9 +238,14 @@ def _explicit(fid: int, dest64: int, dest16: int, cluster: int, profile: int, da
     return b"\x7e" + X.escape(len(body).to_bytes(2, "big") + body + bytes([X.checksum(body)]))
 
 
-def test_zdo_node_descriptor_request_to_itself_describes_a_coordinator() -> None:
+@pytest.mark.parametrize("dest64", [0x0013A20040B0C0DE, 0x0000000000000000])
+@pytest.mark.parametrize("dest16", [0x0000, 0xFFFE])
+def test_zdo_node_descriptor_request_to_itself_describes_a_coordinator(
+    dest64: int, dest16: int
+) -> None:
+    # Its own address or Digi's "the coordinator" (64-bit zero), with 16-bit 0 or 0xFFFE
     emu = _emu()
-    emu.write(_explicit(9, 0x0013A20040B0C0DE, 0x0000, 0x0002, 0x0000, b"\x09\x00\x00"), 0)
+    emu.write(_explicit(9, dest64, dest16, 0x0002, 0x0000, b"\x09\x00\x00"), 0)
     out = list(X.FrameDecoder(2).feed(emu.advance(100_000)))
     assert X.TransmitStatus(9, 0x0000, 0, X.DeliveryStatus.SUCCESS, 0) in out
     (rsp,) = [f for f in out if isinstance(f, X.ExplicitRxIndicator)]
