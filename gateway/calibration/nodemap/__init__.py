@@ -23,11 +23,22 @@ METHODS = ("ours", "thesis")
 def calibrate_nodes(
     meas: Measurements | dict[str, Any] | str | Path, method: str = "ours"
 ) -> NodeMap:
-    """Calibrate the node map from measurements with the named method."""
+    """Calibrate the node map from measurements with the named method.
+
+    Runs with one BLAS thread: the work is thousands of small eigen-decompositions and solves,
+    which threads only slow down (1,024 nodes: about 3 s on one thread, 11 s with the default
+    threads on a loaded 2-core machine; BENCHMARKS.md "Node map")."""
+    from threadpoolctl import threadpool_limits
+
     if isinstance(meas, str | Path):
         meas = load_measurements(meas)
     elif isinstance(meas, dict):
         meas = parse_measurements(meas)
+    with threadpool_limits(limits=1, user_api="blas"):
+        return _calibrate(meas, method)
+
+
+def _calibrate(meas: Measurements, method: str) -> NodeMap:
     if method == "thesis":
         from gateway.calibration.nodemap.thesis import calibrate_thesis
 
