@@ -108,6 +108,7 @@ PIXY2_TYPE_BLOCKS = 0x21
 PIXY2_RESULT_ERROR = -1
 PIXY2_RESULT_BUSY = -2  # no new frame since the last getBlocks; or still booting
 PIXY2_BLOCK_SIZE = 14  # signature, x, y, width, height, angle (int16), index, age (uint8)
+PIXY2_MAX_BLOCKS = 0xFF // PIXY2_BLOCK_SIZE  # 18: what one answer's 255-byte payload holds
 PIXY2_VERSION_SIZE = 16  # hardware, fw major, minor, build, firmware type (10 chars)
 PIXY2_SIG_ALL = 0xFF  # sigmap bits 0..6: signatures 1..7; bit 7: colour codes
 PIXY2_WIDTH, PIXY2_HEIGHT = 316, 208  # x 0..315, y 0..207

@@ -1,4 +1,4 @@
-// Camera node sketch: Arduino UNO + PIXY (CMUcam5) on ICSP + XBee S2 (AP=2) on the UART.
+// Camera node sketch: Arduino UNO + PIXY (CMUcam5 or Pixy2, found at boot) on ICSP + XBee S2 (AP=2) on the UART.
 // A thin shell around src/node.cpp: it wires SPI, Serial, millis() and the watchdog to the
 // plain C++ logic and does nothing else. Nothing may print to Serial: the UART carries the
 // XBee API stream. The node id comes from EEPROM byte 0 (1..254), else WMSN_NODE_ID.
@@ -34,6 +34,15 @@ static uint8_t hal_uart_room() {
 }
 static void hal_uart_write(uint8_t b) { Serial.write(b); }
 static uint8_t hal_spi(uint8_t out) { return SPI.transfer(out); }
+// CMUcam5: SPI mode 0 at 1 MHz (its Arduino library); Pixy2: mode 1 at 2 MHz (the Pixy2
+// Arduino library's ICSP link). MSB first, no slave select, for both.
+static void hal_spi_setup(uint8_t pixy_type) {
+  SPI.endTransaction();
+  if (pixy_type == WMSN_PIXY_PIXY2)
+    SPI.beginTransaction(SPISettings(2000000, MSBFIRST, SPI_MODE1));
+  else
+    SPI.beginTransaction(SPISettings(1000000, MSBFIRST, SPI_MODE0));
+}
 extern char* __brkval;
 extern char __heap_start;
 static uint16_t hal_free_ram() {
@@ -43,7 +52,7 @@ static uint16_t hal_free_ram() {
 }
 
 static const wmsn::NodeHal hal = {hal_millis, hal_uart_read, hal_uart_room, hal_uart_write,
-                                  hal_spi, hal_free_ram};
+                                  hal_spi, hal_free_ram, hal_spi_setup};
 
 static uint8_t node_id() {
   const uint8_t id = eeprom_read_byte(reinterpret_cast<const uint8_t*>(0));
@@ -56,7 +65,9 @@ static wmsn::Node node(hal, node_id(), reset_cause);
 void setup() {
   Serial.begin(WMSN_BAUD);
   SPI.begin();
-  // PIXY: SPI mode 0, 1 MHz (SPI_CLOCK_DIV16), MSB first; no slave select (REFERENCE.md).
+  // PIXY (CMUcam5): SPI mode 0, 1 MHz (SPI_CLOCK_DIV16), MSB first; no slave select
+  // (REFERENCE.md). The PIXY client switches to hal_spi_setup's Pixy2 settings while it
+  // probes for a Pixy2, and for good once it has found one.
   SPI.beginTransaction(SPISettings(1000000, MSBFIRST, SPI_MODE0));
   wdt_enable(WDTO_1S);
 }

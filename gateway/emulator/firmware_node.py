@@ -28,10 +28,15 @@ times are integer microseconds of simulated (true) time since the node's reset.
   simulated time, as a real UNO's does against the gateway.
 - The node id goes to EEPROM byte 0 before the CPU starts (harness `-n`), where the sketch
   reads it: one ELF serves every node.
+- `pixy`: the camera on the node's SPI, `"cmucam5"` (default: it streams every frame's blocks
+  unasked) or `"pixy2"` (harness `-p pixy2`: it answers the node's getVersion and getBlocks
+  requests, once per frame, "busy" in between; `pixy2_boot_us` is how long it answers only
+  "busy" after reset, as a booting Pixy2 does). The node must find out which by itself.
 
 `deliver` and `set_pixy_frame` do not wait for the harness's answer; the answers (and any
 error) are read by the next `finish_run` (or `advance_to`). The PIXY bytes come from
-`pixy_frame_bytes` (CMUcam5 SPI stream, words MSB first).
+`pixy_frame_bytes`: the CMUcam5 SPI stream (words MSB first), or for a Pixy2 the payload of
+its getBlocks answer (protocol.pixy; the harness wraps it in the answer packet itself).
 
 `FirmwareCamera` is a FirmwareNode as a node of the emulator's world (gateway/emulator/
 engine.py): the emulator's own PIXY camera model (camera.py) fills every PIXY frame of the
@@ -49,13 +54,14 @@ import subprocess
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from types import TracebackType
+from typing import Literal
 
 from gateway.emulator.camera import detect
 from gateway.emulator.coordinator import PROCESS_US, byte_time_us
 from gateway.emulator.node import NodeConfig
 from gateway.emulator.world import Robot
 from protocol import layout as L
-from protocol import pixy
+from protocol import pixy as pixy_wire
 from protocol import xbee as X
 from protocol.messages import Block
 
@@ -67,6 +73,7 @@ EM_AVR = 83  # ELF e_machine of Atmel AVR
 PIXY_FRAME_US = L.PIXY_FRAME_PERIOD_MS * 1000
 # The soonest the node's XBee answers a frame (0x8B) after its last byte: its turnaround.
 STATUS_LEAD_US = PROCESS_US
+PixyType = Literal["cmucam5", "pixy2"]
 
 
 class FirmwareError(RuntimeError):
@@ -122,9 +129,12 @@ def build_firmware() -> Path:
     return DEFAULT_ELF
 
 
-def pixy_frame_bytes(blocks: Iterable[Block]) -> bytes:
-    """One PIXY (CMUcam5) frame as its SPI stream (protocol.pixy; empty when nothing is seen)."""
-    return pixy.encode_frame(blocks, "big")
+def pixy_frame_bytes(blocks: Iterable[Block], camera: PixyType = "cmucam5") -> bytes:
+    """One PIXY frame as the harness plays it (protocol.pixy; empty when nothing is seen):
+    a CMUcam5's SPI stream, or the 14-byte blocks of a Pixy2's getBlocks answer."""
+    if camera == "pixy2":
+        return pixy_wire.encode_pixy2_blocks(list(blocks))
+    return pixy_wire.encode_frame(blocks, "big")
 
 
 class FirmwareNode:
@@ -139,9 +149,16 @@ class FirmwareNode:
         pixy_phase_us: int = 0,
         frame_period_us: int = PIXY_FRAME_US,
         harness: Path | str | None = None,
+        pixy: PixyType = "cmucam5",
+        pixy2_boot_us: int = 0,
     ) -> None:
         if not 1 <= node_id <= 254:
             raise ValueError(f"node_id must be 1..254, got {node_id}")
+        if pixy not in ("cmucam5", "pixy2"):
+            raise ValueError(f"pixy must be 'cmucam5' or 'pixy2', got {pixy!r}")
+        if pixy2_boot_us < 0:
+            raise ValueError(f"pixy2_boot_us must be >= 0, got {pixy2_boot_us}")
+        self.pixy = pixy
         check_elf(elf)
         exe = Path(harness) if harness is not None else build_harness()
         self.node_id = node_id
@@ -153,6 +170,8 @@ class FirmwareNode:
         cmd += ["-r", repr(float(rate_ppm))]
         if pixy_phase_us:
             cmd += ["-q", str(pixy_phase_us)]
+        if pixy == "pixy2":
+            cmd += ["-p", "pixy2", "-b", str(pixy2_boot_us)]
         self._proc = subprocess.Popen(
             cmd,
             stdin=subprocess.PIPE,
@@ -215,7 +234,11 @@ class FirmwareNode:
         if t_us < self._last_pixy_us:
             raise ValueError(f"PIXY frame times must not decrease: {t_us} < {self._last_pixy_us}")
         self._last_pixy_us = t_us
-        data = pixy_frame_bytes(blocks)
+        if self.pixy == "pixy2" and len(blocks) > pixy_wire.PIXY2_MAX_BLOCKS:
+            raise ValueError(
+                f"a Pixy2 answer holds at most {pixy_wire.PIXY2_MAX_BLOCKS} blocks, got {len(blocks)}"
+            )
+        data = pixy_frame_bytes(blocks, self.pixy)
         self._write(f"pixy {t_us} {data.hex() if data else '-'}")
 
     def start_run(self, t_us: int, stop_on_tx: bool = False) -> None:

@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 
 from gateway.emulator.node import interpolate as emulator_interpolate
 from protocol import layout as L
-from protocol import xbee
+from protocol import pixy, xbee
 from protocol.messages import (
     Block,
     DetectionReport,
@@ -282,14 +282,14 @@ def test_pixy_reads_frames_blocks_and_colour_codes(host: HostDriver) -> None:
     assert lines == [
         "frame 2 0 1 160 100 30 40 0 10 20 30 5 6 -90",
         "frame 1 0 2 319 199 1 1 0",
-        "errors 0 frames 2",
+        "errors 0 frames 2 type 1",
     ]
 
 
 def test_pixy_keeps_three_blocks_and_counts_the_rest(host: HostDriver) -> None:
     stream = _words(0xAA55) + b"".join(_block_words(1, 10 * i, i, 3, 3) for i in range(1, 6))
     lines = host.ask("pixy " + (stream + _words(0, 0)).hex())
-    assert lines == ["frame 3 2 1 10 1 3 3 0 1 20 2 3 3 0 1 30 3 3 3 0", "errors 0 frames 1"]
+    assert lines == ["frame 3 2 1 10 1 3 3 0 1 20 2 3 3 0 1 30 3 3 3 0", "errors 0 frames 1 type 1"]
 
 
 def test_pixy_discards_a_block_with_a_bad_checksum(host: HostDriver) -> None:
@@ -297,7 +297,7 @@ def test_pixy_discards_a_block_with_a_bad_checksum(host: HostDriver) -> None:
     bad[3] ^= 0x01  # checksum word
     stream = _words(0xAA55) + bytes(bad) + _block_words(4, 1, 2, 3, 4) + _words(0)
     lines = host.ask("pixy " + stream.hex())
-    assert lines == ["frame 1 0 4 1 2 3 4 0", "errors 1 frames 1"]
+    assert lines == ["frame 1 0 4 1 2 3 4 0", "errors 1 frames 1 type 1"]
 
 
 def test_pixy_back_to_back_frames_without_idle(host: HostDriver) -> None:
@@ -306,7 +306,111 @@ def test_pixy_back_to_back_frames_without_idle(host: HostDriver) -> None:
         _words(0xAA55) + _block_words(1, 1, 1, 1, 1) + _words(0xAA55) + _block_words(2, 2, 2, 2, 2)
     )
     lines = host.ask("pixy " + stream.hex())
-    assert lines == ["frame 1 0 1 1 1 1 1 0", "frame 1 0 2 2 2 2 2 0", "errors 0 frames 2"]
+    assert lines == ["frame 1 0 1 1 1 1 1 0", "frame 1 0 2 2 2 2 2 0", "errors 0 frames 2 type 1"]
+
+
+def test_pixy_probes_for_a_pixy2_lose_no_cmucam5_frame(host: HostDriver) -> None:
+    # Polled as the node polls (16 words a call), the client's first call sends getVersion in
+    # place of two poll words; the CMUcam5's words read meanwhile still make the frame.
+    stream = b"".join(
+        _words(0xAA55) + _block_words(i, 10 * i, i, 3, 4) + _words(0, 0) for i in range(1, 4)
+    )
+    assert host.ask(f"pixy {stream.hex()} 16") == [
+        "frame 1 0 1 10 1 3 4 0",
+        "frame 1 0 2 20 2 3 4 0",
+        "frame 1 0 3 30 3 3 4 0",
+        "errors 0 frames 3 type 1",
+    ]
+
+
+def test_pixy_idle_cmucam5_is_not_recognised_until_a_frame_starts(host: HostDriver) -> None:
+    # A lone sync word (or a Pixy2-like "af c1" in the stream) is no frame start.
+    assert host.ask("pixy " + _words(0, 0xAA55, 0, 0xAFC1, 0x0F10, 0, 0).hex()) == [
+        "errors 0 frames 0 type 0"
+    ]
+
+
+# --- Pixy2 (protocol.pixy plays the camera) ------------------------------------------------
+VERSION = pixy.encode_pixy2_response(
+    pixy.Pixy2Packet(
+        pixy.PIXY2_TYPE_VERSION,
+        pixy.encode_pixy2_version(pixy.Pixy2Version(0x2200, 3, 0, 18, "general")),
+    )
+)
+BUSY = pixy.pixy2_error_response(pixy.PIXY2_RESULT_BUSY)
+
+
+def _p2_frame(*blocks: Block) -> bytes:
+    payload = pixy.encode_pixy2_blocks(list(blocks))
+    return pixy.encode_pixy2_response(pixy.Pixy2Packet(pixy.PIXY2_TYPE_BLOCKS, payload))
+
+
+def _pixy2(host: HostDriver, *answers: bytes) -> list[str]:
+    """What the client did with these answers; the requests it keeps sending after the last
+    answer (each unanswered) are left out, the summary line kept."""
+    lines = host.ask("pixy2 " + " ".join(a.hex() or "-" for a in answers))
+    *events, summary = lines
+    while events and events[-1] == "req 20":
+        events.pop()
+    return [*events, summary]
+
+
+def test_pixy2_is_detected_by_get_version_then_asked_for_blocks(host: HostDriver) -> None:
+    f1 = _p2_frame(Block(1, 315, 207, 316, 208), Block(0o12, 5, 6, 7, 8, -180))
+    lines = _pixy2(host, VERSION, f1, BUSY, _p2_frame())
+    assert lines == [
+        "req 0e",
+        "req 20",
+        "frame 2 0 1 315 207 316 208 0 10 5 6 7 8 -180",
+        "req 20",
+        "req 20",
+        "frame 0 0",
+        "errors 0 frames 2 busy 1 type 2",
+    ]
+
+
+def test_pixy2_that_is_still_booting_is_asked_again(host: HostDriver) -> None:
+    # A Pixy2 answers getVersion "busy" until it has booted; then silence (no answer at all)
+    # for a probe; the client probes every PROBE_PERIOD_MS until a version answer comes.
+    lines = _pixy2(host, BUSY, b"", VERSION, _p2_frame(Block(3, 1, 2, 3, 4)))
+    assert lines == [
+        "req 0e",
+        "req 0e",
+        "req 0e",
+        "req 20",
+        "frame 1 0 3 1 2 3 4 0",
+        "errors 0 frames 1 busy 1 type 2",
+    ]
+
+
+def test_pixy2_keeps_three_blocks_and_counts_the_rest(host: HostDriver) -> None:
+    many = _p2_frame(*(Block(1, 10 * i, i, 3, 3) for i in range(1, 19)))  # 18 fill 252 bytes
+    lines = _pixy2(host, VERSION, many)
+    assert lines[:2] == ["req 0e", "req 20"]
+    assert lines[2] == "frame 3 15 1 10 1 3 3 0 1 20 2 3 3 0 1 30 3 3 3 0"  # 15 of 15 dropped
+    assert lines[-1] == "errors 0 frames 1 busy 0 type 2"
+
+
+def test_pixy2_discards_bad_checksums_truncations_and_partial_blocks(host: HostDriver) -> None:
+    good = _p2_frame(Block(2, 100, 50, 10, 12))
+    bad_sum = bytearray(good)
+    bad_sum[-3] ^= 0x01  # a payload byte: the checksum no longer matches
+    truncated = good[:-5]  # then silence: cut short
+    partial = pixy.encode_pixy2_response(
+        pixy.Pixy2Packet(
+            pixy.PIXY2_TYPE_BLOCKS, pixy.encode_pixy2_blocks([Block(1, 1, 1, 1, 1)])[:10]
+        )
+    )
+    noise = b"\x00\x13\xaf\x00" + good  # bytes before the sync are skipped
+    lines = _pixy2(host, VERSION, bytes(bad_sum), truncated, partial, noise)
+    frames = [line for line in lines if line.startswith("frame")]
+    assert frames == ["frame 1 0 2 100 50 10 12 0"]
+    assert lines[-1] == "errors 3 frames 1 busy 0 type 2"
+
+
+def test_pixy2_answers_do_not_count_before_a_pixy2_is_found(host: HostDriver) -> None:
+    # A blocks answer to a getVersion probe is no version: the camera stays unknown, no frame.
+    assert _pixy2(host, _p2_frame(Block(1, 1, 1, 1, 1)))[-1] == "errors 0 frames 0 busy 0 type 0"
 
 
 # --- clock (SPEC.md 5.1, 5.2) ------------------------------------------------------------

@@ -140,7 +140,10 @@ def test_every_frame_the_firmware_nodes_sent_decodes(firmware_run: Run) -> None:
     # The boot NodeStatus goes out right after the join, often into the links' first burst.
     assert statuses
     for st in statuses:
-        assert (st.seq, st.fw_major, st.pixy_type) == (0, 1, L.PIXY_CMUCAM5), st
+        # A CMUcam5 is recognised by its first frame; one that has seen nothing yet sent none.
+        want = L.PIXY_CMUCAM5 if st.pixy_frames else L.PIXY_NONE
+        assert (st.seq, st.fw_major, st.pixy_type) == (0, 1, want), st
+    assert any(st.pixy_type == L.PIXY_CMUCAM5 for st in statuses)
     assert "0 bad payloads, 0 frame checksum errors" in firmware_run.replay_out
 
 

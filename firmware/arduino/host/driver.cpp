@@ -11,8 +11,12 @@
 //   tx FRAME_ID OPTIONS HEX                -> the escaped 0x10 frame to the coordinator
 //   rx HEX                                 -> "frame TYPE HEX" per frame, then
 //                                             "stats CHECKSUM_ERRORS OVERSIZE RESYNCS"
-//   pixy HEX                               -> "frame N DROPPED (SIG X Y W H A)*" per frame,
-//                                             then "errors N"
+//   pixy HEX [BUDGET]                      -> a CMUcam5 stream: "frame N DROPPED (SIG X Y W H A)*"
+//                                             per frame, then "errors N frames N type T"
+//   pixy2 HEX...                           -> a Pixy2 that answers the client's requests with
+//                                             these answers in turn, 4 polls a ms: "req TYPE" per
+//                                             request, "frame ..." per frame, then
+//                                             "errors N frames N busy N type T"
 //   clock_reset
 //   clock_beacon L G FINE LATVALID LAT_US  -> "L G SKEW PAIRS"
 //   clock_now L                            -> T
@@ -87,6 +91,54 @@ Beacon read_beacon(std::istringstream& in) {
 std::vector<uint8_t> spi_bytes;
 size_t spi_pos;
 uint8_t spi_play(uint8_t) { return spi_pos < spi_bytes.size() ? spi_bytes[spi_pos++] : 0; }
+
+// A scripted Pixy2: each complete request (ae c1 type len payload) the client sends makes the
+// next answer the bytes clocked out from the following transfer on; otherwise 0x00.
+std::vector<std::vector<uint8_t> > p2_answers;
+size_t p2_next;
+std::vector<uint8_t> p2_reply;
+size_t p2_reply_pos;
+uint8_t p2_prev_out;
+int p2_req_state;  // 0 seek sync, 1 type, 2 length, 3 payload
+uint8_t p2_req_type;
+uint8_t p2_req_left;
+uint8_t pixy2_play(uint8_t out) {
+  const uint8_t reply = p2_reply_pos < p2_reply.size() ? p2_reply[p2_reply_pos++] : 0;
+  bool complete = false;
+  switch (p2_req_state) {
+    case 0:
+      if (p2_prev_out == 0xAE && out == 0xC1) p2_req_state = 1;
+      break;
+    case 1:
+      p2_req_type = out;
+      p2_req_state = 2;
+      break;
+    case 2:
+      p2_req_left = out;
+      p2_req_state = out ? 3 : 0;
+      complete = out == 0;
+      break;
+    case 3:
+      if (--p2_req_left == 0) {
+        p2_req_state = 0;
+        complete = true;
+      }
+      break;
+  }
+  p2_prev_out = p2_req_state == 0 && !complete ? out : 0;
+  if (complete) {
+    printf("req %02x\n", p2_req_type);
+    p2_reply = p2_next < p2_answers.size() ? p2_answers[p2_next++] : std::vector<uint8_t>();
+    p2_reply_pos = 0;
+  }
+  return reply;
+}
+
+void print_frame(const PixyClient& pixy) {
+  printf("frame %u %u", pixy.count(), pixy.dropped());
+  for (uint8_t i = 0; i < pixy.count(); ++i) print_block(pixy.block(i));
+  printf("\n");
+}
 
 }  // namespace
 
@@ -217,23 +269,41 @@ int main() {
       in >> h;
       spi_bytes = from_hex(h);
       spi_pos = 0;
+      // Polled a word at a time, or with BUDGET as the node polls (a call per 0.25 ms, so the
+      // client also probes for a Pixy2 while it has not recognised the camera).
+      long long budget = 0;
+      in >> budget;
       PixyClient pixy(spi_play);
-      while (spi_pos < spi_bytes.size()) {
-        if (pixy.poll(1)) {
-          printf("frame %u %u", pixy.count(), pixy.dropped());
-          for (uint8_t i = 0; i < pixy.count(); ++i) print_block(pixy.block(i));
-          printf("\n");
-        }
+      for (uint32_t t = 0; spi_pos < spi_bytes.size(); ++t) {
+        if (pixy.poll(budget > 0 ? static_cast<uint8_t>(budget) : 1, budget > 0 ? t / 4 : 0))
+          print_frame(pixy);
       }
       // Trailing idle words end the last frame, as the camera's idle output does.
       for (int i = 0; i < 2; ++i) {
-        if (pixy.feed_word(0)) {
-          printf("frame %u %u", pixy.count(), pixy.dropped());
-          for (uint8_t k = 0; k < pixy.count(); ++k) print_block(pixy.block(k));
-          printf("\n");
-        }
+        if (pixy.feed_word(0)) print_frame(pixy);
       }
-      printf("errors %u frames %u\n", pixy.checksum_errors(), pixy.frames());
+      printf("errors %u frames %u type %u\n", pixy.checksum_errors(), pixy.frames(),
+             pixy.camera_type());
+    } else if (cmd == "pixy2") {
+      p2_answers.clear();
+      std::string h;
+      while (in >> h) p2_answers.push_back(from_hex(h));
+      p2_next = 0;
+      p2_reply.clear();
+      p2_reply_pos = 0;
+      p2_prev_out = 0;
+      p2_req_state = 0;
+      PixyClient pixy(pixy2_play);
+      // Four polls per millisecond (the node's loop makes more) until every answer has been
+      // asked for and read, plus the client's answer timeout; at most 10 s.
+      uint32_t quiet = 0;
+      for (uint32_t t = 0; t < 40000 && quiet <= 4u * (PixyClient::ANSWER_MS + 1); ++t) {
+        if (pixy.poll(16, t / 4)) print_frame(pixy);
+        const bool done = p2_next == p2_answers.size() && p2_reply_pos >= p2_reply.size();
+        quiet = done ? quiet + 1 : 0;
+      }
+      printf("errors %u frames %u busy %u type %u\n", pixy.checksum_errors(), pixy.frames(),
+             pixy.busy_answers(), pixy.camera_type());
     } else if (cmd == "clock_reset") {
       clock = NodeClock();
       printf("ok\n");

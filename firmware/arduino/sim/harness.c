@@ -7,6 +7,15 @@
  *  - the PIXY on SPI: a frame (the raw bytes of one PIXY frame, MSB first) that the camera
  *    repeats every frame period, replaced at given simulated times; between frames, and when
  *    the frame is empty, it answers 0x00 (an idle PIXY).
+ *    With -p pixy2 it plays a Pixy2 instead: silent (0x00) unless asked, it parses the
+ *    requests the node sends (ae c1 type len payload) and answers each from the next transfer
+ *    on (af c1 type len checksum payload, checksum = 16-bit sum of the payload bytes):
+ *    getVersion (0x0e) with 0x0f (hardware 0x2200, firmware 3.0.18 "general"); getBlocks (0x20
+ *    sigmap maxBlocks) with 0x21 and the current frame's blocks that sigmap selects (bits 0..6
+ *    signatures 1..7, bit 7 colour codes), at most maxBlocks of them, once per frame, and
+ *    with error 0x03 "busy" (-2) when no frame is new since the last getBlocks; anything else
+ *    with error -1. Before -b BOOT_US every request gets "busy", as a booting Pixy2's does.
+ *    A frame is then the getBlocks payload: 14-byte blocks, little-endian.
  *
  * Control channel: commands on stdin, one per line; answers on stdout. Times are simulated
  * microseconds since reset.
@@ -20,6 +29,7 @@
  * On start it prints "ready". simavr's own chatter goes to stderr.
  *
  *   harness FIRMWARE.elf [-n NODE_ID] [-f FRAME_PERIOD_US] [-q PIXY_PHASE_US] [-r RATE_PPM]
+ *           [-p cmucam5|pixy2] [-b PIXY2_BOOT_US]
  * -n writes NODE_ID to EEPROM byte 0, where the firmware reads its id.
  * -r makes the node's resonator run fast (positive) or slow by RATE_PPM: the firmware still
  *    believes it runs at 16 MHz, so its millis() drifts against the harness's (true) time.
@@ -76,6 +86,17 @@ static uint32_t frame_period_us = 20000;
 static avr_irq_t *spi_in;
 static int spi_byte_index; /* 0: first byte of a word (master sends 0x5A), 1: second */
 
+/* Pixy2 */
+#define P2_BLOCK_SIZE 14
+static int pixy2_mode;
+static uint64_t pixy2_boot_us;
+static uint32_t frame_seq, served_seq; /* frames started; the last one getBlocks answered */
+static uint8_t p2_resp[6 + 255];
+static uint16_t p2_resp_len, p2_resp_pos;
+static int p2_req_state; /* 0 seek sync, 1 type, 2 length, 3 payload */
+static uint8_t p2_req_prev, p2_req_type, p2_req_len, p2_req_n, p2_req_payload[255];
+static uint8_t p2_transfer(uint8_t in);
+
 static double cycles_per_us = FREQ / 1e6;
 
 static uint64_t now_us(void) { return (uint64_t)((double)avr->cycle / cycles_per_us); }
@@ -129,12 +150,17 @@ static avr_cycle_count_t pixy_frame_tick(struct avr_t *a, avr_cycle_count_t when
     ++changes_head;
   }
   reload_pending = 1;
+  ++frame_seq;
   return when + (avr_cycle_count_t)frame_period_us * (FREQ / 1000000UL);
 }
 
 static void spi_out_hook(struct avr_irq_t *irq, uint32_t value, void *param) {
   (void)irq;
   (void)param;
+  if (pixy2_mode) {
+    avr_raise_irq(spi_in, p2_transfer((uint8_t)value));
+    return;
+  }
   /* The master opens each 16-bit word with 0x5A (0x5B when it sends a command); only switch
    * to a new frame on a word boundary so the firmware never sees half a word. */
   if (value == 0x5A || value == 0x5B) spi_byte_index = 0;
@@ -146,6 +172,89 @@ static void spi_out_hook(struct avr_irq_t *irq, uint32_t value, void *param) {
   if (frame_pos < frame_len) reply = frame[frame_pos++];
   spi_byte_index ^= 1;
   avr_raise_irq(spi_in, reply);
+}
+
+static void p2_answer(uint8_t type, const uint8_t *payload, uint8_t len) {
+  uint16_t cs = 0;
+  for (uint8_t i = 0; i < len; ++i) cs = (uint16_t)(cs + payload[i]);
+  p2_resp[0] = 0xaf;
+  p2_resp[1] = 0xc1;
+  p2_resp[2] = type;
+  p2_resp[3] = len;
+  p2_resp[4] = (uint8_t)(cs & 0xff);
+  p2_resp[5] = (uint8_t)(cs >> 8);
+  memcpy(p2_resp + 6, payload, len);
+  p2_resp_len = (uint16_t)(6 + len);
+  p2_resp_pos = 0;
+}
+
+static void p2_error(int8_t result) {
+  uint8_t b = (uint8_t)result;
+  p2_answer(0x03, &b, 1);
+}
+
+static void p2_request(void) {
+  if (now_us() < pixy2_boot_us) {
+    p2_error(-2);
+    return;
+  }
+  if (p2_req_type == 0x0e) {
+    static const uint8_t version[16] = {0x00, 0x22, 3, 0, 18, 0, 'g', 'e', 'n', 'e', 'r', 'a', 'l'};
+    p2_answer(0x0f, version, sizeof(version));
+  } else if (p2_req_type == 0x20 && p2_req_len == 2) {
+    if (frame_seq == served_seq) {
+      p2_error(-2);
+      return;
+    }
+    served_seq = frame_seq;
+    uint8_t out[255];
+    uint8_t n = 0, count = 0;
+    for (uint16_t off = 0; off + P2_BLOCK_SIZE <= frame_len && count < p2_req_payload[1];
+         off += P2_BLOCK_SIZE) {
+      const uint16_t sig = (uint16_t)(frame[off] | frame[off + 1] << 8);
+      const uint8_t bit = sig >= 1 && sig <= 7 ? (uint8_t)(1u << (sig - 1)) : 0x80;
+      if (!(p2_req_payload[0] & bit)) continue;
+      memcpy(out + n, frame + off, P2_BLOCK_SIZE);
+      n = (uint8_t)(n + P2_BLOCK_SIZE);
+      ++count;
+    }
+    p2_answer(0x21, out, n);
+  } else {
+    p2_error(-1);
+  }
+}
+
+/* One SPI transfer with the Pixy2: the byte it clocks out was loaded before the master's byte
+ * arrived, so an answer starts on the transfer after the request's last byte. */
+static uint8_t p2_transfer(uint8_t in) {
+  const uint8_t reply = p2_resp_pos < p2_resp_len ? p2_resp[p2_resp_pos++] : 0;
+  switch (p2_req_state) {
+    case 0:
+      if (p2_req_prev == 0xae && in == 0xc1) {
+        p2_req_state = 1;
+        in = 0;
+      }
+      p2_req_prev = in;
+      break;
+    case 1:
+      p2_req_type = in;
+      p2_req_state = 2;
+      break;
+    case 2:
+      p2_req_len = in;
+      p2_req_n = 0;
+      p2_req_state = in ? 3 : 0;
+      if (!in) p2_request();
+      break;
+    default:
+      p2_req_payload[p2_req_n++] = in;
+      if (p2_req_n == p2_req_len) {
+        p2_req_state = 0;
+        p2_request();
+      }
+      break;
+  }
+  return reply;
 }
 
 static void no_sleep(avr_t *a, avr_cycle_count_t howlong) {
@@ -202,10 +311,20 @@ int main(int argc, char **argv) {
     else if (!strcmp(argv[i], "-f") && i + 1 < argc) frame_period_us = (uint32_t)atol(argv[++i]);
     else if (!strcmp(argv[i], "-q") && i + 1 < argc) phase_us = (uint32_t)atol(argv[++i]);
     else if (!strcmp(argv[i], "-r") && i + 1 < argc) rate_ppm = atof(argv[++i]);
+    else if (!strcmp(argv[i], "-b") && i + 1 < argc) pixy2_boot_us = strtoull(argv[++i], 0, 10);
+    else if (!strcmp(argv[i], "-p") && i + 1 < argc) {
+      const char *type = argv[++i];
+      if (!strcmp(type, "pixy2")) pixy2_mode = 1;
+      else if (strcmp(type, "cmucam5")) {
+        fprintf(stderr, "%s: -p takes cmucam5 or pixy2, not %s\n", argv[0], type);
+        return 2;
+      }
+    }
     else elf = argv[i];
   }
   if (!elf) {
-    fprintf(stderr, "usage: %s FIRMWARE.elf [-n NODE_ID] [-f FRAME_PERIOD_US] [-q PHASE_US] [-r PPM]\n",
+    fprintf(stderr, "usage: %s FIRMWARE.elf [-n NODE_ID] [-f FRAME_PERIOD_US] [-q PHASE_US] [-r PPM] "
+            "[-p cmucam5|pixy2] [-b PIXY2_BOOT_US]\n",
             argv[0]);
     return 2;
   }
@@ -293,7 +412,8 @@ int main(int argc, char **argv) {
         changes_len -= changes_head;
         changes_head = 0;
       }
-      if (len < 0 || changes_len == MAX_CHANGES) {
+      if (len < 0 || changes_len == MAX_CHANGES ||
+          (pixy2_mode && (len % P2_BLOCK_SIZE || len > 255))) {
         fprintf(out, "error bad pixy frame\n");
       } else {
         pixy_change_t *c = &changes[changes_len++];

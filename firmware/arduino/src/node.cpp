@@ -32,7 +32,7 @@ int32_t round_div(int32_t num, int32_t den) {
 
 Node::Node(const NodeHal& hal, uint8_t node_id, uint8_t reset_cause)
     : hal_(hal),
-      pixy_(hal.spi),
+      pixy_(hal.spi, hal.spi_setup),
       schedule_(default_schedule()),
       next_kf_(0),
       next_report_(0),
@@ -77,7 +77,7 @@ void Node::loop() {
     if (rx_.feed(static_cast<uint8_t>(c), &f)) handle_frame(f, hal_.millis());
   }
 
-  if (pixy_.poll(PIXY_WORDS_PER_PASS)) {
+  if (pixy_.poll(PIXY_WORDS_PER_PASS, hal_.millis())) {
     const uint32_t lf = hal_.millis();
     on_pixy_frame(clock_.now(lf));
     have_pixy_frame_ = true;
@@ -289,7 +289,7 @@ bool Node::send_status(uint32_t l) {
   s.fw_minor = FW_MINOR;
   s.uptime_ms = l;
   s.free_ram = hal_.free_ram();
-  s.pixy_type = pixy_.seen_camera() ? WMSN_PIXY_CMUCAM5 : WMSN_PIXY_NONE;
+  s.pixy_type = pixy_.camera_type();
   s.reset_cause = reset_cause_;
   s.reports_sent = reports_sent_;
   s.tx_failures = tx_failures_;

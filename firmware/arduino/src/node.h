@@ -36,6 +36,7 @@ struct NodeHal {
   void (*uart_write)(uint8_t b);
   SpiTransfer spi;
   uint16_t (*free_ram)();
+  SpiSetup spi_setup;  // SPI mode and clock for the camera type found (may be null)
 };
 
 // Fine-mode interpolation of a frame read at t_new to the instant K (SPEC.md 5.3): each block

@@ -1,17 +1,33 @@
-// PIXY (CMUcam5) block client over SPI, sized for the ATmega328P, no Arduino dependency.
+// PIXY block client over SPI, CMUcam5 and Pixy2, sized for the ATmega328P, no Arduino dependency.
 //
 // What it is for: the node polls the camera from its main loop and keeps the blocks of the
-// latest complete frame. The camera streams 16-bit words (MSB first over SPI); the master
-// clocks each word out with 0x5A then 0x00 (REFERENCE.md). A frame starts with an extra sync
-// word (aa55 followed by aa55 or aa56); each block is sync, checksum, signature, x, y, width,
-// height, plus angle for colour-code blocks (aa56); the checksum is the 16-bit sum of the words
-// after it. An idle camera sends 0x0000.
+// latest complete frame, whichever of the two cameras is on the ICSP header.
 //
-// Guarantees: at most MAX_BLOCKS blocks are kept per frame (the camera sends the largest first,
-// so the ones kept are the largest); the rest are counted in dropped(). A block whose checksum
-// fails is counted and discarded, never kept. Each poll() reads at most `budget` words, so the
-// loop stays responsive whatever the camera sends. Nothing is ever written to the UART.
-// Not done: Pixy2 (its request/response protocol); pixy_type reports CMUcam5 only.
+// Detection (at boot, until one of the two is recognised): a CMUcam5 streams its frames without
+// being asked, so its first frame start (aa55 followed by aa55 or aa56) makes it a CMUcam5. A
+// Pixy2 is silent until asked, so every PROBE_PERIOD_MS the client sends a Pixy2 getVersion
+// request (ae c1 0e 00) in place of the CMUcam5 poll bytes and watches the next ANSWER_MS for a
+// checksummed version answer (af c1 0f 16 ...): that makes it a Pixy2. A Pixy2 still booting
+// answers "busy" (or nothing) and is asked again at the next probe. The words read during a
+// probe still go to the CMUcam5 parser, so a CMUcam5's frames are not lost to it.
+//
+// CMUcam5: 16-bit words, MSB first over SPI; the master clocks each word out with 0x5A then
+// 0x00 (REFERENCE.md). A frame starts with an extra sync word; each block is sync, checksum,
+// signature, x, y, width, height, plus angle for colour-code blocks (aa56); the checksum is the
+// 16-bit sum of the words after it. An idle camera sends 0x0000.
+// Pixy2: request/response (Pixy2 serial protocol reference), little-endian. The client asks
+// getBlocks (ae c1 20 02 ff ff: every signature, up to 255 blocks) at most once a millisecond;
+// the answer is 0x21 with 14-byte blocks (sig, x, y, w, h, angle, index, age) for a new frame,
+// or error 0x03 "busy" when no frame is new since the last request. The checksum is the 16-bit
+// sum of the payload bytes. Coordinates are kept as the Pixy2 gives them (x 0..315, y 0..207).
+//
+// Guarantees: at most MAX_BLOCKS blocks are kept per frame (the first ones the camera sends);
+// the rest are counted in dropped() (saturating at 15). A CMUcam5 block or a Pixy2 answer whose
+// checksum fails, a Pixy2 answer cut short (no byte for ANSWER_MS) or whose length is not whole
+// blocks is counted in checksum_errors() and discarded, never kept. Each poll() moves at most
+// 2 * `budget` bytes, so the loop stays responsive whatever the camera sends. Nothing is ever
+// written to the UART.
+// Not done: a camera swapped after it was recognised is not detected again (reset the node).
 #ifndef WMSN_PIXY_H
 #define WMSN_PIXY_H
 
@@ -32,21 +48,29 @@ struct PixyBlock {
 
 // Exchanges one byte on SPI: sends `out`, returns the byte clocked in.
 typedef uint8_t (*SpiTransfer)(uint8_t out);
+// Sets the SPI bus up for a camera type (WMSN_PIXY_CMUCAM5 or WMSN_PIXY_PIXY2); may be null.
+typedef void (*SpiSetup)(uint8_t pixy_type);
 
 class PixyClient {
  public:
   static const uint8_t MAX_BLOCKS = WMSN_BLOCKS_PER_KEYFRAME;
   static const uint16_t SYNC = 0xAA55;
   static const uint16_t SYNC_CC = 0xAA56;
+  static const uint8_t PROBE_PERIOD_MS = 50;  // getVersion while the camera type is unknown
+  static const uint8_t ANSWER_MS = 10;        // a Pixy2 answer must be complete by then
 
-  explicit PixyClient(SpiTransfer xfer);
+  explicit PixyClient(SpiTransfer xfer, SpiSetup setup = 0);
 
-  // Read up to `budget` words; returns true if a frame was completed during this call.
-  bool poll(uint8_t budget);
+  // Exchange up to 2 * `budget` bytes; returns true if a frame was completed during this call.
+  bool poll(uint8_t budget, uint32_t now_ms);
 
-  // Feed one word as read from the camera (poll() calls it; the host tests call it directly).
-  // Returns true when the word completed a frame.
+  // Feed one CMUcam5 word as read from the camera (poll() calls it; the host tests call it
+  // directly). Returns true when the word completed a frame.
   bool feed_word(uint16_t w);
+  // Feed one byte of a Pixy2 answer. Returns true when it completed a blocks answer (a frame).
+  bool feed_pixy2_byte(uint8_t b);
+  // Start waiting for a Pixy2 answer (after a request has been sent).
+  void expect_pixy2_answer();
 
   // The latest complete frame.
   uint8_t count() const { return count_; }
@@ -55,31 +79,53 @@ class PixyClient {
 
   uint16_t frames() const { return frames_; }
   uint16_t checksum_errors() const { return checksum_errors_; }
-  // True once the camera has sent a sync word: something is on the bus.
-  bool seen_camera() const { return seen_camera_; }
+  uint16_t busy_answers() const { return busy_; }
+  // WMSN_PIXY_NONE until the camera is recognised, then WMSN_PIXY_CMUCAM5 or WMSN_PIXY_PIXY2.
+  uint8_t camera_type() const { return type_; }
 
  private:
   enum State : uint8_t { SEEK, BLOCK_SYNC, CHECKSUM, FIELDS };
+  enum P2State : uint8_t { P2_IDLE, P2_SYNC, P2_HEADER, P2_PAYLOAD };
   void start_frame();
   void finish_frame();
+  void set_type(uint8_t type);
+  uint16_t read_word(uint8_t first_out, uint8_t second_out);
+  void setup_spi(bool pixy2);
+  bool poll_cmucam5(uint8_t budget, uint8_t now8);
+  bool poll_pixy2(uint8_t budget, uint8_t now8);
+  bool end_pixy2_answer();
+  void pixy2_record_byte(uint8_t b);
 
   SpiTransfer xfer_;
+  SpiSetup setup_;
   PixyBlock blocks_[MAX_BLOCKS];  // latest complete frame
   PixyBlock work_[MAX_BLOCKS];    // frame being read
-  uint16_t fields_[6];
+  uint16_t fields_[6];            // CMUcam5 block fields; a Pixy2 block record's first 12 bytes
   uint16_t prev_;
   uint16_t block_sync_;
   uint16_t checksum_;
   uint16_t frames_;
   uint16_t checksum_errors_;
+  uint16_t busy_;
+  uint16_t p2_sum_;
+  uint8_t p2_head_[4];  // type, length, checksum (little-endian)
+  uint8_t p2_pos_;      // bytes of the header or payload read so far
+  uint8_t p2_rec_;      // byte of the current 14-byte block record
+  uint8_t p2_prev_;     // previous byte while seeking the af c1 sync
+  uint8_t p2_error_;    // first payload byte (an error answer's result)
+  uint8_t request_ms_;  // low byte of millis() when the last Pixy2 request went out
+  uint8_t probe_ms_;
   uint8_t count_;
   uint8_t dropped_;
   uint8_t work_count_;
   uint8_t work_dropped_;
   uint8_t nfields_;
+  uint8_t type_;
   State state_;
+  P2State p2_;
   bool in_frame_;
-  bool seen_camera_;
+  bool probed_;     // a probe has been sent (the first goes out at once)
+  bool spi_pixy2_;  // the bus is set up for a Pixy2
 };
 
 }  // namespace wmsn
