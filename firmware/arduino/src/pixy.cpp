@@ -105,9 +105,9 @@ bool PixyClient::poll_cmucam5(uint8_t budget, uint8_t now8) {
       feed_pixy2_byte(static_cast<uint8_t>(w >> 8));
       feed_pixy2_byte(static_cast<uint8_t>(w));
       if (type_ == WMSN_PIXY_PIXY2) return done;
-      continue;
     }
-    // Idle words between frames: stop early and give the loop its time back.
+    // Idle words between frames: stop early and give the loop its time back (an SPI slave
+    // waits for the clock, so a Pixy2 answer not yet read is read on the next call).
     if (w == 0 && state_ == SEEK && prev_ == 0) break;
   }
   if (p2_ == P2_IDLE && type_ != WMSN_PIXY_PIXY2) setup_spi(false);
