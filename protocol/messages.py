@@ -81,7 +81,8 @@ def _check_range(name: str, value: int, lo: int, hi: int) -> None:
 # --- DetectionReport ------------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
 class Block:
-    """One PIXY detection: signature and bounding box in PIXY pixels (0..319, 0..199)."""
+    """One PIXY detection: signature and bounding box in camera pixels (CMUcam5: x 0..319,
+    y 0..199; Pixy2: x 0..315, y 0..207; the wire allows up to 511 and 255)."""
 
     signature: int
     x: int
