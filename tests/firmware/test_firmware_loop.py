@@ -140,9 +140,12 @@ def test_every_frame_the_firmware_nodes_sent_decodes(firmware_run: Run) -> None:
     # The boot NodeStatus goes out right after the join, often into the links' first burst.
     assert statuses
     for st in statuses:
-        # A CMUcam5 is recognised by its first frame; one that has seen nothing yet sent none.
+        # A CMUcam5 is recognised by its first frame; one that has seen nothing yet sent none,
+        # and then a second status (seq 1) as soon as it is recognised (SPEC 5.3).
         want = L.PIXY_CMUCAM5 if st.pixy_frames else L.PIXY_NONE
-        assert (st.seq, st.fw_major, st.pixy_type) == (0, 1, want), st
+        assert (st.fw_major, st.pixy_type) == (1, want) and st.seq in (0, 1), st
+        if st.seq == 1:
+            assert st.pixy_type == L.PIXY_CMUCAM5, st
     assert any(st.pixy_type == L.PIXY_CMUCAM5 for st in statuses)
     assert "0 bad payloads, 0 frame checksum errors" in firmware_run.replay_out
 

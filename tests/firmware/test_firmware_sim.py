@@ -212,8 +212,12 @@ def test_a_pixy2_that_boots_late_is_found_by_the_next_probe(
             for f in decoder.feed(data):
                 assert isinstance(f, xbee.TransmitRequest), f
                 messages.append(decode(f.data))
-    status, *reports = messages
-    assert isinstance(status, NodeStatus) and status.pixy_type == L.PIXY_NONE
+    statuses = [m for m in messages if isinstance(m, NodeStatus)]
+    reports = [m for m in messages if not isinstance(m, NodeStatus)]
+    assert messages[0] == statuses[0] and statuses[0].pixy_type == L.PIXY_NONE
+    # ... and as soon as the camera is found, a second NodeStatus says so (SPEC 5.3), not 60 s later
+    assert [(s.seq, s.pixy_type) for s in statuses] == [(0, L.PIXY_NONE), (1, L.PIXY_PIXY2)]
+    assert statuses[1].uptime_ms < boot_us // 1000 + 1500
     assert all(isinstance(r, DetectionReport) for r in reports) and len(reports) >= 3
     before, after = 0, 0
     for r in reports:

@@ -54,6 +54,7 @@ Node::Node(const NodeHal& hal, uint8_t node_id, uint8_t reset_cause)
       joined_(false),
       boot_status_sent_(false),
       status_due_(false),
+      status_pixy_type_(0),
       first_report_(true),
       have_pixy_frame_(false) {
   slot_ms_ = beacon_slot_for(schedule_, node_id_);
@@ -96,6 +97,9 @@ void Node::loop() {
         ++next_report_;
         if (boot_status_sent_ && l - last_status_l_ >= WMSN_STATUS_PERIOD_MS) status_due_ = true;
       }
+    } else if (boot_status_sent_ && pixy_.camera_type() != status_pixy_type_) {
+      status_due_ = true;  // SPEC 5.3: tell the gateway the camera type as soon as it changes
+      if (send_status(l)) status_due_ = false;
     } else if (!boot_status_sent_ && (joined_ || l >= BOOT_STATUS_DELAY_MS)) {
       if (send_status(l)) boot_status_sent_ = true;
     } else if (status_due_) {
@@ -300,6 +304,7 @@ bool Node::send_status(uint32_t l) {
   if (!tx_.transmit_to_coordinator(next_frame_id(), 0, msg_, WMSN_NODE_STATUS_SIZE)) return false;
   ++status_seq_;
   last_status_l_ = l;
+  status_pixy_type_ = s.pixy_type;
   return true;
 }
 

@@ -119,6 +119,7 @@ class Node {
   bool joined_;
   bool boot_status_sent_;
   bool status_due_;
+  uint8_t status_pixy_type_;  // pixy_type of the last NodeStatus sent
   bool first_report_;
   bool have_pixy_frame_;
 };
