@@ -54,6 +54,7 @@ AT_QUERIES = (
 )
 ND_FRAME_ID = 0x40
 FAST_S = 30.0
+MIN_CHECKED_BLOCKS = 10  # blocks the pty test compares with the truth (any report, synced or not)
 
 
 class RecordingEmulator(Emulator):
@@ -100,6 +101,7 @@ class _Progress:
         self.answers: dict[int, int] = {}
         self.statuses: set[int] = set()
         self.synced_blocks = 0
+        self.blocks = 0
 
     def feed(self, data: bytes) -> None:
         for f in self.decoder.feed(data):
@@ -111,8 +113,11 @@ class _Progress:
                 self.statuses.add(f.frame_id)
             elif isinstance(f, X.ReceivePacket):
                 m = M.decode(f.data)
-                if isinstance(m, M.DetectionReport) and m.flags & L.DR_FLAG_SYNCED:
-                    self.synced_blocks += sum(len(kf.blocks) for kf in m.valid_key_frames)
+                if isinstance(m, M.DetectionReport):
+                    n = sum(len(kf.blocks) for kf in m.valid_key_frames)
+                    self.blocks += n
+                    if m.flags & L.DR_FLAG_SYNCED:
+                        self.synced_blocks += n
 
     def complete(self, tx_ids: list[int]) -> bool:
         return (
@@ -121,6 +126,7 @@ class _Progress:
             and bool(tx_ids)
             and all(i in self.statuses for i in tx_ids)
             and self.synced_blocks >= 3
+            and self.blocks >= MIN_CHECKED_BLOCKS
         )
 
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import collections
 
-from emu_live import AT_QUERIES, ND_FRAME_ID, SEED, FastRun, LiveSession
+from emu_live import AT_QUERIES, MIN_CHECKED_BLOCKS, ND_FRAME_ID, SEED, FastRun, LiveSession
 
 from gateway.emulator.camera import CameraModel
 from gateway.emulator.engine import CHANNEL, COORDINATOR64, PAN_ID, Emulator
@@ -142,7 +142,7 @@ def test_0x90_frames_are_valid_reports_whose_blocks_match_the_truth(live: LiveSe
                 assert abs(b.x - u) <= 3.0 and abs(b.y - v) <= 3.0, (m.node_id, index, b, u, v)
                 assert abs(b.width - w) <= 3.0 and abs(b.height - h) <= 3.0
                 checked += 1
-    assert checked >= 10
+    assert checked >= MIN_CHECKED_BLOCKS
 
 
 def test_live_pty_output_is_the_same_function_of_its_inputs_as_in_process(
