@@ -34,6 +34,7 @@ from gateway import __version__
 from gateway.calibration.camera_files import load_cameras
 from gateway.config import Settings
 from gateway.core.events import (
+    CoordinatorChecked,
     Event,
     GroupClosed,
     MeasurementReceived,
@@ -202,6 +203,7 @@ class GatewayService:
             "events_dropped_slow_clients": 0,
         }
         self.link: SerialLink | None = None
+        self._queried_reconnects = 0
         self.mqtt: MqttBridge | None = MqttBridge(settings.mqtt) if settings.mqtt.enabled else None
 
     def now_ns(self) -> int:
@@ -220,6 +222,7 @@ class GatewayService:
             "version": __version__,
             "uptime_s": round(self.now(), 3),
             "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
+            "coordinator": self.pipeline.coordinator.state(),
             "serial": {
                 "port": self.port,
                 "connected": ok,
@@ -347,6 +350,10 @@ class GatewayService:
             self._handle(self.pipeline.feed_received(rx_time, frame))
 
     def _tick(self) -> None:
+        link = self.link
+        if link is not None and link.connected and link.reconnects != self._queried_reconnects:
+            self._queried_reconnects = link.reconnects  # the port is back: ask again
+            self._handle(self.pipeline.start(self.now()))
         t_ns = self.now_ns()
         if self.capture is not None:
             self.capture.write("tick", b"", mono_ns=t_ns)  # replay ticks where we did
@@ -378,6 +385,13 @@ class GatewayService:
             self._publish({"type": "node", "node": node, "t": ev.time})
         elif isinstance(ev, MeasurementReceived):
             pass  # kept by the registry; the node map is recomputed on request
+        elif isinstance(ev, CoordinatorChecked):
+            a64 = ev.state.get("address64")
+            log.info(
+                "coordinator %s: %s", a64, {k: v for k, v in ev.state.items() if k != "warnings"}
+            )
+            for w in ev.warnings:
+                log.warning("%s", w)
         elif isinstance(ev, PayloadRejected):
             self.counters["payload_rejected"] += 1
             log.warning("rejected payload from %016X: %s", ev.src64, ev.error)
@@ -414,6 +428,8 @@ class GatewayService:
             self.now_ns,
         )
         self.link.start()
+        self._queried_reconnects = 0
+        self._handle(self.pipeline.start(self.now()))
         server_task = None
         if serve_http:
             server = self._http_server()

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from protocol.messages import Block, NodeStatus, RangingReport, VisionReport
-from protocol.xbee import TransmitRequest
+from protocol.xbee import AtCommand, TransmitRequest
 
 __all__ = [
     "BeaconSent",
@@ -126,8 +126,17 @@ class PoseEstimated:
 class SendFrame:
     """A frame the core wants written to the radio; report it back with `feed_sent`."""
 
-    frame: TransmitRequest
-    reason: str  # "beacon"
+    frame: TransmitRequest | AtCommand
+    reason: str  # "beacon", "coordinator query"
+
+
+@dataclass(frozen=True, slots=True)
+class CoordinatorChecked:
+    """Every query of a round was answered: the coordinator's settings and what is wrong."""
+
+    time: float
+    state: dict[str, object]
+    warnings: tuple[str, ...]
 
 
 @dataclass(frozen=True, slots=True)
@@ -179,6 +188,7 @@ Event = (
     GroupClosed
     | PoseEstimated
     | SendFrame
+    | CoordinatorChecked
     | BeaconSent
     | NodeJoined
     | StatusReceived

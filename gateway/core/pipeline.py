@@ -28,8 +28,10 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
 from gateway.core.clustering import ClusterConfig, Clusterer
+from gateway.core.coordinator import QUERIED, CoordinatorInfo
 from gateway.core.events import (
     BeaconSent,
+    CoordinatorChecked,
     Event,
     GroupClosed,
     MeasurementReceived,
@@ -57,6 +59,7 @@ from protocol.messages import (
     decode,
 )
 from protocol.xbee import (
+    AtCommandResponse,
     ExplicitRxIndicator,
     Frame,
     ModemStatus,
@@ -109,13 +112,25 @@ class PipelineStats:
 
 
 class Pipeline:
-    __slots__ = ("_first_report", "clusterer", "config", "fusion", "registry", "stats", "timesync")
+    __slots__ = (
+        "_first_report",
+        "_round_answers",
+        "clusterer",
+        "config",
+        "coordinator",
+        "fusion",
+        "registry",
+        "stats",
+        "timesync",
+    )
 
     def __init__(self, config: PipelineConfig | None = None) -> None:
         self.config = config or PipelineConfig()
         self.timesync = TimeSync(self.config.timesync)
         self.clusterer = Clusterer(self.config.cluster)
         self.registry = Registry()
+        self.coordinator = CoordinatorInfo(self.config.timesync.api_mode, self.config.timesync.baud)
+        self._round_answers = 0
         self.stats = PipelineStats()
         self._first_report: float | None = None
         c = self.config
@@ -167,8 +182,19 @@ class Pipeline:
         if isinstance(frame, ModemStatus):
             self.registry.stats.modem_status += 1
             return []
+        if isinstance(frame, AtCommandResponse) and self.coordinator.on_response(frame):
+            self._round_answers += 1
+            if self._round_answers == len(QUERIED):
+                info = self.coordinator
+                return [CoordinatorChecked(rx_time, info.state(), tuple(info.warnings))]
+            return []
         self.stats.ignored_frames += 1
         return []
+
+    def start(self, now: float) -> list[Event]:
+        """The port is open (at start, or back after a loss): ask the coordinator who it is."""
+        self._round_answers = 0
+        return [SendFrame(q, "coordinator query") for q in self.coordinator.queries(now)]
 
     def feed_sent(self, tx_time: float, frame: Frame) -> list[Event]:
         self.stats.frames_sent += 1
