@@ -445,6 +445,7 @@ class GatewayService:
                 )
         mqtt_task = asyncio.create_task(self.mqtt.run(self, stop)) if self.mqtt else None
         sd_notify("READY=1")
+        self._log_start(serve_http)
         next_flush = self.now() + FLUSH_S
         try:
             while not stop.is_set():
@@ -467,6 +468,27 @@ class GatewayService:
                 await server_task
             if mqtt_task is not None:
                 await mqtt_task
+
+    def _log_start(self, serve_http: bool) -> None:
+        s = self.settings
+        fusion = self.pipeline.fusion
+        cams = (
+            f"{len(fusion.cameras)} calibrated cameras, method {s.method}"
+            if fusion is not None
+            else "no cameras (--cameras CAMERAS.json): groups only, no poses"
+        )
+        http = f"http://{s.http.host}:{s.http.port}/" if serve_http else "no HTTP"
+        log.info(
+            "gateway up: %s; serial %s at %d baud, AP=%d; sync %s (%s beacons every %g s); %s",
+            http,
+            self.port,
+            s.serial.baud,
+            s.serial.api_mode,
+            s.sync.mode,
+            "broadcast" if s.sync.use_broadcast else "unicast",
+            s.sync.period_s,
+            cams,
+        )
 
     def _http_server(self) -> Any:
         import uvicorn

@@ -73,14 +73,18 @@ class EmulatorProcess:
     ) -> None:
         cmd = [sys.executable, "-m", "gateway", "emulate", "--scenario", scenario]
         cmd += ["--seed", str(seed), "--api-mode", str(api_mode), "--baud", str(baud)]
-        cmd += ["--sync", sync]
+        cmd += ["--sync", sync, "--exit-with-parent"]
         if truth is not None:
             cmd += ["--truth", str(truth)]
         if calibration_obs is not None:
             cmd += ["--calibration-obs", str(calibration_obs)]
         # stderr goes to a file: a pipe nobody reads would stall the emulator when full.
         self.log = tempfile.TemporaryFile(mode="w+", prefix="wmsn-emulator-")  # noqa: SIM115
-        self.proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self.log, text=True)
+        # Its own session: a Ctrl-C or systemd's SIGTERM to our group must not stop the
+        # emulated coordinator before the gateway has shut down in order (close() stops it).
+        self.proc = subprocess.Popen(
+            cmd, stdout=subprocess.PIPE, stderr=self.log, text=True, start_new_session=True
+        )
         assert self.proc.stdout is not None
         line = self.proc.stdout.readline().strip()
         # The emulator's simulated clock starts right after it prints the path, and

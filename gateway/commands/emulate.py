@@ -12,7 +12,9 @@ Scenarios and parameters: docs/emulator.md (`--set name=value` changes any param
 from __future__ import annotations
 
 import argparse
+import os
 import sys
+import threading
 from contextlib import ExitStack, closing
 from typing import TYPE_CHECKING, Any
 
@@ -48,6 +50,12 @@ def register(sub: Any) -> None:
     p.add_argument("--truth", metavar="FILE", help="write ground truth as JSON lines")
     p.add_argument("--calibration-obs", metavar="FILE", help="write OBS.json of the boards")
     p.add_argument("--measurements", metavar="FILE", help="write MEAS.json (thesis-grid)")
+    p.add_argument(
+        "--exit-with-parent",
+        action="store_true",
+        help="stop when the process that started this one ends (how `demo` and "
+        "`run --serial emulator` start it)",
+    )
     p.add_argument(
         "--set",
         action="append",
@@ -185,7 +193,24 @@ def run(args: argparse.Namespace) -> int:
                 firmware=firmware,
             )
             stack.enter_context(closing(emu))
-            run_pty(emu, args.duration, capture=cap)
+            run_pty(emu, args.duration, capture=cap, stop_event=_parent_watch(args))
         except FirmwareError as exc:
             raise CommandError(f"firmware node failed: {exc}") from None
     return 0
+
+
+def _parent_watch(args: argparse.Namespace) -> threading.Event | None:
+    """With --exit-with-parent: an event set once this process's parent is gone (it runs in a
+    session of its own, so nothing else would stop it if the gateway were killed)."""
+    if not args.exit_with_parent:
+        return None
+    parent = os.getppid()
+    gone = threading.Event()
+
+    def watch() -> None:
+        while not gone.wait(0.5):
+            if os.getppid() != parent:
+                gone.set()
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+    return gone

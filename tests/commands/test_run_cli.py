@@ -82,3 +82,36 @@ def test_an_http_port_in_use_is_one_clear_error_and_the_emulator_stops(tmp_path:
     assert done.returncode == 2
     assert f"nothing could listen on 127.0.0.1:{port}" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_the_emulator_does_not_outlive_a_killed_gateway(tmp_path: Path) -> None:
+    port = _free_port()
+    cmd = [sys.executable, "-m", "gateway", "run", "--serial", "emulator", "--port", str(port)]
+    cmd += ["--db", str(tmp_path / "gw.sqlite3")]
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    children: list[int] = []
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not children:
+            with contextlib.suppress(httpx.TransportError):
+                httpx.get(f"http://127.0.0.1:{port}/api/v1/health", timeout=1)
+                text = Path(f"/proc/{proc.pid}/task/{proc.pid}/children").read_text()
+                children = [int(c) for c in text.split()]
+            time.sleep(0.2)
+        assert children, "the gateway started no emulator"
+    finally:
+        proc.kill()  # SIGKILL: no cleanup runs in the gateway
+        proc.wait(timeout=10)
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline and any(_running(c) for c in children):
+        time.sleep(0.1)
+    assert not any(_running(c) for c in children)
+
+
+def _running(pid: int) -> bool:
+    """Alive and not a zombie (whoever adopted it may not have reaped it yet)."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return False
+    return stat.rsplit(")", 1)[1].split()[0] != "Z"
