@@ -105,7 +105,12 @@ async function poll() {
 }
 
 async function start() {
-  for (const r of (await getJSON("/api/v1/robots")) || []) onPose(r);
+  // Each robot's last minute from the history, so a page opened late shows the trail at once.
+  for (const r of (await getJSON("/api/v1/robots")) || []) {
+    const past = await getJSON(`/api/v1/robots/${r.robot}/poses?since=${r.t - 60}&limit=400`);
+    for (const p of past && past.length ? past : [r]) onPose(p);
+  }
+  lastCount = poseCount;  // history is not "live" rate
   connect();
   await poll();
   setInterval(poll, 2000);
