@@ -183,6 +183,11 @@ def _percentile(values: list[float], q: float) -> float:
 def run(args: argparse.Namespace) -> int:
     if args.duration < 0:
         raise CommandError(f"--duration must be 0 (until Ctrl-C) or positive, got {args.duration}")
+    if args.serial_port not in (None, "emulator"):
+        raise CommandError(
+            f"demo always runs on the emulator; for {args.serial_port} use "
+            f"`wmsn-gateway run --serial {args.serial_port}`"
+        )
     workdir = args.workdir or Path(tempfile.mkdtemp(prefix="wmsn-demo-"))
     workdir.mkdir(parents=True, exist_ok=True)
     obs, cameras, truth_path = (

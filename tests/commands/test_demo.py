@@ -65,3 +65,14 @@ def test_demo_rejects_a_negative_duration() -> None:
     assert done.returncode == 2
     assert "--duration must be" in done.stderr
     assert "Traceback" not in done.stderr
+
+
+def test_demo_refuses_a_real_serial_port() -> None:
+    done = subprocess.run(
+        [sys.executable, "-m", "gateway", "demo", "--serial", "/dev/ttyUSB0"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert done.returncode == 2
+    assert "wmsn-gateway run --serial /dev/ttyUSB0" in done.stderr
