@@ -50,7 +50,6 @@ matters more.
 from __future__ import annotations
 
 import argparse
-import bisect
 import dataclasses
 import json
 import statistics
@@ -67,6 +66,7 @@ from gateway.calibration.camera_files import load_cameras
 from gateway.commands.replay import CaptureFeeder
 from gateway.core.events import PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig
+from gateway.emulator.truth import read_truth
 from gateway.geometry.camera import CameraModel
 from gateway.geometry.triangulation import (
     METHODS,
@@ -183,24 +183,17 @@ def replay(
 
 
 class Truth:
+    """The emulator's truth file (gateway.emulator.truth), robot positions clamped to its span."""
+
     def __init__(self, path: Path) -> None:
-        self.t: dict[int, list[float]] = {}
-        self.p: dict[int, list[list[float]]] = {}
-        self.kf: dict[tuple[int, int], float] = {}
-        for line in path.read_text().splitlines():
-            r = json.loads(line)
-            if r["type"] == "robot":
-                self.t.setdefault(r["robot"], []).append(r["t"])
-                self.p.setdefault(r["robot"], []).append(r["position"])
-            elif r["type"] == "keyframe":
-                self.kf[(r["node"], r["index"])] = r["t_true"]
+        self.truth = read_truth(path)
+        self.kf = self.truth.keyframes
 
     def at(self, robot: int, t: float) -> np.ndarray:
-        ts, ps = self.t[robot], self.p[robot]
-        i = min(max(bisect.bisect_right(ts, t), 1), len(ts) - 1)
-        t0, t1 = ts[i - 1], ts[i]
-        a = 0.0 if t1 == t0 else min(max((t - t0) / (t1 - t0), 0.0), 1.0)
-        return (1 - a) * np.array(ps[i - 1]) + a * np.array(ps[i])
+        ts = self.truth.times[robot]
+        p = self.truth.robot_at(robot, min(max(t, ts[0]), ts[-1]))
+        assert p is not None
+        return np.array(p)
 
     def at_sampling(self, robot: int, index: int, views: tuple[int, ...], t: float) -> np.ndarray:
         ts = [self.kf[(n, index)] for n in views if (n, index) in self.kf]
@@ -217,7 +210,7 @@ def evaluate(poses: list[PoseEstimated], truth: Truth) -> dict[str, float]:
         final[(p.robot, p.index)] = p
     err, err_s, err_tr = [], [], []
     for p in final.values():
-        if p.robot not in truth.t:
+        if p.robot not in truth.truth.times:
             continue
         pos = np.array(p.position)
         err.append(1000.0 * float(np.linalg.norm(pos - truth.at(p.robot, p.t))))

@@ -428,7 +428,6 @@ class GatewayService:
             self.now_ns,
         )
         self.link.start()
-        self._queried_reconnects = 0
         self._handle(self.pipeline.start(self.now()))
         server_task = None
         if serve_http:

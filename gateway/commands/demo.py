@@ -19,8 +19,6 @@ Files go to --workdir (default: a new temporary folder, kept and named at the en
 from __future__ import annotations
 
 import argparse
-import bisect
-import json
 import math
 import subprocess
 import sys
@@ -31,6 +29,7 @@ from typing import Any
 
 from gateway.commands import CommandError
 from gateway.commands.run import add_gateway_options, serve, settings_from_args
+from gateway.emulator.truth import Truth, read_truth
 
 PROGRESS_EVERY_S = 5.0
 
@@ -131,45 +130,13 @@ def calibrate(obs: Path, out: Path) -> list[str]:
     return [report_line(calibrations[c]) for c in sorted(calibrations)]
 
 
-class Truth:
-    """Robot positions the emulator wrote (`--truth`), by robot, in simulated seconds."""
-
-    def __init__(self, path: Path) -> None:
-        self.path = path
-        self.times: dict[int, list[float]] = {}
-        self.positions: dict[int, list[list[float]]] = {}
-        if not path.exists():
-            return
-        with path.open(encoding="utf-8") as f:
-            for line in f:
-                if not line.endswith("\n"):
-                    break  # the emulator may be writing this line right now
-                rec = json.loads(line)
-                if rec.get("type") == "robot":
-                    self.times.setdefault(rec["robot"], []).append(rec["t"])
-                    self.positions.setdefault(rec["robot"], []).append(rec["position"])
-
-    def at(self, robot: int, t: float) -> list[float] | None:
-        """Linear interpolation between the 10 ms truth samples around t."""
-        ts = self.times.get(robot)
-        if not ts or t < ts[0] or t > ts[-1]:
-            return None
-        i = bisect.bisect_left(ts, t)
-        if ts[i] == t or i == 0:
-            return self.positions[robot][i]
-        a, b = ts[i - 1], ts[i]
-        w = (t - a) / (b - a)
-        pa, pb = self.positions[robot][i - 1], self.positions[robot][i]
-        return [pa[k] + w * (pb[k] - pa[k]) for k in range(3)]
-
-
 def pose_errors_mm(poses: list[dict[str, Any]], truth: Truth, offset_s: float) -> list[float]:
     """3D error of each pose; gateway time + offset_s = emulator (simulated) time.
 
     The robot is numbered by its helmet's signature in the emulator, as in the gateway."""
     errors = []
     for p in poses:
-        true = truth.at(int(p["robot"]), float(p["t"]) + offset_s)
+        true = truth.robot_at(int(p["robot"]), float(p["t"]) + offset_s)
         if true is not None:
             errors.append(1000.0 * math.dist(p["position"], true))
     return errors
@@ -242,7 +209,7 @@ def run(args: argparse.Namespace) -> int:
         emu.close()
     offset = service.t0 - emu.started_monotonic
     poses = [p for r in service.store.robots() for p in service.store.poses(r, limit=10**9)]
-    _summary(service, poses, Truth(truth_path), offset)
+    _summary(service, poses, read_truth(truth_path), truth_path, offset)
     return 0
 
 
@@ -271,7 +238,9 @@ def _progress(service: Any) -> None:
     loop.call_later(PROGRESS_EVERY_S, tick)
 
 
-def _summary(service: Any, poses: list[dict[str, Any]], truth: Truth, offset: float) -> None:
+def _summary(
+    service: Any, poses: list[dict[str, Any]], truth: Truth, truth_path: Path, offset: float
+) -> None:
     c = service.counters
     st = service.pipeline.stats
     print(
@@ -291,5 +260,5 @@ def _summary(service: Any, poses: list[dict[str, Any]], truth: Truth, offset: fl
     store = service.store
     print(
         f"  results kept in {service.settings.database} ({store.count('poses')} poses, "
-        f"{store.count('groups')} groups); truth in {truth.path}"
+        f"{store.count('groups')} groups); truth in {truth_path}"
     )

@@ -14,7 +14,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from browser_harness import get_json, live_service, page_errors, table, wait_for
+from browser_harness import page_errors, table
+from live_gateway import get_json, live_service, wait_for
 
 from gateway.service import GatewayService
 

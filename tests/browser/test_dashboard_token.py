@@ -16,7 +16,8 @@ from urllib.parse import quote
 
 import httpx
 import pytest
-from browser_harness import live_service, page_errors, table, wait_for
+from browser_harness import page_errors, table
+from live_gateway import live_service, wait_for
 
 from protocol import layout as L
 from protocol.messages import Block, DetectionReport, KeyFrame, encode

@@ -4,22 +4,18 @@ from __future__ import annotations
 
 import json
 import re
-import socket
 import sqlite3
 import subprocess
 import sys
 from pathlib import Path
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+import pytest
+from live_gateway import free_port
 
 
 def test_demo_produces_poses_close_to_the_emulators_truth(tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "gateway", "demo", "--duration", "8", "--seed", "3"]
-    cmd += ["--port", str(_free_port()), "--workdir", str(tmp_path)]
+    cmd += ["--port", str(free_port()), "--workdir", str(tmp_path)]
     cmd += ["--capture-dir", str(tmp_path / "captures")]
     done = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
@@ -55,24 +51,20 @@ def test_demo_produces_poses_close_to_the_emulators_truth(tmp_path: Path) -> Non
     assert [json.loads(line) for line in out.open()] == live_poses
 
 
-def test_demo_rejects_a_negative_duration() -> None:
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--duration", "-1"], "--duration must be"),
+        (["--serial", "/dev/ttyUSB0"], "wmsn-gateway run --serial /dev/ttyUSB0"),
+    ],
+)
+def test_demo_refuses_bad_options_in_one_sentence(args: list[str], message: str) -> None:
     done = subprocess.run(
-        [sys.executable, "-m", "gateway", "demo", "--duration", "-1"],
+        [sys.executable, "-m", "gateway", "demo", *args],
         capture_output=True,
         text=True,
         timeout=60,
     )
     assert done.returncode == 2
-    assert "--duration must be" in done.stderr
+    assert message in done.stderr
     assert "Traceback" not in done.stderr
-
-
-def test_demo_refuses_a_real_serial_port() -> None:
-    done = subprocess.run(
-        [sys.executable, "-m", "gateway", "demo", "--serial", "/dev/ttyUSB0"],
-        capture_output=True,
-        text=True,
-        timeout=60,
-    )
-    assert done.returncode == 2
-    assert "wmsn-gateway run --serial /dev/ttyUSB0" in done.stderr

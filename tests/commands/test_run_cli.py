@@ -12,12 +12,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from live_gateway import free_port
 
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
@@ -52,7 +47,7 @@ def test_a_missing_serial_port_lists_the_ports_that_exist(tmp_path: Path) -> Non
 
 
 def test_run_on_the_emulator_serves_nodes_and_stops_cleanly_on_sigterm(tmp_path: Path) -> None:
-    port = _free_port()
+    port = free_port()
     cmd = [sys.executable, "-m", "gateway", "run", "--serial", "emulator", "--port", str(port)]
     cmd += ["--db", str(tmp_path / "gw.sqlite3")]
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -85,7 +80,7 @@ def test_an_http_port_in_use_is_one_clear_error_and_the_emulator_stops(tmp_path:
 
 
 def test_the_emulator_does_not_outlive_a_killed_gateway(tmp_path: Path) -> None:
-    port = _free_port()
+    port = free_port()
     cmd = [sys.executable, "-m", "gateway", "run", "--serial", "emulator", "--port", str(port)]
     cmd += ["--db", str(tmp_path / "gw.sqlite3")]
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -13,20 +12,15 @@ from typing import Any
 
 import httpx
 import pytest
+from live_gateway import free_port
 
 from gateway.commands.demo import EmulatorProcess
 from gateway.emulator.engine import COORDINATOR64
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def _coordinator_state(tmp_path: Path, emu_api_mode: int, emu_baud: int) -> tuple[Any, str]:
     emu = EmulatorProcess("paper-room1", 0, emu_api_mode, emu_baud, "fine")
-    port = _free_port()
+    port = free_port()
     cmd = [sys.executable, "-m", "gateway", "run", "--serial", emu.path, "--port", str(port)]
     cmd += ["--db", str(tmp_path / "gw.sqlite3"), "--log-level", "INFO"]
     gw = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

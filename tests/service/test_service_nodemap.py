@@ -6,7 +6,6 @@ from __future__ import annotations
 import contextlib
 import json
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -14,14 +13,9 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+from live_gateway import free_port
 
 from gateway.commands.demo import EmulatorProcess
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _rigid_mse(est: np.ndarray, true: np.ndarray) -> float:
@@ -34,7 +28,7 @@ def _rigid_mse(est: np.ndarray, true: np.ndarray) -> float:
 def test_live_node_map_from_the_nodes_reports_matches_the_grid(tmp_path: Path) -> None:
     truth = tmp_path / "truth.jsonl"
     emu = EmulatorProcess("thesis-grid", 2, 2, 115200, "fine", truth=truth)
-    port = _free_port()
+    port = free_port()
     cmd = [sys.executable, "-m", "gateway", "run", "--serial", emu.path, "--port", str(port)]
     cmd += ["--db", str(tmp_path / "gw.sqlite3")]
     gw = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -7,12 +7,9 @@ and a real WebSocket on 127.0.0.1, and from the real SQLite file.
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import json
 import os
-import socket
-import threading
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -21,6 +18,7 @@ from pathlib import Path
 import httpx
 import pytest
 import websockets.sync.client
+from live_gateway import live_service
 
 from gateway.config import load_settings
 from gateway.service import GatewayService
@@ -31,19 +29,11 @@ from protocol.xbee import FrameDecoder, ReceivePacket, TransmitRequest, encode_f
 NODES = {1: 0x0013A20040000001, 2: 0x0013A20040000002}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @dataclass
 class Running:
     service: GatewayService
     master: int
     base: str
-    stop: asyncio.Event
-    loop: asyncio.AbstractEventLoop
     decoder: FrameDecoder
 
     def send(self, frame: ReceivePacket) -> None:
@@ -63,39 +53,14 @@ class Running:
 
 @contextlib.contextmanager
 def start_service(tmp_path: Path, **overrides: object) -> Iterator[Running]:
-    """The service on a fresh pty, HTTP on a free port, SQLite in tmp_path; settings overrides
-    as `load_settings` takes them."""
+    """The service on a fresh pty (tests/live_gateway.py), coarse sync with 1 s beacons unless
+    `overrides` (as `load_settings` takes them) say otherwise."""
     master, slave = os.openpty()
-    port = os.ttyname(slave)
-    settings = load_settings(
-        None,
-        **{
-            "serial.port": port,
-            "sync.mode": "coarse",
-            "sync.period_s": 1.0,
-            "http.port": _free_port(),
-            "database": tmp_path / "gw.sqlite3",
-            **overrides,
-        },
-    )
-    service = GatewayService(settings, port=port)
-    loop = asyncio.new_event_loop()
-    stop = asyncio.Event()
-    thread = threading.Thread(target=loop.run_until_complete, args=(service.run(stop),))
-    thread.start()
-    base = f"http://127.0.0.1:{settings.http.port}"
-    for _ in range(100):
-        try:
-            httpx.get(base + "/api/v1/health", timeout=1.0)
-            break
-        except httpx.TransportError:
-            time.sleep(0.05)
-    r = Running(service, master, base, stop, loop, FrameDecoder(api_mode=2))
+    options = {"sync.mode": "coarse", "sync.period_s": 1.0, **overrides}
     try:
-        yield r
+        with live_service(os.ttyname(slave), tmp_path, **options) as (service, base):
+            yield Running(service, master, base, FrameDecoder(api_mode=2))
     finally:
-        loop.call_soon_threadsafe(stop.set)
-        thread.join(timeout=10)
         os.close(master)
         os.close(slave)
 

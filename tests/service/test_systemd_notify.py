@@ -14,12 +14,7 @@ import time
 from pathlib import Path
 
 import httpx
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+from live_gateway import free_port
 
 
 def test_ready_watchdog_and_stopping_reach_the_notify_socket(tmp_path: Path) -> None:
@@ -27,7 +22,7 @@ def test_ready_watchdog_and_stopping_reach_the_notify_socket(tmp_path: Path) -> 
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(sock_path))
     sock.settimeout(0.5)
-    port = _free_port()
+    port = free_port()
     env = {**os.environ, "NOTIFY_SOCKET": str(sock_path)}
     cmd = [sys.executable, "-m", "gateway", "run", "--serial", "emulator", "--port", str(port)]
     cmd += ["--db", str(tmp_path / "gw.sqlite3")]
