@@ -9,9 +9,10 @@ import numpy as np
 from gateway.calibration.nodemap import parse_measurements
 from gateway.calibration.nodemap.association import associate_anchored, associate_thesis
 from gateway.calibration.nodemap.idmap import RangeGraph, build_id_map
-from gateway.calibration.nodemap.merge import fit_transform
-from gateway.calibration.nodemap.nodemap import estimate_unit
+from gateway.calibration.nodemap.merge import choose_base, fit_transform, merge_maps
+from gateway.calibration.nodemap.nodemap import build_local_maps, estimate_unit
 from gateway.calibration.nodemap.ours import grow_map, place_by_vision
+from gateway.calibration.nodemap.validation import validate_procrustes
 from gateway.calibration.nodemap.visionmap import rotation, vision_map
 from gateway.emulator.grid_world import generate_grid
 
@@ -117,3 +118,22 @@ def test_place_by_vision_uses_blobs_the_map_does_not_explain() -> None:
     # Without any oriented observer nothing is invented.
     none = place_by_vision(meas, graph, pos, np.full(100, np.nan), 1.0)
     assert not np.isfinite(none[91]).any()
+
+
+def test_thesis_merge_takes_only_maps_of_nodes_already_in_the_global_map() -> None:
+    # Thesis 3.3 step 1: the next map is a *neighbouring* node's, one the partial global map
+    # already holds. Seed 0 at 5 %: the far node 52 shares only 3 (nearly collinear, on a grid
+    # line) IDs with the base map and has the most unknown IDs; merged first through a
+    # reflection, it put 63 % of the nodes at wrong places.
+    _, meas, graph = _world(0, error=0.05)
+    unit = estimate_unit(meas, graph)
+    maps = build_local_maps(meas, graph, associate_thesis, unit, refine=True)
+    good = validate_procrustes(maps, graph, threshold=unit**2)
+    base = choose_base(good, [graph.neighbours(k) for k in range(meas.n)])
+    assert base is not None
+    merged = merge_maps(maps, good, base, scale=False, reflection=True)
+    assert len(merged.order) >= 5
+    held = set(maps[base].ids.tolist())
+    for k in merged.order[1:]:
+        assert k in held
+        held |= set(maps[k].ids.tolist())

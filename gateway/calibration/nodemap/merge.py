@@ -1,10 +1,17 @@
 """Map merging (thesis 3.3): grow a global map from a base node's local map, one local map at a time.
 
-Rule (thesis 3.3, steps 1-5): the next local map merged is the good node's map with the most
-IDs not yet in the global map among those sharing at least three IDs with it; it is brought into
+Rule (thesis 3.3, steps 1-5): the next local map merged is, among the good nodes the global
+map already holds (step 1's "neighboring node" of the partial map) whose maps share at least
+three IDs with it, the one with the most IDs not yet in it; it is brought into
 the global frame by the best transform fitted on the common IDs (eq. in 3.3:
 x' = b R x + T, R a rotation or a reflection) and its unknown IDs are added. Repeat until no
 good map has anything to add.
+
+Why only nodes already in the map: a far node whose map just touches the global map shares few
+IDs with it, on the grid often three nearly on one line, which a fit that allows reflection
+cannot orient (the mirror about that line fits as well). Taken because it has the most unknown
+IDs, such a map put 63 % of the nodes of seed 0 at 5 % error at wrong places; at 5 % error 8 of
+20 seeds failed so, against 4 of 20 (each with 2-3 nodes off) with this rule.
 
 Cost: the thesis' "search the next best node" is a scan of all nodes per merge (quadratic).
 Here a lazy max-heap keyed on the unknown count does the same selection: when IDs are placed,
@@ -159,7 +166,7 @@ def merge_maps(
             for k in member_of[int(x)]:
                 unknown[k] -= 1
                 common[k] += 1
-                if not done[k] and common[k] >= min_common and unknown[k] > 0:
+                if not done[k] and placed[k] and common[k] >= min_common and unknown[k] > 0:
                     heapq.heappush(heap, (-int(unknown[k]), k))
 
     base_map = maps[base]

@@ -7,7 +7,8 @@
    1-degree rotation search with the reflected ID map tried too, then ICP.
 2. Validation (3.2): Procrustes against neighbours' maps, good when the MSE < 1 r^2.
 3. Merging (3.3): base = lowest id that validates (else the nearest good neighbour); merge the
-   good map with the most unknown IDs and >= 3 common IDs by the best transform of 3.3 step 3,
+   good map, of a node the global map already holds (step 1's "neighboring node"), with the
+   most unknown IDs and >= 3 common IDs by the best transform of 3.3 step 3,
    "R a combination of the rotation and reflection factor and T the translation factor" (no
    scale: the local maps are the vision maps' metric coordinates; with a fitted scale, which
    shrinks a little at each merge, seed 1 at 10 % ended 0.28 r off truth in median and 2 % of
