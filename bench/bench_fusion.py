@@ -44,7 +44,11 @@ exceed 200 mm (room 1) or 300 mm (room 2). The paper gives no robot speed; the e
 0.25 m/s. One extra case (not the paper's) runs room 1's circle at 1 m/s, where time sync
 matters more.
 
-    python bench/bench_fusion.py [--duration 120] [--seed 1] [--quick]
+    python bench/bench_fusion.py [--duration 120] [--seed 1] [--quick] [--paper-origin room|board]
+
+--paper-origin board gives the paper's chain the board points from the first board's first
+corner instead of the room's floor corner: m34 = 1 of eq. 5-11 then fixes another scale for
+each camera, which changes both its calibration and eq. 14's weights (BENCHMARKS.md).
 """
 
 from __future__ import annotations
@@ -142,21 +146,41 @@ def emulate(d: Path, case: Case, sync: str, duration: float, seed: int) -> tuple
     return cap, truth, obs
 
 
+def board_origin_obs(obs: Path) -> tuple[Path, np.ndarray]:
+    """OBS.json with the world origin moved to the first board's first corner (Bouguet's
+    toolbox puts the world frame on a calibration grid), and that corner in room coordinates."""
+    d = json.loads(obs.read_text())
+    o = np.array(d["boards"][0]["points"][0], dtype=np.float64)
+    for b in d["boards"]:
+        b["points"] = (np.array(b["points"], dtype=np.float64) - o).tolist()
+    out = obs.with_suffix(".board.obs")
+    out.write_text(json.dumps(d))
+    return out, o
+
+
 def calibrate(obs: Path, method: str) -> Path:
     cams = obs.with_suffix(f".{method}.cams")
     run(["calibrate", "cameras", str(obs), "--out", str(cams), "--method", method])
     return cams
 
 
-def centre_errors_mm(cameras: dict[int, CameraModel], truth_path: Path) -> list[float]:
-    """Distance of each calibrated camera centre from the node's true position."""
+def node_centres(
+    cameras: dict[int, CameraModel], truth_path: Path
+) -> list[tuple[CameraModel, np.ndarray]]:
+    """Each calibrated camera with its node's true position (room coordinates)."""
     out = []
     for line in truth_path.read_text().splitlines():
         r = json.loads(line)
         if r["type"] == "node" and r["node"] in cameras:
-            c = cameras[r["node"]].center
-            out.append(1000.0 * float(np.linalg.norm(c - np.array(r["position"]))))
+            out.append((cameras[r["node"]], np.array(r["position"], dtype=np.float64)))
     return out
+
+
+def centre_errors_mm(cameras: dict[int, CameraModel], truth_path: Path) -> list[float]:
+    """Distance of each calibrated camera centre from the node's true position."""
+    return [
+        1000.0 * float(np.linalg.norm(c.center - t)) for c, t in node_centres(cameras, truth_path)
+    ]
 
 
 def replay(
@@ -204,7 +228,11 @@ def pct(xs: list[float], q: float) -> float:
     return float(np.percentile(xs, q)) if xs else float("nan")
 
 
-def evaluate(poses: list[PoseEstimated], truth: Truth) -> dict[str, float]:
+def evaluate(
+    poses: list[PoseEstimated], truth: Truth, origin: np.ndarray | None = None
+) -> dict[str, float]:
+    """Errors in mm; origin: where the poses' world origin lies in room coordinates."""
+    o = np.zeros(3) if origin is None else origin
     final: dict[tuple[int, int], PoseEstimated] = {}
     for p in poses:  # the last revision of each group counts
         final[(p.robot, p.index)] = p
@@ -212,11 +240,12 @@ def evaluate(poses: list[PoseEstimated], truth: Truth) -> dict[str, float]:
     for p in final.values():
         if p.robot not in truth.truth.times:
             continue
-        pos = np.array(p.position)
+        pos = np.array(p.position) + o
         err.append(1000.0 * float(np.linalg.norm(pos - truth.at(p.robot, p.t))))
         ts = truth.at_sampling(p.robot, p.index, p.views, p.t)
         err_s.append(1000.0 * float(np.linalg.norm(pos - ts)))
-        err_tr.append(1000.0 * float(np.linalg.norm(np.array(p.tracked) - truth.at(p.robot, p.t))))
+        tracked = np.array(p.tracked) + o
+        err_tr.append(1000.0 * float(np.linalg.norm(tracked - truth.at(p.robot, p.t))))
     return {
         "poses": len(err),
         "mean": statistics.fmean(err) if err else float("nan"),
@@ -303,6 +332,13 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=120.0, help="emulated seconds per run")
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--quick", action="store_true", help="one case, 30 s: a smoke test")
+    ap.add_argument(
+        "--paper-origin",
+        choices=("room", "board"),
+        default="room",
+        help="world origin of the paper's chain: the room's floor corner (the emulator's frame) "
+        "or the first board's first corner (m34 = 1 of eq. 5-11 then fixes another scale)",
+    )
     args = ap.parse_args()
     duration = 30.0 if args.quick else args.duration
     t0 = time.perf_counter()
@@ -324,15 +360,26 @@ def main() -> int:
                     rows.append((case, sync, name, evaluate(poses, truth)))
                 if sync != "coarse":
                     continue
-                paper_cams = load_cameras(calibrate(obs, "paper"))
-                paper_cams_of.setdefault(case.scenario, paper_cams)
-                centres[(case.name, "paper")] = centre_errors_mm(paper_cams, truth_path)
+                origin = np.zeros(3)
+                paper_obs = obs
+                if args.paper_origin == "board":
+                    paper_obs, origin = board_origin_obs(obs)
+                paper_cams = load_cameras(calibrate(paper_obs, "paper"))
+                if args.paper_origin == "room":  # the radius diagnostic is in room coordinates
+                    paper_cams_of.setdefault(case.scenario, paper_cams)
+                centres[(case.name, "paper")] = [
+                    1000.0 * float(np.linalg.norm(c.center + origin - t))
+                    for c, t in node_centres(paper_cams, truth_path)
+                ]
                 for method in PAPER_METHODS:
                     poses, _ = replay(cap, sync, paper_cams, method, False)
-                    paper[(case.name, method)] = evaluate(poses, truth)
+                    paper[(case.name, method)] = evaluate(poses, truth, origin)
     by = {(c.name, s, m): r for c, s, m, r in rows}
     all_cases = list(dict.fromkeys(c for c, _, _, _ in rows))
-    print(f"{duration:.0f} s emulated per run, seed {args.seed}; 3D error in mm vs truth at t")
+    print(
+        f"{duration:.0f} s emulated per run, seed {args.seed}; 3D error in mm vs truth at t; "
+        f"paper chain world origin: {args.paper_origin} corner"
+    )
     print()
     print(
         "The paper's chain (paper cameras, raw centres, coarse sync) vs ours (refined, robust, fine)"
@@ -379,9 +426,10 @@ def main() -> int:
             f"{statistics.fmean(reported):.1f}, the mean of its four), ours {e_ours:.1f} mm"
         )
     print()
-    print("The paper's cameras away from the boards: paper ls on noise-free pixels, 4 views")
-    for sc, pcams in paper_cams_of.items():
-        paper_cameras_by_radius(sc, args.seed, pcams)
+    if paper_cams_of:
+        print("The paper's cameras away from the boards: paper ls on noise-free pixels, 4 views")
+        for sc, pcams in paper_cams_of.items():
+            paper_cameras_by_radius(sc, args.seed, pcams)
     print()
     print("Why rls is barely better than ta: the per-view weights of eq. 12-14")
     for sc in dict.fromkeys(c.scenario for c in all_cases):
