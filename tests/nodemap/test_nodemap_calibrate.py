@@ -50,7 +50,9 @@ def test_ours_at_thirty_percent_still_correct() -> None:
 
 
 # Seeds 0 and 11 at 5 %: every node wrong before merging kept to nodes in the global map.
-@pytest.mark.parametrize(("seed", "error"), [(0, 0.05), (11, 0.05), (0, 0.10), (3, 0.10), (1, 0.20)])
+@pytest.mark.parametrize(
+    ("seed", "error"), [(0, 0.05), (11, 0.05), (0, 0.10), (3, 0.10), (1, 0.20)]
+)
 def test_thesis_method_global_map(seed: int, error: float) -> None:
     w = generate_grid(seed, placement_error=error)
     nm = calibrate_nodes(w.measurements(), method="thesis")
