@@ -33,7 +33,11 @@ import time  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gateway.calibration.nodemap import calibrate_nodes, parse_measurements  # noqa: E402
+from gateway.calibration.nodemap.association import associate_thesis  # noqa: E402
+from gateway.calibration.nodemap.idmap import RangeGraph  # noqa: E402
+from gateway.calibration.nodemap.merge import fit_transform  # noqa: E402
 from gateway.calibration.nodemap.metrics import score_map  # noqa: E402
+from gateway.calibration.nodemap.nodemap import build_local_map, estimate_unit  # noqa: E402
 from gateway.emulator.grid_world import generate_grid  # noqa: E402
 
 # Thesis Table 7 (vision 3.1 r): global-map MSE and outcome per placement error.
@@ -46,10 +50,12 @@ THESIS_TABLE7 = {
 }
 
 
-def run_setting(method: str, err: float, vr: float, seeds: int) -> dict[str, float]:
+def run_setting(
+    method: str, err: float, vr: float, seeds: int, vision_error: tuple[float, float]
+) -> dict[str, float]:
     rows = []
     for seed in range(seeds):
-        w = generate_grid(seed, placement_error=err, vision_range=vr)
+        w = generate_grid(seed, placement_error=err, vision_range=vr, **vision_noise(vision_error))
         meas = parse_measurements(w.measurements())
         t0 = time.perf_counter()
         nm = calibrate_nodes(meas, method=method)
@@ -74,6 +80,48 @@ def run_setting(method: str, err: float, vr: float, seeds: int) -> dict[str, flo
     }
 
 
+# Thesis Tables 2 and 3: true MSE of base node 55's local map, 10 % placement error, radio 2 r.
+THESIS_TABLE23 = {3.1: 0.0176, 4.1: 0.0293}
+
+
+def vision_noise(vision_error: tuple[float, float]) -> dict[str, float]:
+    return {
+        "vision_range_error": vision_error[0],
+        "vision_bearing_error": float(np.radians(vision_error[1])),
+    }
+
+
+def table2(seeds: int, vision_error: tuple[float, float]) -> None:
+    """The thesis' Tables 2-3 on our grid: node 55's local map (the thesis' association on its
+    vision map) against truth after the best rigid alignment, 10 % error, radio 2 r."""
+    for vr, reported in THESIS_TABLE23.items():
+        mse = []
+        for seed in range(seeds):
+            w = generate_grid(
+                seed,
+                placement_error=0.10,
+                radio_range=2.0,
+                vision_range=vr,
+                **vision_noise(vision_error),
+            )
+            meas = parse_measurements(w.measurements())
+            graph = RangeGraph.from_measurements(meas)
+            k = int(np.flatnonzero(meas.ids == 55)[0])
+            lm = build_local_map(
+                meas, graph, k, associate_thesis, estimate_unit(meas, graph), refine=True
+            )
+            assert lm is not None
+            truth = w.truth.positions[lm.ids]
+            t = fit_transform(lm.xy, truth, scale=False, reflection=True)
+            mse.append(float(((t.apply(lm.xy) - truth) ** 2).sum(axis=1).mean()))
+        print(
+            f"table 2/3: vision {vr} r, vision error {vision_error[0]:.0%} / {vision_error[1]:g} deg: "
+            f"node 55 local map true MSE {np.mean(mse):.4f} r^2 (mean of {seeds} seeds; "
+            f"thesis {reported})",
+            flush=True,
+        )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -91,7 +139,20 @@ def main() -> None:
         default=[10, 32, 100],
         help="grid sides of the scale runs (default 10,32,100: 100, 1,024, 10,000 nodes)",
     )
+    ap.add_argument(
+        "--vision-error",
+        type=lambda v: tuple(float(x) for x in v.split(",")),
+        default=(0.02, 1.0),
+        help="vision range error (relative) and bearing error (degrees), default 0.02,1; "
+        "0.04,3 reproduces the thesis' Table 2",
+    )
+    ap.add_argument(
+        "--table2", action="store_true", help="only the thesis' Tables 2-3 local-map MSE"
+    )
     args = ap.parse_args()
+    if args.table2:
+        table2(args.seeds, args.vision_error)
+        return
     if args.quick:
         args.seeds, args.errors, args.vision = 3, "0.10,0.25", "3.1"
     errors = [float(e) for e in args.errors.split(",")]
@@ -108,7 +169,7 @@ def main() -> None:
             for err in errors:
                 res = {}
                 for method in methods:
-                    r = run_setting(method, err, vr, args.seeds)
+                    r = run_setting(method, err, vr, args.seeds, args.vision_error)
                     res[method] = r
                     print(
                         f"{method:7} {err:4.2f} {vr:4.1f} {r['correct']:8.3f} "

@@ -18,7 +18,11 @@ Noise model (the thesis does not give numbers for the vision errors, only "range
 errors", Figure 6): ranging error is Gaussian with sigma = ranging_error * true distance and one
 measurement per unordered pair; vision range error is Gaussian with sigma = vision_range_error *
 true distance and bearing error is Gaussian with sigma = vision_bearing_error radians. Compass
-readings are produced only when compass_error is given.
+readings are produced only when compass_error is given. The thesis' Tables 2-3 give what its
+vision errors produce, the true MSE of base node 55's local map at 10 % placement error and
+radio 2 r: 0.0176 r^2 at vision 3.1 r, 0.0293 at 4.1 r. The defaults, 2 % and 1 degree, give
+0.0050 and 0.0288 (20 seeds); 4 % and 3 degrees give 0.0231 and 0.0442
+(`bench/bench_nodemap.py --table2 [--vision-error 0.04,3]`).
 
 Guarantees: the same seed and parameters give the same world and the same measurements, bit
 for bit. Cost: O(N) memory and about O(N log N) time with a grid-bucket neighbour search, so
