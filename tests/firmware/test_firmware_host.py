@@ -413,6 +413,46 @@ def test_pixy2_answers_do_not_count_before_a_pixy2_is_found(host: HostDriver) ->
     assert _pixy2(host, _p2_frame(Block(1, 1, 1, 1, 1)))[-1] == "errors 0 frames 0 busy 0 type 0"
 
 
+# --- cameras lost and swapped (pixy.h) ----------------------------------------------------
+_CMU_BLOCK = (1, 10, 10, 3, 4)
+CMU_STREAM = _words(0xAA55, 0xAA55, sum(_CMU_BLOCK), *_CMU_BLOCK) + _words(
+    *([0] * 12)
+)  # one frame, then idle words, over and over
+P2_FRAME = _p2_frame(Block(1, 5, 6, 7, 8))
+
+
+def _swap(host: HostDriver, first: str, swap_ms: int, end_ms: int) -> list[tuple[int, int]]:
+    """(camera type, ms) at each change of the client's camera type, then ('frames', n)."""
+    lines = host.ask(
+        f"swap {first} {swap_ms} {end_ms} {CMU_STREAM.hex()} {VERSION.hex()} {P2_FRAME.hex()}"
+    )
+    *changes, frames = lines
+    assert frames.startswith("frames ") and int(frames.split()[1]) > 0
+    return [(int(c.split()[1]), int(c.split()[2])) for c in changes]
+
+
+LOST_MS = 25 * 10  # LOST_REQUESTS unanswered requests, ANSWER_MS each
+QUIET_MS = 20 * 50  # QUIET_PERIODS probe periods without a frame
+
+
+def test_camera_swaps_are_detected(host: HostDriver) -> None:
+    # A Pixy2 swapped for a CMUcam5: given up after LOST_REQUESTS silent requests, then the
+    # CMUcam5's next frame makes it one.
+    (t2, at2), (t0, at0), (t1, at1) = _swap(host, "pixy2", 500, 2000)
+    assert (t2, t0, t1) == (2, 0, 1)
+    assert at2 < 60 and 500 + LOST_MS <= at0 <= 500 + LOST_MS + 30 and at1 - at0 < 20
+    # A Pixy2 unplugged: type none, and it stays so.
+    assert [t for t, _ in _swap(host, "unplug", 500, 2000)] == [2, 0]
+    # A CMUcam5 swapped for a Pixy2: a CMUcam5 is not probed while it sends frames; after
+    # QUIET_PERIODS without one the probes resume and the Pixy2 answers the next.
+    (t1, at1), (t2, at2) = _swap(host, "cmucam5", 500, 2500)
+    assert (t1, t2) == (1, 2)
+    assert at1 < 10 and 500 + QUIET_MS <= at2 <= 500 + QUIET_MS + 60
+    # A Pixy2 plugged in later is found by the boot probes (every PROBE_PERIOD_MS).
+    ((t2, at2),) = _swap(host, "none", 500, 1000)
+    assert t2 == 2 and 500 <= at2 <= 560
+
+
 # --- clock (SPEC.md 5.1, 5.2) ------------------------------------------------------------
 def _trunc_div(a: int, b: int) -> int:
     q = abs(a) // abs(b)

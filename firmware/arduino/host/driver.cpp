@@ -17,6 +17,14 @@
 //                                             these answers in turn, 4 polls a ms: "req TYPE" per
 //                                             request, "frame ..." per frame, then
 //                                             "errors N frames N busy N type T"
+//   swap FIRST SWAP_MS END_MS CMU_HEX VERSION_HEX BLOCKS_HEX
+//                                         -> cameras swapped at SWAP_MS (FIRST: "pixy2", "cmucam5"
+//                                             or "none" before, the other after; "none" after
+//                                             "pixy2" when FIRST is "unplug"): the CMUcam5 sends
+//                                             CMU_HEX over and over, the Pixy2 answers every
+//                                             getVersion with VERSION_HEX and every getBlocks with
+//                                             BLOCKS_HEX. "type T MS" at each change of the
+//                                             client's camera type, then "frames N" at END_MS
 //   clock_reset
 //   clock_beacon L G FINE LATVALID LAT_US  -> "L G SKEW PAIRS"
 //   clock_now L                            -> T
@@ -92,6 +100,14 @@ std::vector<uint8_t> spi_bytes;
 size_t spi_pos;
 uint8_t spi_play(uint8_t) { return spi_pos < spi_bytes.size() ? spi_bytes[spi_pos++] : 0; }
 
+// A CMUcam5 that sends the same stream over and over (its frames, forever).
+uint8_t spi_loop_play(uint8_t) {
+  if (spi_bytes.empty()) return 0;
+  const uint8_t b = spi_bytes[spi_pos];
+  spi_pos = (spi_pos + 1) % spi_bytes.size();
+  return b;
+}
+
 // A scripted Pixy2: each complete request (ae c1 type len payload) the client sends makes the
 // next answer the bytes clocked out from the following transfer on; otherwise 0x00.
 std::vector<std::vector<uint8_t> > p2_answers;
@@ -102,6 +118,7 @@ uint8_t p2_prev_out;
 int p2_req_state;  // 0 seek sync, 1 type, 2 length, 3 payload
 uint8_t p2_req_type;
 uint8_t p2_req_left;
+bool p2_by_type;  // answer by request type (swap runs) instead of in turn
 uint8_t pixy2_play(uint8_t out) {
   const uint8_t reply = p2_reply_pos < p2_reply.size() ? p2_reply[p2_reply_pos++] : 0;
   bool complete = false;
@@ -127,11 +144,32 @@ uint8_t pixy2_play(uint8_t out) {
   }
   p2_prev_out = p2_req_state == 0 && !complete ? out : 0;
   if (complete) {
-    printf("req %02x\n", p2_req_type);
-    p2_reply = p2_next < p2_answers.size() ? p2_answers[p2_next++] : std::vector<uint8_t>();
+    if (p2_by_type) {
+      p2_reply = p2_req_type == 0x0E ? p2_answers[0] : p2_answers[1];
+    } else {
+      printf("req %02x\n", p2_req_type);
+      p2_reply = p2_next < p2_answers.size() ? p2_answers[p2_next++] : std::vector<uint8_t>();
+    }
     p2_reply_pos = 0;
   }
   return reply;
+}
+
+void reset_pixy2_play(bool by_type) {
+  p2_by_type = by_type;
+  p2_next = 0;
+  p2_reply.clear();
+  p2_reply_pos = 0;
+  p2_prev_out = 0;
+  p2_req_state = 0;
+}
+
+// The camera on the bus in a `swap` run: 0 none, 1 CMUcam5, 2 Pixy2.
+int attached;
+uint8_t swap_play(uint8_t out) {
+  if (attached == 1) return spi_loop_play(out);
+  if (attached == 2) return pixy2_play(out);
+  return 0;
 }
 
 void print_frame(const PixyClient& pixy) {
@@ -288,11 +326,7 @@ int main() {
       p2_answers.clear();
       std::string h;
       while (in >> h) p2_answers.push_back(from_hex(h));
-      p2_next = 0;
-      p2_reply.clear();
-      p2_reply_pos = 0;
-      p2_prev_out = 0;
-      p2_req_state = 0;
+      reset_pixy2_play(false);
       PixyClient pixy(pixy2_play);
       // Four polls per millisecond (the node's loop makes more) until every answer has been
       // asked for and read, plus the client's answer timeout; at most 10 s.
@@ -304,6 +338,31 @@ int main() {
       }
       printf("errors %u frames %u busy %u type %u\n", pixy.checksum_errors(), pixy.frames(),
              pixy.busy_answers(), pixy.camera_type());
+    } else if (cmd == "swap") {
+      std::string first, cmu, version, blocks;
+      in >> first;
+      const uint32_t swap_ms = static_cast<uint32_t>(num(in));
+      const uint32_t end_ms = static_cast<uint32_t>(num(in));
+      in >> cmu >> version >> blocks;
+      spi_bytes = from_hex(cmu);
+      spi_pos = 0;
+      p2_answers.clear();
+      p2_answers.push_back(from_hex(version));
+      p2_answers.push_back(from_hex(blocks));
+      reset_pixy2_play(true);
+      const int before = first == "pixy2" || first == "unplug" ? 2 : first == "cmucam5" ? 1 : 0;
+      const int after = first == "unplug" ? 0 : before == 2 ? 1 : 2;
+      PixyClient pixy(swap_play);
+      uint8_t type = pixy.camera_type();
+      for (uint32_t t = 0; t < 4u * end_ms; ++t) {  // four polls a millisecond
+        attached = t < 4u * swap_ms ? before : after;
+        pixy.poll(16, t / 4);
+        if (pixy.camera_type() != type) {
+          type = pixy.camera_type();
+          printf("type %u %u\n", type, t / 4);
+        }
+      }
+      printf("frames %u\n", pixy.frames());
     } else if (cmd == "clock_reset") {
       clock = NodeClock();
       printf("ok\n");

@@ -35,6 +35,8 @@ PixyClient::PixyClient(SpiTransfer xfer, SpiSetup setup)
       p2_error_(0),
       request_ms_(0),
       probe_ms_(0),
+      unanswered_(0),
+      quiet_(0),
       count_(0),
       dropped_(0),
       work_count_(0),
@@ -60,10 +62,19 @@ void PixyClient::setup_spi(bool pixy2) {
 
 void PixyClient::set_type(uint8_t type) {
   type_ = type;
+  unanswered_ = 0;
+  quiet_ = 0;
   if (type == WMSN_PIXY_CMUCAM5) {
-    p2_ = P2_IDLE;  // no more probes
+    p2_ = P2_IDLE;  // no more probes while it sends frames
     setup_spi(false);
   }
+}
+
+void PixyClient::lose_camera() {
+  type_ = WMSN_PIXY_NONE;
+  p2_ = P2_IDLE;
+  probed_ = false;  // probe at once
+  unanswered_ = 0;
 }
 
 void PixyClient::expect_pixy2_answer() {
@@ -81,8 +92,11 @@ bool PixyClient::poll_cmucam5(uint8_t budget, uint8_t now8) {
   bool done = false;
   uint8_t i = 0;
   if (p2_ != P2_IDLE && static_cast<uint8_t>(now8 - request_ms_) >= ANSWER_MS) p2_ = P2_IDLE;
-  if (type_ == WMSN_PIXY_NONE && p2_ == P2_IDLE && budget >= 2 &&
-      (!probed_ || static_cast<uint8_t>(now8 - probe_ms_) >= PROBE_PERIOD_MS)) {
+  const bool period = !probed_ || static_cast<uint8_t>(now8 - probe_ms_) >= PROBE_PERIOD_MS;
+  if (period && type_ == WMSN_PIXY_CMUCAM5 && quiet_ < QUIET_PERIODS) {
+    probe_ms_ = now8;  // a CMUcam5 that sends frames is not probed; count its quiet periods
+    ++quiet_;
+  } else if (period && p2_ == P2_IDLE && budget >= 2) {
     // Probe for a Pixy2: getVersion (ae c1 0e 00) in place of two poll words. What comes back
     // meanwhile is a CMUcam5's stream (a Pixy2 answers only after the request), so it goes on
     // to the word parser like any polled word.
@@ -116,7 +130,12 @@ bool PixyClient::poll_cmucam5(uint8_t budget, uint8_t now8) {
 
 bool PixyClient::poll_pixy2(uint8_t budget, uint8_t now8) {
   if (p2_ != P2_IDLE && static_cast<uint8_t>(now8 - request_ms_) >= ANSWER_MS) {
-    if (p2_ != P2_SYNC) ++checksum_errors_;  // an answer cut short
+    if (p2_ != P2_SYNC) {
+      ++checksum_errors_;  // an answer cut short
+    } else if (++unanswered_ >= LOST_REQUESTS) {
+      lose_camera();  // not a byte of answer for LOST_REQUESTS requests: detect again
+      return false;
+    }
     p2_ = P2_IDLE;
   }
   if (p2_ == P2_IDLE) {
@@ -172,6 +191,7 @@ bool PixyClient::feed_pixy2_byte(uint8_t b) {
       if (p2_prev_ == P2_ANSWER_SYNC0 && b == P2_SYNC1) {
         p2_ = P2_HEADER;
         p2_pos_ = 0;
+        unanswered_ = 0;
       }
       p2_prev_ = b;
       return false;
@@ -207,7 +227,7 @@ bool PixyClient::end_pixy2_answer() {
     return false;
   }
   if (type == P2_VERSION) {
-    if (len == P2_VERSION_SIZE && type_ == WMSN_PIXY_NONE) set_type(WMSN_PIXY_PIXY2);
+    if (len == P2_VERSION_SIZE && type_ != WMSN_PIXY_PIXY2) set_type(WMSN_PIXY_PIXY2);
     return false;
   }
   if (type == P2_ERROR) {
@@ -226,6 +246,7 @@ bool PixyClient::end_pixy2_answer() {
 
 void PixyClient::start_frame() {
   if (type_ == WMSN_PIXY_NONE) set_type(WMSN_PIXY_CMUCAM5);
+  quiet_ = 0;
   in_frame_ = true;
   work_count_ = 0;
   work_dropped_ = 0;

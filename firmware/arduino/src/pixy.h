@@ -27,7 +27,13 @@
 // blocks is counted in checksum_errors() and discarded, never kept. Each poll() moves at most
 // 2 * `budget` bytes, so the loop stays responsive whatever the camera sends. Nothing is ever
 // written to the UART.
-// Not done: a camera swapped after it was recognised is not detected again (reset the node).
+//
+// Lost and swapped cameras: a Pixy2 that leaves LOST_REQUESTS requests in a row without a byte
+// of answer is gone (unplugged, or a CMUcam5 put in its place, which never answers a request):
+// the type goes back to none and detection starts over. A CMUcam5 cannot be told apart from
+// an idle one (both send only idle words), so its type stays; but after QUIET_PERIODS probe
+// periods without a frame the client probes for a Pixy2 again, every PROBE_PERIOD_MS, until a
+// frame comes, and a Pixy2 that answers replaces it.
 #ifndef WMSN_PIXY_H
 #define WMSN_PIXY_H
 
@@ -58,6 +64,8 @@ class PixyClient {
   static const uint16_t SYNC_CC = 0xAA56;
   static const uint8_t PROBE_PERIOD_MS = 50;  // getVersion while the camera type is unknown
   static const uint8_t ANSWER_MS = 10;        // a Pixy2 answer must be complete by then
+  static const uint8_t LOST_REQUESTS = 25;    // Pixy2 requests unanswered in a row: gone
+  static const uint8_t QUIET_PERIODS = 20;    // CMUcam5 probe periods without a frame (1 s)
 
   explicit PixyClient(SpiTransfer xfer, SpiSetup setup = 0);
 
@@ -94,6 +102,7 @@ class PixyClient {
   bool poll_cmucam5(uint8_t budget, uint8_t now8);
   bool poll_pixy2(uint8_t budget, uint8_t now8);
   bool end_pixy2_answer();
+  void lose_camera();
   void pixy2_record_byte(uint8_t b);
 
   SpiTransfer xfer_;
@@ -114,7 +123,9 @@ class PixyClient {
   uint8_t p2_prev_;     // previous byte while seeking the af c1 sync
   uint8_t p2_error_;    // first payload byte (an error answer's result)
   uint8_t request_ms_;  // low byte of millis() when the last Pixy2 request went out
-  uint8_t probe_ms_;
+  uint8_t probe_ms_;    // low byte of millis() at the last probe (or quiet period)
+  uint8_t unanswered_;  // Pixy2 requests in a row without a byte of answer
+  uint8_t quiet_;       // CMUcam5 probe periods without a frame, saturating at QUIET_PERIODS
   uint8_t count_;
   uint8_t dropped_;
   uint8_t work_count_;
