@@ -34,6 +34,7 @@ from gateway import __version__
 from gateway.calibration.camera_files import load_cameras
 from gateway.config import Settings
 from gateway.core.events import (
+    CameraChanged,
     CoordinatorChecked,
     Event,
     GroupClosed,
@@ -48,6 +49,7 @@ from gateway.core.timesync import TimesyncConfig
 from gateway.io.capture import CaptureWriter
 from gateway.io.store import Store
 from gateway.mqtt import MqttBridge
+from protocol import layout as L
 from protocol.xbee import FrameDecoder, encode_frame
 
 log = logging.getLogger("wmsn.service")
@@ -383,6 +385,17 @@ class GatewayService:
         elif isinstance(ev, NodeJoined | StatusReceived):
             node = ev.node_id if isinstance(ev, NodeJoined) else ev.status.node_id
             self._publish({"type": "node", "node": node, "t": ev.time})
+        elif isinstance(ev, CameraChanged):
+            names = {L.PIXY_NONE: "none", L.PIXY_CMUCAM5: "Pixy (CMUcam5)", L.PIXY_PIXY2: "Pixy2"}
+            old, new = names.get(ev.old, str(ev.old)), names.get(ev.new, str(ev.new))
+            if ev.new == L.PIXY_NONE:
+                log.warning(
+                    "node %d lost its camera (was %s): no detections until it is back",
+                    ev.node_id,
+                    old,
+                )
+            else:
+                log.info("node %d camera: %s (was %s)", ev.node_id, new, old)
         elif isinstance(ev, MeasurementReceived):
             pass  # kept by the registry; the node map is recomputed on request
         elif isinstance(ev, CoordinatorChecked):

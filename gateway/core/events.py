@@ -168,6 +168,17 @@ class StatusReceived:
 
 
 @dataclass(frozen=True, slots=True)
+class CameraChanged:
+    """A node's NodeStatus names another camera than its previous one (SPEC 5.3): 0 none,
+    1 CMUcam5, 2 Pixy2. new == 0 after a camera: the node lost it (unplugged or failing)."""
+
+    time: float
+    node_id: int
+    old: int
+    new: int
+
+
+@dataclass(frozen=True, slots=True)
 class MeasurementReceived:
     """Ranging or vision data for the node map (kept by the registry, used by calibration)."""
 
@@ -192,6 +203,7 @@ Event = (
     | BeaconSent
     | NodeJoined
     | StatusReceived
+    | CameraChanged
     | MeasurementReceived
     | PayloadRejected
 )

@@ -14,7 +14,8 @@ and the beacons come from the capture through `feed_sent`.
 
 ReceivePacket / ExplicitRxIndicator -> protocol.messages.decode ->
   DetectionReport: registry -> duplicate filter -> timesync (pairs, estimates) -> clustering
-  NodeStatus: registry; RangingReport / VisionReport: kept per node (node map)
+  NodeStatus: registry, and CameraChanged when its camera type differs from the last;
+  RangingReport / VisionReport: kept per node (node map)
 TransmitStatus -> timesync (the timing point of a beacon) and link counters.
 
 With cameras (`PipelineConfig.cameras`, node id -> CameraModel), every GroupClosed is
@@ -31,6 +32,7 @@ from gateway.core.clustering import ClusterConfig, Clusterer
 from gateway.core.coordinator import QUERIED, CoordinatorInfo
 from gateway.core.events import (
     BeaconSent,
+    CameraChanged,
     CoordinatorChecked,
     Event,
     GroupClosed,
@@ -268,9 +270,14 @@ class Pipeline:
         if isinstance(msg, DetectionReport):
             out.extend(self._report(t, msg, crc))
         elif isinstance(msg, NodeStatus):
-            self.registry.nodes[msg.node_id].statuses += 1
-            self.registry.nodes[msg.node_id].status = msg
+            rec = self.registry.nodes[msg.node_id]
+            before = rec.status.pixy_type if rec.status is not None else None
+            rec.statuses += 1
+            rec.status = msg
             out.append(StatusReceived(t, msg))
+            # A boot status (seq 0) says nothing about the camera before the restart.
+            if before is not None and msg.seq != 0 and before != msg.pixy_type:
+                out.append(CameraChanged(t, msg.node_id, before, msg.pixy_type))
         elif isinstance(msg, RangingReport | VisionReport):
             self.registry.keep_measurement(msg)
             out.append(MeasurementReceived(t, msg))
