@@ -43,6 +43,10 @@ class Pose(BaseModel):
                 "method": "robust",
                 "reproj_rms_px": 0.8,
                 "tracked": [1.79, 2.21, 0.3],
+                "velocity": [0.21, -0.05, 0.0],
+                "accepted": True,
+                "latency_s": 2.32,
+                "revision": 0,
             }
         },
     )
@@ -55,6 +59,16 @@ class Pose(BaseModel):
     method: str
     reproj_rms_px: float | None = None
     tracked: list[float] | None = Field(None, description="Kalman-tracked position, metres")
+    velocity: list[float] | None = Field(None, description="Kalman-tracked velocity, m/s")
+    accepted: bool | None = Field(
+        None, description="the tracker took this estimate (false: an implausible jump)"
+    )
+    latency_s: float | None = Field(
+        None, description="gateway time from the key-frame instant to the pose (s)"
+    )
+    revision: int | None = Field(
+        None, description="0; higher when late views revised the pose of this index"
+    )
 
 
 class Node(BaseModel):

@@ -90,7 +90,8 @@ class PoseEstimated:
     `position` is the raw estimate (metres, world frame) at gateway time `t` (the group's
     instant), `covariance` its first-order covariance (m^2, pixel noise only), `views` the
     node ids of the views used, `tracked`/`velocity` the robot's Kalman track after this
-    measurement, `accepted` whether the tracker's gate let it in.
+    measurement, `accepted` whether the tracker's gate let it in, `closed_at` the gateway time
+    its group closed (when the pose became available).
     """
 
     robot: int
@@ -106,9 +107,11 @@ class PoseEstimated:
     accepted: bool
     late: bool
     revision: int
+    closed_at: float
 
     def pose_record(self) -> dict[str, object]:
-        """The JSON-lines record of issue 5 (`replay --out`, REST, WebSocket, SQLite)."""
+        """The JSON-lines record (`replay --out`, REST, WebSocket, MQTT, SQLite): issue 5's
+        fields, then what a motion-capture stream carries besides (docs/cameras.md)."""
         return {
             "type": "pose",
             "robot": self.robot,
@@ -119,6 +122,10 @@ class PoseEstimated:
             "method": self.method,
             "reproj_rms_px": round(self.reproj_rms_px, 4),
             "tracked": [round(c, 6) for c in self.tracked],
+            "velocity": [round(c, 6) for c in self.velocity],
+            "accepted": self.accepted,
+            "latency_s": round(self.closed_at - self.t, 6),
+            "revision": self.revision,
         }
 
 

@@ -292,6 +292,7 @@ class Fusion:
             accepted=state.accepted,
             late=g.late,
             revision=g.revision,
+            closed_at=g.closed_at,
         )
 
     def sizes(self) -> dict[str, int]:

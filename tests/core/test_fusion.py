@@ -60,15 +60,19 @@ def test_a_group_becomes_the_triangulation_of_its_block_centres(method: str) -> 
     assert (pose.robot, pose.index, pose.t) == (1, 10, 5.0)
 
 
-def test_pose_record_has_exactly_the_issue_fields() -> None:
+def test_pose_record_has_the_issue_fields_then_the_stream_fields() -> None:
     X = np.array([1.9, 2.1, 0.75])
     pose = Fusion(CAMERAS).on_group(_group([_view(n, 3, X, 1.5) for n in (2, 4)]))
     assert pose is not None
     rec = pose.pose_record()
     assert list(rec) == ["type", "robot", "t", "index", "position", "views", "method",
-                         "reproj_rms_px", "tracked"]  # fmt: skip
+                         "reproj_rms_px", "tracked",
+                         "velocity", "accepted", "latency_s", "revision"]  # fmt: skip
     assert rec["type"] == "pose" and rec["method"] == "robust" and rec["views"] == [2, 4]
     assert rec["t"] == 1.5 and rec["index"] == 3 and rec["robot"] == 1
+    # A track's first measurement: at rest, accepted; the group closed when _group says.
+    assert rec["velocity"] == [0.0, 0.0, 0.0] and rec["accepted"] is True
+    assert rec["latency_s"] == 1.0 and rec["revision"] == 0  # _group closes it 1 s later
 
 
 def test_motion_compensation_moves_each_view_to_the_group_instant() -> None:

@@ -55,7 +55,8 @@ function renderTables() {
     const p = r.pose, pos = p.tracked || p.position;
     rb.insertAdjacentHTML("beforeend",
       `<tr data-robot="${id}"><td>${id}</td><td>${fmt(p.t, 1)}</td><td>${fmt(pos[0])}</td><td>${fmt(pos[1])}</td>` +
-      `<td>${fmt(pos[2])}</td><td>${(p.views || []).join(" ")}</td><td>${fmt(p.reproj_rms_px, 2)}</td></tr>`);
+      `<td>${fmt(pos[2])}</td><td>${(p.views || []).join(" ")}</td><td>${fmt(p.reproj_rms_px, 2)}</td>` +
+      `<td>${fmt(p.latency_s, 1)}</td><td>${p.accepted === false ? "jump" : ""}</td></tr>`);
   }
   const nb = document.querySelector("#nodes tbody");
   nb.innerHTML = "";
