@@ -160,6 +160,24 @@ class SerialLink:
         self._drop("closed")
 
 
+def _process_stats() -> dict[str, Any]:
+    """Resident memory (MB, /proc/self/statm; peak RSS where there is no /proc), CPU seconds
+    (user + system) and threads of this process."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+        rss_mb = pages * os.sysconf("SC_PAGE_SIZE") / 1e6
+    except (OSError, ValueError, IndexError):
+        import resource
+
+        rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3  # kB on Linux
+    t = os.times()
+    return {
+        "rss_mb": round(rss_mb, 1),
+        "cpu_s": round(t.user + t.system, 2),
+        "threads": threading.active_count(),
+    }
+
+
 class GatewayService:
     """The running gateway; implements gateway.api.runtime.Runtime."""
 
@@ -223,6 +241,7 @@ class GatewayService:
             "status": "ok" if ok else "degraded",
             "version": __version__,
             "uptime_s": round(self.now(), 3),
+            "process": _process_stats(),
             "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
             "coordinator": self.pipeline.coordinator.state(),
             "serial": {

@@ -122,6 +122,11 @@ def test_service_sends_beacons_groups_reports_and_serves_them(running: Running) 
     health = httpx.get(running.base + "/api/v1/health").json()
     assert health["serial"]["connected"] is True
     assert health["decoder"]["frames"] == 3
+    # This process (the test runs the service in it): its RSS as the kernel counts it.
+    statm = Path("/proc/self/statm").read_text().split()
+    rss_mb = int(statm[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+    assert health["process"]["rss_mb"] == pytest.approx(rss_mb, rel=0.2)
+    assert health["process"]["cpu_s"] > 0 and health["process"]["threads"] >= 2
     assert health["decoder"]["checksum_errors"] == 0
     assert httpx.get(running.base + "/api/v1/nodes/9").status_code == 404
 
