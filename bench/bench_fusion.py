@@ -164,23 +164,19 @@ def calibrate(obs: Path, method: str) -> Path:
     return cams
 
 
-def node_centres(
-    cameras: dict[int, CameraModel], truth_path: Path
-) -> list[tuple[CameraModel, np.ndarray]]:
-    """Each calibrated camera with its node's true position (room coordinates)."""
+def centre_errors_mm(
+    cameras: dict[int, CameraModel], truth_path: Path, origin: np.ndarray | None = None
+) -> list[float]:
+    """Distance of each calibrated camera centre from the node's true position; origin: where
+    the cameras' world origin lies in room coordinates."""
+    o = np.zeros(3) if origin is None else origin
     out = []
     for line in truth_path.read_text().splitlines():
         r = json.loads(line)
         if r["type"] == "node" and r["node"] in cameras:
-            out.append((cameras[r["node"]], np.array(r["position"], dtype=np.float64)))
+            c = cameras[r["node"]].center + o
+            out.append(1000.0 * float(np.linalg.norm(c - np.array(r["position"]))))
     return out
-
-
-def centre_errors_mm(cameras: dict[int, CameraModel], truth_path: Path) -> list[float]:
-    """Distance of each calibrated camera centre from the node's true position."""
-    return [
-        1000.0 * float(np.linalg.norm(c.center - t)) for c, t in node_centres(cameras, truth_path)
-    ]
 
 
 def replay(
@@ -367,10 +363,7 @@ def main() -> int:
                 paper_cams = load_cameras(calibrate(paper_obs, "paper"))
                 if args.paper_origin == "room":  # the radius diagnostic is in room coordinates
                     paper_cams_of.setdefault(case.scenario, paper_cams)
-                centres[(case.name, "paper")] = [
-                    1000.0 * float(np.linalg.norm(c.center + origin - t))
-                    for c, t in node_centres(paper_cams, truth_path)
-                ]
+                centres[(case.name, "paper")] = centre_errors_mm(paper_cams, truth_path, origin)
                 for method in PAPER_METHODS:
                     poses, _ = replay(cap, sync, paper_cams, method, False)
                     paper[(case.name, method)] = evaluate(poses, truth, origin)

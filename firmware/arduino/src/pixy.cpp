@@ -161,6 +161,20 @@ bool PixyClient::poll_pixy2(uint8_t budget, uint8_t now8) {
   return false;
 }
 
+void PixyClient::keep_block(int16_t angle) {
+  if (work_count_ < MAX_BLOCKS) {
+    PixyBlock& k = work_[work_count_++];
+    k.signature = fields_[0];
+    k.x = fields_[1];
+    k.y = fields_[2];
+    k.width = fields_[3];
+    k.height = fields_[4];
+    k.angle = angle;
+  } else if (work_dropped_ < 15) {
+    ++work_dropped_;
+  }
+}
+
 void PixyClient::pixy2_record_byte(uint8_t b) {
   // Bytes 0..11 of a block record are six little-endian words: sig, x, y, w, h, angle; 12 and
   // 13 (tracking index, age) are not kept.
@@ -170,17 +184,7 @@ void PixyClient::pixy2_record_byte(uint8_t b) {
   }
   if (++p2_rec_ < P2_BLOCK_SIZE) return;
   p2_rec_ = 0;
-  if (work_count_ < MAX_BLOCKS) {
-    PixyBlock& k = work_[work_count_++];
-    k.signature = fields_[0];
-    k.x = fields_[1];
-    k.y = fields_[2];
-    k.width = fields_[3];
-    k.height = fields_[4];
-    k.angle = static_cast<int16_t>(fields_[5]);
-  } else if (work_dropped_ < 15) {
-    ++work_dropped_;
-  }
+  keep_block(static_cast<int16_t>(fields_[5]));
 }
 
 bool PixyClient::feed_pixy2_byte(uint8_t b) {
@@ -305,16 +309,8 @@ bool PixyClient::feed_word(uint16_t w) {
       for (uint8_t i = 0; i < want; ++i) sum = static_cast<uint16_t>(sum + fields_[i]);
       if (sum != checksum_) {
         ++checksum_errors_;
-      } else if (work_count_ < MAX_BLOCKS) {
-        PixyBlock& b = work_[work_count_++];
-        b.signature = fields_[0];
-        b.x = fields_[1];
-        b.y = fields_[2];
-        b.width = fields_[3];
-        b.height = fields_[4];
-        b.angle = want == 6 ? static_cast<int16_t>(fields_[5]) : 0;
-      } else if (work_dropped_ < 15) {
-        ++work_dropped_;
+      } else {
+        keep_block(want == 6 ? static_cast<int16_t>(fields_[5]) : 0);
       }
       state_ = BLOCK_SYNC;
       break;

@@ -104,6 +104,8 @@ class PixyClient {
   bool end_pixy2_answer();
   void lose_camera();
   void pixy2_record_byte(uint8_t b);
+  // fields_ (sig, x, y, w, h) as a block of the frame being read, or one more dropped.
+  void keep_block(int16_t angle);
 
   SpiTransfer xfer_;
   SpiSetup setup_;
