@@ -247,6 +247,13 @@ PIXY_FRAME_PERIOD_MS = 20  # the PIXY's 50 frames per second
 SAMPLE_TOLERANCE_MS = 25  # a claimed timestamp lies in [K, K + this) of its instant K
 INTERP_MAX_GAP_MS = 45  # fine mode interpolates only between frames at most this far apart
 STATUS_PERIOD_MS = 60_000  # NodeStatus every minute, and at boot
+# Node markers (SPEC.md 5.5): a sphere on every node, taught to the PIXY as its own signature.
+MARKER_SIGNATURE = 7  # PIXY signature of node markers; never sent in DetectionReports
+MARKER_DIAMETER_MM = 100  # diameter of the marker sphere
+MARKERS_PER_FRAME = 4  # marker blocks the node keeps per PIXY frame (the largest first)
+VISION_PERIOD_MS = 10_000  # a VisionReport at most this often, when markers were seen
+VISION_MAX_AGE_MS = 1_000  # markers older than this are not reported
+DEFAULT_FOCAL_DPX = 2085  # focal length in 0.1 px: the CMUcam5 lens, 75 degrees over 320 px
 
 ALL_LAYOUTS = (
     DETECTION_HEADER,

@@ -1,7 +1,8 @@
 // Camera node sketch: Arduino UNO + PIXY (CMUcam5 or Pixy2, found at boot) on ICSP + XBee S2 (AP=2) on the UART.
 // A thin shell around src/node.cpp: it wires SPI, Serial, millis() and the watchdog to the
 // plain C++ logic and does nothing else. Nothing may print to Serial: the UART carries the
-// XBee API stream. The node id comes from EEPROM byte 0 (1..254), else WMSN_NODE_ID.
+// XBee API stream. The node id comes from EEPROM byte 0 (1..254), else WMSN_NODE_ID; the
+// camera's focal length for node markers from bytes 1-2.
 #include <SPI.h>
 #include <avr/eeprom.h>
 #include <avr/wdt.h>
@@ -59,8 +60,17 @@ static uint8_t node_id() {
   return (id >= 1 && id <= 254) ? id : WMSN_NODE_ID;
 }
 
-// Constructed before setup(): it only reads millis() (0 then) and the EEPROM id.
-static wmsn::Node node(hal, node_id(), reset_cause);
+// The camera's focal length in 0.1 px for node-marker ranges (SPEC.md 5.5): EEPROM bytes 1-2,
+// big-endian; erased (0xFFFF) or 0 means the CMUcam5 lens' nominal WMSN_DEFAULT_FOCAL_DPX.
+static uint16_t focal_dpx() {
+  const uint16_t f = static_cast<uint16_t>(
+      (eeprom_read_byte(reinterpret_cast<const uint8_t*>(1)) << 8) |
+      eeprom_read_byte(reinterpret_cast<const uint8_t*>(2)));
+  return (f == 0 || f == 0xFFFF) ? WMSN_DEFAULT_FOCAL_DPX : f;
+}
+
+// Constructed before setup(): it only reads millis() (0 then) and the EEPROM settings.
+static wmsn::Node node(hal, node_id(), reset_cause, focal_dpx());
 
 void setup() {
   Serial.begin(WMSN_BAUD);

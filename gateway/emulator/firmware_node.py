@@ -151,6 +151,7 @@ class FirmwareNode:
         harness: Path | str | None = None,
         pixy: PixyType = "cmucam5",
         pixy2_boot_us: int = 0,
+        focal_dpx: int | None = None,
     ) -> None:
         if not 1 <= node_id <= 254:
             raise ValueError(f"node_id must be 1..254, got {node_id}")
@@ -172,6 +173,10 @@ class FirmwareNode:
             cmd += ["-q", str(pixy_phase_us)]
         if pixy == "pixy2":
             cmd += ["-p", "pixy2", "-b", str(pixy2_boot_us)]
+        if focal_dpx is not None:
+            if not 1 <= focal_dpx <= 0xFFFE:
+                raise ValueError(f"focal_dpx must be 1..65534 (0.1 px), got {focal_dpx}")
+            cmd += ["-F", str(focal_dpx)]  # EEPROM bytes 1-2 (SPEC.md 5.5)
         self._proc = subprocess.Popen(
             cmd,
             stdin=subprocess.PIPE,

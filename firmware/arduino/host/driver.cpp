@@ -29,6 +29,9 @@
 //   clock_beacon L G FINE LATVALID LAT_US  -> "L G SKEW PAIRS"
 //   clock_now L                            -> T
 //   interp TPREV TNEW K NPREV (SIG X Y W H A)* NCUR (SIG X Y W H A)* -> "ok ..." or "none"
+//   vision NODE SEQ N (RANGE BEARING)*     -> VisionReport payload hex
+//   marker PIXY_TYPE FOCAL_DPX SIG X Y W H A -> "RANGE BEARING" or "none"
+// A "pixy" or "pixy2" frame with node markers is followed by "markers N (SIG X Y W H A)*".
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -175,6 +178,10 @@ uint8_t swap_play(uint8_t out) {
 void print_frame(const PixyClient& pixy) {
   printf("frame %u %u", pixy.count(), pixy.dropped());
   for (uint8_t i = 0; i < pixy.count(); ++i) print_block(pixy.block(i));
+  printf("\n");
+  if (pixy.marker_count() == 0) return;
+  printf("markers %u", pixy.marker_count());
+  for (uint8_t i = 0; i < pixy.marker_count(); ++i) print_block(pixy.marker(i));
   printf("\n");
 }
 
@@ -392,6 +399,28 @@ int main() {
       } else {
         printf("none\n");
       }
+    } else if (cmd == "vision") {
+      VisionFields v;
+      v.node_id = static_cast<uint8_t>(num(in));
+      v.seq = static_cast<uint16_t>(num(in));
+      v.count = static_cast<uint8_t>(num(in));
+      for (uint8_t i = 0; i < v.count && i < WMSN_MARKERS_PER_FRAME; ++i) {
+        v.entries[i].range_mm = static_cast<uint16_t>(num(in));
+        v.entries[i].bearing = static_cast<int16_t>(num(in));
+      }
+      uint8_t out[WMSN_DETECTION_REPORT_SIZE];
+      pack_vision_report(v, out);
+      print_hex(out, vision_report_size(v.count > WMSN_MARKERS_PER_FRAME ? WMSN_MARKERS_PER_FRAME : v.count));
+      printf("\n");
+    } else if (cmd == "marker") {
+      const uint8_t type = static_cast<uint8_t>(num(in));
+      const uint16_t focal = static_cast<uint16_t>(num(in));
+      const PixyBlock b = read_block(in);
+      VisionEntry e;
+      if (marker_observation(b, type, focal, &e))
+        printf("%u %d\n", e.range_mm, e.bearing);
+      else
+        printf("none\n");
     } else if (!cmd.empty()) {
       printf("error unknown command %s\n", cmd.c_str());
     }

@@ -29,8 +29,9 @@
  * On start it prints "ready". simavr's own chatter goes to stderr.
  *
  *   harness FIRMWARE.elf [-n NODE_ID] [-f FRAME_PERIOD_US] [-q PIXY_PHASE_US] [-r RATE_PPM]
- *           [-p cmucam5|pixy2] [-b PIXY2_BOOT_US]
+ *           [-p cmucam5|pixy2] [-b PIXY2_BOOT_US] [-F FOCAL_DPX]
  * -n writes NODE_ID to EEPROM byte 0, where the firmware reads its id.
+ * -F writes the camera's focal length (0.1 px) to EEPROM bytes 1-2 (SPEC.md 5.5).
  * -r makes the node's resonator run fast (positive) or slow by RATE_PPM: the firmware still
  *    believes it runs at 16 MHz, so its millis() drifts against the harness's (true) time.
  *    The PIXY's frame clock is the node's own cycle counter, free-running like the camera's.
@@ -304,6 +305,7 @@ static void run_until(uint64_t t_us, int stop_on_tx) {
 int main(int argc, char **argv) {
   const char *elf = NULL;
   int node_id = -1;
+  long focal_dpx = -1;
   uint32_t phase_us = 0;
   double rate_ppm = 0;
   for (int i = 1; i < argc; ++i) {
@@ -312,6 +314,7 @@ int main(int argc, char **argv) {
     else if (!strcmp(argv[i], "-q") && i + 1 < argc) phase_us = (uint32_t)atol(argv[++i]);
     else if (!strcmp(argv[i], "-r") && i + 1 < argc) rate_ppm = atof(argv[++i]);
     else if (!strcmp(argv[i], "-b") && i + 1 < argc) pixy2_boot_us = strtoull(argv[++i], 0, 10);
+    else if (!strcmp(argv[i], "-F") && i + 1 < argc) focal_dpx = atol(argv[++i]);
     else if (!strcmp(argv[i], "-p") && i + 1 < argc) {
       const char *type = argv[++i];
       if (!strcmp(type, "pixy2")) pixy2_mode = 1;
@@ -324,7 +327,7 @@ int main(int argc, char **argv) {
   }
   if (!elf) {
     fprintf(stderr, "usage: %s FIRMWARE.elf [-n NODE_ID] [-f FRAME_PERIOD_US] [-q PHASE_US] [-r PPM] "
-            "[-p cmucam5|pixy2] [-b PIXY2_BOOT_US]\n",
+            "[-p cmucam5|pixy2] [-b PIXY2_BOOT_US] [-F FOCAL_DPX]\n",
             argv[0]);
     return 2;
   }
@@ -353,6 +356,11 @@ int main(int argc, char **argv) {
   if (node_id >= 0) {
     uint8_t id = (uint8_t)node_id;
     avr_eeprom_desc_t d = {.ee = &id, .offset = 0, .size = 1};
+    avr_ioctl(avr, AVR_IOCTL_EEPROM_SET, &d);
+  }
+  if (focal_dpx >= 0) {
+    uint8_t f[2] = {(uint8_t)(focal_dpx >> 8), (uint8_t)focal_dpx};
+    avr_eeprom_desc_t d = {.ee = f, .offset = 1, .size = 2};
     avr_ioctl(avr, AVR_IOCTL_EEPROM_SET, &d);
   }
 

@@ -1,5 +1,13 @@
 #include "node.h"
 
+#ifdef __AVR__
+#include <avr/pgmspace.h>
+#define WMSN_TABLE_READ(t, i) static_cast<int32_t>(pgm_read_dword(&(t)[i]))
+#else
+#define PROGMEM
+#define WMSN_TABLE_READ(t, i) ((t)[i])
+#endif
+
 namespace wmsn {
 
 namespace {
@@ -21,6 +29,32 @@ Beacon default_schedule() {
   return b;
 }
 
+// atan(2^-i) in units of 1e-4 rad / 16, for the CORDIC in atan_ratio() (in flash on the AVR).
+const int32_t ATAN_TABLE[16] PROGMEM = {125664, 74184, 39197, 19897, 9987, 4998, 2500, 1250,
+                                625,    312,   156,   78,    39,    20,   10,   5};
+
+// atan(y / x) for x > 0, in 1e-4 rad, by 16 CORDIC vectoring steps (integer only: the AVR's
+// float atan2 would cost 2.4 KB of flash). Within 1e-4 rad of atan2 for |y| <= x.
+int16_t atan_ratio(int32_t y, int32_t x) {
+  x <<= 8;
+  y <<= 8;
+  int32_t z = 0;
+  for (uint8_t i = 0; i < 16; ++i) {
+    const int32_t xs = x >> i;
+    const int32_t ys = y >> i;
+    if (y > 0) {
+      x += ys;
+      y -= xs;
+      z += WMSN_TABLE_READ(ATAN_TABLE, i);
+    } else {
+      x -= ys;
+      y += xs;
+      z -= WMSN_TABLE_READ(ATAN_TABLE, i);
+    }
+  }
+  return static_cast<int16_t>(z >= 0 ? (z + 8) / 16 : (z - 8) / 16);
+}
+
 // num / den (den > 0) rounded half away from zero (SPEC.md 5.3): the half span takes the sign
 // of the numerator, so motion left/up rounds as motion right/down does; a fixed +half with C's
 // truncation toward zero would bias every negative quotient by up to +1 px.
@@ -30,7 +64,7 @@ int32_t round_div(int32_t num, int32_t den) {
 }
 }  // namespace
 
-Node::Node(const NodeHal& hal, uint8_t node_id, uint8_t reset_cause)
+Node::Node(const NodeHal& hal, uint8_t node_id, uint8_t reset_cause, uint16_t focal_dpx)
     : hal_(hal),
       pixy_(hal.spi, hal.spi_setup),
       schedule_(default_schedule()),
@@ -56,7 +90,15 @@ Node::Node(const NodeHal& hal, uint8_t node_id, uint8_t reset_cause)
       status_due_(false),
       status_pixy_type_(0),
       first_report_(true),
-      have_pixy_frame_(false) {
+      have_pixy_frame_(false),
+      vision_seen_l_(0),
+      vision_sent_l_(0),
+      focal_dpx_(focal_dpx),
+      vision_due_(false),
+      vision_ever_sent_(false) {
+  vision_.node_id = node_id;
+  vision_.seq = 0;
+  vision_.count = 0;
   slot_ms_ = beacon_slot_for(schedule_, node_id_);
   restart_schedule(clock_.now(hal_.millis()));
 }
@@ -81,6 +123,7 @@ void Node::loop() {
   if (pixy_.poll(PIXY_WORDS_PER_PASS, hal_.millis())) {
     const uint32_t lf = hal_.millis();
     on_pixy_frame(clock_.now(lf));
+    keep_markers(lf);
     have_pixy_frame_ = true;
     last_pixy_frame_l_ = lf;
   }
@@ -96,6 +139,11 @@ void Node::loop() {
       if (send_report(next_report_, l)) {
         ++next_report_;
         if (boot_status_sent_ && l - last_status_l_ >= WMSN_STATUS_PERIOD_MS) status_due_ = true;
+        // SPEC 5.5: a VisionReport right after a report in the slot, at most every
+        // VISION_PERIOD_MS, when markers were seen within VISION_MAX_AGE_MS.
+        if (vision_.count > 0 && l - vision_seen_l_ <= WMSN_VISION_MAX_AGE_MS &&
+            (!vision_ever_sent_ || l - vision_sent_l_ >= WMSN_VISION_PERIOD_MS))
+          vision_due_ = true;
       }
     } else if (boot_status_sent_ && pixy_.camera_type() != status_pixy_type_) {
       status_due_ = true;  // SPEC 5.3: tell the gateway the camera type as soon as it changes
@@ -104,6 +152,12 @@ void Node::loop() {
       if (send_status(l)) boot_status_sent_ = true;
     } else if (status_due_) {
       if (send_status(l)) status_due_ = false;
+    } else if (vision_due_) {
+      if (send_vision()) {
+        vision_due_ = false;
+        vision_sent_l_ = l;
+        vision_ever_sent_ = true;
+      }
     }
   }
   pump_tx();
@@ -246,6 +300,40 @@ void Node::sample(uint32_t claimed, uint8_t interp_flag, const PixyBlock* blocks
   r.beacon_local_ms = clock_.anchor_local();
   r.skew_ppm = clock_.skew_ppm();
   next_kf_ = index + 1;
+}
+
+bool marker_observation(const PixyBlock& m, uint8_t pixy_type, uint16_t focal_dpx,
+                        VisionEntry* out) {
+  if (m.height == 0 || focal_dpx == 0) return false;
+  const uint32_t num = static_cast<uint32_t>(focal_dpx) * WMSN_MARKER_DIAMETER_MM;
+  const uint32_t den = 10UL * m.height;
+  const uint32_t range = (num + den / 2) / den;
+  out->range_mm = static_cast<uint16_t>(range > 0xFFFF ? 0xFFFF : range);
+  const int16_t cx = pixy_type == WMSN_PIXY_PIXY2 ? 158 : 160;
+  const int32_t dx = 10L * (cx - static_cast<int16_t>(m.x));  // 0.1 px, as focal_dpx
+  out->bearing = atan_ratio(dx, focal_dpx);
+  return true;
+}
+
+void Node::keep_markers(uint32_t l) {
+  const uint8_t n = pixy_.marker_count();
+  if (n == 0) return;
+  uint8_t kept = 0;
+  for (uint8_t i = 0; i < n; ++i)
+    if (marker_observation(pixy_.marker(i), pixy_.camera_type(), focal_dpx_,
+                           &vision_.entries[kept]))
+      ++kept;
+  if (kept == 0) return;
+  vision_.count = kept;
+  vision_seen_l_ = l;
+}
+
+bool Node::send_vision() {
+  pack_vision_report(vision_, msg_);
+  if (!tx_.transmit_to_coordinator(next_frame_id(), 0, msg_, vision_report_size(vision_.count)))
+    return false;
+  ++vision_.seq;
+  return true;
 }
 
 uint8_t Node::live_flags(uint32_t l) const {

@@ -48,6 +48,14 @@ bool interpolate_key_frame(const PixyBlock* prev, uint8_t nprev, uint32_t t_prev
                            const PixyBlock* cur, uint8_t ncur, uint32_t t_new, uint32_t K,
                            PixyBlock* out);
 
+// A node marker's range and bearing from its PIXY block (SPEC.md 5.5): with f the focal length
+// (focal_dpx, 0.1 px) and D = WMSN_MARKER_DIAMETER_MM, range = f D / height (the pinhole size
+// of a sphere seen near the axis) and bearing = atan2(cx - x, f), counter-clockwise from the
+// camera axis, with cx the image centre column (160 for a CMUcam5, 158 for a Pixy2). Returns
+// false (out untouched) for a block of zero height or a focal length of 0.
+bool marker_observation(const PixyBlock& m, uint8_t pixy_type, uint16_t focal_dpx,
+                        VisionEntry* out);
+
 class Node {
  public:
   static const uint8_t FW_MAJOR = 1;
@@ -57,7 +65,9 @@ class Node {
   // One PIXY frame period plus 2 ms: a camera that completed no frame by then saw nothing.
   static const uint8_t EMPTY_AFTER_MS = WMSN_PIXY_FRAME_PERIOD_MS + 2;
 
-  Node(const NodeHal& hal, uint8_t node_id, uint8_t reset_cause);
+  // focal_dpx: the camera's focal length in 0.1 px for the marker ranges (SPEC.md 5.5).
+  Node(const NodeHal& hal, uint8_t node_id, uint8_t reset_cause,
+       uint16_t focal_dpx = WMSN_DEFAULT_FOCAL_DPX);
 
   // One pass of the main loop; never blocks.
   void loop();
@@ -86,6 +96,8 @@ class Node {
   PendingReport& report_for(uint32_t j);
   bool send_report(uint32_t j, uint32_t l);
   bool send_status(uint32_t l);
+  void keep_markers(uint32_t l);
+  bool send_vision();
   uint8_t live_flags(uint32_t l) const;
   uint8_t next_frame_id();
   void pump_tx();
@@ -122,6 +134,13 @@ class Node {
   uint8_t status_pixy_type_;  // pixy_type of the last NodeStatus sent
   bool first_report_;
   bool have_pixy_frame_;
+  // Node markers (SPEC.md 5.5): the latest frame's, as range and bearing, and when seen.
+  VisionFields vision_;
+  uint32_t vision_seen_l_;
+  uint32_t vision_sent_l_;
+  uint16_t focal_dpx_;
+  bool vision_due_;
+  bool vision_ever_sent_;
 };
 
 }  // namespace wmsn

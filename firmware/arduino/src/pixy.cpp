@@ -41,6 +41,8 @@ PixyClient::PixyClient(SpiTransfer xfer, SpiSetup setup)
       dropped_(0),
       work_count_(0),
       work_dropped_(0),
+      marker_count_(0),
+      work_marker_count_(0),
       nfields_(0),
       type_(WMSN_PIXY_NONE),
       state_(SEEK),
@@ -162,7 +164,18 @@ bool PixyClient::poll_pixy2(uint8_t budget, uint8_t now8) {
 }
 
 void PixyClient::keep_block(int16_t angle) {
-  if (work_count_ < MAX_BLOCKS) {
+  if (fields_[0] == WMSN_MARKER_SIGNATURE) {
+    // A node marker (SPEC.md 5.5): kept apart, never a detection, never counted as dropped.
+    if (work_marker_count_ < MAX_MARKERS) {
+      PixyBlock& m = work_markers_[work_marker_count_++];
+      m.signature = fields_[0];
+      m.x = fields_[1];
+      m.y = fields_[2];
+      m.width = fields_[3];
+      m.height = fields_[4];
+      m.angle = angle;
+    }
+  } else if (work_count_ < MAX_BLOCKS) {
     PixyBlock& k = work_[work_count_++];
     k.signature = fields_[0];
     k.x = fields_[1];
@@ -207,6 +220,7 @@ bool PixyClient::feed_pixy2_byte(uint8_t b) {
       p2_sum_ = 0;
       work_count_ = 0;
       work_dropped_ = 0;
+      work_marker_count_ = 0;
       if (p2_head_[1] == 0) return end_pixy2_answer();
       p2_ = P2_PAYLOAD;
       return false;
@@ -254,6 +268,7 @@ void PixyClient::start_frame() {
   in_frame_ = true;
   work_count_ = 0;
   work_dropped_ = 0;
+  work_marker_count_ = 0;
 }
 
 void PixyClient::finish_frame() {
@@ -261,6 +276,8 @@ void PixyClient::finish_frame() {
   for (uint8_t i = 0; i < work_count_; ++i) blocks_[i] = work_[i];
   count_ = work_count_;
   dropped_ = work_dropped_;
+  for (uint8_t i = 0; i < work_marker_count_; ++i) markers_[i] = work_markers_[i];
+  marker_count_ = work_marker_count_;
   ++frames_;
   in_frame_ = false;
 }

@@ -22,7 +22,8 @@
 // sum of the payload bytes. Coordinates are kept as the Pixy2 gives them (x 0..315, y 0..207).
 //
 // Guarantees: at most MAX_BLOCKS blocks are kept per frame (the first ones the camera sends);
-// the rest are counted in dropped() (saturating at 15). A CMUcam5 block or a Pixy2 answer whose
+// the rest are counted in dropped() (saturating at 15). Node-marker blocks (signature
+// WMSN_MARKER_SIGNATURE) are kept apart, at most MAX_MARKERS, and are neither. A CMUcam5 block or a Pixy2 answer whose
 // checksum fails, a Pixy2 answer cut short (no byte for ANSWER_MS) or whose length is not whole
 // blocks is counted in checksum_errors() and discarded, never kept. Each poll() moves at most
 // 2 * `budget` bytes, so the loop stays responsive whatever the camera sends. Nothing is ever
@@ -60,6 +61,7 @@ typedef void (*SpiSetup)(uint8_t pixy_type);
 class PixyClient {
  public:
   static const uint8_t MAX_BLOCKS = WMSN_BLOCKS_PER_KEYFRAME;
+  static const uint8_t MAX_MARKERS = WMSN_MARKERS_PER_FRAME;
   static const uint16_t SYNC = 0xAA55;
   static const uint16_t SYNC_CC = 0xAA56;
   static const uint8_t PROBE_PERIOD_MS = 50;  // getVersion while the camera type is unknown
@@ -84,6 +86,11 @@ class PixyClient {
   uint8_t count() const { return count_; }
   uint8_t dropped() const { return dropped_; }
   const PixyBlock& block(uint8_t i) const { return blocks_[i]; }
+  // Node markers of the latest complete frame (SPEC.md 5.5): blocks of WMSN_MARKER_SIGNATURE,
+  // kept apart from count()/block() (they are not detections) and never counted in dropped();
+  // at most MAX_MARKERS, the first the camera sends (the largest), the rest ignored.
+  uint8_t marker_count() const { return marker_count_; }
+  const PixyBlock& marker(uint8_t i) const { return markers_[i]; }
 
   uint16_t frames() const { return frames_; }
   uint16_t checksum_errors() const { return checksum_errors_; }
@@ -111,6 +118,8 @@ class PixyClient {
   SpiSetup setup_;
   PixyBlock blocks_[MAX_BLOCKS];  // latest complete frame
   PixyBlock work_[MAX_BLOCKS];    // frame being read
+  PixyBlock markers_[MAX_MARKERS];       // node markers of the latest complete frame
+  PixyBlock work_markers_[MAX_MARKERS];  // node markers of the frame being read
   uint16_t fields_[6];            // CMUcam5 block fields; a Pixy2 block record's first 12 bytes
   uint16_t prev_;
   uint16_t block_sync_;
@@ -132,6 +141,8 @@ class PixyClient {
   uint8_t dropped_;
   uint8_t work_count_;
   uint8_t work_dropped_;
+  uint8_t marker_count_;
+  uint8_t work_marker_count_;
   uint8_t nfields_;
   uint8_t type_;
   State state_;

@@ -112,6 +112,24 @@ void pack_node_status(const StatusFields& s, uint8_t* out) {
   seal(out, WMSN_NODE_STATUS_SIZE);
 }
 
+void pack_vision_report(const VisionFields& v, uint8_t* out) {
+  const uint8_t n = v.count > WMSN_MARKERS_PER_FRAME ? WMSN_MARKERS_PER_FRAME : v.count;
+  out[WMSN_VR_OFF_TYPE] = WMSN_MSG_VISION_REPORT;
+  out[WMSN_VR_OFF_VERSION] = WMSN_VERSION;
+  out[WMSN_VR_OFF_NODE_ID] = v.node_id;
+  out[WMSN_VR_OFF_PART] = nibbles(0, 1);  // part 0 of 1
+  put_u16(out + WMSN_VR_OFF_SEQ, v.seq);
+  out[WMSN_VR_OFF_FLAGS] = 0;  // no compass
+  put_u16(out + WMSN_VR_OFF_COMPASS, 0);
+  out[WMSN_VR_OFF_COUNT] = n;
+  for (uint8_t i = 0; i < n; ++i) {
+    uint8_t* e = out + WMSN_VR_LAYOUT_SIZE + i * WMSN_VR_ENTRY_LAYOUT_SIZE;
+    put_u16(e + WMSN_VR_ENTRY_OFF_RANGE_MM, v.entries[i].range_mm);
+    put_u16(e + WMSN_VR_ENTRY_OFF_BEARING, static_cast<uint16_t>(v.entries[i].bearing));
+  }
+  seal(out, vision_report_size(n));
+}
+
 void pack_sync_beacon(const Beacon& b, uint8_t* out) {
   out[WMSN_SB_OFF_TYPE] = WMSN_MSG_SYNC_BEACON;
   out[WMSN_SB_OFF_VERSION] = WMSN_VERSION;

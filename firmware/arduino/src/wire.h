@@ -70,10 +70,29 @@ struct Beacon {
   uint16_t latency_us;
 };
 
+struct VisionEntry {
+  uint16_t range_mm;
+  int16_t bearing;  // 1e-4 rad, counter-clockwise from the camera axis
+};
+
+struct VisionFields {
+  uint8_t node_id;
+  uint16_t seq;
+  uint8_t count;  // 0..WMSN_MARKERS_PER_FRAME
+  VisionEntry entries[WMSN_MARKERS_PER_FRAME];
+};
+
+// The size of a VisionReport with `count` entries (SPEC.md 3.3).
+inline uint8_t vision_report_size(uint8_t count) {
+  return static_cast<uint8_t>(WMSN_VR_LAYOUT_SIZE + count * WMSN_VR_ENTRY_LAYOUT_SIZE + WMSN_CRC_SIZE);
+}
+
 // out must hold WMSN_DETECTION_REPORT_SIZE bytes.
 void pack_detection_report(const ReportFields& r, uint8_t* out);
 // out must hold WMSN_NODE_STATUS_SIZE bytes.
 void pack_node_status(const StatusFields& s, uint8_t* out);
+// One part of one round, no compass; out must hold vision_report_size(v.count) bytes.
+void pack_vision_report(const VisionFields& v, uint8_t* out);
 // out must hold WMSN_SYNC_BEACON_SIZE bytes (the node never sends one; the host tests do).
 void pack_sync_beacon(const Beacon& b, uint8_t* out);
 
