@@ -8,8 +8,11 @@ time, and every key frame of that node was off by the time between the two (1.16
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import pytest
 
+from gateway.core.events import NodeJoined
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from protocol import layout as L
 from protocol.messages import (
@@ -30,7 +33,7 @@ def _rx(msg: object) -> ReceivePacket:
     return ReceivePacket(SRC64, SRC16, 0x01, encode(msg))  # type: ignore[arg-type]
 
 
-def _beacons(events: list[object]) -> list[tuple[TransmitRequest, SyncBeacon]]:
+def _beacons(events: Sequence[object]) -> list[tuple[TransmitRequest, SyncBeacon]]:
     out = []
     for ev in events:
         frame = getattr(ev, "frame", None)
@@ -93,8 +96,8 @@ def test_boot_status_then_first_report_is_one_start_and_a_later_boot_is_a_reboot
         (9.0, _status(0, 700)),  # the node restarted
         (10.0, _first_report(3, 140)),  # ... and this first report belongs to that restart
     ]:
-        joins += [ev for ev in p.feed_received(t, _rx(msg)) if type(ev).__name__ == "NodeJoined"]
-    assert [(ev.time, ev.rebooted) for ev in joins] == [(0.8, False), (9.0, True)]  # type: ignore[attr-defined]
+        joins += [ev for ev in p.feed_received(t, _rx(msg)) if isinstance(ev, NodeJoined)]
+    assert [(ev.time, ev.rebooted) for ev in joins] == [(0.8, False), (9.0, True)]
     assert p.registry.nodes[1].reboots == 1
 
 

@@ -16,7 +16,12 @@ from gateway.emulator.scenarios import scenario
 from protocol import messages as M
 from protocol import xbee as X
 
-CLEAN = {"loss": (0.0, 0.0), "burst_fraction": (0.0, 0.0), "ack_loss": 0.0, "reorder_prob": 0.0}
+CLEAN: dict[str, Any] = {
+    "loss": (0.0, 0.0),
+    "burst_fraction": (0.0, 0.0),
+    "ack_loss": 0.0,
+    "reorder_prob": 0.0,
+}
 
 
 def _emu(seed: int = 3, api_mode: int = 2, ao: int = 0, **over: Any) -> Emulator:
@@ -40,6 +45,12 @@ def _beacon(node_id: int, seq: int, t_us: int) -> bytes:
     return M.encode(M.SyncBeacon(beacon_seq=seq, gateway_time_ms=t_us // 1000, node_id=node_id))
 
 
+def _sync(rf: bytes) -> M.SyncBeacon:
+    beacon = M.decode(rf)
+    assert isinstance(beacon, M.SyncBeacon)
+    return beacon
+
+
 def _beacons_to_all(
     emu: Emulator, t0: int, rounds: int, period: int
 ) -> list[tuple[int, X.TransmitRequest]]:
@@ -59,6 +70,7 @@ def _record_beacons(emu: Emulator) -> dict[int, list[int]]:
     """Per node id, the beacon_seq of every beacon its firmware parsed."""
     got: dict[int, list[int]] = {i: [] for i in emu.nodes}
     for node_id, rt in emu.nodes.items():
+        assert rt.node is not None
         original = rt.node.beacon_parsed
 
         def parsed(rf: bytes, node_id: int = node_id, original: Any = original) -> None:
@@ -86,7 +98,7 @@ def test_clean_link_every_0x10_gets_one_success_0x8b_and_the_node_gets_the_beaco
     for _, w in writes:
         s = status[w.frame_id]
         assert (s.delivery_status, s.retries) == (X.DeliveryStatus.SUCCESS, 0)
-        assert s.dest16 == emu.nodes[M.decode(w.data).node_id].cfg.address16
+        assert s.dest16 == emu.nodes[_sync(w.data).node_id].cfg.address16
     assert got == {i: [0, 1, 2] for i in emu.nodes}
 
 
@@ -118,7 +130,7 @@ def test_on_a_lossy_link_status_matches_what_the_radio_did() -> None:
     assert len(status) == len(writes)
     outcomes = {"ok": 0, "failed": 0, "duplicated": 0}
     for _, w in writes:
-        m = M.decode(w.data)
+        m = _sync(w.data)
         s = status[w.frame_id]
         copies = got[m.node_id].count(m.beacon_seq)
         if s.delivery_status == X.DeliveryStatus.SUCCESS:
