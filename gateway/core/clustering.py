@@ -1,4 +1,4 @@
-"""Streaming clustering of key frames into view groups (issue 4; paper section 5).
+"""Streaming clustering of key frames into view groups (the paper, section 5).
 
 Operations. `add(report_key, views, covered, now_ms)` takes the views one DetectionReport
 contributes (one per key frame and signature) and the key-frame indices the report covers;
@@ -10,9 +10,19 @@ Rules.
 - A group is the views of one signature at one key-frame index (claimed time divided by the
   key-frame period). A report covers both indices of its report period even when one key
   frame is not valid, so a node that reported "nothing at this instant" counts as reported.
-- An index closes when every expected node has reported it ("complete") or when the
-  watermark passes its deadline ("watermark"): the end of the report period that carries
-  it, plus the allowed delay. The watermark is the latest receive time seen.
+- A group (an index and a signature) waits only for the nodes that can contribute to it: the
+  nodes that saw that signature within the last `seen_within_ms` of key-frame time (and any
+  node that already gave it a view). It closes "complete" when each of them has reported
+  the index (a report covers both indices of its period, with or without the robot), and
+  "schedule" when the ones still missing can no longer report in time: a node's report for
+  period j is expected by the start of period j + 1 plus that node's arrival offset (its
+  slot plus the link's delivery delay, the largest of its last `arrival_window` reports) plus
+  `arrival_margin_ms`. A node with no arrival history is waited for up to the watermark
+  deadline. Until `set_expected` names a settled node set (the pipeline's start-up), groups
+  wait for the watermark.
+- Whatever else happens, an index closes when the watermark passes its deadline
+  ("watermark"): the end of the report period after the one that carries it, plus the
+  allowed delay. The watermark is the latest receive time seen.
 - A report already seen (same node, sequence number and CRC: a duplicate delivery) is
   dropped whole; a second view of the same node in one group is dropped too.
 - A key frame for an index that closed less than `retention_ms` ago is counted late and
@@ -28,7 +38,7 @@ however long the run and whatever arrives. `sizes()` reports the structure sizes
 
 from __future__ import annotations
 
-from collections import OrderedDict
+from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 
 from gateway.core.events import View, ViewGroup
@@ -44,6 +54,9 @@ class ClusterConfig:
     retention_ms: int = 10_000  # closed groups kept so late key frames can revise them
     horizon_ms: int = 5_000  # key frames claiming further ahead of the watermark are dropped
     seq_window: int = 64  # recent (seq, crc) keys per node for the duplicate filter
+    seen_within_ms: int = 10_000  # a node that saw a signature this recently can contribute
+    arrival_window: int = 16  # reports per node whose arrival offsets give its expected one
+    arrival_margin_ms: int = 100  # beyond a node's expected arrival before it is given up
 
 
 @dataclass(slots=True)
@@ -57,6 +70,9 @@ class ClusterStats:
     out_of_window: int = 0
     groups: int = 0
     revisions: int = 0
+    closed_complete: int = 0  # groups closed when every node that could contribute reported
+    closed_schedule: int = 0  # ... when the missing ones could no longer report in time
+    closed_watermark: int = 0  # ... at the watermark deadline
 
 
 @dataclass(slots=True)
@@ -65,6 +81,7 @@ class _Bucket:
     deadline_ms: int
     reported: set[int] = field(default_factory=set)
     views: dict[int, dict[int, View]] = field(default_factory=dict)  # sig -> node -> view
+    closed: set[int] = field(default_factory=set)  # signatures whose group has closed
 
 
 def make_group(
@@ -99,7 +116,17 @@ def make_group(
 class Clusterer:
     """Groups views by (index, signature); see the module docstring."""
 
-    __slots__ = ("_closed", "_expected", "_open", "_seen", "config", "stats", "watermark_ms")
+    __slots__ = (
+        "_arrivals",
+        "_closed",
+        "_expected",
+        "_last_view",
+        "_open",
+        "_seen",
+        "config",
+        "stats",
+        "watermark_ms",
+    )
 
     def __init__(self, config: ClusterConfig | None = None) -> None:
         self.config = config or ClusterConfig()
@@ -107,6 +134,9 @@ class Clusterer:
         self._closed: OrderedDict[int, dict[int, ViewGroup]] = OrderedDict()
         self._seen: dict[int, OrderedDict[tuple[int, int], None]] = {}
         self._expected: frozenset[int] = frozenset()
+        # signature -> node -> newest index of a view; node -> recent arrival offsets (ms)
+        self._last_view: dict[int, dict[int, int]] = {}
+        self._arrivals: dict[int, deque[int]] = {}
         self.watermark_ms = 0
         self.stats = ClusterStats()
 
@@ -118,6 +148,8 @@ class Clusterer:
             "closed_groups": sum(len(d) for d in self._closed.values()),
             "seen_keys": sum(len(d) for d in self._seen.values()),
             "seen_nodes": len(self._seen),
+            "tracked_signatures": len(self._last_view),
+            "arrival_nodes": len(self._arrivals),
         }
 
     def set_expected(self, nodes: frozenset[int]) -> None:
@@ -128,6 +160,44 @@ class Clusterer:
         cfg = self.config
         start = (index * cfg.keyframe_period_ms // cfg.report_period_ms) * cfg.report_period_ms
         return start + 2 * cfg.report_period_ms + cfg.allowed_delay_ms
+
+    def _period_end_ms(self, index: int) -> int:
+        cfg = self.config
+        start = (index * cfg.keyframe_period_ms // cfg.report_period_ms) * cfg.report_period_ms
+        return start + cfg.report_period_ms
+
+    def expected_arrival_ms(self, node_id: int, index: int) -> int:
+        """When `node_id`'s report covering `index` is given up (the watermark deadline for a
+        node with no arrival history yet)."""
+        arrivals = self._arrivals.get(node_id)
+        if not arrivals:
+            return self.deadline_ms(index)
+        end = self._period_end_ms(index)
+        return min(self.deadline_ms(index), end + max(arrivals) + self.config.arrival_margin_ms)
+
+    def contributors(self, index: int, signature: int) -> set[int]:
+        """Nodes that saw `signature` within `seen_within_ms` before the instant `index`."""
+        cfg = self.config
+        first = index - cfg.seen_within_ms // cfg.keyframe_period_ms
+        last = self._last_view.get(signature, {})
+        return {n for n, i in last.items() if i >= first}
+
+    def _note_arrival(self, node_id: int, covered: list[int], now_ms: int) -> None:
+        if not covered:
+            return
+        offset = now_ms - self._period_end_ms(max(covered))
+        if offset < 0 or offset > self.config.report_period_ms + self.config.allowed_delay_ms:
+            return  # early (a clock error) or retried past any schedule: not a slot arrival
+        arrivals = self._arrivals.get(node_id)
+        if arrivals is None:
+            arrivals = self._arrivals[node_id] = deque(maxlen=self.config.arrival_window)
+        arrivals.append(offset)
+
+    def _note_views(self, views: list[View]) -> None:
+        for v in views:
+            per_node = self._last_view.setdefault(v.signature, {})
+            if per_node.get(v.node_id, -1) < v.index:
+                per_node[v.node_id] = v.index
 
     def seen(self, node_id: int, seq: int, crc: int) -> bool:
         """True if (node, seq, crc) was seen recently (remembers nothing)."""
@@ -157,6 +227,8 @@ class Clusterer:
         self.watermark_ms = max(self.watermark_ms, now_ms)
         wm = self.watermark_ms
         out: list[ViewGroup] = []
+        self._note_arrival(node_id, covered, now_ms)
+        self._note_views(views)
         by_index: dict[int, list[View]] = {i: [] for i in covered}
         for v in views:
             by_index.setdefault(v.index, []).append(v)
@@ -183,19 +255,20 @@ class Clusterer:
                 bucket = self._open[index] = _Bucket(index, self.deadline_ms(index))
             bucket.reported.add(node_id)
             for v in vs:
+                if v.signature in bucket.closed:
+                    out.extend(self._revise(index, [v], wm))
+                    continue
                 per_sig = bucket.views.setdefault(v.signature, {})
                 if v.node_id in per_sig:
                     self.stats.duplicate_views += 1
                     continue
                 per_sig[v.node_id] = v
-            if self._expected and self._expected <= bucket.reported:
-                out.extend(self._close(bucket, "complete", wm))
         out.extend(self.advance(now_ms))
         out.sort(key=lambda g: (g.index, g.signature, g.revision))
         return out
 
     def _revise(self, index: int, vs: list[View], wm: int) -> list[ViewGroup]:
-        closed = self._closed[index]
+        closed = self._closed.setdefault(index, {})
         out: list[ViewGroup] = []
         for v in vs:
             self.stats.late += 1
@@ -218,36 +291,68 @@ class Clusterer:
             out.append(g)
         return out
 
+    def _close_group(self, bucket: _Bucket, sig: int, reason: str, wm: int) -> ViewGroup:
+        g = make_group(
+            tuple(bucket.views.pop(sig).values()),
+            late=False,
+            revision=0,
+            closed_at=wm / 1000.0,
+            reason=reason,
+            period_ms=self.config.keyframe_period_ms,
+        )
+        bucket.closed.add(sig)
+        self._closed.setdefault(bucket.index, {})[sig] = g
+        self.stats.groups += 1
+        if reason == "complete":
+            self.stats.closed_complete += 1
+        elif reason == "schedule":
+            self.stats.closed_schedule += 1
+        elif reason == "watermark":
+            self.stats.closed_watermark += 1
+        return g
+
     def _close(self, bucket: _Bucket, reason: str, wm: int) -> list[ViewGroup]:
+        """Close every group of the index still open and forget the index's bucket."""
         del self._open[bucket.index]
-        groups: dict[int, ViewGroup] = {}
-        for sig in sorted(bucket.views):
-            per_node = bucket.views[sig]
-            if not per_node:
-                continue
-            groups[sig] = make_group(
-                tuple(per_node.values()),
-                late=False,
-                revision=0,
-                closed_at=wm / 1000.0,
-                reason=reason,
-                period_ms=self.config.keyframe_period_ms,
-            )
-        self._closed[bucket.index] = groups
-        self.stats.groups += len(groups)
-        return list(groups.values())
+        self._closed.setdefault(bucket.index, {})
+        return [self._close_group(bucket, sig, reason, wm) for sig in sorted(bucket.views)]
+
+    def _ready(self, bucket: _Bucket, sig: int, wm: int) -> str | None:
+        """Why the group (bucket.index, sig) can close now, or None while it must wait."""
+        if not self._expected:
+            return None  # the node set has not settled: the watermark decides
+        waiting = (self.contributors(bucket.index, sig) | set(bucket.views[sig])) - bucket.reported
+        if not waiting:
+            return "complete"
+        if all(self.expected_arrival_ms(n, bucket.index) <= wm for n in waiting):
+            return "schedule"
+        return None
 
     def advance(self, now_ms: int) -> list[ViewGroup]:
-        """Close every index whose deadline the watermark passed; forget old closed ones."""
+        """Close the groups the schedule or the watermark allows; forget old closed ones."""
         self.watermark_ms = max(self.watermark_ms, now_ms)
         wm = self.watermark_ms
         out: list[ViewGroup] = []
-        for index in sorted(i for i, b in self._open.items() if b.deadline_ms <= wm):
-            out.extend(self._close(self._open[index], "watermark", wm))
+        for index in sorted(self._open):
+            bucket = self._open[index]
+            if bucket.deadline_ms <= wm:
+                out.extend(self._close(bucket, "watermark", wm))
+                continue
+            for sig in sorted(bucket.views):
+                reason = self._ready(bucket, sig, wm)
+                if reason is not None:
+                    out.append(self._close_group(bucket, sig, reason, wm))
         horizon = wm - self.config.retention_ms
         stale = [i for i in self._closed if i * self.config.keyframe_period_ms < horizon]
         for i in stale:
             del self._closed[i]
+        oldest = horizon // self.config.keyframe_period_ms
+        for sig in list(self._last_view):
+            per_node = self._last_view[sig]
+            for n in [n for n, i in per_node.items() if i < oldest]:
+                del per_node[n]
+            if not per_node:
+                del self._last_view[sig]
         return out
 
     def flush(self) -> list[ViewGroup]:

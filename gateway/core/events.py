@@ -68,7 +68,7 @@ class ViewGroup:
     late: bool
     revision: int
     closed_at: float
-    reason: str  # "complete", "watermark", "late" or "flush"
+    reason: str  # "complete", "schedule", "watermark", "late" or "flush" (clustering.py)
 
     @property
     def nodes(self) -> tuple[int, ...]:

@@ -16,8 +16,17 @@ def view(node: int, index: int, claimed_ms: int, sig: int = 1) -> View:
     return View(node, sig, index, 0, t, t, 0.001, False, (b,), t)
 
 
-def test_index_closes_when_every_expected_node_reported() -> None:
+def _history(c: Clusterer, nodes: dict[int, int], sig: int = 1) -> None:
+    """Each node saw `sig` at index 16 and 17 and reported period 8 `nodes[n]` ms after its end
+    (those groups close as the history is fed)."""
+    c.set_expected(frozenset(nodes))
+    for n, offset in nodes.items():
+        c.add(n, [view(n, 16, 8_002, sig), view(n, 17, 8_502, sig)], [16, 17], 9_000 + offset)
+
+
+def test_group_closes_when_every_node_that_saw_the_robot_reported() -> None:
     c = Clusterer()
+    _history(c, {1: 100, 2: 200})
     c.set_expected(frozenset({1, 2}))
     assert c.add(1, [view(1, 20, 10_003)], [20, 21], 11_100) == []
     (g,) = c.add(2, [view(2, 20, 10_011)], [20, 21], 11_200)
@@ -25,13 +34,52 @@ def test_index_closes_when_every_expected_node_reported() -> None:
     assert g.t_u_ms == 8.0
 
 
-def test_watermark_closes_an_index_missing_a_node() -> None:
+def test_a_node_that_has_not_seen_the_robot_is_not_waited_for() -> None:
+    c = Clusterer()
+    _history(c, {1: 100, 2: 200})
+    _history(c, {3: 300}, sig=2)  # node 3 sees another robot only
+    c.set_expected(frozenset({1, 2, 3}))
+    before = c.stats.closed_complete
+    c.add(1, [view(1, 20, 10_003)], [20, 21], 11_100)
+    (g,) = c.add(2, [view(2, 20, 10_011)], [20, 21], 11_200)
+    assert (g.nodes, g.reason) == ((1, 2), "complete")
+    assert c.stats.closed_complete == before + 1
+
+
+def test_a_lost_report_is_given_up_after_its_slot_not_at_the_watermark() -> None:
+    # Node 2 reports 200 ms after each period ends; with the 150 ms margin its report for
+    # period 10 (indices 20, 21) is given up at 11_350, not at the watermark's 12_500.
+    c = Clusterer(ClusterConfig(arrival_margin_ms=150))
+    _history(c, {1: 100, 2: 200})
+    c.set_expected(frozenset({1, 2}))
+    c.add(1, [view(1, 20, 10_003)], [20, 21], 11_100)
+    assert c.advance(11_349) == []
+    (g,) = c.advance(11_350)
+    assert (g.nodes, g.reason) == ((1,), "schedule")
+    assert c.expected_arrival_ms(2, 20) == 11_350
+    # the report, when it does come, revises the group
+    (late,) = c.add(2, [view(2, 20, 10_011)], [20, 21], 11_600)
+    assert (late.nodes, late.revision, late.reason) == ((1, 2), 1, "late")
+
+
+def test_watermark_closes_a_group_missing_a_node_with_no_arrival_history() -> None:
     c = Clusterer(ClusterConfig(allowed_delay_ms=500))
+    c.add(2, [view(2, 17, 8_502)], [], 9_200)  # seen, but no report period: no arrival yet
     c.set_expected(frozenset({1, 2}))
     c.add(1, [view(1, 20, 10_003)], [20, 21], 11_100)
     assert c.advance(12_499) == []
     (g,) = c.advance(12_500)  # end of the next report period + 500 ms
     assert (g.nodes, g.reason) == ((1,), "watermark")
+
+
+def test_until_the_node_set_settles_only_the_watermark_closes() -> None:
+    c = Clusterer(ClusterConfig(allowed_delay_ms=500))
+    _history(c, {1: 100})
+    c.set_expected(frozenset())  # what the pipeline says before the node set settles
+    c.add(1, [view(1, 20, 10_003)], [20, 21], 11_100)
+    assert c.advance(12_499) == []
+    (g,) = c.advance(12_500)
+    assert g.reason == "watermark"
 
 
 def test_late_key_frame_revises_the_closed_group_and_duplicates_are_dropped() -> None:
