@@ -1,71 +1,16 @@
-"""The wire: XBee API frames and the application messages (sans-IO, standard library only)."""
+"""The wire: XBee API frames and the application messages (sans-IO, standard library only).
 
-from protocol.xbee import (
-    BROADCAST64,
-    COORDINATOR64,
-    UNKNOWN16,
-    AtCommand,
-    AtCommandQueue,
-    AtCommandResponse,
-    AtStatus,
-    DecoderStats,
-    DeliveryStatus,
-    DiscoveryStatus,
-    ExplicitAddressingCommand,
-    ExplicitRxIndicator,
-    Frame,
-    FrameDecoder,
-    FrameError,
-    ModemStatus,
-    ModemStatusCode,
-    NodeIdentification,
-    ReceiveOptions,
-    ReceivePacket,
-    RemoteAtCommand,
-    RemoteAtResponse,
-    TransmitOptions,
-    TransmitRequest,
-    TransmitStatus,
-    UnknownFrame,
-    checksum,
-    encode_frame,
-    escape,
-    next_frame_id,
-    parse_frame_data,
-    unescape,
-)
+- `protocol.layout`: every protocol fact, declared once (message byte layouts with field
+  ranges, type codes, flag bits, XBee addresses and baud codes, node-behaviour constants).
+- `protocol.messages`: the application messages (typed classes, `encode`, `decode`).
+- `protocol.xbee`: XBee API frames (declarations, codec, streaming decoder).
+- `protocol.pixy`: the PIXY cameras' SPI protocols (what the firmware reads).
+- `protocol.gen_header`: writes the firmware's C header from `protocol.layout`.
 
-__all__ = [
-    "BROADCAST64",
-    "COORDINATOR64",
-    "UNKNOWN16",
-    "AtCommand",
-    "AtCommandQueue",
-    "AtCommandResponse",
-    "AtStatus",
-    "DecoderStats",
-    "DeliveryStatus",
-    "DiscoveryStatus",
-    "ExplicitAddressingCommand",
-    "ExplicitRxIndicator",
-    "Frame",
-    "FrameDecoder",
-    "FrameError",
-    "ModemStatus",
-    "ModemStatusCode",
-    "NodeIdentification",
-    "ReceiveOptions",
-    "ReceivePacket",
-    "RemoteAtCommand",
-    "RemoteAtResponse",
-    "TransmitOptions",
-    "TransmitRequest",
-    "TransmitStatus",
-    "UnknownFrame",
-    "checksum",
-    "encode_frame",
-    "escape",
-    "next_frame_id",
-    "parse_frame_data",
-    "unescape",
-]
+The package itself re-exports `protocol.xbee`'s names.
+"""
+
+from protocol import xbee
+from protocol.xbee import *  # noqa: F403
+
+__all__ = xbee.__all__

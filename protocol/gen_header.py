@@ -3,8 +3,10 @@
     python -m protocol.gen_header            # rewrite firmware/arduino/src/wmsn_protocol.h
     python -m protocol.gen_header --check    # exit 1 when the committed header is stale
 
-The header holds sizes, byte offsets, type codes, flag bits and the node-behaviour
-constants; the firmware includes it and never restates the layout.
+The header holds every integer constant of `protocol.layout` (sizes, type codes, flag bits,
+XBee addresses, the node-behaviour constants), each layout's byte offsets and the packed
+block word's shifts; the firmware includes it and never restates them. There is no list of
+names here: a constant added to layout.py reaches the header on the next run.
 """
 
 from __future__ import annotations
@@ -19,59 +21,20 @@ HEADER_PATH = (
     Path(__file__).resolve().parent.parent / "firmware" / "arduino" / "src" / "wmsn_protocol.h"
 )
 
-_CONSTANTS = (
-    "MSG_DETECTION_REPORT",
-    "MSG_SYNC_BEACON",
-    "MSG_RANGING_REPORT",
-    "MSG_VISION_REPORT",
-    "MSG_NODE_STATUS",
-    "VERSION",
-    "CRC_SIZE",
-    "MAX_RF_PAYLOAD",
-    "BLOCKS_PER_KEYFRAME",
-    "KEYFRAMES_PER_REPORT",
-    "BLOCK_SIZE",
-    "DETECTION_REPORT_SIZE",
-    "DETECTION_BLOCKS_OFFSET",
-    "DR_FLAG_PIXY_OK",
-    "DR_FLAG_SYNCED",
-    "DR_FLAG_FINE",
-    "DR_FLAG_KF0_VALID",
-    "DR_FLAG_KF1_VALID",
-    "DR_FLAG_KF0_INTERP",
-    "DR_FLAG_KF1_INTERP",
-    "DR_FLAG_FIRST",
-    "SYNC_BEACON_SIZE",
-    "SB_FLAG_FINE",
-    "SB_FLAG_LATENCY",
-    "SB_NODE_BROADCAST",
-    "SB_SLOT_DERIVE",
-    "RANGING_MAX_ENTRIES",
-    "VISION_MAX_ENTRIES",
-    "VR_FLAG_COMPASS",
-    "ANGLE_SCALE",
-    "NODE_STATUS_SIZE",
-    "PIXY_NONE",
-    "PIXY_CMUCAM5",
-    "PIXY_PIXY2",
-    "DEFAULT_KEYFRAME_PERIOD_MS",
-    "DEFAULT_REPORT_PERIOD_MS",
-    "DEFAULT_SYNC_PERIOD_MS",
-    "DEFAULT_SLOT_LENGTH_MS",
-    "SKEW_PAIRS",
-    "SKEW_LIMIT_PPM",
-    "SYNC_LOST_BEACONS",
-    "PIXY_FRAME_PERIOD_MS",
-    "SAMPLE_TOLERANCE_MS",
-    "INTERP_MAX_GAP_MS",
-    "STATUS_PERIOD_MS",
-    "MARKER_SIGNATURE",
-    "MARKER_DIAMETER_MM",
-    "MARKERS_PER_FRAME",
-    "VISION_PERIOD_MS",
-    "VISION_MAX_AGE_MS",
-    "DEFAULT_FOCAL_DPX",
-)
+
+def constants() -> list[tuple[str, int]]:
+    """Every public integer constant of `protocol.layout`, in the order it defines them."""
+    return [
+        (name, value)
+        for name, value in vars(L).items()
+        if name.isupper() and not name.startswith("_") and type(value) is int
+    ]
+
+
+def _c_literal(value: int) -> str:
+    if value > 0xFFFFFFFF:
+        return f"{value}ULL"
+    return f"{value}UL" if value > 0x7FFF else str(value)
 
 
 def render() -> str:
@@ -83,17 +46,17 @@ def render() -> str:
         "#define WMSN_PROTOCOL_H",
         "",
     ]
-    for name in _CONSTANTS:
-        value = getattr(L, name)
-        suffix = "UL" if value > 0x7FFF else ""
-        lines.append(f"#define WMSN_{name} {value}{suffix}")
+    for name, value in constants():
+        lines.append(f"#define WMSN_{name} {_c_literal(value)}")
     lines.append("")
     for lay in L.ALL_LAYOUTS:
         lines.append(f"/* {lay.name}: {lay.size} bytes */")
         for field in lay.fields:
             off = lay.offsets()[field.name]
+            lo, hi = field.range
             lines.append(
-                f"#define {lay.c_prefix}_OFF_{field.name.upper()} {off}  /* {field.code}: {field.doc} */"
+                f"#define {lay.c_prefix}_OFF_{field.name.upper()} {off}"
+                f"  /* {field.code} {lo}..{hi}: {field.doc} */"
             )
         lines.append(f"#define {lay.c_prefix}_LAYOUT_SIZE {lay.size}")
         lines.append("")
@@ -101,10 +64,10 @@ def render() -> str:
         "/* Packed block geometry word, 48 bits, most significant first: shift and width. */"
     )
     shift = 48
-    for name, width in L.BLOCK_BITS:
-        shift -= width
-        lines.append(f"#define WMSN_BLOCK_{name.upper()}_SHIFT {shift}")
-        lines.append(f"#define WMSN_BLOCK_{name.upper()}_BITS {width}")
+    for bits in L.BLOCK_BITS:
+        shift -= bits.bits
+        lines.append(f"#define WMSN_BLOCK_{bits.name.upper()}_SHIFT {shift}")
+        lines.append(f"#define WMSN_BLOCK_{bits.name.upper()}_BITS {bits.bits}")
     lines += ["", "#endif /* WMSN_PROTOCOL_H */", ""]
     return "\n".join(lines)
 

@@ -20,15 +20,29 @@ _SIZES = {"B": 1, "b": 1, "H": 2, "h": 2, "I": 4, "i": 4}
 
 @dataclass(frozen=True, slots=True)
 class FieldSpec:
-    """One fixed-width field: `name`, struct code, and a one-line meaning for SPEC.md."""
+    """One fixed-width field: `name`, struct code, a one-line meaning for SPEC.md, and the
+    range of values a message may carry (`lo`, `hi`; by default all the code can hold)."""
 
     name: str
     code: str
     doc: str
+    lo: int | None = None
+    hi: int | None = None
 
     @property
     def size(self) -> int:
         return _SIZES[self.code]
+
+    @property
+    def range(self) -> tuple[int, int]:
+        """(lowest, highest) allowed value."""
+        bits = 8 * self.size
+        full = (
+            (-(1 << (bits - 1)), (1 << (bits - 1)) - 1)
+            if self.code.islower()
+            else (0, (1 << bits) - 1)
+        )
+        return (full[0] if self.lo is None else self.lo, full[1] if self.hi is None else self.hi)
 
 
 @dataclass(frozen=True, slots=True)
@@ -58,9 +72,56 @@ class Layout:
     def struct(self) -> struct.Struct:
         return struct.Struct(self.fmt)
 
+    def field(self, name: str) -> FieldSpec:
+        """The field called `name` (KeyError if there is none)."""
+        for f in self.fields:
+            if f.name == name:
+                return f
+        raise KeyError(f"{self.name} has no field {name!r}")
 
-def _f(name: str, code: str, doc: str) -> FieldSpec:
-    return FieldSpec(name, code, doc)
+
+@dataclass(frozen=True, slots=True)
+class BitField:
+    """One field of a packed word: `name`, width in bits, two's complement or not, meaning."""
+
+    name: str
+    bits: int
+    signed: bool
+    doc: str
+
+    @property
+    def range(self) -> tuple[int, int]:
+        if self.signed:
+            return (-(1 << (self.bits - 1)), (1 << (self.bits - 1)) - 1)
+        return (0, (1 << self.bits) - 1)
+
+
+def _f(name: str, code: str, doc: str, lo: int | None = None, hi: int | None = None) -> FieldSpec:
+    return FieldSpec(name, code, doc, lo, hi)
+
+
+# --- XBee facts (Digi XBee Zigbee user guide) -------------------------------------------
+BROADCAST64 = 0x000000000000FFFF  # 64-bit destination: every node of the PAN
+COORDINATOR64 = 0x0000000000000000  # 64-bit destination: the coordinator
+UNKNOWN16 = 0xFFFE  # 16-bit destination: not known, the radio discovers it
+# ATBD parameter -> baud (Digi's table); larger BD values are the baud itself
+BAUD_RATES = {
+    0: 1200,
+    1: 2400,
+    2: 4800,
+    3: 9600,
+    4: 19200,
+    5: 38400,
+    6: 57600,
+    7: 115200,
+    8: 230400,
+}
+BAUD_CODES = {baud: code for code, baud in BAUD_RATES.items()}  # baud -> ATBD parameter
+
+
+def baud_from_bd(bd: int) -> int:
+    """The baud an ATBD parameter value stands for (codes 0..8, else the baud itself)."""
+    return BAUD_RATES.get(bd, bd)
 
 
 # --- message type codes (byte 0 of every payload) -------------------------------------
@@ -87,7 +148,7 @@ DETECTION_HEADER = Layout(
     (
         _f("type", "B", "message type, 0x01"),
         _f("version", "B", "layout version, 1"),
-        _f("node_id", "B", "sender's node id, 1..254"),
+        _f("node_id", "B", "sender's node id, 1..254", 1, 254),
         _f("flags", "B", "status flags (DR_FLAG_*)"),
         _f("seq", "H", "report sequence number, +1 per report, wraps"),
         _f("beacon_seq", "H", "sequence number of the sync beacon in effect"),
@@ -95,7 +156,13 @@ DETECTION_HEADER = Layout(
         _f("skew_ppm", "h", "rate correction the node applies (fine mode), ppm; 0 in coarse mode"),
         _f("kf0_time_ms", "I", "key frame 0 timestamp, gateway time (ms), as the node claims it"),
         _f("kf1_delta_ms", "H", "key frame 1 timestamp minus key frame 0 timestamp (ms)"),
-        _f("counts", "B", "blocks in key frame 0 (high nibble) and 1 (low nibble), 0..3 each"),
+        _f(
+            "counts",
+            "B",
+            "blocks in key frame 0 (high nibble) and 1 (low nibble), 0..3 each",
+            0,
+            0x33,
+        ),
         _f(
             "dropped",
             "B",
@@ -107,7 +174,7 @@ BLOCK = Layout(
     "PIXY block",
     "WMSN_BLOCK",
     (
-        _f("signature", "H", "PIXY signature 1..7, or an octal colour code (> 7)"),
+        _f("signature", "H", "PIXY signature 1..7, or an octal colour code (> 7)", 1),
         _f("packed_hi", "H", "bits 47..32 of the packed geometry word (see SPEC.md)"),
         _f("packed_lo", "I", "bits 31..0 of the packed geometry word"),
     ),
@@ -117,9 +184,18 @@ DETECTION_REPORT_SIZE = (
 )
 DETECTION_BLOCKS_OFFSET = DETECTION_HEADER.size
 
+DROPPED = BitField("dropped", 4, False, "blocks seen but not sent, saturating (one nibble)")
+DROPPED_MAX = (1 << DROPPED.bits) - 1
+
 # Packed geometry word of a block: 48 bits, most significant first.
-#   x:9 | y:8 | width:9 | height:8 | angle:10 (two's complement, degrees) | reserved:4
-BLOCK_BITS = (("x", 9), ("y", 8), ("width", 9), ("height", 8), ("angle", 10), ("reserved", 4))
+BLOCK_BITS = (
+    BitField("x", 9, False, "block centre, PIXY pixels"),
+    BitField("y", 8, False, "block centre, PIXY pixels"),
+    BitField("width", 9, False, "pixels"),
+    BitField("height", 8, False, "pixels"),
+    BitField("angle", 10, True, "colour-code angle, degrees; 0 for plain signatures"),
+    BitField("reserved", 4, False, "zero"),
+)
 
 DR_FLAG_PIXY_OK = 0x01  # the camera answered within the last key-frame period
 DR_FLAG_SYNCED = 0x02  # a beacon was applied within the last SYNC_LOST_BEACONS sync periods
@@ -137,15 +213,15 @@ SYNC_BEACON = Layout(
     (
         _f("type", "B", "message type, 0x02"),
         _f("version", "B", "layout version, 1"),
-        _f("node_id", "B", "addressee, or 0xFF for every node"),
+        _f("node_id", "B", "addressee, or 0xFF for every node", 1, 255),
         _f("flags", "B", "SB_FLAG_*"),
         _f("beacon_seq", "H", "beacon sequence number, +1 per beacon round, wraps"),
         _f("gateway_time_ms", "I", "gateway time when the gateway wrote the frame (ms)"),
-        _f("keyframe_period_ms", "H", "key-frame period, 500 by default"),
-        _f("report_period_ms", "H", "report period, 1000 by default"),
+        _f("keyframe_period_ms", "H", "key-frame period, 500 by default", 1),
+        _f("report_period_ms", "H", "report period, 1000 by default", 1),
         _f("slot_offset_ms", "H", "start of this node's slot in the report period; 0xFFFF: derive"),
-        _f("slot_length_ms", "H", "length of one slot"),
-        _f("sync_period_ms", "H", "interval between beacons, 5000 by default"),
+        _f("slot_length_ms", "H", "length of one slot", 1),
+        _f("sync_period_ms", "H", "interval between beacons, 5000 by default", 1),
         _f("latency_us", "H", "gateway's estimate of the beacon's one-way latency (us)"),
     ),
 )
@@ -155,6 +231,17 @@ SB_FLAG_LATENCY = 0x02  # latency_us is valid; fine-mode nodes add it to gateway
 SB_NODE_BROADCAST = 0xFF
 SB_SLOT_DERIVE = 0xFFFF
 
+
+def slot_for(node_id: int, slot_offset_ms: int, slot_length_ms: int, report_period_ms: int) -> int:
+    """The slot offset (ms) a node uses under a beacon (SPEC.md section 4): the beacon's
+    `slot_offset_ms`, or when that is SB_SLOT_DERIVE
+    `((node_id - 1) mod floor(report_period / slot_length)) * slot_length`."""
+    if slot_offset_ms != SB_SLOT_DERIVE:
+        return slot_offset_ms
+    slots = max(1, report_period_ms // slot_length_ms)
+    return ((node_id - 1) % slots) * slot_length_ms
+
+
 # --- RangingReport: node -> gateway, variable ------------------------------------------
 RANGING_HEADER = Layout(
     "RangingReport header",
@@ -162,7 +249,7 @@ RANGING_HEADER = Layout(
     (
         _f("type", "B", "message type, 0x03"),
         _f("version", "B", "layout version, 1"),
-        _f("node_id", "B", "the measuring node"),
+        _f("node_id", "B", "the measuring node", 1, 254),
         _f("part", "B", "part index (high nibble) and part count (low nibble)"),
         _f("seq", "H", "measurement round; all parts of one round share it"),
         _f("count", "B", "number of entries that follow"),
@@ -172,24 +259,32 @@ RANGING_ENTRY = Layout(
     "RangingReport entry",
     "WMSN_RR_ENTRY",
     (
-        _f("neighbour", "B", "neighbour's node id"),
+        _f("neighbour", "B", "neighbour's node id", 1, 254),
         _f("distance_mm", "H", "TDoA distance (mm)"),
     ),
 )
 RANGING_MAX_ENTRIES = (MAX_RF_PAYLOAD - RANGING_HEADER.size - CRC_SIZE) // RANGING_ENTRY.size
 
 # --- VisionReport: node -> gateway, variable -------------------------------------------
+ANGLE_SCALE = 10_000  # wire units per radian for bearings and headings
+ANGLE_MAX = 31416  # |bearing|, |compass| at most pi in wire units
 VISION_HEADER = Layout(
     "VisionReport header",
     "WMSN_VR",
     (
         _f("type", "B", "message type, 0x04"),
         _f("version", "B", "layout version, 1"),
-        _f("node_id", "B", "the observing node"),
+        _f("node_id", "B", "the observing node", 1, 254),
         _f("part", "B", "part index (high nibble) and part count (low nibble)"),
         _f("seq", "H", "observation round; all parts of one round share it"),
         _f("flags", "B", "VR_FLAG_*"),
-        _f("compass", "h", "compass heading, 1e-4 rad, valid when VR_FLAG_COMPASS"),
+        _f(
+            "compass",
+            "h",
+            "compass heading, 1e-4 rad, valid when VR_FLAG_COMPASS",
+            -ANGLE_MAX,
+            ANGLE_MAX,
+        ),
         _f("count", "B", "number of entries that follow"),
     ),
 )
@@ -198,12 +293,17 @@ VISION_ENTRY = Layout(
     "WMSN_VR_ENTRY",
     (
         _f("range_mm", "H", "range to the unidentified neighbour (mm)"),
-        _f("bearing", "h", "bearing in the node's own frame, 1e-4 rad, counter-clockwise"),
+        _f(
+            "bearing",
+            "h",
+            "bearing in the node's own frame, 1e-4 rad, counter-clockwise",
+            -ANGLE_MAX,
+            ANGLE_MAX,
+        ),
     ),
 )
 VISION_MAX_ENTRIES = (MAX_RF_PAYLOAD - VISION_HEADER.size - CRC_SIZE) // VISION_ENTRY.size
 VR_FLAG_COMPASS = 0x01
-ANGLE_SCALE = 10_000  # wire units per radian for bearings and headings
 
 # --- NodeStatus: node -> gateway, 28 bytes ---------------------------------------------
 NODE_STATUS = Layout(
@@ -212,7 +312,7 @@ NODE_STATUS = Layout(
     (
         _f("type", "B", "message type, 0x05"),
         _f("version", "B", "layout version, 1"),
-        _f("node_id", "B", "sender's node id"),
+        _f("node_id", "B", "sender's node id", 1, 254),
         _f("flags", "B", "same bits as DetectionReport flags"),
         _f("seq", "H", "status sequence number"),
         _f("fw_major", "B", "firmware version, major"),
@@ -254,17 +354,14 @@ MARKERS_PER_FRAME = 4  # marker blocks the node keeps per PIXY frame (the larges
 VISION_PERIOD_MS = 10_000  # a VisionReport at most this often, when markers were seen
 VISION_MAX_AGE_MS = 1_000  # markers older than this are not reported
 DEFAULT_FOCAL_DPX = 2085  # focal length in 0.1 px: the CMUcam5 lens, 75 degrees over 320 px
+BOOT_STATUS_DELAY_MS = 1000  # the boot NodeStatus waits for "joined" at most this long
+EMPTY_AFTER_MS = PIXY_FRAME_PERIOD_MS + 2  # no frame by K + this: the key frame saw nothing
+RESYNC_LIMIT_MS = 50  # fine mode: |G - T(l)| above this forgets the pairs (SPEC.md 5.2 step 2)
+EPOCH_JUMP_BACK_MS = 50  # a beacon moving T back by more restarts the schedule (SPEC.md 5.3)
+EPOCH_JUMP_FORWARD_REPORTS = 2  # ... or forward by more than this many report periods
 
-ALL_LAYOUTS = (
-    DETECTION_HEADER,
-    BLOCK,
-    SYNC_BEACON,
-    RANGING_HEADER,
-    RANGING_ENTRY,
-    VISION_HEADER,
-    VISION_ENTRY,
-    NODE_STATUS,
-)
+# Every layout above, in the order they are declared (the header and SPEC tests use it).
+ALL_LAYOUTS = tuple(v for v in tuple(globals().values()) if isinstance(v, Layout))
 
 assert DETECTION_REPORT_SIZE == 72, DETECTION_REPORT_SIZE
 assert DETECTION_REPORT_SIZE <= MAX_RF_PAYLOAD

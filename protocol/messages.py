@@ -1,20 +1,36 @@
 """Application messages carried in the RF data of XBee frames.
 
 `encode(message) -> bytes` and `decode(payload) -> message` are exact inverses for every
-message that validates. Byte layouts come from `protocol.layout` and are documented in
-SPEC.md; every message starts with a type byte and a version byte and ends with a
-CRC-16/CCITT-FALSE over all bytes before it.
+message that validates. Byte layouts are declared once in `protocol.layout` (each field with
+its struct code, range and meaning) and documented in SPEC.md; every message starts with a
+type byte and a version byte and ends with a CRC-16/CCITT-FALSE over all bytes before it.
 
-`decode` raises `DecodeError` for malformed input (wrong length, bad CRC, a field out of
-range); its message names the field and the byte offset. A payload of a type this
-gateway does not know, or of a newer version, decodes to `UnknownMessage`, which keeps
-its bytes, so a newer node never makes an older gateway fail.
+The classes here are frozen, slotted dataclasses whose constructors check every field
+against the range its layout declares (`@checked`): a field out of range, or a rule
+between fields broken, raises `FieldError` (a ValueError) naming the field.
+
+`decode` raises only `DecodeError` for malformed input (wrong length, bad CRC, a field out of
+range, a broken rule); it names the wire field and its byte offset. A payload of a type this
+gateway does not know, or of a newer version, decodes to `UnknownMessage`, which keeps its
+bytes, so a newer node never makes an older gateway fail.
+
+Adding a message type (four files besides tests and the generated header):
+1. `protocol/layout.py`: its type code `MSG_*`, its `Layout` (fields with code, range, doc)
+   and size constants; the C header (`python -m protocol.gen_header`) follows from them.
+2. here: the class (`@dataclass(frozen=True, slots=True)` over `@checked(L.ITS_LAYOUT)`), its
+   codec (`_Flat` when the class's fields are exactly the layout's, else an encode and a
+   decode function), one line in `_CODECS`, the `Message` union and `__all__`.
+3. `protocol/SPEC.md`: its byte table (tests/protocol/test_spec_tables.py checks it name by
+   name and offset by offset against the layout).
+4. the gateway code that consumes it (`gateway/core/pipeline.py`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from dataclasses import fields as _fields
+from operator import attrgetter
 from typing import Any, Final, TypeVar
 
 from protocol import layout as L
@@ -23,6 +39,7 @@ __all__ = [
     "Block",
     "DecodeError",
     "DetectionReport",
+    "FieldError",
     "KeyFrame",
     "Message",
     "NodeStatus",
@@ -32,6 +49,7 @@ __all__ = [
     "UnknownMessage",
     "VisionEntry",
     "VisionReport",
+    "checked",
     "crc16",
     "decode",
     "encode",
@@ -45,6 +63,17 @@ class DecodeError(ValueError):
         super().__init__(f"{message} (field {field!r} at offset {offset})")
         self.field = field
         self.offset = offset
+
+
+class FieldError(ValueError):
+    """A message field out of its declared range, or a rule between fields broken.
+
+    `field` names the class's field; `decode` turns it into a DecodeError at the wire field.
+    """
+
+    def __init__(self, field: str, message: str) -> None:
+        super().__init__(message)
+        self.field = field
 
 
 # --- CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, xorout 0, check 0x29B1
@@ -73,13 +102,79 @@ def _seal(body: bytes) -> bytes:
     return body + crc16(body).to_bytes(2, "big")
 
 
-def _check_range(name: str, value: int, lo: int, hi: int) -> None:
-    if not lo <= value <= hi:
-        raise ValueError(f"{name}={value} is outside {lo}..{hi}")
+# --- checks derived from the layouts --------------------------------------------------------
+_T = TypeVar("_T")
+_Source = L.Layout | L.BitField | tuple[L.BitField, ...]
+
+
+def checked(*sources: _Source, **aliases: str) -> Callable[[type[_T]], type[_T]]:
+    """Give a class (under ``@dataclass``) a ``__post_init__`` derived from its layouts.
+
+    Every field whose name (or ``aliases[name]``) a source declares is checked against that
+    declaration's range (the first source that declares it wins); a field that is None is
+    optional and not checked. Then the class's own ``_check(self)``, if it has one, checks the
+    rules between fields. Both raise FieldError naming the field.
+    """
+    ranges: dict[str, tuple[int, int]] = {}
+    for source in sources:
+        if isinstance(source, L.Layout):
+            items: tuple[L.FieldSpec | L.BitField, ...] = source.fields
+        elif isinstance(source, L.BitField):
+            items = (source,)
+        else:
+            items = source
+        for item in items:
+            ranges.setdefault(item.name, item.range)
+
+    def decorate(cls: type[_T]) -> type[_T]:
+        plan = tuple(
+            (name, *ranges[aliases.get(name, name)])
+            for name in cls.__annotations__
+            if aliases.get(name, name) in ranges
+        )
+        extra: Callable[[Any], None] | None = getattr(cls, "_check", None)
+
+        def __post_init__(self: object) -> None:
+            for name, lo, hi in plan:
+                value = getattr(self, name)
+                if value is not None and not lo <= value <= hi:
+                    raise FieldError(name, f"{name}={value} is outside {lo}..{hi}")
+            if extra is not None:
+                extra(self)
+
+        cls.__post_init__ = __post_init__  # type: ignore[attr-defined]
+        return cls
+
+    return decorate
+
+
+def _build(
+    cls: Callable[..., _T], locate: Callable[[str], tuple[str, int]], *args: Any, **kw: Any
+) -> _T:
+    """``cls(*args, **kw)`` for decode: a FieldError becomes a DecodeError at the wire field
+    ``locate(field)`` gives (name and byte offset)."""
+    try:
+        return cls(*args, **kw)
+    except FieldError as exc:
+        field, offset = locate(exc.field)
+        raise DecodeError(str(exc), field=field, offset=offset) from None
+
+
+def _at(lay: L.Layout, base: int = 0, **wire: str) -> Callable[[str], tuple[str, int]]:
+    """locate() for a class whose fields are named as in `lay` (or as `wire` maps them),
+    which starts at byte `base` of the payload."""
+    offsets = lay.offsets()
+
+    def locate(field: str) -> tuple[str, int]:
+        name = wire.get(field, field)
+        return name, base + offsets[name]
+
+    return locate
 
 
 # --- DetectionReport ------------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
+@checked(L.BLOCK, L.BLOCK_BITS)
 class Block:
     """One PIXY detection: signature and bounding box in camera pixels (CMUcam5: x 0..319,
     y 0..199; Pixy2: x 0..315, y 0..207; the wire allows up to 511 and 255)."""
@@ -91,20 +186,13 @@ class Block:
     height: int
     angle: int = 0  # degrees, colour-code blocks only
 
-    def __post_init__(self) -> None:
-        _check_range("signature", self.signature, 1, 0xFFFF)
-        _check_range("x", self.x, 0, 511)
-        _check_range("y", self.y, 0, 255)
-        _check_range("width", self.width, 0, 511)
-        _check_range("height", self.height, 0, 255)
-        _check_range("angle", self.angle, -512, 511)
-
     @property
     def is_color_code(self) -> bool:
         return self.signature > 7
 
 
 @dataclass(frozen=True, slots=True)
+@checked(L.DROPPED, L.DETECTION_HEADER, time_ms="kf0_time_ms")
 class KeyFrame:
     """The blocks a node saw at one key-frame instant, stamped in gateway time (ms)."""
 
@@ -112,16 +200,19 @@ class KeyFrame:
     blocks: tuple[Block, ...] = ()
     dropped: int = 0  # blocks seen but not sent (saturates at 15 on the wire)
 
-    def __post_init__(self) -> None:
-        _check_range("time_ms", self.time_ms, 0, 0xFFFFFFFF)
+    def _check(self) -> None:
         if len(self.blocks) > L.BLOCKS_PER_KEYFRAME:
-            raise ValueError(
-                f"a key frame holds at most {L.BLOCKS_PER_KEYFRAME} blocks, got {len(self.blocks)}"
+            raise FieldError(
+                "blocks",
+                f"a key frame holds at most {L.BLOCKS_PER_KEYFRAME} blocks, got {len(self.blocks)}",
             )
-        _check_range("dropped", self.dropped, 0, 15)
+
+
+_U32: Final = 1 << 32
 
 
 @dataclass(frozen=True, slots=True)
+@checked(L.DETECTION_HEADER)
 class DetectionReport:
     """Two key frames from one node, 72 bytes on the wire (SPEC.md section 3)."""
 
@@ -135,22 +226,20 @@ class DetectionReport:
 
     message_type = L.MSG_DETECTION_REPORT
 
-    def __post_init__(self) -> None:
-        _check_range("node_id", self.node_id, 1, 254)
-        _check_range("seq", self.seq, 0, 0xFFFF)
-        _check_range("beacon_seq", self.beacon_seq, 0, 0xFFFF)
-        _check_range("beacon_local_ms", self.beacon_local_ms, 0, 0xFFFFFFFF)
-        _check_range("flags", self.flags, 0, 0xFF)
-        _check_range("skew_ppm", self.skew_ppm, -0x8000, 0x7FFF)
+    def _check(self) -> None:
         if len(self.key_frames) != L.KEYFRAMES_PER_REPORT:
-            raise ValueError(f"a report holds exactly 2 key frames, got {len(self.key_frames)}")
-        delta = self.key_frames[1].time_ms - self.key_frames[0].time_ms
-        if (
-            self.flags & L.DR_FLAG_KF1_VALID
-            and self.flags & L.DR_FLAG_KF0_VALID
-            and not 0 <= delta <= 0xFFFF
-        ):
-            raise ValueError(f"key frame 1 must follow key frame 0 by 0..65535 ms, got {delta}")
+            raise FieldError(
+                "key_frames", f"a report holds exactly 2 key frames, got {len(self.key_frames)}"
+            )
+        both = L.DR_FLAG_KF0_VALID | L.DR_FLAG_KF1_VALID
+        # Gateway time wraps at 2**32 (SPEC.md, conventions): the delta is taken modulo 2**32.
+        delta = (self.key_frames[1].time_ms - self.key_frames[0].time_ms) % _U32
+        if self.flags & both == both and delta > 0xFFFF:
+            raise FieldError(
+                "key_frames",
+                "key frame 1 must follow key frame 0 by 0..65535 ms (modulo 2**32), got "
+                f"{self.key_frames[0].time_ms} and {self.key_frames[1].time_ms}",
+            )
 
     @property
     def valid_key_frames(self) -> tuple[KeyFrame, ...]:
@@ -164,13 +253,27 @@ class DetectionReport:
 
 
 _DR_HEADER: Final = L.DETECTION_HEADER.struct()
+_DR_OFFSETS: Final = L.DETECTION_HEADER.offsets()
 _BLOCK: Final = L.BLOCK.struct()
 _BLOCKS_OFF: Final = L.DETECTION_BLOCKS_OFFSET
 _EMPTY_BLOCK: Final = bytes(L.BLOCK_SIZE)
+_BIT_SHIFTS: Final = {
+    f.name: 48 - sum(g.bits for g in L.BLOCK_BITS[: i + 1]) for i, f in enumerate(L.BLOCK_BITS)
+}
+_SX, _SY, _SW, _SH, _SA = (_BIT_SHIFTS[n] for n in ("x", "y", "width", "height", "angle"))
+_ANGLE_BITS: Final = next(f.bits for f in L.BLOCK_BITS if f.name == "angle")
+_ANGLE_MASK: Final = (1 << _ANGLE_BITS) - 1
+_RESERVED_MASK: Final = (1 << _SA) - 1
 
 
 def _pack_block(b: Block) -> bytes:
-    word = (b.x << 39) | (b.y << 31) | (b.width << 22) | (b.height << 14) | ((b.angle & 0x3FF) << 4)
+    word = (
+        (b.x << _SX)
+        | (b.y << _SY)
+        | (b.width << _SW)
+        | (b.height << _SH)
+        | ((b.angle & _ANGLE_MASK) << _SA)
+    )
     return _BLOCK.pack(b.signature, word >> 32, word & 0xFFFFFFFF)
 
 
@@ -181,19 +284,19 @@ def _unpack_block(buf: bytes, off: int) -> Block:
             "block signature is 0 in a used block slot", field="signature", offset=off
         )
     word = (hi << 32) | lo
-    angle = (word >> 4) & 0x3FF
-    if angle >= 0x200:
-        angle -= 0x400
-    if word & 0xF:
+    angle = (word >> _SA) & _ANGLE_MASK
+    if angle >= 1 << (_ANGLE_BITS - 1):
+        angle -= 1 << _ANGLE_BITS
+    if word & _RESERVED_MASK:
         raise DecodeError(
             "reserved bits of a block are not zero", field="reserved", offset=off + L.BLOCK_SIZE - 1
         )
     return Block(
         sig,
-        (word >> 39) & 0x1FF,
-        (word >> 31) & 0xFF,
-        (word >> 22) & 0x1FF,
-        (word >> 14) & 0xFF,
+        (word >> _SX) & 0x1FF,
+        (word >> _SY) & 0xFF,
+        (word >> _SW) & 0x1FF,
+        (word >> _SH) & 0xFF,
         angle,
     )
 
@@ -222,23 +325,28 @@ def _encode_detection(m: DetectionReport) -> bytes:
     return _seal(b"".join(parts))
 
 
+# Where a KeyFrame's fields are on the wire, for key frame 0 and key frame 1.
+_KF_WIRE: Final = (
+    _at(L.DETECTION_HEADER, time_ms="kf0_time_ms", blocks="counts"),
+    _at(L.DETECTION_HEADER, time_ms="kf1_delta_ms", blocks="counts"),
+)
+_DR_WIRE: Final = _at(L.DETECTION_HEADER, key_frames="kf1_delta_ms")
+
+
 def _decode_detection(p: bytes) -> DetectionReport:
     _expect_size(p, L.DETECTION_REPORT_SIZE, "DetectionReport")
     (_, _, node_id, flags, seq, beacon_seq, beacon_local, skew, t0, delta, counts, dropped) = (
         _DR_HEADER.unpack_from(p, 0)
     )
-    if node_id in (0, 255):
-        raise DecodeError(f"node id {node_id} is reserved", field="node_id", offset=2)
-    offs = L.DETECTION_HEADER.offsets()
     frames = []
     for k, (n, d, t) in enumerate(
-        ((counts >> 4, dropped >> 4, t0), (counts & 0xF, dropped & 0xF, (t0 + delta) & 0xFFFFFFFF))
+        ((counts >> 4, dropped >> 4, t0), (counts & 0xF, dropped & 0xF, (t0 + delta) % _U32))
     ):
         if n > L.BLOCKS_PER_KEYFRAME:
             raise DecodeError(
                 f"key frame {k} claims {n} blocks, at most {L.BLOCKS_PER_KEYFRAME} fit",
                 field="counts",
-                offset=offs["counts"],
+                offset=_DR_OFFSETS["counts"],
             )
         base = _BLOCKS_OFF + k * L.BLOCKS_PER_KEYFRAME * L.BLOCK_SIZE
         blocks = tuple(_unpack_block(p, base + i * L.BLOCK_SIZE) for i in range(n))
@@ -250,14 +358,23 @@ def _decode_detection(p: bytes) -> DetectionReport:
                     field="blocks",
                     offset=off,
                 )
-        frames.append(KeyFrame(t, blocks, d))
-    return DetectionReport(
-        node_id, seq, beacon_seq, beacon_local, flags, (frames[0], frames[1]), skew
+        frames.append(_build(KeyFrame, _KF_WIRE[k], t, blocks, d))
+    return _build(
+        DetectionReport,
+        _DR_WIRE,
+        node_id,
+        seq,
+        beacon_seq,
+        beacon_local,
+        flags,
+        (frames[0], frames[1]),
+        skew,
     )
 
 
 # --- SyncBeacon -------------------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
+@checked(L.SYNC_BEACON)
 class SyncBeacon:
     """Gateway time and the schedule, sent to each node every sync period (SPEC.md section 4)."""
 
@@ -274,72 +391,40 @@ class SyncBeacon:
 
     message_type = L.MSG_SYNC_BEACON
 
-    def __post_init__(self) -> None:
-        _check_range("beacon_seq", self.beacon_seq, 0, 0xFFFF)
-        _check_range("gateway_time_ms", self.gateway_time_ms, 0, 0xFFFFFFFF)
-        _check_range("node_id", self.node_id, 1, 255)
-        _check_range("flags", self.flags, 0, 0xFF)
-        _check_range("keyframe_period_ms", self.keyframe_period_ms, 1, 0xFFFF)
-        _check_range("report_period_ms", self.report_period_ms, 1, 0xFFFF)
+    def _check(self) -> None:
         if self.report_period_ms % self.keyframe_period_ms:
-            raise ValueError("report_period_ms must be a multiple of keyframe_period_ms")
+            raise FieldError(
+                "report_period_ms", "report_period_ms must be a multiple of keyframe_period_ms"
+            )
         if self.report_period_ms // self.keyframe_period_ms != L.KEYFRAMES_PER_REPORT:
-            raise ValueError("a report period must hold exactly two key-frame periods")
-        _check_range("slot_offset_ms", self.slot_offset_ms, 0, 0xFFFF)
-        _check_range("slot_length_ms", self.slot_length_ms, 1, 0xFFFF)
+            raise FieldError(
+                "report_period_ms", "a report period must hold exactly two key-frame periods"
+            )
         if self.slot_offset_ms != L.SB_SLOT_DERIVE and self.slot_offset_ms >= self.report_period_ms:
-            raise ValueError("slot_offset_ms must lie inside the report period")
-        _check_range("sync_period_ms", self.sync_period_ms, 1, 0xFFFF)
-        _check_range("latency_us", self.latency_us, 0, 0xFFFF)
+            raise FieldError("slot_offset_ms", "slot_offset_ms must lie inside the report period")
 
     def slot_for(self, node_id: int) -> int:
         """The slot offset (ms) node `node_id` uses, deriving it when the beacon says so."""
-        if self.slot_offset_ms != L.SB_SLOT_DERIVE:
-            return self.slot_offset_ms
-        slots = max(1, self.report_period_ms // self.slot_length_ms)
-        return ((node_id - 1) % slots) * self.slot_length_ms
-
-
-_SB: Final = L.SYNC_BEACON.struct()
-
-
-def _encode_beacon(m: SyncBeacon) -> bytes:
-    return _seal(
-        _SB.pack(
-            L.MSG_SYNC_BEACON,
-            L.VERSION,
-            m.node_id,
-            m.flags,
-            m.beacon_seq,
-            m.gateway_time_ms,
-            m.keyframe_period_ms,
-            m.report_period_ms,
-            m.slot_offset_ms,
-            m.slot_length_ms,
-            m.sync_period_ms,
-            m.latency_us,
-        )
-    )
-
-
-def _decode_beacon(p: bytes) -> SyncBeacon:
-    _expect_size(p, L.SYNC_BEACON_SIZE, "SyncBeacon")
-    fields = _SB.unpack_from(p, 0)[2:]
-    return _construct(SyncBeacon, L.SYNC_BEACON, fields, skip=2)
+        return L.slot_for(node_id, self.slot_offset_ms, self.slot_length_ms, self.report_period_ms)
 
 
 # --- RangingReport / VisionReport ---------------------------------------------------------
 @dataclass(frozen=True, slots=True)
+@checked(L.RANGING_ENTRY)
 class RangingEntry:
     neighbour: int
     distance_mm: int
 
-    def __post_init__(self) -> None:
-        _check_range("neighbour", self.neighbour, 1, 254)
-        _check_range("distance_mm", self.distance_mm, 0, 0xFFFF)
+
+def _check_parts(part: int, parts: int) -> None:
+    if not 1 <= parts <= 15:
+        raise FieldError("parts", f"parts={parts} is outside 1..15")
+    if not 0 <= part <= parts - 1:
+        raise FieldError("part", f"part={part} is outside 0..{parts - 1}")
 
 
 @dataclass(frozen=True, slots=True)
+@checked(L.RANGING_HEADER)
 class RangingReport:
     """TDoA distances from one node to its radio neighbours (for the node map)."""
 
@@ -351,25 +436,23 @@ class RangingReport:
 
     message_type = L.MSG_RANGING_REPORT
 
-    def __post_init__(self) -> None:
-        _check_range("node_id", self.node_id, 1, 254)
-        _check_range("seq", self.seq, 0, 0xFFFF)
+    def _check(self) -> None:
         _check_parts(self.part, self.parts)
         if len(self.entries) > L.RANGING_MAX_ENTRIES:
-            raise ValueError(f"at most {L.RANGING_MAX_ENTRIES} ranging entries fit in one frame")
+            raise FieldError(
+                "entries", f"at most {L.RANGING_MAX_ENTRIES} ranging entries fit in one frame"
+            )
 
 
 @dataclass(frozen=True, slots=True)
+@checked(L.VISION_ENTRY)
 class VisionEntry:
     range_mm: int
     bearing: int  # 1e-4 rad, counter-clockwise in the node's own frame
 
-    def __post_init__(self) -> None:
-        _check_range("range_mm", self.range_mm, 0, 0xFFFF)
-        _check_range("bearing", self.bearing, -31416, 31416)
-
 
 @dataclass(frozen=True, slots=True)
+@checked(L.VISION_HEADER)
 class VisionReport:
     """Range and bearing of unidentified nodes the camera sees, and an optional compass."""
 
@@ -382,25 +465,20 @@ class VisionReport:
 
     message_type = L.MSG_VISION_REPORT
 
-    def __post_init__(self) -> None:
-        _check_range("node_id", self.node_id, 1, 254)
-        _check_range("seq", self.seq, 0, 0xFFFF)
+    def _check(self) -> None:
         _check_parts(self.part, self.parts)
-        if self.compass is not None:
-            _check_range("compass", self.compass, -31416, 31416)
         if len(self.entries) > L.VISION_MAX_ENTRIES:
-            raise ValueError(f"at most {L.VISION_MAX_ENTRIES} vision entries fit in one frame")
-
-
-def _check_parts(part: int, parts: int) -> None:
-    _check_range("parts", parts, 1, 15)
-    _check_range("part", part, 0, parts - 1)
+            raise FieldError(
+                "entries", f"at most {L.VISION_MAX_ENTRIES} vision entries fit in one frame"
+            )
 
 
 _RR: Final = L.RANGING_HEADER.struct()
 _RR_ENTRY: Final = L.RANGING_ENTRY.struct()
 _VR: Final = L.VISION_HEADER.struct()
 _VR_ENTRY: Final = L.VISION_ENTRY.struct()
+_RR_WIRE: Final = _at(L.RANGING_HEADER, parts="part", entries="count")
+_VR_WIRE: Final = _at(L.VISION_HEADER, parts="part", entries="count")
 
 
 def _encode_ranging(m: RangingReport) -> bytes:
@@ -420,8 +498,8 @@ def _decode_ranging(p: bytes) -> RangingReport:
     for i in range(count):
         off = L.RANGING_HEADER.size + i * L.RANGING_ENTRY.size
         nb, dist = _RR_ENTRY.unpack_from(p, off)
-        entries.append(_build(RangingEntry, (nb, dist), "neighbour", off))
-    return _build(RangingReport, (node_id, seq, tuple(entries), part >> 4, part & 0xF), "part", 3)
+        entries.append(_build(RangingEntry, _at(L.RANGING_ENTRY, off), nb, dist))
+    return _build(RangingReport, _RR_WIRE, node_id, seq, tuple(entries), part >> 4, part & 0xF)
 
 
 def _encode_vision(m: VisionReport) -> bytes:
@@ -447,15 +525,16 @@ def _decode_vision(p: bytes) -> VisionReport:
     for i in range(count):
         off = L.VISION_HEADER.size + i * L.VISION_ENTRY.size
         rng, bearing = _VR_ENTRY.unpack_from(p, off)
-        entries.append(_build(VisionEntry, (rng, bearing), "bearing", off + 2))
+        entries.append(_build(VisionEntry, _at(L.VISION_ENTRY, off), rng, bearing))
     heading = compass if flags & L.VR_FLAG_COMPASS else None
     return _build(
-        VisionReport, (node_id, seq, tuple(entries), heading, part >> 4, part & 0xF), "part", 3
+        VisionReport, _VR_WIRE, node_id, seq, tuple(entries), heading, part >> 4, part & 0xF
     )
 
 
 # --- NodeStatus ---------------------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
+@checked(L.NODE_STATUS)
 class NodeStatus:
     """Health of a node: sent at boot and every STATUS_PERIOD_MS (SPEC.md section 3.5)."""
 
@@ -476,32 +555,34 @@ class NodeStatus:
 
     message_type = L.MSG_NODE_STATUS
 
-    def __post_init__(self) -> None:
-        _check_range("node_id", self.node_id, 1, 254)
-        for name, spec in zip(_NS_FIELD_NAMES, L.NODE_STATUS.fields[4:], strict=True):
-            hi = (1 << (8 * spec.size)) - 1
-            _check_range(name, getattr(self, name), 0, hi)
-        _check_range("flags", self.flags, 0, 0xFF)
+
+# --- flat messages: every field of the class is one field of the layout, by name ------------
+class _Flat:
+    """Encoder and decoder of a message whose class fields are exactly its layout's fields
+    after type and version (any order): packed and unpacked by name, never by position."""
+
+    def __init__(self, cls: type[Any], lay: L.Layout, size: int) -> None:
+        wire = tuple(f.name for f in lay.fields[2:])
+        have = tuple(f.name for f in _fields(cls))
+        if sorted(wire) != sorted(have):
+            raise TypeError(f"{cls.__name__} fields {have} are not {lay.name}'s {wire}")
+        self.cls, self.lay, self.size, self.names = cls, lay, size, wire
+        self.code = cls.message_type
+        self.get = attrgetter(*wire)
+        self.struct = lay.struct()
+        self.locate = _at(lay)
+
+    def encode(self, m: Any) -> bytes:
+        return _seal(self.struct.pack(self.code, L.VERSION, *self.get(m)))
+
+    def decode(self, p: bytes) -> Any:
+        _expect_size(p, self.size, self.cls.__name__)
+        values = self.struct.unpack_from(p, 0)[2:]
+        return _build(self.cls, self.locate, **dict(zip(self.names, values, strict=True)))
 
 
-_NS: Final = L.NODE_STATUS.struct()
-_NS_FIELD_NAMES: Final = tuple(f.name for f in L.NODE_STATUS.fields[4:])
-
-
-def _encode_status(m: NodeStatus) -> bytes:
-    rest = [getattr(m, n) for n in _NS_FIELD_NAMES]
-    return _seal(_NS.pack(L.MSG_NODE_STATUS, L.VERSION, m.node_id, m.flags, *rest))
-
-
-def _decode_status(p: bytes) -> NodeStatus:
-    _expect_size(p, L.NODE_STATUS_SIZE, "NodeStatus")
-    values = _NS.unpack_from(p, 0)
-    node_id, flags = values[2], values[3]
-    kwargs = dict(zip(_NS_FIELD_NAMES, values[4:], strict=True))
-    try:
-        return NodeStatus(node_id=node_id, flags=flags, **kwargs)
-    except ValueError as exc:
-        raise DecodeError(str(exc), field="node_id", offset=2) from None
+_SYNC_BEACON: Final = _Flat(SyncBeacon, L.SYNC_BEACON, L.SYNC_BEACON_SIZE)
+_NODE_STATUS: Final = _Flat(NodeStatus, L.NODE_STATUS, L.NODE_STATUS_SIZE)
 
 
 # --- unknown ------------------------------------------------------------------------------
@@ -542,43 +623,19 @@ def _expect_at_least(p: bytes, size: int, what: str) -> None:
         )
 
 
-_T = TypeVar("_T")
-
-
-def _build(cls: type[_T], args: tuple[object, ...], field: str, offset: int) -> _T:
-    try:
-        return cls(*args)
-    except ValueError as exc:
-        raise DecodeError(str(exc), field=field, offset=offset) from None
-
-
-def _construct(
-    cls: type[SyncBeacon], lay: L.Layout, values: tuple[int, ...], skip: int
-) -> SyncBeacon:
-    names = [f.name for f in lay.fields[skip:]]
-    offs = lay.offsets()
-    kwargs = dict(zip(names, values, strict=True))
-    try:
-        return cls(**kwargs)
-    except ValueError as exc:
-        bad = next((n for n in names if n in str(exc)), names[0])
-        raise DecodeError(str(exc), field=bad, offset=offs[bad]) from None
-
-
-_ENCODERS: Final[dict[type, Callable[[Any], bytes]]] = {
-    DetectionReport: _encode_detection,
-    SyncBeacon: _encode_beacon,
-    RangingReport: _encode_ranging,
-    VisionReport: _encode_vision,
-    NodeStatus: _encode_status,
-}
+# One line per message type: its class, encoder and decoder.
+_CODECS: Final[tuple[tuple[type[Any], Callable[[Any], bytes], Callable[[bytes], Message]], ...]] = (
+    (DetectionReport, _encode_detection, _decode_detection),
+    (SyncBeacon, _SYNC_BEACON.encode, _SYNC_BEACON.decode),
+    (RangingReport, _encode_ranging, _decode_ranging),
+    (VisionReport, _encode_vision, _decode_vision),
+    (NodeStatus, _NODE_STATUS.encode, _NODE_STATUS.decode),
+)
+_ENCODERS: Final[dict[type, Callable[[Any], bytes]]] = {c: enc for c, enc, _ in _CODECS}
 _DECODERS: Final[dict[int, Callable[[bytes], Message]]] = {
-    L.MSG_DETECTION_REPORT: _decode_detection,
-    L.MSG_SYNC_BEACON: _decode_beacon,
-    L.MSG_RANGING_REPORT: _decode_ranging,
-    L.MSG_VISION_REPORT: _decode_vision,
-    L.MSG_NODE_STATUS: _decode_status,
+    c.message_type: dec for c, _, dec in _CODECS
 }
+assert len(_DECODERS) == len(_CODECS), "two message types share a type code"
 
 
 def encode(message: Message) -> bytes:
@@ -592,7 +649,7 @@ def encode(message: Message) -> bytes:
 
 
 def decode(payload: bytes) -> Message:
-    """Decode RF data; raises DecodeError for malformed payloads of known types."""
+    """Decode RF data; raises DecodeError (only) for malformed payloads of known types."""
     if len(payload) < 2:
         raise DecodeError(
             f"a message needs a type and a version byte, got {len(payload)} bytes",

@@ -4,6 +4,9 @@
 #ifndef WMSN_PROTOCOL_H
 #define WMSN_PROTOCOL_H
 
+#define WMSN_BROADCAST64 65535UL
+#define WMSN_COORDINATOR64 0
+#define WMSN_UNKNOWN16 65534UL
 #define WMSN_MSG_DETECTION_REPORT 1
 #define WMSN_MSG_SYNC_BEACON 2
 #define WMSN_MSG_RANGING_REPORT 3
@@ -17,6 +20,7 @@
 #define WMSN_BLOCK_SIZE 8
 #define WMSN_DETECTION_REPORT_SIZE 72
 #define WMSN_DETECTION_BLOCKS_OFFSET 22
+#define WMSN_DROPPED_MAX 15
 #define WMSN_DR_FLAG_PIXY_OK 1
 #define WMSN_DR_FLAG_SYNCED 2
 #define WMSN_DR_FLAG_FINE 4
@@ -31,9 +35,10 @@
 #define WMSN_SB_NODE_BROADCAST 255
 #define WMSN_SB_SLOT_DERIVE 65535UL
 #define WMSN_RANGING_MAX_ENTRIES 25
+#define WMSN_ANGLE_SCALE 10000
+#define WMSN_ANGLE_MAX 31416
 #define WMSN_VISION_MAX_ENTRIES 18
 #define WMSN_VR_FLAG_COMPASS 1
-#define WMSN_ANGLE_SCALE 10000
 #define WMSN_NODE_STATUS_SIZE 28
 #define WMSN_PIXY_NONE 0
 #define WMSN_PIXY_CMUCAM5 1
@@ -55,90 +60,95 @@
 #define WMSN_VISION_PERIOD_MS 10000
 #define WMSN_VISION_MAX_AGE_MS 1000
 #define WMSN_DEFAULT_FOCAL_DPX 2085
+#define WMSN_BOOT_STATUS_DELAY_MS 1000
+#define WMSN_EMPTY_AFTER_MS 22
+#define WMSN_RESYNC_LIMIT_MS 50
+#define WMSN_EPOCH_JUMP_BACK_MS 50
+#define WMSN_EPOCH_JUMP_FORWARD_REPORTS 2
 
 /* DetectionReport header: 22 bytes */
-#define WMSN_DR_OFF_TYPE 0  /* B: message type, 0x01 */
-#define WMSN_DR_OFF_VERSION 1  /* B: layout version, 1 */
-#define WMSN_DR_OFF_NODE_ID 2  /* B: sender's node id, 1..254 */
-#define WMSN_DR_OFF_FLAGS 3  /* B: status flags (DR_FLAG_*) */
-#define WMSN_DR_OFF_SEQ 4  /* H: report sequence number, +1 per report, wraps */
-#define WMSN_DR_OFF_BEACON_SEQ 6  /* H: sequence number of the sync beacon in effect */
-#define WMSN_DR_OFF_BEACON_LOCAL_MS 8  /* I: node's local millis() when it received that beacon */
-#define WMSN_DR_OFF_SKEW_PPM 12  /* h: rate correction the node applies (fine mode), ppm; 0 in coarse mode */
-#define WMSN_DR_OFF_KF0_TIME_MS 14  /* I: key frame 0 timestamp, gateway time (ms), as the node claims it */
-#define WMSN_DR_OFF_KF1_DELTA_MS 18  /* H: key frame 1 timestamp minus key frame 0 timestamp (ms) */
-#define WMSN_DR_OFF_COUNTS 20  /* B: blocks in key frame 0 (high nibble) and 1 (low nibble), 0..3 each */
-#define WMSN_DR_OFF_DROPPED 21  /* B: blocks seen but not sent, key frame 0 (high) / 1 (low), saturating at 15 */
+#define WMSN_DR_OFF_TYPE 0  /* B 0..255: message type, 0x01 */
+#define WMSN_DR_OFF_VERSION 1  /* B 0..255: layout version, 1 */
+#define WMSN_DR_OFF_NODE_ID 2  /* B 1..254: sender's node id, 1..254 */
+#define WMSN_DR_OFF_FLAGS 3  /* B 0..255: status flags (DR_FLAG_*) */
+#define WMSN_DR_OFF_SEQ 4  /* H 0..65535: report sequence number, +1 per report, wraps */
+#define WMSN_DR_OFF_BEACON_SEQ 6  /* H 0..65535: sequence number of the sync beacon in effect */
+#define WMSN_DR_OFF_BEACON_LOCAL_MS 8  /* I 0..4294967295: node's local millis() when it received that beacon */
+#define WMSN_DR_OFF_SKEW_PPM 12  /* h -32768..32767: rate correction the node applies (fine mode), ppm; 0 in coarse mode */
+#define WMSN_DR_OFF_KF0_TIME_MS 14  /* I 0..4294967295: key frame 0 timestamp, gateway time (ms), as the node claims it */
+#define WMSN_DR_OFF_KF1_DELTA_MS 18  /* H 0..65535: key frame 1 timestamp minus key frame 0 timestamp (ms) */
+#define WMSN_DR_OFF_COUNTS 20  /* B 0..51: blocks in key frame 0 (high nibble) and 1 (low nibble), 0..3 each */
+#define WMSN_DR_OFF_DROPPED 21  /* B 0..255: blocks seen but not sent, key frame 0 (high) / 1 (low), saturating at 15 */
 #define WMSN_DR_LAYOUT_SIZE 22
 
 /* PIXY block: 8 bytes */
-#define WMSN_BLOCK_OFF_SIGNATURE 0  /* H: PIXY signature 1..7, or an octal colour code (> 7) */
-#define WMSN_BLOCK_OFF_PACKED_HI 2  /* H: bits 47..32 of the packed geometry word (see SPEC.md) */
-#define WMSN_BLOCK_OFF_PACKED_LO 4  /* I: bits 31..0 of the packed geometry word */
+#define WMSN_BLOCK_OFF_SIGNATURE 0  /* H 1..65535: PIXY signature 1..7, or an octal colour code (> 7) */
+#define WMSN_BLOCK_OFF_PACKED_HI 2  /* H 0..65535: bits 47..32 of the packed geometry word (see SPEC.md) */
+#define WMSN_BLOCK_OFF_PACKED_LO 4  /* I 0..4294967295: bits 31..0 of the packed geometry word */
 #define WMSN_BLOCK_LAYOUT_SIZE 8
 
 /* SyncBeacon: 22 bytes */
-#define WMSN_SB_OFF_TYPE 0  /* B: message type, 0x02 */
-#define WMSN_SB_OFF_VERSION 1  /* B: layout version, 1 */
-#define WMSN_SB_OFF_NODE_ID 2  /* B: addressee, or 0xFF for every node */
-#define WMSN_SB_OFF_FLAGS 3  /* B: SB_FLAG_* */
-#define WMSN_SB_OFF_BEACON_SEQ 4  /* H: beacon sequence number, +1 per beacon round, wraps */
-#define WMSN_SB_OFF_GATEWAY_TIME_MS 6  /* I: gateway time when the gateway wrote the frame (ms) */
-#define WMSN_SB_OFF_KEYFRAME_PERIOD_MS 10  /* H: key-frame period, 500 by default */
-#define WMSN_SB_OFF_REPORT_PERIOD_MS 12  /* H: report period, 1000 by default */
-#define WMSN_SB_OFF_SLOT_OFFSET_MS 14  /* H: start of this node's slot in the report period; 0xFFFF: derive */
-#define WMSN_SB_OFF_SLOT_LENGTH_MS 16  /* H: length of one slot */
-#define WMSN_SB_OFF_SYNC_PERIOD_MS 18  /* H: interval between beacons, 5000 by default */
-#define WMSN_SB_OFF_LATENCY_US 20  /* H: gateway's estimate of the beacon's one-way latency (us) */
+#define WMSN_SB_OFF_TYPE 0  /* B 0..255: message type, 0x02 */
+#define WMSN_SB_OFF_VERSION 1  /* B 0..255: layout version, 1 */
+#define WMSN_SB_OFF_NODE_ID 2  /* B 1..255: addressee, or 0xFF for every node */
+#define WMSN_SB_OFF_FLAGS 3  /* B 0..255: SB_FLAG_* */
+#define WMSN_SB_OFF_BEACON_SEQ 4  /* H 0..65535: beacon sequence number, +1 per beacon round, wraps */
+#define WMSN_SB_OFF_GATEWAY_TIME_MS 6  /* I 0..4294967295: gateway time when the gateway wrote the frame (ms) */
+#define WMSN_SB_OFF_KEYFRAME_PERIOD_MS 10  /* H 1..65535: key-frame period, 500 by default */
+#define WMSN_SB_OFF_REPORT_PERIOD_MS 12  /* H 1..65535: report period, 1000 by default */
+#define WMSN_SB_OFF_SLOT_OFFSET_MS 14  /* H 0..65535: start of this node's slot in the report period; 0xFFFF: derive */
+#define WMSN_SB_OFF_SLOT_LENGTH_MS 16  /* H 1..65535: length of one slot */
+#define WMSN_SB_OFF_SYNC_PERIOD_MS 18  /* H 1..65535: interval between beacons, 5000 by default */
+#define WMSN_SB_OFF_LATENCY_US 20  /* H 0..65535: gateway's estimate of the beacon's one-way latency (us) */
 #define WMSN_SB_LAYOUT_SIZE 22
 
 /* RangingReport header: 7 bytes */
-#define WMSN_RR_OFF_TYPE 0  /* B: message type, 0x03 */
-#define WMSN_RR_OFF_VERSION 1  /* B: layout version, 1 */
-#define WMSN_RR_OFF_NODE_ID 2  /* B: the measuring node */
-#define WMSN_RR_OFF_PART 3  /* B: part index (high nibble) and part count (low nibble) */
-#define WMSN_RR_OFF_SEQ 4  /* H: measurement round; all parts of one round share it */
-#define WMSN_RR_OFF_COUNT 6  /* B: number of entries that follow */
+#define WMSN_RR_OFF_TYPE 0  /* B 0..255: message type, 0x03 */
+#define WMSN_RR_OFF_VERSION 1  /* B 0..255: layout version, 1 */
+#define WMSN_RR_OFF_NODE_ID 2  /* B 1..254: the measuring node */
+#define WMSN_RR_OFF_PART 3  /* B 0..255: part index (high nibble) and part count (low nibble) */
+#define WMSN_RR_OFF_SEQ 4  /* H 0..65535: measurement round; all parts of one round share it */
+#define WMSN_RR_OFF_COUNT 6  /* B 0..255: number of entries that follow */
 #define WMSN_RR_LAYOUT_SIZE 7
 
 /* RangingReport entry: 3 bytes */
-#define WMSN_RR_ENTRY_OFF_NEIGHBOUR 0  /* B: neighbour's node id */
-#define WMSN_RR_ENTRY_OFF_DISTANCE_MM 1  /* H: TDoA distance (mm) */
+#define WMSN_RR_ENTRY_OFF_NEIGHBOUR 0  /* B 1..254: neighbour's node id */
+#define WMSN_RR_ENTRY_OFF_DISTANCE_MM 1  /* H 0..65535: TDoA distance (mm) */
 #define WMSN_RR_ENTRY_LAYOUT_SIZE 3
 
 /* VisionReport header: 10 bytes */
-#define WMSN_VR_OFF_TYPE 0  /* B: message type, 0x04 */
-#define WMSN_VR_OFF_VERSION 1  /* B: layout version, 1 */
-#define WMSN_VR_OFF_NODE_ID 2  /* B: the observing node */
-#define WMSN_VR_OFF_PART 3  /* B: part index (high nibble) and part count (low nibble) */
-#define WMSN_VR_OFF_SEQ 4  /* H: observation round; all parts of one round share it */
-#define WMSN_VR_OFF_FLAGS 6  /* B: VR_FLAG_* */
-#define WMSN_VR_OFF_COMPASS 7  /* h: compass heading, 1e-4 rad, valid when VR_FLAG_COMPASS */
-#define WMSN_VR_OFF_COUNT 9  /* B: number of entries that follow */
+#define WMSN_VR_OFF_TYPE 0  /* B 0..255: message type, 0x04 */
+#define WMSN_VR_OFF_VERSION 1  /* B 0..255: layout version, 1 */
+#define WMSN_VR_OFF_NODE_ID 2  /* B 1..254: the observing node */
+#define WMSN_VR_OFF_PART 3  /* B 0..255: part index (high nibble) and part count (low nibble) */
+#define WMSN_VR_OFF_SEQ 4  /* H 0..65535: observation round; all parts of one round share it */
+#define WMSN_VR_OFF_FLAGS 6  /* B 0..255: VR_FLAG_* */
+#define WMSN_VR_OFF_COMPASS 7  /* h -31416..31416: compass heading, 1e-4 rad, valid when VR_FLAG_COMPASS */
+#define WMSN_VR_OFF_COUNT 9  /* B 0..255: number of entries that follow */
 #define WMSN_VR_LAYOUT_SIZE 10
 
 /* VisionReport entry: 4 bytes */
-#define WMSN_VR_ENTRY_OFF_RANGE_MM 0  /* H: range to the unidentified neighbour (mm) */
-#define WMSN_VR_ENTRY_OFF_BEARING 2  /* h: bearing in the node's own frame, 1e-4 rad, counter-clockwise */
+#define WMSN_VR_ENTRY_OFF_RANGE_MM 0  /* H 0..65535: range to the unidentified neighbour (mm) */
+#define WMSN_VR_ENTRY_OFF_BEARING 2  /* h -31416..31416: bearing in the node's own frame, 1e-4 rad, counter-clockwise */
 #define WMSN_VR_ENTRY_LAYOUT_SIZE 4
 
 /* NodeStatus: 26 bytes */
-#define WMSN_NS_OFF_TYPE 0  /* B: message type, 0x05 */
-#define WMSN_NS_OFF_VERSION 1  /* B: layout version, 1 */
-#define WMSN_NS_OFF_NODE_ID 2  /* B: sender's node id */
-#define WMSN_NS_OFF_FLAGS 3  /* B: same bits as DetectionReport flags */
-#define WMSN_NS_OFF_SEQ 4  /* H: status sequence number */
-#define WMSN_NS_OFF_FW_MAJOR 6  /* B: firmware version, major */
-#define WMSN_NS_OFF_FW_MINOR 7  /* B: firmware version, minor */
-#define WMSN_NS_OFF_UPTIME_MS 8  /* I: local millis() when sent */
-#define WMSN_NS_OFF_FREE_RAM 12  /* H: bytes between heap and stack */
-#define WMSN_NS_OFF_PIXY_TYPE 14  /* B: 0 none, 1 Pixy (CMUcam5), 2 Pixy2 */
-#define WMSN_NS_OFF_RESET_CAUSE 15  /* B: MCUSR at boot (bit 0 power-on, 1 external, 2 brown-out, 3 watchdog) */
-#define WMSN_NS_OFF_REPORTS_SENT 16  /* H: DetectionReports handed to the XBee, wraps */
-#define WMSN_NS_OFF_TX_FAILURES 18  /* H: 0x8B statuses other than success, wraps */
-#define WMSN_NS_OFF_BEACONS_RECEIVED 20  /* H: sync beacons applied, wraps */
-#define WMSN_NS_OFF_PIXY_ERRORS 22  /* H: PIXY block checksum errors, wraps */
-#define WMSN_NS_OFF_PIXY_FRAMES 24  /* H: PIXY frames read, wraps */
+#define WMSN_NS_OFF_TYPE 0  /* B 0..255: message type, 0x05 */
+#define WMSN_NS_OFF_VERSION 1  /* B 0..255: layout version, 1 */
+#define WMSN_NS_OFF_NODE_ID 2  /* B 1..254: sender's node id */
+#define WMSN_NS_OFF_FLAGS 3  /* B 0..255: same bits as DetectionReport flags */
+#define WMSN_NS_OFF_SEQ 4  /* H 0..65535: status sequence number */
+#define WMSN_NS_OFF_FW_MAJOR 6  /* B 0..255: firmware version, major */
+#define WMSN_NS_OFF_FW_MINOR 7  /* B 0..255: firmware version, minor */
+#define WMSN_NS_OFF_UPTIME_MS 8  /* I 0..4294967295: local millis() when sent */
+#define WMSN_NS_OFF_FREE_RAM 12  /* H 0..65535: bytes between heap and stack */
+#define WMSN_NS_OFF_PIXY_TYPE 14  /* B 0..255: 0 none, 1 Pixy (CMUcam5), 2 Pixy2 */
+#define WMSN_NS_OFF_RESET_CAUSE 15  /* B 0..255: MCUSR at boot (bit 0 power-on, 1 external, 2 brown-out, 3 watchdog) */
+#define WMSN_NS_OFF_REPORTS_SENT 16  /* H 0..65535: DetectionReports handed to the XBee, wraps */
+#define WMSN_NS_OFF_TX_FAILURES 18  /* H 0..65535: 0x8B statuses other than success, wraps */
+#define WMSN_NS_OFF_BEACONS_RECEIVED 20  /* H 0..65535: sync beacons applied, wraps */
+#define WMSN_NS_OFF_PIXY_ERRORS 22  /* H 0..65535: PIXY block checksum errors, wraps */
+#define WMSN_NS_OFF_PIXY_FRAMES 24  /* H 0..65535: PIXY frames read, wraps */
 #define WMSN_NS_LAYOUT_SIZE 26
 
 /* Packed block geometry word, 48 bits, most significant first: shift and width. */
