@@ -575,9 +575,9 @@ def measurements_from_registry(registry: Any) -> dict[str, Any]:
                 ranges.append([node_id, e.neighbour, e.distance_mm / 1000.0])
         seen: list[list[float]] = []
         for part in rec.vision.values():
-            seen.extend([e.range_mm / 1000.0, e.bearing / 10_000.0] for e in part.entries)
+            seen.extend([e.range_mm / 1000.0, e.bearing / L.ANGLE_SCALE] for e in part.entries)
             if part.compass is not None:
-                compass[str(node_id)] = part.compass / 10_000.0
+                compass[str(node_id)] = part.compass / L.ANGLE_SCALE
         if rec.vision:
             vision.append({"node": node_id, "seen": seen})
     known = set(nodes)

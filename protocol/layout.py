@@ -82,7 +82,8 @@ class Layout:
 
 @dataclass(frozen=True, slots=True)
 class BitField:
-    """One field of a packed word: `name`, width in bits, two's complement or not, meaning."""
+    """One field of a packed word (a block's geometry, a nibble): `name`, width in `bits`,
+    two's complement (`signed`) or not, and a one-line meaning for SPEC.md."""
 
     name: str
     bits: int

@@ -13,7 +13,7 @@ ARDMK_DIR   ?= /usr/share/arduino
 AVR_TOOLS_DIR ?= /usr
 MONITOR_PORT ?= /dev/ttyACM0
 LOCAL_CPP_SRCS = $(wildcard src/*.cpp)
-# Debian's avr-gcc 5.4 lacks DECIMAL_DIG in <float.h>; WString.cpp needs it (REFERENCE.md).
+# Debian's avr-gcc 5.4 lacks DECIMAL_DIG in <float.h>; WString.cpp needs it.
 CXXFLAGS += -DDECIMAL_DIG=__DECIMAL_DIG__
 CFLAGS   += -DDECIMAL_DIG=__DECIMAL_DIG__
 # Node id fallback when EEPROM byte 0 is not 1..254: make WMSN_NODE_ID=3

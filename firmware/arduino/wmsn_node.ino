@@ -76,7 +76,7 @@ void setup() {
   Serial.begin(WMSN_BAUD);
   SPI.begin();
   // PIXY (CMUcam5): SPI mode 0, 1 MHz (SPI_CLOCK_DIV16), MSB first; no slave select
-  // (REFERENCE.md). The PIXY client switches to hal_spi_setup's Pixy2 settings while it
+  // (the CMUcam5 Pixy "Porting Guide"). The PIXY client switches to hal_spi_setup's Pixy2 settings while it
   // probes for a Pixy2, and for good once it has found one.
   SPI.beginTransaction(SPISettings(1000000, MSBFIRST, SPI_MODE0));
   wdt_enable(WDTO_1S);

@@ -18,24 +18,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from protocol import layout as L
 from protocol.xbee import AtCommand, AtCommandResponse, AtStatus
 
 __all__ = ["BAUD_CODES", "QUERIED", "CoordinatorInfo"]
 
 QUERIED: tuple[bytes, ...] = (b"AP", b"AO", b"BD", b"SH", b"SL", b"MY", b"ID", b"CH", b"VR", b"HV")
 
-# ATBD parameter -> baud (Digi's table for XBee Zigbee modules); larger values are the baud itself
-BAUD_CODES: dict[int, int] = {
-    0: 1200,
-    1: 2400,
-    2: 4800,
-    3: 9600,
-    4: 19200,
-    5: 38400,
-    6: 57600,
-    7: 115200,
-    8: 230400,
-}
+BAUD_CODES = L.BAUD_RATES  # ATBD parameter -> baud (protocol/layout.py)
 
 # Frame ids 0xF0..0xFE: apart from the beacons' ids (timesync counts up from 1), so an answer is
 # never taken for another frame's.

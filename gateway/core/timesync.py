@@ -60,8 +60,8 @@ SyncMode = Literal["coarse", "fine"]
 
 _U32 = 1 << 32
 _HALF = 1 << 31
-BROADCAST64 = 0x000000000000FFFF
-UNKNOWN16 = 0xFFFE
+BROADCAST64 = L.BROADCAST64
+UNKNOWN16 = L.UNKNOWN16
 _STATUS_FRAME_BYTES = 11  # 0x8B on the wire, AP=2, no escapes (7E 00 07 8B id d16 r s d ck)
 _COORDINATOR64_MODEL = 0x0013A20000000000  # the 0x90 at the node names the coordinator
 
@@ -91,7 +91,9 @@ class TimesyncConfig:
     node_rx_ms: float = 1.5
     fit_pairs: int = 8  # FTSP keeps 8 pairs
     outlier_ms: float = 2.0  # a pair further than this (and 5 residual RMS) from the line goes
-    reset_ms: float = 50.0  # a pair this far off the model restarts it (SPEC.md 5.2 step 2)
+    reset_ms: float = float(
+        L.RESYNC_LIMIT_MS
+    )  # a pair this far off the model restarts it (SPEC.md 5.2 step 2)
     rtt_samples: int = 16
     beacons_kept: int = 2048  # beacon records (node, seq) kept for reconstruction
     coarse_sigma_ms: float = 10.0  # uncertainty of a claimed timestamp taken as it is
@@ -658,7 +660,4 @@ class TimeSync:
 
 
 def _slot_for(rec: BeaconRecord, node_id: int) -> int:
-    if rec.slot_offset_ms != L.SB_SLOT_DERIVE:
-        return rec.slot_offset_ms
-    slots = max(1, rec.report_period_ms // rec.slot_length_ms)
-    return ((node_id - 1) % slots) * rec.slot_length_ms
+    return L.slot_for(node_id, rec.slot_offset_ms, rec.slot_length_ms, rec.report_period_ms)

@@ -25,23 +25,14 @@ import random
 from collections.abc import Callable
 from typing import TYPE_CHECKING
 
+from protocol import layout as L
 from protocol import xbee as X
 
 if TYPE_CHECKING:
     from gateway.emulator.engine import NodeRuntime
 
-BAUD_CODES = {
-    1200: 0,
-    2400: 1,
-    4800: 2,
-    9600: 3,
-    19200: 4,
-    38400: 5,
-    57600: 6,
-    115200: 7,
-    230400: 8,
-}
-CODE_BAUDS = {v: k for k, v in BAUD_CODES.items()}
+BAUD_CODES = L.BAUD_CODES
+CODE_BAUDS = L.BAUD_RATES
 PROCESS_US = 600  # the XBee's own turnaround between a frame in and its answer out
 MAX_PAYLOAD = 84
 PROFILE_DIGI = 0xC105

@@ -30,10 +30,10 @@ from gateway.emulator.world import Robot
 from protocol import layout as L
 from protocol import messages as M
 
-EMPTY_AFTER_MS = L.PIXY_FRAME_PERIOD_MS + 2
-EPOCH_JUMP_BACK_MS = 50
-BOOT_STATUS_DELAY_MS = 1000
-RESYNC_LIMIT_MS = 50
+EMPTY_AFTER_MS = L.EMPTY_AFTER_MS
+EPOCH_JUMP_BACK_MS = L.EPOCH_JUMP_BACK_MS
+BOOT_STATUS_DELAY_MS = L.BOOT_STATUS_DELAY_MS
+RESYNC_LIMIT_MS = L.RESYNC_LIMIT_MS
 FW_MAJOR, FW_MINOR = 1, 0
 
 
@@ -301,7 +301,7 @@ class CameraNode:
         if r is None:
             r = _Pending(
                 j,
-                0,
+                L.DR_FLAG_SYNCED,  # cleared by a key frame sampled while not synced (SPEC 5.3)
                 self.beacon_seq,
                 self.clock.L if self.clock.has_beacon else 0,
                 self.clock.skew_ppm,
@@ -323,6 +323,8 @@ class CameraNode:
         r.flags |= L.DR_FLAG_KF0_VALID if k == 0 else L.DR_FLAG_KF1_VALID
         if interp:
             r.flags |= L.DR_FLAG_KF0_INTERP if k == 0 else L.DR_FLAG_KF1_INTERP
+        if not self._live_flags(self._millis()) & L.DR_FLAG_SYNCED:
+            r.flags &= ~L.DR_FLAG_SYNCED
         r.beacon_seq = self.beacon_seq
         r.beacon_local_ms = self.clock.L if self.clock.has_beacon else 0
         r.skew_ppm = self.clock.skew_ppm
@@ -414,7 +416,11 @@ class CameraNode:
     def _send_report(self, j: int, lm: int) -> None:
         r = self._report_for(j)
         del self.reports[j]
-        flags = r.flags | self._live_flags(lm) | (L.DR_FLAG_FIRST if self.first_report else 0)
+        live = self._live_flags(lm)
+        sampled = r.flags & (L.DR_FLAG_KF0_VALID | L.DR_FLAG_KF1_VALID)
+        synced = (r.flags if sampled else live) & L.DR_FLAG_SYNCED  # SPEC.md 5.3
+        flags = ((r.flags | live) & ~L.DR_FLAG_SYNCED) | synced
+        flags |= L.DR_FLAG_FIRST if self.first_report else 0
         kfs = tuple(
             M.KeyFrame(r.times[k] & 0xFFFFFFFF, r.blocks[k], r.dropped[k]) for k in range(2)
         )
@@ -496,7 +502,7 @@ class CameraNode:
             not had
             or periods_changed
             or jump < -EPOCH_JUMP_BACK_MS
-            or jump > 2 * b.report_period_ms
+            or jump > L.EPOCH_JUMP_FORWARD_REPORTS * b.report_period_ms
         ):
             self._restart_schedule(after)
         else:

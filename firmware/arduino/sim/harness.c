@@ -375,7 +375,7 @@ int main(int argc, char **argv) {
                           uart_xoff_hook, NULL);
   avr_irq_register_notify(avr_io_getirq(avr, AVR_IOCTL_UART_GETIRQ('0'), UART_IRQ_OUT_XON),
                           uart_xon_hook, NULL);
-  /* On the ATmega328P the SPI is named 0, not '0' (REFERENCE.md). */
+  /* On the ATmega328P simavr names the SPI 0, not '0' (simavr's avr_spi.h). */
   spi_in = avr_io_getirq(avr, AVR_IOCTL_SPI_GETIRQ(0), SPI_IRQ_INPUT);
   avr_irq_t *spi_out = avr_io_getirq(avr, AVR_IOCTL_SPI_GETIRQ(0), SPI_IRQ_OUTPUT);
   if (!uart_in || !spi_in || !spi_out) {

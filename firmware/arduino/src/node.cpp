@@ -12,7 +12,6 @@ namespace wmsn {
 
 namespace {
 const uint8_t MAX_RX_BYTES_PER_PASS = 64;
-const int32_t EPOCH_JUMP_BACK_MS = 50;
 
 Beacon default_schedule() {
   Beacon b;
@@ -204,8 +203,8 @@ void Node::handle_beacon(const Beacon& b, uint32_t l) {
   ++beacons_received_;
 
   const int32_t jump = static_cast<int32_t>(after - before);
-  const int32_t far = 2 * static_cast<int32_t>(b.report_period_ms);
-  if (!had_beacon || periods_changed || jump < -EPOCH_JUMP_BACK_MS || jump > far) {
+  const int32_t far = WMSN_EPOCH_JUMP_FORWARD_REPORTS * static_cast<int32_t>(b.report_period_ms);
+  if (!had_beacon || periods_changed || jump < -WMSN_EPOCH_JUMP_BACK_MS || jump > far) {
     restart_schedule(after);
   } else {
     // The beacon itself moved T forward past the next instant: skip it (SPEC.md 5.3), its
@@ -221,7 +220,7 @@ Node::PendingReport& Node::report_for(uint32_t j) {
   if (!r.used || r.j != j) {
     r.used = true;
     r.j = j;
-    r.flags = 0;
+    r.flags = WMSN_DR_FLAG_SYNCED;  // cleared by a key frame sampled while not synced
     r.beacon_seq = beacon_seq_;
     r.beacon_local_ms = clock_.anchor_local();
     r.skew_ppm = clock_.skew_ppm();
@@ -296,6 +295,7 @@ void Node::sample(uint32_t claimed, uint8_t interp_flag, const PixyBlock* blocks
   for (uint8_t i = 0; i < count; ++i) kf.blocks[i] = blocks[i];
   r.flags |= k == 0 ? WMSN_DR_FLAG_KF0_VALID : WMSN_DR_FLAG_KF1_VALID;
   if (interp_flag) r.flags |= k == 0 ? WMSN_DR_FLAG_KF0_INTERP : WMSN_DR_FLAG_KF1_INTERP;
+  if (!synced(hal_.millis())) r.flags &= static_cast<uint8_t>(~WMSN_DR_FLAG_SYNCED);
   r.beacon_seq = beacon_seq_;
   r.beacon_local_ms = clock_.anchor_local();
   r.skew_ppm = clock_.skew_ppm();
@@ -336,13 +336,16 @@ bool Node::send_vision() {
   return true;
 }
 
+bool Node::synced(uint32_t l) const {
+  return clock_.has_beacon() &&
+         l - last_beacon_l_ <= static_cast<uint32_t>(WMSN_SYNC_LOST_BEACONS) * schedule_.sync_period_ms;
+}
+
 uint8_t Node::live_flags(uint32_t l) const {
   uint8_t flags = 0;
   if (have_pixy_frame_ && l - last_pixy_frame_l_ <= schedule_.keyframe_period_ms)
     flags |= WMSN_DR_FLAG_PIXY_OK;
-  if (clock_.has_beacon() &&
-      l - last_beacon_l_ <= static_cast<uint32_t>(WMSN_SYNC_LOST_BEACONS) * schedule_.sync_period_ms)
-    flags |= WMSN_DR_FLAG_SYNCED;
+  if (synced(l)) flags |= WMSN_DR_FLAG_SYNCED;
   if (clock_.fine()) flags |= WMSN_DR_FLAG_FINE;
   return flags;
 }
@@ -356,7 +359,13 @@ bool Node::send_report(uint32_t j, uint32_t l) {
   PendingReport& r = report_for(j);
   ReportFields f;
   f.node_id = node_id_;
-  f.flags = static_cast<uint8_t>(r.flags | live_flags(l) | (first_report_ ? WMSN_DR_FLAG_FIRST : 0));
+  // SYNCED is the key frames' (SPEC.md 5.3): set when every sampled key frame was sampled
+  // while synced; a report with no sampled key frame takes it from the moment it is sent.
+  const uint8_t live = live_flags(l);
+  const bool sampled = (r.flags & (WMSN_DR_FLAG_KF0_VALID | WMSN_DR_FLAG_KF1_VALID)) != 0;
+  const uint8_t synced_flag = (sampled ? r.flags : live) & WMSN_DR_FLAG_SYNCED;
+  f.flags = static_cast<uint8_t>(((r.flags | live) & ~WMSN_DR_FLAG_SYNCED) | synced_flag |
+                                 (first_report_ ? WMSN_DR_FLAG_FIRST : 0));
   f.seq = seq_;
   f.beacon_seq = r.beacon_seq;
   f.beacon_local_ms = r.beacon_local_ms;

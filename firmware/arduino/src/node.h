@@ -61,9 +61,9 @@ class Node {
   static const uint8_t FW_MAJOR = 1;
   static const uint8_t FW_MINOR = 0;
   static const uint8_t PIXY_WORDS_PER_PASS = 16;
-  static const uint16_t BOOT_STATUS_DELAY_MS = 1000;
+  static const uint16_t BOOT_STATUS_DELAY_MS = WMSN_BOOT_STATUS_DELAY_MS;
   // One PIXY frame period plus 2 ms: a camera that completed no frame by then saw nothing.
-  static const uint8_t EMPTY_AFTER_MS = WMSN_PIXY_FRAME_PERIOD_MS + 2;
+  static const uint8_t EMPTY_AFTER_MS = WMSN_EMPTY_AFTER_MS;
 
   // focal_dpx: the camera's focal length in 0.1 px for the marker ranges (SPEC.md 5.5).
   Node(const NodeHal& hal, uint8_t node_id, uint8_t reset_cause,
@@ -98,6 +98,7 @@ class Node {
   bool send_status(uint32_t l);
   void keep_markers(uint32_t l);
   bool send_vision();
+  bool synced(uint32_t l) const;
   uint8_t live_flags(uint32_t l) const;
   uint8_t next_frame_id();
   void pump_tx();

@@ -18,7 +18,7 @@ namespace wmsn {
 class NodeClock {
  public:
   // |G - T(l)| beyond this (ms) in fine mode means the gateway restarted: forget the pairs.
-  static const int32_t RESYNC_LIMIT_MS = 50;
+  static const int32_t RESYNC_LIMIT_MS = WMSN_RESYNC_LIMIT_MS;
 
   NodeClock();
 

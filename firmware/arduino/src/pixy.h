@@ -12,7 +12,7 @@
 // probe still go to the CMUcam5 parser, so a CMUcam5's frames are not lost to it.
 //
 // CMUcam5: 16-bit words, MSB first over SPI; the master clocks each word out with 0x5A then
-// 0x00 (REFERENCE.md). A frame starts with an extra sync word; each block is sync, checksum,
+// 0x00 (the CMUcam5 Pixy "Porting Guide"). A frame starts with an extra sync word; each block is sync, checksum,
 // signature, x, y, width, height, plus angle for colour-code blocks (aa56); the checksum is the
 // 16-bit sum of the words after it. An idle camera sends 0x0000.
 // Pixy2: request/response (Pixy2 serial protocol reference), little-endian. The client asks

@@ -7,7 +7,8 @@
 // unescapes, checks length and checksum and hands complete frames to the caller.
 //
 // Guarantees: the start delimiter is never escaped; length, frame data and checksum are
-// (REFERENCE.md: libraries that forget the length or checksum break on 0x7D/0x7E/0x11/0x13).
+// (Digi XBee Zigbee user guide, "API escaped operating mode"; protocol/SPEC.md 1: libraries
+// that forget the length or checksum break on 0x7D/0x7E/0x11/0x13).
 // A raw 0x7E always starts a new frame, so the parser resynchronises after garbage or a lost
 // byte. A frame longer than the parser buffer is dropped and counted, never overflows.
 // What it does not do: AP=1, retries, AT command handling.
@@ -35,7 +36,7 @@ inline bool xbee_needs_escape(uint8_t b) {
   return b == XBEE_START || b == XBEE_ESCAPE || b == XBEE_XON || b == XBEE_XOFF;
 }
 
-// Sum of frame data subtracted from 0xFF (REFERENCE.md).
+// Sum of frame data subtracted from 0xFF (Digi XBee Zigbee user guide, "API frame format").
 uint8_t xbee_checksum(const uint8_t* data, size_t len);
 
 // One outgoing frame at a time, stored unescaped and escaped while it is pumped out.
