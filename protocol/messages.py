@@ -172,6 +172,23 @@ def _at(lay: L.Layout, base: int = 0, **wire: str) -> Callable[[str], tuple[str,
     return locate
 
 
+class _Named:
+    """A layout packed and unpacked by field name, never by position."""
+
+    __slots__ = ("names", "size", "struct")
+
+    def __init__(self, lay: L.Layout) -> None:
+        self.names = tuple(f.name for f in lay.fields)
+        self.struct = lay.struct()
+        self.size = lay.size
+
+    def pack(self, **values: int) -> bytes:
+        return self.struct.pack(*(values[n] for n in self.names))
+
+    def unpack(self, p: bytes, offset: int = 0) -> dict[str, int]:
+        return dict(zip(self.names, self.struct.unpack_from(p, offset), strict=True))
+
+
 # --- DetectionReport ------------------------------------------------------------------
 @dataclass(frozen=True, slots=True)
 @checked(L.BLOCK, L.BLOCK_BITS)
@@ -252,9 +269,9 @@ class DetectionReport:
         return tuple(out)
 
 
-_DR_HEADER: Final = L.DETECTION_HEADER.struct()
+_DR_HEADER: Final = _Named(L.DETECTION_HEADER)
 _DR_OFFSETS: Final = L.DETECTION_HEADER.offsets()
-_BLOCK: Final = L.BLOCK.struct()
+_BLOCK: Final = _Named(L.BLOCK)
 _BLOCKS_OFF: Final = L.DETECTION_BLOCKS_OFFSET
 _EMPTY_BLOCK: Final = bytes(L.BLOCK_SIZE)
 _BIT_SHIFTS: Final = {
@@ -274,11 +291,12 @@ def _pack_block(b: Block) -> bytes:
         | (b.height << _SH)
         | ((b.angle & _ANGLE_MASK) << _SA)
     )
-    return _BLOCK.pack(b.signature, word >> 32, word & 0xFFFFFFFF)
+    return _BLOCK.pack(signature=b.signature, packed_hi=word >> 32, packed_lo=word & 0xFFFFFFFF)
 
 
 def _unpack_block(buf: bytes, off: int) -> Block:
-    sig, hi, lo = _BLOCK.unpack_from(buf, off)
+    fields = _BLOCK.unpack(buf, off)
+    sig, hi, lo = fields["signature"], fields["packed_hi"], fields["packed_lo"]
     if sig == 0:
         raise DecodeError(
             "block signature is 0 in a used block slot", field="signature", offset=off
@@ -305,18 +323,18 @@ def _encode_detection(m: DetectionReport) -> bytes:
     kf0, kf1 = m.key_frames
     delta = (kf1.time_ms - kf0.time_ms) & 0xFFFF
     header = _DR_HEADER.pack(
-        L.MSG_DETECTION_REPORT,
-        L.VERSION,
-        m.node_id,
-        m.flags,
-        m.seq,
-        m.beacon_seq,
-        m.beacon_local_ms,
-        m.skew_ppm,
-        kf0.time_ms,
-        delta,
-        (len(kf0.blocks) << 4) | len(kf1.blocks),
-        (kf0.dropped << 4) | kf1.dropped,
+        type=L.MSG_DETECTION_REPORT,
+        version=L.VERSION,
+        node_id=m.node_id,
+        flags=m.flags,
+        seq=m.seq,
+        beacon_seq=m.beacon_seq,
+        beacon_local_ms=m.beacon_local_ms,
+        skew_ppm=m.skew_ppm,
+        kf0_time_ms=kf0.time_ms,
+        kf1_delta_ms=delta,
+        counts=(len(kf0.blocks) << 4) | len(kf1.blocks),
+        dropped=(kf0.dropped << 4) | kf1.dropped,
     )
     parts = [header]
     for kf in m.key_frames:
@@ -335,12 +353,14 @@ _DR_WIRE: Final = _at(L.DETECTION_HEADER, key_frames="kf1_delta_ms")
 
 def _decode_detection(p: bytes) -> DetectionReport:
     _expect_size(p, L.DETECTION_REPORT_SIZE, "DetectionReport")
-    (_, _, node_id, flags, seq, beacon_seq, beacon_local, skew, t0, delta, counts, dropped) = (
-        _DR_HEADER.unpack_from(p, 0)
-    )
+    h = _DR_HEADER.unpack(p)
+    t0, counts, dropped = h["kf0_time_ms"], h["counts"], h["dropped"]
     frames = []
     for k, (n, d, t) in enumerate(
-        ((counts >> 4, dropped >> 4, t0), (counts & 0xF, dropped & 0xF, (t0 + delta) % _U32))
+        (
+            (counts >> 4, dropped >> 4, t0),
+            (counts & 0xF, dropped & 0xF, (t0 + h["kf1_delta_ms"]) % _U32),
+        )
     ):
         if n > L.BLOCKS_PER_KEYFRAME:
             raise DecodeError(
@@ -362,13 +382,13 @@ def _decode_detection(p: bytes) -> DetectionReport:
     return _build(
         DetectionReport,
         _DR_WIRE,
-        node_id,
-        seq,
-        beacon_seq,
-        beacon_local,
-        flags,
-        (frames[0], frames[1]),
-        skew,
+        node_id=h["node_id"],
+        seq=h["seq"],
+        beacon_seq=h["beacon_seq"],
+        beacon_local_ms=h["beacon_local_ms"],
+        flags=h["flags"],
+        key_frames=(frames[0], frames[1]),
+        skew_ppm=h["skew_ppm"],
     )
 
 
@@ -473,62 +493,83 @@ class VisionReport:
             )
 
 
-_RR: Final = L.RANGING_HEADER.struct()
-_RR_ENTRY: Final = L.RANGING_ENTRY.struct()
-_VR: Final = L.VISION_HEADER.struct()
-_VR_ENTRY: Final = L.VISION_ENTRY.struct()
+_RR: Final = _Named(L.RANGING_HEADER)
+_RR_ENTRY: Final = _Named(L.RANGING_ENTRY)
+_VR: Final = _Named(L.VISION_HEADER)
+_VR_ENTRY: Final = _Named(L.VISION_ENTRY)
 _RR_WIRE: Final = _at(L.RANGING_HEADER, parts="part", entries="count")
 _VR_WIRE: Final = _at(L.VISION_HEADER, parts="part", entries="count")
 
 
 def _encode_ranging(m: RangingReport) -> bytes:
     head = _RR.pack(
-        L.MSG_RANGING_REPORT, L.VERSION, m.node_id, (m.part << 4) | m.parts, m.seq, len(m.entries)
+        type=L.MSG_RANGING_REPORT,
+        version=L.VERSION,
+        node_id=m.node_id,
+        part=(m.part << 4) | m.parts,
+        seq=m.seq,
+        count=len(m.entries),
     )
-    return _seal(head + b"".join(_RR_ENTRY.pack(e.neighbour, e.distance_mm) for e in m.entries))
+    entries = (_RR_ENTRY.pack(neighbour=e.neighbour, distance_mm=e.distance_mm) for e in m.entries)
+    return _seal(head + b"".join(entries))
 
 
 def _decode_ranging(p: bytes) -> RangingReport:
     _expect_at_least(p, L.RANGING_HEADER.size + L.CRC_SIZE, "RangingReport")
-    _, _, node_id, part, seq, count = _RR.unpack_from(p, 0)
+    h = _RR.unpack(p)
+    count, part = h["count"], h["part"]
     _expect_size(
         p, L.RANGING_HEADER.size + count * L.RANGING_ENTRY.size + L.CRC_SIZE, "RangingReport"
     )
     entries = []
     for i in range(count):
         off = L.RANGING_HEADER.size + i * L.RANGING_ENTRY.size
-        nb, dist = _RR_ENTRY.unpack_from(p, off)
-        entries.append(_build(RangingEntry, _at(L.RANGING_ENTRY, off), nb, dist))
-    return _build(RangingReport, _RR_WIRE, node_id, seq, tuple(entries), part >> 4, part & 0xF)
+        entries.append(_build(RangingEntry, _at(L.RANGING_ENTRY, off), **_RR_ENTRY.unpack(p, off)))
+    return _build(
+        RangingReport,
+        _RR_WIRE,
+        node_id=h["node_id"],
+        seq=h["seq"],
+        entries=tuple(entries),
+        part=part >> 4,
+        parts=part & 0xF,
+    )
 
 
 def _encode_vision(m: VisionReport) -> bytes:
     flags = L.VR_FLAG_COMPASS if m.compass is not None else 0
     head = _VR.pack(
-        L.MSG_VISION_REPORT,
-        L.VERSION,
-        m.node_id,
-        (m.part << 4) | m.parts,
-        m.seq,
-        flags,
-        m.compass or 0,
-        len(m.entries),
+        type=L.MSG_VISION_REPORT,
+        version=L.VERSION,
+        node_id=m.node_id,
+        part=(m.part << 4) | m.parts,
+        seq=m.seq,
+        flags=flags,
+        compass=m.compass or 0,
+        count=len(m.entries),
     )
-    return _seal(head + b"".join(_VR_ENTRY.pack(e.range_mm, e.bearing) for e in m.entries))
+    entries = (_VR_ENTRY.pack(range_mm=e.range_mm, bearing=e.bearing) for e in m.entries)
+    return _seal(head + b"".join(entries))
 
 
 def _decode_vision(p: bytes) -> VisionReport:
     _expect_at_least(p, L.VISION_HEADER.size + L.CRC_SIZE, "VisionReport")
-    _, _, node_id, part, seq, flags, compass, count = _VR.unpack_from(p, 0)
+    h = _VR.unpack(p)
+    count, part = h["count"], h["part"]
     _expect_size(p, L.VISION_HEADER.size + count * L.VISION_ENTRY.size + L.CRC_SIZE, "VisionReport")
     entries = []
     for i in range(count):
         off = L.VISION_HEADER.size + i * L.VISION_ENTRY.size
-        rng, bearing = _VR_ENTRY.unpack_from(p, off)
-        entries.append(_build(VisionEntry, _at(L.VISION_ENTRY, off), rng, bearing))
-    heading = compass if flags & L.VR_FLAG_COMPASS else None
+        entries.append(_build(VisionEntry, _at(L.VISION_ENTRY, off), **_VR_ENTRY.unpack(p, off)))
     return _build(
-        VisionReport, _VR_WIRE, node_id, seq, tuple(entries), heading, part >> 4, part & 0xF
+        VisionReport,
+        _VR_WIRE,
+        node_id=h["node_id"],
+        seq=h["seq"],
+        entries=tuple(entries),
+        compass=h["compass"] if h["flags"] & L.VR_FLAG_COMPASS else None,
+        part=part >> 4,
+        parts=part & 0xF,
     )
 
 
@@ -569,16 +610,18 @@ class _Flat:
         self.cls, self.lay, self.size, self.names = cls, lay, size, wire
         self.code = cls.message_type
         self.get = attrgetter(*wire)
-        self.struct = lay.struct()
+        self.named = _Named(lay)
         self.locate = _at(lay)
 
     def encode(self, m: Any) -> bytes:
-        return _seal(self.struct.pack(self.code, L.VERSION, *self.get(m)))
+        values = dict(zip(self.names, self.get(m), strict=True))
+        return _seal(self.named.pack(type=self.code, version=L.VERSION, **values))
 
     def decode(self, p: bytes) -> Any:
         _expect_size(p, self.size, self.cls.__name__)
-        values = self.struct.unpack_from(p, 0)[2:]
-        return _build(self.cls, self.locate, **dict(zip(self.names, values, strict=True)))
+        values = self.named.unpack(p)
+        del values["type"], values["version"]
+        return _build(self.cls, self.locate, **values)
 
 
 _SYNC_BEACON: Final = _Flat(SyncBeacon, L.SYNC_BEACON, L.SYNC_BEACON_SIZE)
