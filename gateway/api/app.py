@@ -21,6 +21,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from starlette.websockets import WebSocketDisconnect
 
 from gateway import __version__
+from gateway.api.docs import install_docs
+from gateway.api.exports import install_exports
 from gateway.api.runtime import Runtime
 
 STATIC = Path(__file__).resolve().parent / "static"
@@ -258,4 +260,6 @@ def create_app(runtime: Runtime, token: str | None = None) -> FastAPI:
         return FileResponse(STATIC / "index.html")
 
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
+    install_docs(app)  # /docs and /redoc from vendored files
+    install_exports(app)  # /api/v1/groups, CSV answers
     return app

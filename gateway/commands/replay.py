@@ -13,10 +13,9 @@ default; camera ids are node ids) and `--out` gets one `{"type":"pose",...}` lin
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import IO, Any
 
@@ -25,8 +24,11 @@ from gateway.commands import CommandError
 from gateway.core.events import Event, GroupClosed, PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
 from gateway.core.timesync import SyncMode
-from gateway.geometry.triangulation import METHODS
-from gateway.io.capture import CaptureError, CaptureRecord, read_capture
+from gateway.geometry.camera import CameraModel
+from gateway.geometry.triangulation import METHODS, Method
+from gateway.io.capture import Capture, CaptureError, CaptureRecord, read_capture
+from gateway.report.analysis import check_truth_file, truth_summary
+from gateway.report.exports import record_writer
 from protocol.xbee import FrameDecoder
 
 
@@ -58,6 +60,8 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--api-mode", type=int, choices=(1, 2), default=None, help="XBee AP mode (capture's or 2)"
     )
+    p.add_argument("--truth", type=Path, help="emulator truth file: print the 3D error summary")
+    p.add_argument("--format", choices=("jsonl", "csv"), default="jsonl", help="--out/--groups")
     p.set_defaults(func=run)
 
 
@@ -93,8 +97,17 @@ class CaptureFeeder:
         return events + self.pipeline.finish()
 
 
-def _dumps(record: dict[str, object]) -> str:
-    return json.dumps(record, separators=(",", ":"), allow_nan=False)
+def replay_feeder(
+    capture: Capture,
+    api_mode: int,
+    sync: SyncMode,
+    cameras: Mapping[int, CameraModel] | None,
+    method: Method,
+) -> CaptureFeeder:
+    """The pipeline (no beacons) and feeder `replay` runs a capture through (`report` too)."""
+    config = PipelineConfig.for_mode(sync, generate_beacons=False, cameras=cameras, method=method)
+    ticks = any(r.direction == "tick" for r in capture.records)
+    return CaptureFeeder(Pipeline(config), api_mode, recorded_ticks=ticks)
 
 
 class _Progress:
@@ -135,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"wmsn-gateway replay: {args.file}: {d}; replaying the intact records", file=sys.stderr
         )
+    check_truth_file(args.truth)
     if args.speed < 0:
         raise CommandError(f"--speed must be 0 or positive, got {args.speed}")
     if args.out is not None and args.cameras is None:
@@ -160,14 +174,14 @@ def run(args: argparse.Namespace) -> int:
             f"gateway replays in {sync} mode (--sync {meta_sync} to match them)",
             file=sys.stderr,
         )
-    pipeline = Pipeline(
-        PipelineConfig.for_mode(sync, generate_beacons=False, cameras=cameras, method=args.method)
-    )
-    ticks = any(r.direction == "tick" for r in capture.records)
-    feeder = CaptureFeeder(pipeline, api_mode, recorded_ticks=ticks)
+    feeder = replay_feeder(capture, api_mode, sync, cameras, args.method)
+    pipeline = feeder.pipeline
     rx, tx = feeder.rx, feeder.tx
     groups_out = open(args.groups, "w", encoding="utf-8") if args.groups else None  # noqa: SIM115
     poses_out = open(args.out, "w", encoding="utf-8") if args.out else None  # noqa: SIM115
+    write_group = record_writer(groups_out, "group", args.format) if groups_out else None
+    write_pose = record_writer(poses_out, "pose", args.format) if poses_out else None
+    truth_poses: list[dict[str, Any]] = []
     progress = _Progress(len(capture.records), sys.stderr)
     n_groups = 0
     n_poses = 0
@@ -178,14 +192,16 @@ def run(args: argparse.Namespace) -> int:
         for ev in events:
             if isinstance(ev, PoseEstimated):
                 n_poses += 1
-                if poses_out is not None:
-                    poses_out.write(_dumps(ev.pose_record()) + "\n")
+                if write_pose is not None:
+                    write_pose(ev.pose_record())
+                if args.truth is not None:
+                    truth_poses.append(ev.pose_record())
             elif isinstance(ev, GroupClosed):
                 n_groups += 1
                 if not ev.group.late and len(ev.group.views) >= 2:  # t^u needs two views
                     t_u.append(ev.group.t_u_ms)
-                if groups_out is not None:
-                    groups_out.write(_dumps(group_record(ev.group)) + "\n")
+                if write_group is not None:
+                    write_group(group_record(ev.group))
 
     wall0 = time.monotonic()
     t0: float | None = None
@@ -225,4 +241,6 @@ def run(args: argparse.Namespace) -> int:
             f"{fs.errors} failed, {fs.unknown_camera_views} views of uncalibrated nodes, "
             f"{fs.tracker_rejected} gated out by the tracker"
         )
+        if args.truth is not None:
+            print(truth_summary(truth_poses, args.truth))
     return 0

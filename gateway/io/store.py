@@ -140,6 +140,17 @@ class Store:
         args.append(limit)
         return _bodies(self._conn().execute(sql, args))
 
+    def groups(
+        self, robot: int | None = None, since: float | None = None, limit: int = 1000
+    ) -> list[dict[str, Any]]:
+        """Closed groups in time order, of one robot (signature) or all, from `since` (s)."""
+        sql, args = "SELECT body FROM groups WHERE 1", list[Any]()
+        if robot is not None:
+            sql, args = sql + " AND robot = ?", [*args, robot]
+        if since is not None:
+            sql, args = sql + " AND t >= ?", [*args, since]
+        return _bodies(self._conn().execute(sql + " ORDER BY t, id LIMIT ?", [*args, limit]))
+
     def nodes(self) -> list[dict[str, Any]]:
         return _bodies(self._conn().execute("SELECT body FROM nodes ORDER BY node"))
 
