@@ -54,18 +54,19 @@ class CsvExport(BaseHTTPMiddleware):
 
 
 def _groups_router() -> APIRouter:
-    from gateway.api.app import RuntimeDep, require_token
+    from gateway.api.app import require_token
 
     router = APIRouter(prefix="/api/v1", dependencies=[Depends(require_token)], tags=["groups"])
 
     @router.get("/groups", summary="Closed view groups (JSON, or CSV with ?format=csv)")
     def list_groups(
-        rt: RuntimeDep,
+        request: Request,
         robot: Annotated[int | None, Query(description="only this signature")] = None,
         since: Annotated[float | None, Query(description="from this gateway time (s)")] = None,
         limit: Annotated[int, Query(ge=1, le=100_000)] = 1000,
     ) -> list[dict[str, Any]]:
-        return rt.store.groups(robot, since, limit)
+        groups: list[dict[str, Any]] = request.app.state.runtime.store.groups(robot, since, limit)
+        return groups
 
     return router
 
