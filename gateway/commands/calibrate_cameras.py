@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 from typing import Any
 
 from gateway.calibration.camera_files import CameraFileError, read_observations, write_cameras
@@ -37,6 +38,7 @@ def register_cameras(calib_sub: Any) -> None:
     )
     p.add_argument("--estimate-k3", action="store_true", help="also estimate k3")
     p.add_argument("--estimate-skew", action="store_true", help="also estimate alpha_c")
+    p.add_argument("--figure", metavar="ROOM.png", help="draw cameras, boards and residuals")
     p.set_defaults(func=run)
 
 
@@ -75,4 +77,8 @@ def run(args: argparse.Namespace) -> int:
         for w in cal.warnings:
             print(f"  warning: camera {cid}: {w}", file=sys.stderr)
     print(f"wrote {len(calibrations)} cameras to {args.out}")
+    if args.figure:
+        from gateway.report.calibration import write_calibration_figure  # needs matplotlib
+
+        print(f"drew {write_calibration_figure(Path(args.figure), observations, calibrations)}")
     return 0
