@@ -4,7 +4,8 @@
 background traffic (the machine has no network but 127.0.0.1). Before the page's own script
 runs, INSTRUMENT records JS errors (uncaught, unhandled rejections, console.error) and the
 poses that arrive on the page's WebSocket, so a test can tell WebSocket data from the initial
-REST read. (A module of its own, not conftest.py: every test folder has a conftest module.)
+REST read. `external_requests` lists every request that left 127.0.0.1, from Chrome's
+DevTools performance log. (A module of its own, not conftest.py: every test folder has a conftest module.)
 """
 
 from __future__ import annotations
@@ -57,7 +58,8 @@ def start_chrome(profile: Path) -> Any:
         f"--user-data-dir={profile}",
     ):
         opts.add_argument(flag)
-    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    # The performance log has every network request the page made (external_requests).
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL", "performance": "ALL"})
     driver = webdriver.Chrome(options=opts, service=Service(CHROMEDRIVER))
     driver.execute_cdp_cmd("Page.addScriptToEvaluateOnNewDocument", {"source": INSTRUMENT})
     return driver
@@ -78,3 +80,38 @@ def page_errors(driver: Any) -> list[str]:
     errors: list[str] = list(driver.execute_script("return window.__errors"))
     errors += [e["message"] for e in driver.get_log("browser") if e["level"] == "SEVERE"]
     return errors
+
+
+# Schemes that never reach a network: the browser's own pages and in-page data.
+INTERNAL = {"data", "blob", "about", "chrome", "chrome-untrusted", "chrome-error", "devtools"}
+
+
+def requests_made(driver: Any) -> list[str]:
+    """URLs of every request since the last call (Network.requestWillBeSent and WebSocket
+    handshakes in the performance log; reading the log empties it)."""
+    import json
+
+    urls = []
+    for entry in driver.get_log("performance"):
+        msg = json.loads(entry["message"])["message"]
+        if msg["method"] == "Network.requestWillBeSent":
+            urls.append(msg["params"]["request"]["url"])
+        elif msg["method"] == "Network.webSocketCreated":
+            urls.append(msg["params"]["url"])
+    return urls
+
+
+def external_requests(urls: list[str]) -> list[str]:
+    """The URLs that would leave 127.0.0.1: any network scheme to another host, and any
+    scheme not known to stay inside the browser."""
+    from urllib.parse import urlsplit
+
+    out = []
+    for u in urls:
+        parts = urlsplit(u)
+        if parts.scheme in INTERNAL:
+            continue
+        if parts.scheme in ("http", "https", "ws", "wss") and parts.hostname == "127.0.0.1":
+            continue
+        out.append(u)
+    return out

@@ -14,7 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from browser_harness import page_errors, table
+from browser_harness import external_requests, page_errors, requests_made, table
 from live_gateway import get_json, live_service, wait_for
 
 from gateway.service import GatewayService
@@ -111,4 +111,76 @@ def test_dashboard_shows_the_nodes_and_draws_live_poses(
     for robot in robots:
         assert counts[str(robot)] >= 60, f"robot {robot} is not drawn"
 
-    assert page_errors(chrome) == []
+    # Where things are: cameras at their CAMERAS.json centres, the room outline through
+    # them, each robot at one of its newest WebSocket poses, in the canvas's published
+    # world-to-pixel mapping, all read in one script (the page redraws every 200 ms).
+    cams = json.loads(gateway.cameras.read_text())["cameras"]
+    snap = chrome.execute_script(
+        """
+      const out = {};
+      for (const id of ["room", "side"]) {
+        const c = document.getElementById(id);
+        out[id] = {map: {...c.dataset}, w: c.width, h: c.height,
+                   px: Array.from(c.getContext("2d").getImageData(0, 0, c.width, c.height).data)};
+      }
+      out.poses = window.__wsPoses.slice(-12);
+      return out;"""
+    )
+    top, side = snap["room"], snap["side"]
+
+    def pixel(view: dict[str, Any], x: float, y: float) -> list[int]:
+        m = {k: float(v) for k, v in view["map"].items()}
+        px = m["margin"] + (x - m["x0"]) * m["scale"]
+        py = view["h"] - m["margin"] - (y - m["y0"]) * m["scale"]
+        i = 4 * (int(py) * view["w"] + int(px))
+        return list(view["px"][i : i + 3])
+
+    def rounded(view: dict[str, Any], x: float, y: float) -> list[int]:
+        # camera squares are drawn around the rounded pixel position
+        m = {k: float(v) for k, v in view["map"].items()}
+        px = round(m["margin"] + (x - m["x0"]) * m["scale"])
+        py = round(view["h"] - m["margin"] - (y - m["y0"]) * m["scale"])
+        i = 4 * (py * view["w"] + px)
+        return list(view["px"][i : i + 3])
+
+    grey, outline = [0x55, 0x55, 0x55], [0x1D, 0x2B, 0x3A]
+    for cam in cams:
+        x, y, z = cam["center"]
+        assert rounded(top, x, y) == grey, f"camera {cam['id']} not at its centre (top)"
+        assert rounded(side, x, z) == grey, f"camera {cam['id']} not at its height (side)"
+    xs, ys = [c["center"][0] for c in cams], [c["center"][1] for c in cams]
+    x0, x1, y0, y1 = min(xs), max(xs), min(ys), max(ys)
+    for x, y in (
+        ((x0 + x1) / 2, y0),
+        ((x0 + x1) / 2, y1),
+        (x0, (y0 + y1) / 2),
+        (x1, (y0 + y1) / 2),
+    ):
+        assert pixel(top, x, y) == outline, f"no room outline at ({x:.2f}, {y:.2f})"
+    for robot in robots:
+        colour = PALETTE[(robot - 1) % len(PALETTE)]
+        recent = [p["pos"] for p in snap["poses"] if p["robot"] == robot][-3:]
+        assert any(
+            all(
+                pixel(top, pos[0] + dx / 200, pos[1] + dy / 200) == colour
+                for dx in (-1, 0, 1)
+                for dy in (-1, 0, 1)
+            )
+            for pos in recent
+        ), f"robot {robot}'s dot is not at any of its newest poses"
+    # Nothing is drawn in colour at the empty middle of the room (a control for the checks).
+    assert pixel(top, (x0 + x1) / 2, (y0 + y1) / 2) not in [grey, outline, *PALETTE]
+
+    # Health is sections, not a JSON dump; the node table has a state for every node.
+    parts = chrome.execute_script(
+        "return [...document.querySelectorAll('#health section')].map(s => s.dataset.part)"
+    )
+    assert {"service", "serial", "decoder", "pipeline"} <= set(parts)
+    assert all(r[12] in ("ok", "unsynced", "quiet", "lost") for r in table(chrome, "nodes"))
+
+    # No camera-less gateway here, but no node map either: its 404 is the page asking.
+    errors = [e for e in page_errors(chrome) if "/api/v1/nodemap" not in e]
+    assert errors == []
+    urls = requests_made(chrome)
+    assert any("/api/v1/cameras" in u for u in urls)  # the log does see the page's requests
+    assert external_requests(urls) == []

@@ -57,8 +57,17 @@ def test_the_page_sends_the_token_on_rest_and_websocket(
     chrome.get(f"{base}/?token={quote(TOKEN, safe='')}")
     wait_for(lambda: chrome.find_element(By.ID, "link").text == "live", "the WebSocket badge")
     wait_for(lambda: [r[0] for r in table(chrome, "nodes")] == ["7", "9"], "the two nodes")
-    health = wait_for(lambda: chrome.find_element(By.ID, "health").text, "the health record")
-    assert '"status": "ok"' in health
+    # Health is readable sections of name / value rows, not a JSON dump.
+    status = wait_for(
+        lambda: chrome.execute_script(
+            "const r = [...document.querySelectorAll('#health section[data-part=service] tr')]"
+            ".map(tr => [...tr.cells].map(td => td.textContent));"
+            "return r.find(x => x[0] === 'status');"
+        ),
+        "the health sections",
+    )
+    assert status == ["status", "ok"]
+    assert "{" not in chrome.find_element(By.ID, "health").text
     # No camera and no node map on this gateway: the page asks, gets 404, and says nothing.
     errors = [e for e in page_errors(chrome) if "/api/v1/cameras" not in e]
     assert [e for e in errors if "/api/v1/nodemap" not in e] == []
