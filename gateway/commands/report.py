@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -81,6 +82,11 @@ def run(args: argparse.Namespace) -> int:
         capture = read_capture(args.capture)
     except (CaptureError, OSError) as exc:
         raise CommandError(f"cannot read {args.capture}: {exc}") from None
+    for d in capture.damages or ([capture.damage] if capture.damage else []):
+        print(
+            f"wmsn-gateway report: {args.capture}: {d}; replaying the intact records",
+            file=sys.stderr,
+        )
     cameras_doc = _json(args.cameras, "cameras file")
     try:
         cameras = parse_cameras(cameras_doc, str(args.cameras))

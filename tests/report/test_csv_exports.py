@@ -12,6 +12,8 @@ from typing import Any
 import pytest
 from conftest import Room
 from fastapi.testclient import TestClient
+from hypothesis import given, seed, settings
+from hypothesis import strategies as st
 
 from gateway.api.app import create_app
 from gateway.cli import main
@@ -132,3 +134,47 @@ def test_api_csv_keeps_errors_and_the_token(client: TestClient) -> None:
     missing = client.get("/api/v1/robots/99?format=csv", headers=AUTH)
     assert missing.status_code == 404 and "no pose of robot 99" in missing.json()["detail"]
     assert client.get("/api/v1/groups?limit=0&format=csv", headers=AUTH).status_code == 422
+
+
+finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
+vec = st.lists(finite, min_size=3, max_size=3)
+
+
+@seed(15)
+@settings(deadline=None, max_examples=200)
+@given(
+    st.integers(1, 255),
+    finite,
+    st.integers(0, 2**31),
+    vec,
+    st.lists(st.integers(1, 254), max_size=6),
+    st.one_of(st.none(), vec),
+    st.one_of(st.none(), st.booleans()),
+    st.one_of(st.none(), finite),
+)
+def test_any_pose_record_round_trips(
+    robot: int,
+    t: float,
+    index: int,
+    position: list[float],
+    views: list[int],
+    tracked: list[float] | None,
+    accepted: bool | None,
+    latency: float | None,
+) -> None:
+    rec = {
+        "type": "pose",
+        "robot": robot,
+        "t": t,
+        "index": index,
+        "position": position,
+        "views": views,
+        "method": "rls",
+        "reproj_rms_px": latency,
+        "tracked": tracked,
+        "velocity": None,
+        "accepted": accepted,
+        "latency_s": latency,
+        "revision": 0,
+    }
+    assert from_csv("pose", to_csv("pose", [rec])) == [rec]
