@@ -51,24 +51,23 @@ def test_node_map_view_after_a_node_map_exists(grid_gateway: str, chrome: Any) -
     nm = wait_for(compute, "a node map of the 100 grid nodes")
     placed = {n["id"]: n for n in nm["nodes"] if n["position"] is not None}
     assert len(placed) >= 50
-    shown = wait_for(
-        lambda: (
-            chrome.execute_script(
-                """
-          if (document.getElementById('nodemap-view').hidden) return null;
-          const cs = [...document.querySelectorAll('#nodemap-svg circle.node')];
-          return cs.map(c => {
-            const r = c.getBoundingClientRect();
-            return {id: +c.dataset.node, cx: +c.getAttribute('cx'), cy: +c.getAttribute('cy'),
-                    good: c.classList.contains('good'),
-                    sx: r.left + r.width / 2, sy: r.top + r.height / 2};
-          });"""
-            )
-            or None
-        ),
-        "the node map view",
-    )
-    assert {s["id"] for s in shown} == set(placed)
+    script = """
+      if (document.getElementById('nodemap-view').hidden) return null;
+      const cs = [...document.querySelectorAll('#nodemap-svg circle.node')];
+      return cs.map(c => {
+        const r = c.getBoundingClientRect();
+        return {id: +c.dataset.node, cx: +c.getAttribute('cx'), cy: +c.getAttribute('cy'),
+                good: c.classList.contains('good'),
+                sx: r.left + r.width / 2, sy: r.top + r.height / 2};
+      });"""
+
+    def drawn() -> list[dict[str, Any]] | None:
+        # Maps of earlier POSTs (fewer nodes placed) may be drawn first: wait for this one.
+        got = chrome.execute_script(script)
+        want = {(i, *n["position"]) for i, n in placed.items()}
+        return got if got and {(s["id"], s["cx"], s["cy"]) for s in got} == want else None
+
+    shown = wait_for(drawn, "the node map view of the last map computed")
     for s in shown:
         n = placed[s["id"]]
         assert [s["cx"], s["cy"]] == n["position"] and s["good"] == n["good"]

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from conftest import Room
+from report_rooms import Room
 
 from gateway.calibration.camera_files import load_cameras
 from gateway.cli import main

@@ -10,10 +10,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from conftest import Room
 from fastapi.testclient import TestClient
 from hypothesis import given, seed, settings
 from hypothesis import strategies as st
+from report_rooms import Room
 
 from gateway.api.app import create_app
 from gateway.cli import main

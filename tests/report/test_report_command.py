@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from conftest import Room
+from report_rooms import Room
 
 from gateway.cli import main
 from gateway.io.capture import read_capture
