@@ -29,9 +29,10 @@ other views remain.
 
 Tracking: groups close out of order (a group waits for a node's late report while the next
 one is already complete). The tracker only takes measurements in time order, so each robot
-keeps its last `replay_window` measurements sorted by time and a checkpoint tracker from before
-them; a measurement older than the newest is inserted and the window re-filtered from the
-checkpoint, and its "tracked" position is the track's state at its own time.
+keeps its last `replay_window` measurements sorted by time, a checkpoint of the tracker from
+before them and the tracker's state after each; a measurement older than the newest is
+inserted and the window re-filtered from the state before it, and its "tracked" position is
+the track's state at its own time.
 
 Guarantees: deterministic (the same inputs give the same events, bit for bit); never raises on
 what the radio delivers: a group with fewer than two calibrated views, a degenerate geometry
@@ -42,7 +43,6 @@ what the radio delivers: a group with fewer than two calibrated views, a degener
 from __future__ import annotations
 
 import bisect
-import copy
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -51,7 +51,7 @@ import numpy as np
 
 from gateway.core.events import PoseEstimated, View, ViewGroup
 from gateway.geometry.camera import CameraModel
-from gateway.geometry.tracking import RobotTracker, TrackedState
+from gateway.geometry.tracking import RobotTracker, TrackedState, TrackerSnapshot
 from gateway.geometry.triangulation import METHODS, Method, ViewObservation, triangulate
 
 __all__ = ["Fusion", "FusionStats"]
@@ -105,15 +105,30 @@ def block_pixel(
 
 class _Track:
     """One robot's tracker over time-sorted measurements (see module note). A measurement of
-    an index already in the window (a revised group) replaces the earlier one."""
+    an index already in the window (a revised group) replaces the earlier one.
 
-    __slots__ = ("checkpoint", "size", "window")
+    Incremental: the tracker's state after each measurement of the window is kept (states
+    are immutable snapshots), so a measurement newer than the window costs one filter update,
+    and a late one re-filters only from its place in the window. The states are those of
+    filtering the whole window again from the checkpoint, bit for bit."""
+
+    __slots__ = ("_checkpoint", "accel_std", "size", "states", "tracker", "window")
 
     def __init__(self, size: int, accel_std: float) -> None:
-        self.checkpoint = RobotTracker(accel_std=accel_std)
-        # (t, index, position, covariance), sorted by t
+        self.accel_std = accel_std
+        self.tracker = RobotTracker(accel_std=accel_std)
+        self._checkpoint = self.tracker.snapshot()  # the state before window[0]
+        # (t, index, position, covariance), sorted by t; states[k]: the state after window[k]
         self.window: list[tuple[float, int, tuple[float, float, float], np.ndarray]] = []
+        self.states: list[TrackerSnapshot] = []
         self.size = size
+
+    @property
+    def checkpoint(self) -> RobotTracker:
+        """A tracker in the state from before the window's measurements (a copy)."""
+        tracker = RobotTracker(accel_std=self.accel_std)
+        tracker.restore(self._checkpoint)
+        return tracker
 
     def update(
         self, t: float, index: int, position: np.ndarray, cov: np.ndarray
@@ -122,22 +137,30 @@ class _Track:
 
         A measurement older than the whole window goes to the checkpoint tracker, which
         rejects it as out of order and returns its last state."""
-        self.window = [w for w in self.window if w[1] != index]
+        start = len(self.window)
+        for k, w in enumerate(self.window):
+            if w[1] == index:
+                del self.window[k]
+                del self.states[k]
+                start = k
+                break
         late = bool(self.window) and t < self.window[-1][0]
         item = (t, index, _triple(position), np.array(cov, dtype=np.float64))
-        keys = [w[0] for w in self.window]
-        self.window.insert(bisect.bisect_right(keys, t), item)
+        at = bisect.bisect_right([w[0] for w in self.window], t)
+        self.window.insert(at, item)
+        start = min(start, at)
+        del self.states[start:]
+        tracker = self.tracker
+        tracker.restore(self.states[start - 1] if start else self._checkpoint)
         mine: TrackedState | None = None
-        if len(self.window) > self.size:
-            t0, _, p0, c0 = oldest = self.window.pop(0)
-            st = self.checkpoint.update(t0, p0, c0)
-            if oldest is item:
-                mine = st
-        tracker = copy.deepcopy(self.checkpoint)
-        for w in self.window:
+        for w in self.window[start:]:
             st = tracker.update(w[0], w[2], w[3])
+            self.states.append(tracker.snapshot())
             if w is item:
                 mine = st
+        if len(self.window) > self.size:
+            del self.window[0]
+            self._checkpoint = self.states.pop(0)
         assert mine is not None
         return mine, late
 

@@ -19,14 +19,24 @@ for every camera of `refined` calibration, and ideally near it for `paper` ones 
 fitted M that is a mirrored camera); R, t, the centre and the depth keep their meaning (Kn
 changes neither the null space of M nor Zc).
 
-`undistort` is the fixed-point iteration of Bouguet's comp_distortion_oulu (which OpenCV also
-uses), run until the step is below 1e-14 or 100 iterations: it does not converge for distortion
-so strong that the model folds over inside the image, and nothing here detects that case.
+`undistort` inverts the distortion by Newton's method on eq. 2-3 (the 2 x 2 Jacobian in
+closed form), started from the distorted coordinates and run until the step is below 1e-9 in
+normalized units (a few steps for the PIXY's lenses; the error left is far below that, about
+the square of the last step) or 20 steps. Like the fixed-point iteration of Bouguet's
+comp_distortion_oulu that OpenCV uses, it does not converge for distortion so strong that the
+model folds over inside the image, and nothing here detects that case.
+
+`CameraArray` stacks V cameras' parameters so that projection with its Jacobian,
+undistortion and ray directions run over many points and all V cameras in one set of array
+operations (the fusion's hot path). `CameraModel`'s own methods use the same kernels, so the
+two agree to rounding.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.linalg
@@ -34,8 +44,8 @@ from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
 
-_UNDISTORT_MAX_ITER = 100
-_UNDISTORT_TOL = 1e-14
+_UNDISTORT_MAX_ITER = 20
+_UNDISTORT_TOL = 1e-9
 
 
 def _frozen(a: ArrayLike, shape: tuple[int, ...], name: str) -> FloatArray:
@@ -245,34 +255,10 @@ class CameraModel:
 
     def project_with_jacobian(self, points: ArrayLike) -> tuple[FloatArray, FloatArray]:
         """points: (N, 3) -> pixels (N, 2) and d pixel / d point (N, 2, 3) in px per metre."""
-        Xc = self._normalized_homogeneous(points)
-        z = Xc[:, 2]
-        x = Xc[:, 0] / z
-        y = Xc[:, 1] / z
-        k1, k2, p1, p2, k3 = self.kc
-        r2 = x * x + y * y
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dradial_dr2 = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-        xd = x * radial + 2.0 * p1 * x * y + p2 * (r2 + 2.0 * x * x)
-        yd = y * radial + p1 * (r2 + 2.0 * y * y) + 2.0 * p2 * x * y
-        # d(xd, yd) / d(x, y): (N, 2, 2)
-        Jd = np.empty((len(z), 2, 2))
-        Jd[:, 0, 0] = radial + 2.0 * x * x * dradial_dr2 + 2.0 * p1 * y + 6.0 * p2 * x
-        Jd[:, 0, 1] = 2.0 * x * y * dradial_dr2 + 2.0 * p1 * x + 2.0 * p2 * y
-        Jd[:, 1, 0] = 2.0 * x * y * dradial_dr2 + 2.0 * p1 * x + 2.0 * p2 * y
-        Jd[:, 1, 1] = radial + 2.0 * y * y * dradial_dr2 + 6.0 * p1 * y + 2.0 * p2 * x
-        # d(x, y) / d Xc: (N, 2, 3)
-        Jn = np.zeros((len(z), 2, 3))
-        Jn[:, 0, 0] = 1.0 / z
-        Jn[:, 1, 1] = 1.0 / z
-        Jn[:, 0, 2] = -x / z
-        Jn[:, 1, 2] = -y / z
-        A = self._K[:2, :2]
-        J = A @ Jd @ Jn @ (self.R if self.Kn is None else self.Kn @ self.R)
-        pix = np.stack(
-            [self.fc[0] * (xd + self.alpha_c * yd) + self.cc[0], self.fc[1] * yd + self.cc[1]],
-            axis=1,
-        )
+        q = self._normalized_homogeneous(points)
+        A = self.R if self.Kn is None else self.Kn @ self.R
+        pix, Jq = _project_kernel(q, self.fc, self.cc, self.alpha_c, self.kc)
+        J: FloatArray = Jq @ A
         return pix, J
 
     # -- inverse model ----------------------------------------------------------------------
@@ -287,26 +273,13 @@ class CameraModel:
     def undistort(self, pixels: ArrayLike) -> FloatArray:
         """pixels: (N, 2) -> (N, 2) undistorted normalized coordinates (eq. 1-4 inverted).
 
-        The fixed-point iteration of comp_distortion_oulu, to convergence (see module note).
+        Newton's method on eq. 2-3 to 1e-9 (see module note); NaN pixels stay NaN.
         """
         xd = self.pixels_to_distorted(pixels)
         k1, k2, p1, p2, k3 = self.kc
         if k1 == k2 == p1 == p2 == k3 == 0.0:
             return xd
-        x = xd.copy()
-        finite = np.all(np.isfinite(xd), axis=1)
-        for _ in range(_UNDISTORT_MAX_ITER):
-            xx, yy = x[:, 0], x[:, 1]
-            r2 = xx * xx + yy * yy
-            radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dx = 2.0 * p1 * xx * yy + p2 * (r2 + 2.0 * xx * xx)
-            dy = p1 * (r2 + 2.0 * yy * yy) + 2.0 * p2 * xx * yy
-            new = np.stack([(xd[:, 0] - dx) / radial, (xd[:, 1] - dy) / radial], axis=1)
-            step = float(np.max(np.abs(new[finite] - x[finite]), initial=0.0))
-            x = new
-            if not step > _UNDISTORT_TOL:  # also stops on nan
-                break
-        return x
+        return _undistort_kernel(xd, self.kc)
 
     def rays(self, pixels: ArrayLike) -> FloatArray:
         """pixels: (N, 2) -> (N, 3) unit ray directions in world coordinates."""
@@ -338,3 +311,126 @@ def decompose_projection_matrix(P: ArrayLike) -> tuple[FloatArray, FloatArray, F
     K = K / scale
     t = np.linalg.solve(K, Pm[:, 3] / scale)
     return K, R, t
+
+
+def _distort_kernel(
+    x: FloatArray, y: FloatArray, kc: Any
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Eq. 2-3 on normalized x, y (any shape) with kc (5,) or (5, ...) broadcasting against
+    them: distorted xd, yd and the Jacobian entries d xd/dx, d xd/dy = d yd/dx, d yd/dy."""
+    k1, k2, p1, p2, k3 = kc
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    dr = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
+    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+    j_xx = radial + 2.0 * xx * dr + 2.0 * p1 * y + 6.0 * p2 * x
+    j_xy = 2.0 * xy * dr + 2.0 * p1 * x + 2.0 * p2 * y
+    j_yy = radial + 2.0 * yy * dr + 6.0 * p1 * y + 2.0 * p2 * x
+    return xd, yd, j_xx, j_xy, j_yy
+
+
+def _project_kernel(
+    q: FloatArray, fc: Any, cc: Any, alpha: Any, kc: Any
+) -> tuple[FloatArray, FloatArray]:
+    """q (..., 3) homogeneous normalized coordinates (Kn Xc) -> pixels (..., 2) and
+    d pixel / d q (..., 2, 3). fc, cc: (2,) or (2, ...); alpha: scalar or (...); kc as in
+    `_distort_kernel`, all broadcasting against q[..., 0]."""
+    fx, fy = fc
+    cx, cy = cc
+    iz = 1.0 / q[..., 2]
+    x = q[..., 0] * iz
+    y = q[..., 1] * iz
+    xd, yd, j_xx, j_xy, j_yy = _distort_kernel(x, y, kc)
+    pix = np.empty((*q.shape[:-1], 2))
+    pix[..., 0] = fx * (xd + alpha * yd) + cx
+    pix[..., 1] = fy * yd + cy
+    du_dx = fx * (j_xx + alpha * j_xy) * iz
+    du_dy = fx * (j_xy + alpha * j_yy) * iz
+    dv_dx = fy * j_xy * iz
+    dv_dy = fy * j_yy * iz
+    J = np.empty((*q.shape[:-1], 2, 3))
+    J[..., 0, 0] = du_dx
+    J[..., 0, 1] = du_dy
+    J[..., 0, 2] = -(du_dx * x + du_dy * y)
+    J[..., 1, 0] = dv_dx
+    J[..., 1, 1] = dv_dy
+    J[..., 1, 2] = -(dv_dx * x + dv_dy * y)
+    return pix, J
+
+
+def _undistort_kernel(xd: FloatArray, kc: Any) -> FloatArray:
+    """Distorted (..., 2) -> undistorted (..., 2) normalized coordinates by Newton's method on
+    eq. 2-3 (module note), kc broadcasting against xd[..., 0]. NaN stays NaN."""
+    tx, ty = xd[..., 0], xd[..., 1]
+    x, y = tx.copy(), ty.copy()
+    for _ in range(_UNDISTORT_MAX_ITER):
+        fx, fy, a, b, d = _distort_kernel(x, y, kc)
+        ex, ey = fx - tx, fy - ty
+        with np.errstate(divide="ignore", invalid="ignore"):
+            det = a * d - b * b
+            sx = (d * ex - b * ey) / det
+            sy = (a * ey - b * ex) / det
+        x = x - sx
+        y = y - sy
+        step = np.fmax(np.abs(sx), np.abs(sy))
+        if not np.any(step > _UNDISTORT_TOL):  # NaN compares false: done once all are
+            break
+    out = np.empty(xd.shape)
+    out[..., 0] = x
+    out[..., 1] = y
+    return out
+
+
+class CameraArray:
+    """V cameras as stacked arrays: the camera model over many points and all V cameras at
+    once. Shapes: N points, V cameras (in the order given). Built once per set of cameras
+    (cheap, but not free: keep it when the same cameras fuse many groups)."""
+
+    __slots__ = ("A", "M", "Mn", "alpha", "b", "cameras", "cc", "centers", "fc", "kc", "ray_map")
+
+    def __init__(self, cameras: Sequence[CameraModel]) -> None:
+        self.cameras = tuple(cameras)
+        self.Mn = np.stack([c.normalized_projection for c in self.cameras])  # (V, 3, 4)
+        self.A = np.ascontiguousarray(self.Mn[:, :, :3])  # (V, 3, 3) Kn R
+        self.b = np.ascontiguousarray(self.Mn[:, :, 3])  # (V, 3) Kn t
+        self.M = np.stack([c.M for c in self.cameras])  # (V, 3, 4), m34 = 1
+        self.fc = np.array([c.fc for c in self.cameras]).T  # (2, V)
+        self.cc = np.array([c.cc for c in self.cameras]).T  # (2, V)
+        self.alpha = np.array([c.alpha_c for c in self.cameras])  # (V,)
+        self.kc = np.array([c.kc for c in self.cameras]).T  # (5, V)
+        self.centers = np.stack([c.center for c in self.cameras])  # (V, 3)
+        # world direction of the ray through normalized (x, y): (x, y, 1) @ ray_map[v]
+        self.ray_map = np.stack(
+            [c.R if c.Kn is None else np.linalg.solve(c.Kn.T, c.R) for c in self.cameras]
+        )
+
+    def __len__(self) -> int:
+        return len(self.cameras)
+
+    def project_with_jacobian(
+        self, points: FloatArray
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """points (N, 3) metres -> pixels (N, V, 2), d pixel / d point (N, V, 2, 3) in px per
+        metre, and depths Zc (N, V) (positive in front)."""
+        q = np.einsum("vij,nj->nvi", self.A, points) + self.b
+        pix, Jq = _project_kernel(q, self.fc, self.cc, self.alpha, self.kc)
+        J: FloatArray = Jq @ self.A
+        return pix, J, q[..., 2]
+
+    def undistort(self, pixels: FloatArray) -> FloatArray:
+        """pixels (V, N, 2) -> (V, N, 2) undistorted normalized coordinates; NaN stays NaN."""
+        p = np.asarray(pixels, dtype=np.float64)
+        yd = (p[..., 1] - self.cc[1][:, None]) / self.fc[1][:, None]
+        xd = (p[..., 0] - self.cc[0][:, None]) / self.fc[0][:, None] - self.alpha[:, None] * yd
+        return _undistort_kernel(np.stack([xd, yd], axis=-1), self.kc[:, :, None])
+
+    def directions(self, xn: FloatArray) -> FloatArray:
+        """xn (V, N, 2) normalized -> (V, N, 3) world directions (not unit) of their rays."""
+        out: FloatArray = (
+            xn[..., 0:1] * self.ray_map[:, None, 0]
+            + xn[..., 1:2] * self.ray_map[:, None, 1]
+            + self.ray_map[:, None, 2]
+        )
+        return out

@@ -4,7 +4,7 @@
 view two rows x * P3 - P1 and y * P3 - P2, the point is the right singular vector of the
 smallest singular value. The rows are not rescaled, so two views give exactly what
 cv2.triangulatePoints gives. Views with a NaN coordinate are left out (their rows are zero).
-Vectorised over N points with a batched SVD; the loop is over views only.
+Vectorised over N points and V views, with a batched SVD.
 
 `resection_dlt` estimates a (3, 4) projection matrix from N >= 6 world-image correspondences
 with Hartley's normalisation (centroid to the origin, mean distance sqrt(2) in the image and
@@ -22,24 +22,24 @@ from numpy.typing import ArrayLike, NDArray
 FloatArray = NDArray[np.float64]
 
 
-def dlt_rows(projections: Sequence[ArrayLike], coords: ArrayLike) -> FloatArray:
+def dlt_rows(projections: Sequence[ArrayLike] | FloatArray, coords: ArrayLike) -> FloatArray:
     """projections: V matrices (3, 4); coords: (V, N, 2) image coordinates in the same units
     as the matrices (pixels for K [R|t], normalized for [R|t]). Returns A: (N, 2V, 4), with
     zero rows for views whose coordinates are NaN."""
     x = np.asarray(coords, dtype=np.float64)
+    P = np.asarray(projections, dtype=np.float64).reshape(-1, 3, 4)  # (V, 3, 4)
     V, N = x.shape[0], x.shape[1]
-    A = np.zeros((N, 2 * V, 4))
-    for v, P in enumerate(projections):
-        Pm = np.asarray(P, dtype=np.float64)
-        ok = np.all(np.isfinite(x[v]), axis=1)
-        xv = np.where(ok[:, None], x[v], 0.0)
-        A[:, 2 * v] = xv[:, 0:1] * Pm[2] - Pm[0]
-        A[:, 2 * v + 1] = xv[:, 1:2] * Pm[2] - Pm[1]
-        A[~ok, 2 * v : 2 * v + 2] = 0.0
-    return A
+    ok = np.all(np.isfinite(x), axis=2)  # (V, N)
+    xv = np.where(ok[..., None], x, 0.0)
+    rows = xv[..., :, None] * P[:, None, 2, None, :] - P[:, None, :2, :]  # (V, N, 2, 4)
+    rows = np.where(ok[..., None, None], rows, 0.0)
+    out: FloatArray = rows.transpose(1, 0, 2, 3).reshape(N, 2 * V, 4)
+    return out
 
 
-def triangulate_dlt_homogeneous(projections: Sequence[ArrayLike], coords: ArrayLike) -> FloatArray:
+def triangulate_dlt_homogeneous(
+    projections: Sequence[ArrayLike] | FloatArray, coords: ArrayLike
+) -> FloatArray:
     """As `triangulate_dlt` but returns the homogeneous (N, 4) unit solutions."""
     A = dlt_rows(projections, coords)
     _, _, vt = np.linalg.svd(A)
@@ -47,7 +47,7 @@ def triangulate_dlt_homogeneous(projections: Sequence[ArrayLike], coords: ArrayL
     return out
 
 
-def triangulate_dlt(projections: Sequence[ArrayLike], coords: ArrayLike) -> FloatArray:
+def triangulate_dlt(projections: Sequence[ArrayLike] | FloatArray, coords: ArrayLike) -> FloatArray:
     """projections: V (3, 4) matrices; coords: (V, N, 2) -> (N, 3) points (nan when the
     solution is at infinity)."""
     Xh = triangulate_dlt_homogeneous(projections, coords)

@@ -23,6 +23,10 @@ FloatArray = NDArray[np.float64]
 
 CHI2_3DOF_999 = 16.266
 
+# A tracker's whole state: x (6,) or None, P (6, 6), t, rejections in a row. The arrays are
+# never written in place (every update makes new ones), so a snapshot shares them safely.
+TrackerSnapshot = tuple[FloatArray | None, FloatArray, float, int]
+
 
 @dataclass(frozen=True, slots=True, eq=False)
 class TrackedState:
@@ -64,6 +68,14 @@ class RobotTracker:
         self._P = np.zeros((6, 6))
         self._t = 0.0
         self._rejected = 0
+
+    def snapshot(self) -> TrackerSnapshot:
+        """The state, to `restore` later (cheap: shares the immutable arrays)."""
+        return self._x, self._P, self._t, self._rejected
+
+    def restore(self, snap: TrackerSnapshot) -> None:
+        """Go back to a state taken by `snapshot` of a tracker with the same parameters."""
+        self._x, self._P, self._t, self._rejected = snap
 
     @property
     def initialised(self) -> bool:

@@ -30,6 +30,7 @@ and timing errors, so it is optimistic when those dominate.
 
 from __future__ import annotations
 
+import functools
 import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
@@ -38,7 +39,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from gateway.geometry.camera import CameraModel
+from gateway.geometry.camera import CameraArray, CameraModel
 from gateway.geometry.dlt import triangulate_dlt
 
 FloatArray = NDArray[np.float64]
@@ -130,42 +131,54 @@ def compensate_motion(
 # -- the paper's linear methods on normalized coordinates --------------------------------------
 
 
-def _normalized_views(cameras: Sequence[CameraModel], pixels: FloatArray) -> FloatArray:
+CameraSet = Sequence[CameraModel] | CameraArray
+
+
+def _array(cameras: CameraSet) -> CameraArray:
+    return cameras if isinstance(cameras, CameraArray) else CameraArray(cameras)
+
+
+def _normalized_views(cameras: CameraSet, pixels: FloatArray) -> FloatArray:
     """(V, N, 2) pixels -> (V, N, 2) undistorted normalized coordinates (nan stays nan)."""
-    return np.stack([cam.undistort(pixels[v]) for v, cam in enumerate(cameras)])
+    return _array(cameras).undistort(pixels)
 
 
-def ls_system(Ms: Sequence[ArrayLike], xn: ArrayLike) -> tuple[FloatArray, FloatArray]:
+def ls_system(Ms: Sequence[ArrayLike] | FloatArray, xn: ArrayLike) -> tuple[FloatArray, FloatArray]:
     """A_w (N, 2V, 3) and B_w (N, 2V) of eq. 12-13 for V views of N points.
 
-    Ms: V normalized projection matrices with m34 = 1; xn: (V, N, 2) normalized coordinates.
-    Views whose coordinates are NaN give zero rows (they drop out of eq. 14 and 15).
+    Ms: V normalized projection matrices with m34 = 1 (or a (V, 3, 4) array); xn: (V, N, 2)
+    normalized coordinates. Views whose coordinates are NaN give zero rows (they drop out of
+    eq. 14 and 15).
     """
     x = np.asarray(xn, dtype=np.float64)
+    m = np.asarray(Ms, dtype=np.float64).reshape(-1, 3, 4)  # (V, 3, 4)
     V, N = x.shape[0], x.shape[1]
-    A = np.zeros((N, 2 * V, 3))
-    B = np.zeros((N, 2 * V))
-    for v, M in enumerate(Ms):
-        m = np.asarray(M, dtype=np.float64)
-        ok = np.all(np.isfinite(x[v]), axis=1)
-        xv = np.where(ok[:, None], x[v], 0.0)
-        for row in range(2):
-            A[:, 2 * v + row] = m[row, :3] - xv[:, row : row + 1] * m[2, :3]  # eq. 12
-            B[:, 2 * v + row] = xv[:, row] * m[2, 3] - m[row, 3]  # eq. 13 (m34 = 1)
-        A[~ok, 2 * v : 2 * v + 2] = 0.0
-        B[~ok, 2 * v : 2 * v + 2] = 0.0
-    return A, B
+    ok = np.all(np.isfinite(x), axis=2)  # (V, N)
+    xv = np.where(ok[..., None], x, 0.0)
+    A = m[:, None, :2, :3] - xv[..., None] * m[:, None, 2, None, :3]  # eq. 12, (V, N, 2, 3)
+    B = xv * m[:, None, 2, 3, None] - m[:, None, :2, 3]  # eq. 13 (m34 = 1), (V, N, 2)
+    A = np.where(ok[..., None, None], A, 0.0)
+    B = np.where(ok[..., None], B, 0.0)
+    return A.transpose(1, 0, 2, 3).reshape(N, 2 * V, 3), B.transpose(1, 0, 2).reshape(N, 2 * V)
 
 
 def solve_ls(A: FloatArray, B: FloatArray) -> FloatArray:
     """Eq. 14, batched: (A^T A)^-1 A^T B for A (N, R, 3), B (N, R) -> (N, 3); nan if singular."""
     AtA = np.einsum("nri,nrj->nij", A, A)
     AtB = np.einsum("nri,nr->ni", A, B)
-    out = np.full((A.shape[0], 3), np.nan)
-    ok = np.abs(np.linalg.det(AtA)) > 1e-300
-    if np.any(ok):
-        out[ok] = np.linalg.solve(AtA[ok], AtB[ok][..., None])[..., 0]
-    return out
+    return _solve3(AtA, AtB)[0]
+
+
+def _solve3(H: FloatArray, g: FloatArray) -> tuple[FloatArray, BoolArray]:
+    """H (N, 3, 3), g (N, 3) -> x (N, 3) with H x = g, and which N were solvable (|det H| >
+    1e-300; nan where not)."""
+    ok = np.abs(np.linalg.det(H)) > 1e-300
+    out = np.full(g.shape, np.nan)
+    if ok.all():
+        out = np.linalg.solve(H, g[..., None])[..., 0]
+    elif ok.any():
+        out[ok] = np.linalg.solve(H[ok], g[ok][..., None])[..., 0]
+    return out, ok
 
 
 def solve_rls(A: FloatArray, B: FloatArray, p1: float = RLS_P1) -> FloatArray:
@@ -173,13 +186,12 @@ def solve_rls(A: FloatArray, B: FloatArray, p1: float = RLS_P1) -> FloatArray:
     x = solve_ls(A, B)
     N = A.shape[0]
     P = np.broadcast_to(p1 * np.eye(3), (N, 3, 3)).copy()
-    eye = np.eye(3)
     for k in range(A.shape[1]):
         h = A[:, k]  # eq. 18
         Ph = np.einsum("nij,nj->ni", P, h)
         K = Ph / (np.einsum("ni,ni->n", h, Ph) + 1.0)[:, None]  # eq. 16
         x = x + K * (B[:, k] - np.einsum("ni,ni->n", h, x))[:, None]  # eq. 15
-        P = np.einsum("nij,njk->nik", eye - np.einsum("ni,nj->nij", K, h), P)  # eq. 17
+        P = P - K[:, :, None] * np.einsum("nj,njk->nk", h, P)[:, None, :]  # eq. 17
     return x
 
 
@@ -188,34 +200,34 @@ def midpoint_two_views(
 ) -> FloatArray:
     """Midpoint of the common perpendicular of rays c_a + s d_a and c_b + u d_b.
 
-    center_*: (3,); rays_*: (N, 3) directions -> (N, 3); nan for parallel rays.
+    center_*: (3,) or broadcastable to rays_*: (..., 3) directions -> (..., 3); nan for
+    parallel rays.
     """
     w = center_b - center_a
-    aa = np.einsum("ni,ni->n", rays_a, rays_a)
-    bb = np.einsum("ni,ni->n", rays_b, rays_b)
-    ab = np.einsum("ni,ni->n", rays_a, rays_b)
-    wa = rays_a @ w
-    wb = rays_b @ w
+    aa = np.einsum("...i,...i->...", rays_a, rays_a)
+    bb = np.einsum("...i,...i->...", rays_b, rays_b)
+    ab = np.einsum("...i,...i->...", rays_a, rays_b)
+    wa = np.einsum("...i,...i->...", rays_a, w)
+    wb = np.einsum("...i,...i->...", rays_b, w)
     den = aa * bb - ab * ab
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (wa * bb - wb * ab) / den
         u = (wa * ab - wb * aa) / den
-    out: FloatArray = 0.5 * (center_a + s[:, None] * rays_a + center_b + u[:, None] * rays_b)
+    out: FloatArray = 0.5 * (center_a + s[..., None] * rays_a + center_b + u[..., None] * rays_b)
     return out
 
 
 def _pairwise_midpoints(
-    cameras: Sequence[CameraModel], xn: FloatArray
-) -> list[tuple[tuple[int, int], FloatArray]]:
-    rays = []
-    for v, cam in enumerate(cameras):
-        rays.append(cam.directions(xn[v]))
-    out = []
-    for a, b in itertools.combinations(range(len(cameras)), 2):
-        out.append(
-            ((a, b), midpoint_two_views(cameras[a].center, rays[a], cameras[b].center, rays[b]))
-        )
-    return out
+    cameras: CameraArray, xn: FloatArray
+) -> tuple[list[tuple[int, int]], FloatArray]:
+    """Every pair (a, b), a < b, in combination order, and their midpoints (P, N, 3)."""
+    pairs = list(itertools.combinations(range(len(cameras)), 2))
+    rays = cameras.directions(xn)  # (V, N, 3)
+    if not pairs:
+        return pairs, np.zeros((0, xn.shape[1], 3))
+    a, b = (np.array(side) for side in zip(*pairs, strict=True))
+    c = cameras.centers
+    return pairs, midpoint_two_views(c[a][:, None], rays[a], c[b][:, None], rays[b])
 
 
 # -- robust: LM on reprojection error ---------------------------------------------------------
@@ -234,21 +246,15 @@ def _loss_weights(s: FloatArray, loss: Loss) -> tuple[FloatArray, FloatArray]:
 
 
 def _residuals(
-    cameras: Sequence[CameraModel], pixels: FloatArray, used: BoolArray, X: FloatArray
+    cameras: CameraSet, pixels: FloatArray, used: BoolArray, X: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Reprojection residuals r (N, V, 2), Jacobians J (N, V, 2, 3), depths (N, V).
-    Unused views get r = 0, J = 0 and depth +inf."""
-    N, V = X.shape[0], len(cameras)
-    r = np.zeros((N, V, 2))
-    J = np.zeros((N, V, 2, 3))
-    depth = np.full((N, V), np.inf)
+    """Reprojection residuals r (N, V, 2), Jacobians J (N, V, 2, 3), depths (N, V), all V
+    views at once. Unused views get r = 0, J = 0 and depth +inf."""
     Xs = np.where(np.isfinite(X), X, 0.0)
-    for v, cam in enumerate(cameras):
-        pix, Jv = cam.project_with_jacobian(Xs)
-        m = used[:, v]
-        r[m, v] = pix[m] - pixels[v][m]
-        J[m, v] = Jv[m]
-        depth[m, v] = cam.depth(Xs[m])
+    pix, J, depth = _array(cameras).project_with_jacobian(Xs)
+    r = np.where(used[..., None], pix - pixels.transpose(1, 0, 2), 0.0)
+    J = np.where(used[..., None, None], J, 0.0)
+    depth = np.where(used, depth, np.inf)
     return r, J, depth
 
 
@@ -259,8 +265,11 @@ def _rms(r: FloatArray, used: BoolArray) -> FloatArray:
     return out
 
 
+REFINE_XTOL_M = 1e-9  # refine_reprojection stops when every step is below this (metres)
+
+
 def refine_reprojection(
-    cameras: Sequence[CameraModel],
+    cameras: CameraSet,
     pixels: FloatArray,
     used: BoolArray,
     X0: FloatArray,
@@ -269,39 +278,44 @@ def refine_reprojection(
     iterations: int = 20,
 ) -> FloatArray:
     """Levenberg-Marquardt with iteratively reweighted residuals on the pixel reprojection
-    error of the used views. pixels (V, N, 2), used (N, V), X0 (N, 3) -> (N, 3)."""
+    error of the used views, batched: one step for all N points and their V views at once.
+    pixels (V, N, 2), used (N, V), X0 (N, 3) -> (N, 3). Stops when every step is at most
+    REFINE_XTOL_M (1 + |X|) or after `iterations` steps."""
+    cams = _array(cameras)
     X = X0.copy()
     ok = np.all(np.isfinite(X), axis=1)
     lam = np.full(len(X), 1e-3)
+    inv_f2 = 1.0 / f_scale_px**2
 
     def cost(Xc: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Robust cost (N,), and residuals and Jacobians scaled by sqrt(rho'), for IRLS."""
-        r, J, _ = _residuals(cameras, pixels, used, Xc)
-        rho, w = _loss_weights(np.einsum("nvi,nvi->nv", r, r) / f_scale_px**2, loss)
-        sw = np.sqrt(w)
-        return (rho * used).sum(axis=1), r * sw[..., None], J * sw[..., None, None]
+        """Robust cost (N,), and the normal equations' H (N, 3, 3) and g (N, 3) of the
+        residuals and Jacobians scaled by sqrt(rho'), for IRLS."""
+        r, J, _ = _residuals(cams, pixels, used, Xc)
+        rho, w = _loss_weights(np.einsum("nvi,nvi->nv", r, r) * inv_f2, loss)
+        Jw = J * w[..., None, None]
+        H = np.einsum("nvia,nvib->nab", Jw, J)
+        g = np.einsum("nvia,nvi->na", Jw, r)
+        return (rho * used).sum(axis=1), H, g
 
-    c, rw, Jw = cost(X)
+    c, H, g = cost(X)
     eye = np.eye(3)
     for _ in range(iterations):
-        H = np.einsum("nvia,nvib->nab", Jw, Jw)
-        g = np.einsum("nvia,nvi->na", Jw, rw)
         scale = np.trace(H, axis1=1, axis2=2) / 3.0
         Hd = H + (lam * scale)[:, None, None] * eye
-        good = ok & (np.abs(np.linalg.det(Hd)) > 1e-300)
+        step, solvable = _solve3(Hd, -g)
+        good = ok & solvable
         if not np.any(good):
             break
-        step = np.zeros_like(X)
-        step[good] = -np.linalg.solve(Hd[good], g[good][..., None])[..., 0]
+        step = np.where(good[:, None], step, 0.0)
         Xn = X + step
-        cn, rwn, Jwn = cost(Xn)
+        cn, Hn, gn = cost(Xn)
         better = good & (cn <= c)
-        X[better] = Xn[better]
+        X = np.where(better[:, None], Xn, X)
         c = np.where(better, cn, c)
-        rw[better] = rwn[better]
-        Jw[better] = Jwn[better]
+        H = np.where(better[:, None, None], Hn, H)
+        g = np.where(better[:, None], gn, g)
         lam = np.where(better, lam * 0.3, lam * 10.0)
-        small = np.linalg.norm(step, axis=1) <= 1e-11 * (1.0 + np.linalg.norm(X, axis=1))
+        small = np.linalg.norm(step, axis=1) <= REFINE_XTOL_M * (1.0 + np.linalg.norm(X, axis=1))
         if np.all(~good | small):
             break
     return X
@@ -313,7 +327,7 @@ def _covariance(J: FloatArray, used: BoolArray, pixel_sigma: float) -> FloatArra
 
 
 def _robust(
-    cameras: Sequence[CameraModel],
+    cameras: CameraArray,
     pixels: FloatArray,
     avail: BoolArray,
     loss: Loss,
@@ -321,42 +335,59 @@ def _robust(
     outlier_px: float,
     max_outliers: int,
 ) -> tuple[FloatArray, BoolArray]:
+    """All candidate view subsets of one outlier level (every point's subsets of the same
+    size, in combination order) are refined in one batched LM; a point keeps its subset of
+    least rms (the first on ties)."""
     N, V = avail.shape
-    xn = _normalized_views(cameras, pixels)
-    Rts = [cam.normalized_projection for cam in cameras]
+    xn = cameras.undistort(pixels)
     n_avail = avail.sum(axis=1)
     best_X = np.full((N, 3), np.nan)
     best_used = np.zeros((N, V), dtype=bool)
     decided = np.zeros(N, dtype=bool)
     full_rms = np.full(N, np.inf)
     for drop in range(max_outliers + 1):
-        level_X = np.full((N, 3), np.nan)
-        level_used = np.zeros((N, V), dtype=bool)
-        level_rms = np.full(N, np.inf)
         target = n_avail - drop
         active = ~decided & (target >= 2)
         if not np.any(active):
             break
-        for size in np.unique(target[active]):
-            for subset in itertools.combinations(range(V), int(size)):
-                cols = list(subset)
-                pts = active & (target == size) & np.all(avail[:, cols], axis=1)
-                if not np.any(pts):
-                    continue
-                idx = np.flatnonzero(pts)
-                sub_pix = pixels[:, idx]
-                used = np.zeros((len(idx), V), dtype=bool)
-                used[:, cols] = True
-                X0 = triangulate_dlt([Rts[c] for c in cols], xn[cols][:, idx])
-                X = refine_reprojection(cameras, sub_pix, used, X0, loss, f_scale_px)
-                r, _, depth = _residuals(cameras, sub_pix, used, X)
-                rms = np.where(np.all(depth > 0, axis=1), _rms(r, used), np.inf)
-                rms = np.where(np.all(np.isfinite(X), axis=1), rms, np.inf)
-                win = rms < level_rms[idx]
-                sel = idx[win]
-                level_X[sel] = X[win]
-                level_used[sel] = used[win]
-                level_rms[sel] = rms[win]
+        if drop == 0:  # the full set of each point: one candidate per point
+            idx = np.flatnonzero(active)
+            used = avail[idx]
+        else:
+            idx_parts, used_parts = [], []
+            for size in np.unique(target[active]):
+                for subset in itertools.combinations(range(V), int(size)):
+                    cols = list(subset)
+                    pts = np.flatnonzero(active & (target == size) & np.all(avail[:, cols], axis=1))
+                    if len(pts):
+                        mask = np.zeros((len(pts), V), dtype=bool)
+                        mask[:, cols] = True
+                        idx_parts.append(pts)
+                        used_parts.append(mask)
+            if not idx_parts:
+                break
+            idx = np.concatenate(idx_parts)
+            used = np.concatenate(used_parts)
+        sub_pix = pixels[:, idx]
+        sub_xn = np.where(used.T[..., None], xn[:, idx], np.nan)
+        X0 = triangulate_dlt(cameras.Mn, sub_xn)
+        X = refine_reprojection(cameras, sub_pix, used, X0, loss, f_scale_px)
+        r, _, depth = _residuals(cameras, sub_pix, used, X)
+        rms = np.where(np.all(depth > 0, axis=1), _rms(r, used), np.inf)
+        rms = np.where(np.all(np.isfinite(X), axis=1), rms, np.inf)
+        # per point, the candidate of least rms, the first in candidate order on ties
+        order = np.lexsort((np.arange(len(idx)), rms, idx))
+        first = np.ones(len(order), dtype=bool)
+        first[1:] = idx[order][1:] != idx[order][:-1]
+        pick = order[first]
+        level_X = np.full((N, 3), np.nan)
+        level_used = np.zeros((N, V), dtype=bool)
+        level_rms = np.full(N, np.inf)
+        sel = idx[pick]
+        keep = rms[pick] < np.inf
+        level_X[sel[keep]] = X[pick[keep]]
+        level_used[sel[keep]] = used[pick[keep]]
+        level_rms[sel[keep]] = rms[pick[keep]]
         if drop == 0:
             full_rms = level_rms.copy()
         # A subset replaces the full set only if it fits within outlier_px and clearly better.
@@ -371,9 +402,16 @@ def _robust(
 # -- entry points ------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=1024)
+def camera_array(cameras: tuple[CameraModel, ...]) -> CameraArray:
+    """The CameraArray of these cameras in this order, built once (CameraModel is immutable
+    and hashed by identity; the cache holds the 1,024 most recent view sets)."""
+    return CameraArray(cameras)
+
+
 def triangulate_points(
     pixels: ArrayLike,
-    cameras: Sequence[CameraModel],
+    cameras: CameraSet,
     method: Method = "robust",
     *,
     loss: Loss = "soft_l1",
@@ -384,8 +422,8 @@ def triangulate_points(
 ) -> TriangulationResult:
     """Triangulate N points seen in V views.
 
-    pixels: (V, N, 2) pixels, NaN where a view did not see a point; cameras: V models.
-    Points seen in fewer than two views give nan. No motion compensation here: move the
+    pixels: (V, N, 2) pixels, NaN where a view did not see a point; cameras: V models (or
+    their CameraArray, which a caller fusing many groups of the same cameras keeps). Points seen in fewer than two views give nan. No motion compensation here: move the
     pixels first with `compensate_motion` when the views were not sampled at one instant.
     """
     pix = np.asarray(pixels, dtype=np.float64)
@@ -394,18 +432,20 @@ def triangulate_points(
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     V, N = pix.shape[0], pix.shape[1]
+    cams = _array(cameras)
     avail = np.all(np.isfinite(pix), axis=2).T  # (N, V)
     enough = avail.sum(axis=1) >= 2
     used = avail & enough[:, None]
     if method == "robust":
-        X, used = _robust(cameras, pix, used, loss, f_scale_px, outlier_px, max_outliers)
+        X, used = _robust(cams, pix, used, loss, f_scale_px, outlier_px, max_outliers)
     else:
-        xn = _normalized_views(cameras, np.where(used.T[..., None], pix, np.nan))
+        xn = cams.undistort(np.where(used.T[..., None], pix, np.nan))
         if method in ("ls", "rls"):
-            A, B = ls_system([cam.M for cam in cameras], xn)
+            A, B = ls_system(cams.M, xn)
             X = solve_ls(A, B) if method == "ls" else solve_rls(A, B)
         else:
-            pairs = _pairwise_midpoints(cameras, xn)
+            pair_list, mids = _pairwise_midpoints(cams, xn)
+            pairs = list(zip(pair_list, mids, strict=True))
             X = np.full((N, 3), np.nan)
             if method == "ta":
                 used_ta = np.zeros((N, V), dtype=bool)
@@ -426,7 +466,7 @@ def triangulate_points(
                 with np.errstate(invalid="ignore", divide="ignore"):
                     X = np.where(count[:, None] > 0, total / count[:, None], np.nan)
         X = np.where(enough[:, None], X, np.nan)
-    r, J, _ = _residuals(cameras, pix, used, X)
+    r, J, _ = _residuals(cams, pix, used, X)
     rms = np.where(np.all(np.isfinite(X), axis=1), _rms(r, used), np.nan)
     cov = _covariance(J, used, pixel_sigma)
     return TriangulationResult(positions=X, reproj_rms_px=rms, views_used=used, covariance=cov)
@@ -459,7 +499,7 @@ def triangulate(
             views.append(obs)
     if len(views) < 2:
         return None
-    cams = [cameras[v.camera_id] for v in views]
+    cams = camera_array(tuple(cameras[v.camera_id] for v in views))
     pix = np.array([v.pixel for v in views], dtype=np.float64)
     compensate = method == "robust" if motion_compensation is None else motion_compensation
     if compensate:
