@@ -355,6 +355,7 @@ def triangulate_points(
     Points seen in fewer than two views give nan. No motion compensation here: move the
     pixels first with `compensate_motion` when the views were not sampled at one instant.
     """
+    cameras = getattr(cameras, "cameras", cameras)  # a CameraArray: its models
     pix = np.asarray(pixels, dtype=np.float64)
     if pix.ndim != 3 or pix.shape[2] != 2 or pix.shape[0] != len(cameras):
         raise ValueError(f"pixels must be (V={len(cameras)}, N, 2), got {pix.shape}")
@@ -397,3 +398,39 @@ def triangulate_points(
     rms = np.where(np.all(np.isfinite(X), axis=1), _rms(r, used), np.nan)
     cov = _covariance(J, used, pixel_sigma)
     return TriangulationResult(positions=X, reproj_rms_px=rms, views_used=used, covariance=cov)
+
+
+class Track:
+    """The robot track window as it was: the checkpoint tracker deep-copied and the whole
+    window re-filtered for every measurement."""
+
+    __slots__ = ("checkpoint", "size", "window")
+
+    def __init__(self, size, accel_std):
+        from gateway.geometry.tracking import RobotTracker
+
+        self.checkpoint = RobotTracker(accel_std=accel_std)
+        self.window = []
+        self.size = size
+
+    def update(self, t, index, position, cov):
+        import bisect
+        import copy
+
+        self.window = [w for w in self.window if w[1] != index]
+        late = bool(self.window) and t < self.window[-1][0]
+        item = (t, index, tuple(float(c) for c in position), np.array(cov, dtype=np.float64))
+        keys = [w[0] for w in self.window]
+        self.window.insert(bisect.bisect_right(keys, t), item)
+        mine = None
+        if len(self.window) > self.size:
+            t0, _, p0, c0 = oldest = self.window.pop(0)
+            st = self.checkpoint.update(t0, p0, c0)
+            if oldest is item:
+                mine = st
+        tracker = copy.deepcopy(self.checkpoint)
+        for w in self.window:
+            st = tracker.update(w[0], w[2], w[3])
+            if w is item:
+                mine = st
+        return mine, late
