@@ -42,7 +42,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 from scipy.sparse import coo_matrix, csr_matrix, diags
-from scipy.sparse.linalg import cg
+from scipy.sparse.linalg import LinearOperator, cg, splu
 from scipy.spatial import cKDTree
 
 from gateway.calibration.nodemap.association import associate_anchored
@@ -253,12 +253,44 @@ def associate_vision(
     return oi[first], tj[first], ov[first]
 
 
-def _solve_spd(a: csr_matrix, b: FloatArray, inv_diag: FloatArray) -> FloatArray:
-    """Solve a x = b for a sparse symmetric positive definite a: conjugate gradients with a
-    Jacobi preconditioner. A sparse direct solve (SuperLU) of the 30,000-unknown system of a
-    10,000-node map takes 30-50 s; this takes a few seconds."""
-    x, _ = cg(a, b, rtol=1e-7, maxiter=20 * len(b), M=diags(inv_diag))
+COARSE_CELL = 4.0  # side of an aggregate of the global adjustment's preconditioner, in units
+COARSE_MIN_NODES = 400  # below this many placed nodes, Jacobi alone (the coarse solve costs more)
+
+
+def _solve_spd(
+    a: csr_matrix, b: FloatArray, inv_diag: FloatArray, coarse: csr_matrix | None = None
+) -> FloatArray:
+    """Solve a x = b for a sparse symmetric positive definite a: conjugate gradients
+    preconditioned by Jacobi plus, with `coarse` (nx, m) (each unknown's aggregate, see
+    `_aggregates`), an exact solve on the aggregates (two-level additive Schwarz:
+    M^-1 = D^-1 + C (C^T a C)^-1 C^T). Jacobi alone needs a number of iterations that grows
+    with the map's diameter (about n^0.5 for n nodes, so n^1.5 in all); the coarse solve
+    removes the smooth error that Jacobi cannot, and the count stays near constant. A
+    sparse direct solve (SuperLU) of the whole 30,000-unknown system of a 10,000-node map
+    takes 12-50 s (the vision rows make it dense: 66 entries a row)."""
+    if coarse is None:
+        precond: LinearOperator | csr_matrix = diags(inv_diag)
+    else:
+        lu = splu((coarse.T @ a @ coarse).tocsc())
+        coarse_t = coarse.T.tocsr()
+
+        def apply(r: FloatArray) -> FloatArray:
+            out: FloatArray = inv_diag * r + coarse @ lu.solve(coarse_t @ r)
+            return out
+
+        precond = LinearOperator(a.shape, matvec=apply, dtype=np.float64)
+    x, _ = cg(a, b, rtol=1e-7, maxiter=20 * len(b), M=precond)
     return np.asarray(x, dtype=np.float64)
+
+
+def _aggregates(xy: FloatArray, kinds: IntArray, cell: float) -> csr_matrix:
+    """(nx, m) 0/1 matrix putting each unknown in one aggregate: the square of side `cell`
+    its node lies in, and its kind (0 x, 1 y, 2 heading). xy (nx, 2) the unknown's node."""
+    ij = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64)
+    key = (ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]) * 3 + kinds
+    _, agg = np.unique(key, return_inverse=True)
+    nx = len(kinds)
+    return csr_matrix((np.ones(nx), (np.arange(nx), agg)), shape=(nx, int(agg.max()) + 1))
 
 
 def grow_map(
@@ -517,6 +549,12 @@ def adjust(
     ) -> FloatArray:
         return np.concatenate([r_range, np.column_stack([ex, ey]).ravel(), rest])
 
+    # aggregates of the two-level preconditioner: squares of COARSE_CELL units
+    node_xy = np.concatenate([pos[idx], pos[idx], pos[hidx]])
+    node_xy = np.where(np.isfinite(node_xy), node_xy, np.nanmean(pos[idx], axis=0))
+    kinds = np.repeat(np.arange(3), [n, n, len(hidx)])
+    coarse = _aggregates(node_xy, kinds, COARSE_CELL * unit) if n > COARSE_MIN_NODES else None
+
     parts = residuals(x)
     wts, cost = weights(*parts)
     mu = 1e-6
@@ -529,7 +567,7 @@ def adjust(
         d = np.maximum(normal.diagonal(), 1e-12)
         while True:
             damped = normal + diags(mu * d)
-            step = _solve_spd(damped, -grad, 1.0 / ((1.0 + mu) * d))
+            step = _solve_spd(damped, -grad, 1.0 / ((1.0 + mu) * d), coarse)
             x_new = x + step
             parts_new = residuals(x_new)
             wts_new, cost_new = weights(*parts_new)
