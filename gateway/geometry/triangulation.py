@@ -265,7 +265,9 @@ def _rms(r: FloatArray, used: BoolArray) -> FloatArray:
     return out
 
 
-REFINE_XTOL_M = 1e-9  # refine_reprojection stops when every step is below this (metres)
+# refine_reprojection stops when every step is below this (metres): 1e-4 mm, a hundredth of
+# the 0.01 mm to which the results are kept equal to a full convergence
+REFINE_XTOL_M = 1e-7
 
 
 def refine_reprojection(
@@ -322,8 +324,18 @@ def refine_reprojection(
 
 
 def _covariance(J: FloatArray, used: BoolArray, pixel_sigma: float) -> FloatArray:
+    """pixel_sigma^2 (J^T J)^-1 (N, 3, 3); the pseudo-inverse where J^T J is near singular."""
     H = np.einsum("nvia,nvib->nab", J * used[..., None, None], J)
-    return np.asarray(pixel_sigma**2 * np.linalg.pinv(H, hermitian=True), dtype=np.float64)
+    scale = np.trace(H, axis1=1, axis2=2) / 3.0
+    with np.errstate(invalid="ignore", divide="ignore"):
+        regular = np.abs(np.linalg.det(H)) > 1e-9 * scale**3
+    if regular.all():
+        inv = np.linalg.inv(H)
+    else:
+        inv = np.linalg.pinv(H, hermitian=True)
+        if regular.any():
+            inv[regular] = np.linalg.inv(H[regular])
+    return np.asarray(pixel_sigma**2 * inv, dtype=np.float64)
 
 
 def _robust(
@@ -334,15 +346,18 @@ def _robust(
     f_scale_px: float,
     outlier_px: float,
     max_outliers: int,
-) -> tuple[FloatArray, BoolArray]:
+) -> tuple[FloatArray, BoolArray, FloatArray, FloatArray]:
     """All candidate view subsets of one outlier level (every point's subsets of the same
     size, in combination order) are refined in one batched LM; a point keeps its subset of
-    least rms (the first on ties)."""
+    least rms (the first on ties). Returns positions (N, 3), views used (N, V), and the
+    residuals (N, V, 2) and Jacobians (N, V, 2, 3) there, as `_residuals` gives them."""
     N, V = avail.shape
     xn = cameras.undistort(pixels)
     n_avail = avail.sum(axis=1)
     best_X = np.full((N, 3), np.nan)
     best_used = np.zeros((N, V), dtype=bool)
+    best_r = np.zeros((N, V, 2))
+    best_J = np.zeros((N, V, 2, 3))
     decided = np.zeros(N, dtype=bool)
     full_rms = np.full(N, np.inf)
     for drop in range(max_outliers + 1):
@@ -372,7 +387,7 @@ def _robust(
         sub_xn = np.where(used.T[..., None], xn[:, idx], np.nan)
         X0 = triangulate_dlt(cameras.Mn, sub_xn)
         X = refine_reprojection(cameras, sub_pix, used, X0, loss, f_scale_px)
-        r, _, depth = _residuals(cameras, sub_pix, used, X)
+        r, J, depth = _residuals(cameras, sub_pix, used, X)
         rms = np.where(np.all(depth > 0, axis=1), _rms(r, used), np.inf)
         rms = np.where(np.all(np.isfinite(X), axis=1), rms, np.inf)
         # per point, the candidate of least rms, the first in candidate order on ties
@@ -383,11 +398,15 @@ def _robust(
         level_X = np.full((N, 3), np.nan)
         level_used = np.zeros((N, V), dtype=bool)
         level_rms = np.full(N, np.inf)
+        level_r = np.zeros((N, V, 2))
+        level_J = np.zeros((N, V, 2, 3))
         sel = idx[pick]
         keep = rms[pick] < np.inf
         level_X[sel[keep]] = X[pick[keep]]
         level_used[sel[keep]] = used[pick[keep]]
         level_rms[sel[keep]] = rms[pick[keep]]
+        level_r[sel[keep]] = r[pick[keep]]
+        level_J[sel[keep]] = J[pick[keep]]
         if drop == 0:
             full_rms = level_rms.copy()
         # A subset replaces the full set only if it fits within outlier_px and clearly better.
@@ -395,8 +414,10 @@ def _robust(
         take = accept | (active & (drop == 0))
         best_X[take] = level_X[take]
         best_used[take] = level_used[take]
+        best_r[take] = level_r[take]
+        best_J[take] = level_J[take]
         decided |= accept
-    return best_X, best_used
+    return best_X, best_used, best_r, best_J
 
 
 # -- entry points ------------------------------------------------------------------------------
@@ -437,7 +458,7 @@ def triangulate_points(
     enough = avail.sum(axis=1) >= 2
     used = avail & enough[:, None]
     if method == "robust":
-        X, used = _robust(cams, pix, used, loss, f_scale_px, outlier_px, max_outliers)
+        X, used, r, J = _robust(cams, pix, used, loss, f_scale_px, outlier_px, max_outliers)
     else:
         xn = cams.undistort(np.where(used.T[..., None], pix, np.nan))
         if method in ("ls", "rls"):
@@ -466,7 +487,7 @@ def triangulate_points(
                 with np.errstate(invalid="ignore", divide="ignore"):
                     X = np.where(count[:, None] > 0, total / count[:, None], np.nan)
         X = np.where(enough[:, None], X, np.nan)
-    r, J, _ = _residuals(cams, pix, used, X)
+        r, J, _ = _residuals(cams, pix, used, X)
     rms = np.where(np.all(np.isfinite(X), axis=1), _rms(r, used), np.nan)
     cov = _covariance(J, used, pixel_sigma)
     return TriangulationResult(positions=X, reproj_rms_px=rms, views_used=used, covariance=cov)

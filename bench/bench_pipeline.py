@@ -1,0 +1,235 @@
+"""Whole replay pipeline throughput: reports per second with and without fusion, per stage.
+
+For two emulated captures (`emulate --fast`, fine sync, cameras from `calibrate cameras`):
+
+- paper-room1 (4 nodes, 1 robot), `--minutes` long (default 60);
+- 32 nodes and 8 robots: no preset has that many, so paper-room1 with
+  `--set rooms=room1,room2,room1,room2,room1,room2,room1,room2 --set robots=8` (eight rooms side
+  by side, four corner cameras and one robot each), `--n32-minutes` long (default 10);
+
+this replays the capture the way the service handles the port: records in file order through
+the capture feeder (frame decoding, time sync, clustering, fusion with `robust`), each closed
+group and pose turned into its record, added to a real SQLite store (flushed every 0.5 s of
+capture time, as the service's timer does) and written as a JSON line to a file. Each run is a
+fresh process (CPU time from `time.process_time`, peak RSS from getrusage); every capture is
+replayed with fusion and without cameras (no fusion), and the ratios are printed:
+
+- reports/s over CPU seconds, and that as a multiple of the coordinator link's 127.5
+  DetectionReport frames per second (115200 baud, 90.3 bytes a frame on the wire);
+- fused / unfused speed (1.0 = fusion is free);
+- CPU shares of the stages: decode (API frame decoder), fusion (`Fusion.on_group`, which is
+  triangulation and tracking), store (SQLite adds and flushes), output (records and JSON
+  lines), and pipeline (the rest: payload parsing, time sync, registry, clustering).
+
+`--baseline-tree DIR` runs the same measurement a second time with DIR (a checkout of an
+earlier commit, e.g. `git worktree add /tmp/base main`) first on PYTHONPATH, in the same
+command, and prints new / baseline speed-ups.
+
+    python bench/bench_pipeline.py [--minutes 60] [--n32-minutes 10] [--seed 1]
+                                   [--baseline-tree DIR] [--keep DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+LINK_FRAMES_PER_S = 127.5
+N32_SETS = ["rooms=room1,room2,room1,room2,room1,room2,room1,room2", "robots=8"]
+
+
+def _cli(*args: str, env: dict[str, str] | None = None) -> None:
+    subprocess.run(
+        [sys.executable, "-m", "gateway", *args], check=True, env=env, stdout=subprocess.DEVNULL
+    )
+
+
+def make_capture(d: Path, name: str, minutes: float, seed: int, sets: list[str]) -> dict[str, Any]:
+    cap, obs, cams = d / f"{name}.wcap", d / f"{name}-obs.json", d / f"{name}-cameras.json"
+    if not cap.exists():
+        args = ["emulate", "--scenario", "paper-room1", "--fast", "--sync", "fine"]
+        args += ["--duration", str(minutes * 60), "--seed", str(seed)]
+        args += ["--capture", str(cap), "--calibration-obs", str(obs)]
+        for s in sets:
+            args += ["--set", s]
+        t0 = time.perf_counter()
+        _cli(*args)
+        print(f"{name}: emulated {minutes:g} min in {time.perf_counter() - t0:.0f} s", flush=True)
+        _cli("calibrate", "cameras", str(obs), "--out", str(cams))
+    return {"name": name, "capture": cap, "cameras": cams, "minutes": minutes}
+
+
+# -- the measured run (child process) ----------------------------------------------------------
+
+
+class _Clock:
+    """CPU seconds per stage, by wrapping the stage's functions."""
+
+    def __init__(self) -> None:
+        self.spent: dict[str, float] = {}
+        self.depth = 0
+
+    def wrap(self, owner: Any, name: str, stage: str) -> None:
+        fn = getattr(owner, name)
+        self.spent.setdefault(stage, 0.0)
+        clock = time.process_time
+
+        def timed(*args: Any, **kwargs: Any) -> Any:
+            if self.depth:  # nested: counted by the outer stage
+                return fn(*args, **kwargs)
+            self.depth += 1
+            t0 = clock()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.spent[stage] += clock() - t0
+                self.depth -= 1
+
+        setattr(owner, name, timed)
+
+
+def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any]:
+    from gateway.calibration.camera_files import load_cameras
+    from gateway.core.events import GroupClosed
+    from gateway.core.fusion import Fusion
+    from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
+    from gateway.io.capture import read_capture
+    from gateway.io.store import Store
+    from protocol.xbee import FrameDecoder
+
+    try:
+        from gateway.io.capture import CaptureFeeder  # type: ignore[attr-defined]
+    except ImportError:
+        from gateway.commands.replay import CaptureFeeder
+
+    records = read_capture(capture).records
+    cams = load_cameras(cameras) if cameras is not None else None
+    clock = _Clock()
+    clock.wrap(FrameDecoder, "feed", "decode")
+    clock.wrap(Fusion, "on_group", "fusion")
+    for name in ("add_pose", "add_group", "flush"):
+        clock.wrap(Store, name, "store")
+    clock.spent["output"] = 0.0
+    store = Store(out_dir / "bench.sqlite")
+    out = (out_dir / "out.jsonl").open("w")
+    pipeline = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False, cameras=cams))
+    feeder = CaptureFeeder(pipeline, 2)
+    groups = poses = 0
+    next_flush = None
+    t_start = time.process_time()
+    for rec in records:
+        events = feeder.feed(rec)
+        t0 = time.process_time()
+        rows = []
+        for ev in events:
+            if isinstance(ev, GroupClosed):
+                rows.append(("g", group_record(ev.group)))
+            pose_record = getattr(ev, "pose_record", None)
+            if callable(pose_record):
+                rows.append(("p", pose_record()))
+        for _, row in rows:
+            out.write(json.dumps(row, separators=(",", ":")) + "\n")
+        clock.spent["output"] += time.process_time() - t0
+        for kind, row in rows:
+            if kind == "g":
+                store.add_group(row)
+                groups += 1
+            else:
+                store.add_pose(row)
+                poses += 1
+        now = rec.mono_ns / 1e9
+        if next_flush is None or now >= next_flush:
+            store.flush()
+            next_flush = now + 0.5
+    for ev in pipeline.finish():
+        pose_record = getattr(ev, "pose_record", None)
+        if callable(pose_record):
+            store.add_pose(pose_record())
+            poses += 1
+    store.flush()
+    cpu = time.process_time() - t_start
+    store.close()
+    out.close()
+    spent = clock.spent
+    spent["pipeline"] = cpu - sum(spent.values())
+    return {
+        "records": len(records),
+        "reports": pipeline.stats.reports,
+        "groups": groups,
+        "poses": poses,
+        "cpu_s": cpu,
+        "shares": {k: v / cpu for k, v in spent.items()},
+        "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    }
+
+
+def run_child(case: dict[str, Any], fusion: bool, tree: Path | None) -> dict[str, Any]:
+    env = dict(os.environ)
+    if tree is not None:
+        env["PYTHONPATH"] = f"{tree}{os.pathsep}{env.get('PYTHONPATH', '')}"
+    args = [sys.executable, __file__, "--measure", str(case["capture"])]
+    if fusion:
+        args += ["--cameras", str(case["cameras"])]
+    done = subprocess.run(args, check=True, env=env, capture_output=True, text=True)
+    result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
+    return result
+
+
+def report(case: dict[str, Any], label: str, fused: dict[str, Any], plain: dict[str, Any]) -> float:
+    rate = fused["reports"] / fused["cpu_s"]
+    rate0 = plain["reports"] / plain["cpu_s"]
+    shares = " ".join(f"{k} {100 * v:.0f}%" for k, v in sorted(fused["shares"].items()))
+    print(
+        f"{case['name']:>12} {label:8} {fused['reports']:7d} reports {fused['poses']:6d} poses: "
+        f"robust {rate:7.0f} reports/s = {rate / LINK_FRAMES_PER_S:5.1f}x link, "
+        f"no fusion {rate0:7.0f}/s = {rate0 / LINK_FRAMES_PER_S:5.1f}x link, "
+        f"fused/unfused {rate / rate0:4.2f}; peak RSS {fused['maxrss_mb']:.0f} MB; CPU: {shares}",
+        flush=True,
+    )
+    return rate
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument("--minutes", type=float, default=60.0, help="paper-room1 capture length")
+    ap.add_argument("--n32-minutes", type=float, default=10.0, help="32-node capture length")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--baseline-tree", type=Path, help="a checkout to compare with")
+    ap.add_argument("--keep", type=Path, help="keep (and reuse) the captures in this folder")
+    ap.add_argument("--measure", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--cameras", type=Path, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.measure is not None:
+        with tempfile.TemporaryDirectory() as tmp:
+            print(json.dumps(measure(args.measure, args.cameras, Path(tmp))))
+        return
+    with tempfile.TemporaryDirectory() as tmp:
+        d = args.keep or Path(tmp)
+        d.mkdir(parents=True, exist_ok=True)
+        cases = [
+            make_capture(d, "paper-room1", args.minutes, args.seed, []),
+            make_capture(d, "32-nodes", args.n32_minutes, args.seed, N32_SETS),
+        ]
+        for case in cases:
+            rate = report(case, "new", run_child(case, True, None), run_child(case, False, None))
+            if args.baseline_tree is not None:
+                base = run_child(case, True, args.baseline_tree)
+                base0 = run_child(case, False, args.baseline_tree)
+                rate_b = report(case, "baseline", base, base0)
+                print(
+                    f"{case['name']:>12} new / baseline (robust): {rate / rate_b:.1f}x", flush=True
+                )
+
+
+if __name__ == "__main__":
+    main()
