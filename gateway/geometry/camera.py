@@ -219,13 +219,8 @@ class CameraModel:
     def distort(self, xn: ArrayLike) -> FloatArray:
         """xn: (N, 2) normalized -> (N, 2) distorted normalized coordinates (eq. 2-3)."""
         x = np.asarray(xn, dtype=np.float64).reshape(-1, 2)
-        k1, k2, p1, p2, k3 = self.kc
-        xx, yy = x[:, 0], x[:, 1]
-        r2 = xx * xx + yy * yy
-        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        dx = 2.0 * p1 * xx * yy + p2 * (r2 + 2.0 * xx * xx)
-        dy = p1 * (r2 + 2.0 * yy * yy) + 2.0 * p2 * xx * yy
-        return np.stack([xx * radial + dx, yy * radial + dy], axis=1)
+        xd, yd, _, _, _ = _distort_kernel(x[:, 0], x[:, 1], _coefficients(self.kc))
+        return np.stack([xd, yd], axis=1)
 
     def distorted_to_pixels(self, xd: ArrayLike) -> FloatArray:
         """xd: (N, 2) distorted normalized -> (N, 2) pixels (eq. 4)."""
@@ -257,7 +252,7 @@ class CameraModel:
         """points: (N, 3) -> pixels (N, 2) and d pixel / d point (N, 2, 3) in px per metre."""
         q = self._normalized_homogeneous(points)
         A = self.R if self.Kn is None else self.Kn @ self.R
-        pix, Jq = _project_kernel(q, self.fc, self.cc, self.alpha_c, self.kc)
+        pix, Jq = _project_kernel(q, self.fc, self.cc, self.alpha_c, _coefficients(self.kc))
         J: FloatArray = Jq @ A
         return pix, J
 
@@ -279,7 +274,7 @@ class CameraModel:
         k1, k2, p1, p2, k3 = self.kc
         if k1 == k2 == p1 == p2 == k3 == 0.0:
             return xd
-        return _undistort_kernel(xd, self.kc)
+        return _undistort_kernel(xd, _coefficients(self.kc))
 
     def rays(self, pixels: ArrayLike) -> FloatArray:
         """pixels: (N, 2) -> (N, 3) unit ray directions in world coordinates."""
@@ -313,36 +308,48 @@ def decompose_projection_matrix(P: ArrayLike) -> tuple[FloatArray, FloatArray, F
     return K, R, t
 
 
-def _distort_kernel(
-    x: FloatArray, y: FloatArray, kc: Any
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """Eq. 2-3 on normalized x, y (any shape) with kc (5,) or (5, ...) broadcasting against
-    them: distorted xd, yd and the Jacobian entries d xd/dx, d xd/dy = d yd/dx, d yd/dy."""
+def _coefficients(kc: Any) -> tuple[Any, ...]:
+    """kc = (k1, k2, p1, p2, k3), scalars or arrays, -> the coefficients `_distort_kernel`
+    takes: k1, k2, k3, p1, p2, 2 k2, 3 k3, 2 p1, 2 p2."""
     k1, k2, p1, p2, k3 = kc
+    return k1, k2, k3, p1, p2, 2.0 * k2, 3.0 * k3, 2.0 * p1, 2.0 * p2
+
+
+def _distort_kernel(
+    x: FloatArray, y: FloatArray, co: tuple[Any, ...]
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Eq. 2-3 on normalized x, y (any shape) with the coefficients of `_coefficients`
+    (scalars, or arrays broadcasting against x): distorted xd, yd and the Jacobian entries
+    d xd/dx, d xd/dy = d yd/dx, d yd/dy. Written for few array operations:
+    xd = x (radial + s) + p2 r2 and yd = y (radial + s) + p1 r2 with s = 2 p1 y + 2 p2 x."""
+    k1, k2, k3, p1, p2, k2_2, k3_3, p1_2, p2_2 = co
     xx, yy, xy = x * x, y * y, x * y
     r2 = xx + yy
     radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    dr = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)
-    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
-    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
-    j_xx = radial + 2.0 * xx * dr + 2.0 * p1 * y + 6.0 * p2 * x
-    j_xy = 2.0 * xy * dr + 2.0 * p1 * x + 2.0 * p2 * y
-    j_yy = radial + 2.0 * yy * dr + 6.0 * p1 * y + 2.0 * p2 * x
+    dr = k1 + r2 * (k2_2 + k3_3 * r2)  # d radial / d r2
+    a = p2_2 * x
+    b = p1_2 * y
+    rs = radial + (a + b)
+    xd = x * rs + p2 * r2
+    yd = y * rs + p1 * r2
+    j_xx = rs + 2.0 * (xx * dr + a)
+    j_xy = 2.0 * (xy * dr) + (p1_2 * x + p2_2 * y)
+    j_yy = rs + 2.0 * (yy * dr + b)
     return xd, yd, j_xx, j_xy, j_yy
 
 
 def _project_kernel(
-    q: FloatArray, fc: Any, cc: Any, alpha: Any, kc: Any
+    q: FloatArray, fc: Any, cc: Any, alpha: Any, co: tuple[Any, ...]
 ) -> tuple[FloatArray, FloatArray]:
     """q (..., 3) homogeneous normalized coordinates (Kn Xc) -> pixels (..., 2) and
-    d pixel / d q (..., 2, 3). fc, cc: (2,) or (2, ...); alpha: scalar or (...); kc as in
-    `_distort_kernel`, all broadcasting against q[..., 0]."""
+    d pixel / d q (..., 2, 3). fc, cc: (2,) or (2, ...); alpha: scalar or (...); co as
+    `_coefficients` gives them, all broadcasting against q[..., 0]."""
     fx, fy = fc
     cx, cy = cc
     iz = 1.0 / q[..., 2]
     x = q[..., 0] * iz
     y = q[..., 1] * iz
-    xd, yd, j_xx, j_xy, j_yy = _distort_kernel(x, y, kc)
+    xd, yd, j_xx, j_xy, j_yy = _distort_kernel(x, y, co)
     pix = np.empty((*q.shape[:-1], 2))
     pix[..., 0] = fx * (xd + alpha * yd) + cx
     pix[..., 1] = fy * yd + cy
@@ -360,13 +367,14 @@ def _project_kernel(
     return pix, J
 
 
-def _undistort_kernel(xd: FloatArray, kc: Any) -> FloatArray:
+def _undistort_kernel(xd: FloatArray, co: tuple[Any, ...]) -> FloatArray:
     """Distorted (..., 2) -> undistorted (..., 2) normalized coordinates by Newton's method on
-    eq. 2-3 (module note), kc broadcasting against xd[..., 0]. NaN stays NaN."""
+    eq. 2-3 (module note), co (`_coefficients`) broadcasting against xd[..., 0]. NaN stays
+    NaN."""
     tx, ty = xd[..., 0], xd[..., 1]
     x, y = tx.copy(), ty.copy()
     for _ in range(_UNDISTORT_MAX_ITER):
-        fx, fy, a, b, d = _distort_kernel(x, y, kc)
+        fx, fy, a, b, d = _distort_kernel(x, y, co)
         ex, ey = fx - tx, fy - ty
         with np.errstate(divide="ignore", invalid="ignore"):
             det = a * d - b * b
@@ -388,7 +396,21 @@ class CameraArray:
     once. Shapes: N points, V cameras (in the order given). Built once per set of cameras
     (cheap, but not free: keep it when the same cameras fuse many groups)."""
 
-    __slots__ = ("A", "M", "Mn", "alpha", "b", "cameras", "cc", "centers", "fc", "kc", "ray_map")
+    __slots__ = (
+        "A",
+        "M",
+        "Mn",
+        "alpha",
+        "b",
+        "cameras",
+        "cc",
+        "centers",
+        "co",
+        "co_points",
+        "fc",
+        "kc",
+        "ray_map",
+    )
 
     def __init__(self, cameras: Sequence[CameraModel]) -> None:
         self.cameras = tuple(cameras)
@@ -400,6 +422,8 @@ class CameraArray:
         self.cc = np.array([c.cc for c in self.cameras]).T  # (2, V)
         self.alpha = np.array([c.alpha_c for c in self.cameras])  # (V,)
         self.kc = np.array([c.kc for c in self.cameras]).T  # (5, V)
+        self.co = _coefficients(self.kc)  # each (V,)
+        self.co_points = tuple(c[:, None] for c in self.co)  # each (V, 1)
         self.centers = np.stack([c.center for c in self.cameras])  # (V, 3)
         # world direction of the ray through normalized (x, y): (x, y, 1) @ ray_map[v]
         self.ray_map = np.stack(
@@ -415,7 +439,7 @@ class CameraArray:
         """points (N, 3) metres -> pixels (N, V, 2), d pixel / d point (N, V, 2, 3) in px per
         metre, and depths Zc (N, V) (positive in front)."""
         q = np.einsum("vij,nj->nvi", self.A, points) + self.b
-        pix, Jq = _project_kernel(q, self.fc, self.cc, self.alpha, self.kc)
+        pix, Jq = _project_kernel(q, self.fc, self.cc, self.alpha, self.co)
         J: FloatArray = Jq @ self.A
         return pix, J, q[..., 2]
 
@@ -424,7 +448,7 @@ class CameraArray:
         p = np.asarray(pixels, dtype=np.float64)
         yd = (p[..., 1] - self.cc[1][:, None]) / self.fc[1][:, None]
         xd = (p[..., 0] - self.cc[0][:, None]) / self.fc[0][:, None] - self.alpha[:, None] * yd
-        return _undistort_kernel(np.stack([xd, yd], axis=-1), self.kc[:, :, None])
+        return _undistort_kernel(np.stack([xd, yd], axis=-1), self.co_points)
 
     def directions(self, xn: FloatArray) -> FloatArray:
         """xn (V, N, 2) normalized -> (V, N, 3) world directions (not unit) of their rays."""
