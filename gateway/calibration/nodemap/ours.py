@@ -255,6 +255,7 @@ def associate_vision(
 
 COARSE_CELL = 4.0  # side of an aggregate of the global adjustment's preconditioner, in units
 COARSE_MIN_NODES = 400  # below this many placed nodes, Jacobi alone (the coarse solve costs more)
+CG_RTOL = 1e-5  # relative residual of the LM step's conjugate gradients (an inexact step)
 
 
 def _solve_spd(
@@ -279,7 +280,7 @@ def _solve_spd(
             return out
 
         precond = LinearOperator(a.shape, matvec=apply, dtype=np.float64)
-    x, _ = cg(a, b, rtol=1e-7, maxiter=20 * len(b), M=precond)
+    x, _ = cg(a, b, rtol=CG_RTOL, maxiter=20 * len(b), M=precond)
     return np.asarray(x, dtype=np.float64)
 
 
