@@ -149,6 +149,9 @@ def main() -> None:
     ap.add_argument(
         "--table2", action="store_true", help="only the thesis' Tables 2-3 local-map MSE"
     )
+    ap.add_argument(
+        "--cpu-time", action="store_true", help="scale runs timed in CPU seconds (loaded machine)"
+    )
     args = ap.parse_args()
     if args.table2:
         table2(args.seeds, args.vision_error)
@@ -188,9 +191,10 @@ def main() -> None:
         for n in args.scale:
             w = generate_grid(0, n=n, placement_error=0.10)
             meas = parse_measurements(w.measurements())
-            t0 = time.perf_counter()
+            clock = time.process_time if args.cpu_time else time.perf_counter
+            t0 = clock()
             nm = calibrate_nodes(meas, method="ours")
-            dt = time.perf_counter() - t0
+            dt = clock() - t0
             s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
             base = base or dt
             print(
