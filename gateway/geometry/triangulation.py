@@ -287,24 +287,36 @@ def refine_reprojection(
     """Levenberg-Marquardt with iteratively reweighted residuals on the pixel reprojection
     error of the used views, batched: one step for all N points and their V views at once.
     pixels (V, N, 2), used (N, V), X0 (N, 3) -> (N, 3). Stops when every step is at most
-    REFINE_XTOL_M (1 + |X|) or after `iterations` steps."""
-    cams = _array(cameras)
+    REFINE_XTOL_M (1 + |X|) (that last step is not taken) or after `iterations` steps."""
+    return _refine(_array(cameras), pixels, used, X0, loss, f_scale_px, iterations)[0]
+
+
+def _refine(
+    cams: CameraArray,
+    pixels: FloatArray,
+    used: BoolArray,
+    X0: FloatArray,
+    loss: Loss,
+    f_scale_px: float,
+    iterations: int,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """`refine_reprojection`, also returning `_residuals` (r, J, depth) at the result."""
     X = X0.copy()
     ok = np.all(np.isfinite(X), axis=1)
     lam = np.full(len(X), 1e-3)
     inv_f2 = 1.0 / f_scale_px**2
 
-    def cost(Xc: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """Robust cost (N,), and the normal equations' H (N, 3, 3) and g (N, 3) of the
-        residuals and Jacobians scaled by sqrt(rho'), for IRLS."""
-        r, J, _ = _residuals(cams, pixels, used, Xc)
+    def cost(Xc: FloatArray) -> tuple[FloatArray, ...]:
+        """Robust cost (N,), the normal equations' H (N, 3, 3) and g (N, 3) of the residuals
+        and Jacobians scaled by sqrt(rho'), for IRLS, and r, J, depth of `_residuals`."""
+        r, J, depth = _residuals(cams, pixels, used, Xc)
         rho, w = _loss_weights(np.einsum("nvi,nvi->nv", r, r) * inv_f2, loss)
         Jw = J * w[..., None, None]
         H = np.einsum("nvia,nvib->nab", Jw, J)
         g = np.einsum("nvia,nvi->na", Jw, r)
-        return (rho * used).sum(axis=1), H, g
+        return (rho * used).sum(axis=1), H, g, r, J, depth
 
-    c, H, g = cost(X)
+    c, H, g, r, J, depth = cost(X)
     eye = np.eye(3)
     for _ in range(iterations):
         scale = np.trace(H, axis1=1, axis2=2) / 3.0
@@ -314,18 +326,21 @@ def refine_reprojection(
         if not np.any(good):
             break
         step = np.where(good[:, None], step, 0.0)
+        small = np.linalg.norm(step, axis=1) <= REFINE_XTOL_M * (1.0 + np.linalg.norm(X, axis=1))
+        if np.all(~good | small):
+            break
         Xn = X + step
-        cn, Hn, gn = cost(Xn)
+        cn, Hn, gn, rn, Jn, dn = cost(Xn)
         better = good & (cn <= c)
         X = np.where(better[:, None], Xn, X)
         c = np.where(better, cn, c)
         H = np.where(better[:, None, None], Hn, H)
         g = np.where(better[:, None], gn, g)
+        r = np.where(better[:, None, None], rn, r)
+        J = np.where(better[:, None, None, None], Jn, J)
+        depth = np.where(better[:, None], dn, depth)
         lam = np.where(better, lam * 0.3, lam * 10.0)
-        small = np.linalg.norm(step, axis=1) <= REFINE_XTOL_M * (1.0 + np.linalg.norm(X, axis=1))
-        if np.all(~good | small):
-            break
-    return X
+    return X, r, J, depth
 
 
 def _covariance(J: FloatArray, used: BoolArray, pixel_sigma: float) -> FloatArray:
@@ -391,8 +406,7 @@ def _robust(
         sub_pix = pixels[:, idx]
         sub_xn = np.where(used.T[..., None], xn[:, idx], np.nan)
         X0 = triangulate_dlt(cameras.Mn, sub_xn)
-        X = refine_reprojection(cameras, sub_pix, used, X0, loss, f_scale_px)
-        r, J, depth = _residuals(cameras, sub_pix, used, X)
+        X, r, J, depth = _refine(cameras, sub_pix, used, X0, loss, f_scale_px, 20)
         rms = np.where(np.all(depth > 0, axis=1), _rms(r, used), np.inf)
         rms = np.where(np.all(np.isfinite(X), axis=1), rms, np.inf)
         # per point, the candidate of least rms, the first in candidate order on ties
