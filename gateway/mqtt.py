@@ -2,7 +2,8 @@
 
 `MqttBridge.run(runtime, stop)` runs beside the HTTP server on the service's asyncio loop.
 It takes every event from `runtime.subscribe()` (the same dicts the WebSocket sends) and
-publishes them, encoded exactly as the WebSocket encodes them:
+publishes them, encoded as the WebSocket encodes them (non-finite numbers as null, as REST
+sends them; `encode_event`):
 
     <prefix>/status               "online" on connect, "offline" on a clean stop; the same
                                   "offline" is the last will the broker sends if we die
@@ -35,6 +36,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import re
 from collections import deque
 from collections.abc import Callable
@@ -67,8 +69,24 @@ class BridgeRuntime(Protocol):
 
 
 def encode_event(event: Any) -> bytes:
-    """JSON exactly as Starlette's WebSocket.send_json writes it."""
-    return json.dumps(event, separators=(",", ":"), ensure_ascii=False).encode("utf-8")
+    """JSON as Starlette's WebSocket.send_json writes it (compact, UTF-8), except that a NaN or
+    infinite number becomes null, as the REST API (pydantic) sends it: `NaN` and `Infinity` are
+    not JSON, and strict parsers (JavaScript's JSON.parse, Node-RED) reject the whole message.
+    Raises ValueError on anything else JSON cannot carry (never emits NaN or Infinity)."""
+    return json.dumps(
+        _finite(event), separators=(",", ":"), ensure_ascii=False, allow_nan=False
+    ).encode("utf-8")
+
+
+def _finite(value: Any) -> Any:
+    """`value` with every non-finite float replaced by None (dicts, lists and tuples walked)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_finite(v) for v in value]
+    return value
 
 
 class MqttBridge:

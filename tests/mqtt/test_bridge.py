@@ -369,3 +369,41 @@ def test_credentials_from_the_environment_and_a_refusal_that_is_retried(
             wait_until(connected(b), "the bridge to connect with the right password")
     finally:
         broker.stop()
+
+
+def _strict_json(payload: bytes) -> Any:
+    """json.loads that refuses NaN, Infinity and -Infinity, as JavaScript's JSON.parse does."""
+
+    def refuse(token: str) -> Any:
+        raise ValueError(f"{token} is not JSON")
+
+    return json.loads(payload, parse_constant=refuse)
+
+
+def test_non_finite_numbers_reach_the_broker_as_null_like_rest(
+    broker: Broker, subscribe: Callable[..., Subscriber]
+) -> None:
+    from gateway.api.app import Node
+
+    rt = RecordRuntime()
+    node = {**node_record(1, 3), "offset_ms": float("nan"), "rate_ppm": float("-inf")}
+    rt.node_records = {1: node}
+    rt.health_record = {**rt.health_record, "uptime_s": float("nan")}
+    pose = {
+        **pose_record(4, 1),
+        "reproj_rms_px": float("inf"),
+        "position": [1.0, float("nan"), 0.3],
+    }
+    live = subscribe("gw9/#")
+    with BridgeThread(settings(broker, "gw9"), rt) as b:
+        wait_until(drained(b), "the first snapshot to be sent")
+        b.call(rt.publish, pose)
+        got_pose = _strict_json(live.next("gw9/robots/4/pose").payload)
+        got_node = _strict_json(live.next("gw9/nodes/1").payload)
+        got_health = _strict_json(live.next("gw9/health").payload)
+        stats = b.stats()
+    assert got_pose["reproj_rms_px"] is None and got_pose["position"] == [1.0, None, 0.3]
+    assert got_node == json.loads(Node.model_validate(node).model_dump_json())  # what REST sends
+    assert got_node["offset_ms"] is None and got_node["rate_ppm"] is None
+    assert got_health["uptime_s"] is None
+    assert stats["bad_events"] == 0

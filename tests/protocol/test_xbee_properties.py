@@ -211,8 +211,8 @@ def corrupted(draw: st.DrawFn, mode: int, clean: bool) -> bytes:
     wire = bytearray(encode_frame(frame, mode))
     kind = draw(st.sampled_from(["truncate", "flip", "length"]))
     if kind == "truncate":
-        return bytes(wire[: draw(st.integers(1, len(wire) - 1))])
-    if kind == "flip":
+        del wire[draw(st.integers(1, len(wire) - 1)) :]
+    elif kind == "flip":
         at = draw(st.integers(1, len(wire) - 1))
         wire[at] ^= draw(st.integers(1, 0xFF))
     else:
