@@ -108,6 +108,15 @@ class MqttSettings(BaseModel):
         return self
 
 
+class RetentionSettings(BaseModel):
+    """How long the store keeps poses and groups (gateway/io/store.py); the older go first."""
+
+    max_age_days: float = Field(default=30.0, gt=0, description="delete rows older than this")
+    max_size_mb: float = Field(
+        default=1024.0, gt=0, description="then delete the oldest until the rows use at most this"
+    )
+
+
 class Settings(BaseSettings):
     """All options of `wmsn-gateway run` and `demo`."""
 
@@ -127,6 +136,7 @@ class Settings(BaseSettings):
     database: Path = Field(
         default=Path("wmsn-gateway.sqlite3"), description="SQLite file of results"
     )
+    retention: RetentionSettings = Field(default_factory=RetentionSettings)
     capture_dir: Path | None = Field(default=None, description="write a capture of the port here")
     log_level: str = Field(default="INFO", description="logging level")
 

@@ -189,7 +189,7 @@ class GatewayService:
         # floats the live service did.
         self.t0_ns = time.monotonic_ns()
         self.t0 = self.t0_ns / 1e9
-        self.store = Store(settings.database)
+        self.store = Store(settings.database, retention=settings.retention)
         self._cameras: dict[str, Any] | None = None
         models = None
         if settings.cameras is not None:
@@ -268,6 +268,7 @@ class GatewayService:
             ),
             "method": self.settings.method if self.pipeline.fusion is not None else None,
             "service": dict(self.counters),
+            "store": self.store.stats(),
             "sync_mode": self.settings.sync.mode,
         }
 
@@ -492,7 +493,7 @@ class GatewayService:
             sd_notify("STOPPING=1")
             self.link.close()
             self._handle(self.pipeline.finish())
-            self.store.flush()
+            self.store.flush(wait=5.0)  # the writer thread commits; a full disk ends the wait
             if self.capture is not None:
                 self.capture.close()
             if server_task is not None:

@@ -45,8 +45,14 @@ def test_demo_produces_poses_close_to_the_emulators_truth(tmp_path: Path) -> Non
     done = subprocess.run(replay, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     with sqlite3.connect(tmp_path / "demo.sqlite") as db:
-        live_groups = [json.loads(b) for (b,) in db.execute("SELECT body FROM groups ORDER BY id")]
-        live_poses = [json.loads(b) for (b,) in db.execute("SELECT body FROM poses ORDER BY id")]
+        # minus the store's own stamps (run, t_wall), which a replay has no store to give
+        unstamped = "json_remove(body, '$.run', '$.t_wall')"
+        live_groups = [
+            json.loads(b) for (b,) in db.execute(f"SELECT {unstamped} FROM groups ORDER BY id")
+        ]
+        live_poses = [
+            json.loads(b) for (b,) in db.execute(f"SELECT {unstamped} FROM poses ORDER BY id")
+        ]
     assert [json.loads(line) for line in groups.open()] == live_groups
     assert [json.loads(line) for line in out.open()] == live_poses
 
