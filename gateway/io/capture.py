@@ -14,7 +14,8 @@ ticks exactly there when a capture has them, so it repeats the live run step for
 
 Big-endian; each CRC-32 (zlib) covers every byte of its header or record before it.
 
-Guarantees: the writer appends and flushes one whole record per `write`, so a capture cut by a
+Guarantees: the writer appends one whole record per `write` (or none: a full disk pauses it,
+see CaptureWriter), so a capture cut by a
 crash or `kill -9` holds every record written before the cut, and at most one partial record at
 its end. The reader never raises on damaged content: it returns every record whose CRC checks,
 stops trusting bytes at the first bad one, says where (`CaptureDamage`: byte offset, index of the
@@ -32,9 +33,12 @@ MB per hour).
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import errno
 import io
 import json
+import logging
 import os
 import struct
 import time
@@ -43,7 +47,9 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, BinaryIO, Literal
+from typing import Any, Literal
+
+log = logging.getLogger("wmsn.capture")
 
 __all__ = [
     "MAGIC",
@@ -106,12 +112,21 @@ class Capture:
 
 
 class CaptureWriter:
-    """Append-only capture writer; each `write` is one record, flushed to the OS at once.
+    """Append-only capture writer; each `write` is one record, written to the OS at once.
 
     Times default to `time.monotonic_ns()` and `time.time_ns()`; pass them to record simulated
     time. `fsync=True` also forces each record to the disk (slower; a `kill -9` does not need it,
     a power cut does).
+
+    A write that fails (a full disk, most often) never raises and never leaves half a record:
+    the file is cut back to its last whole record, the writer pauses (`paused` says why,
+    "capture paused: disk full") and counts what it could not keep (`dropped`), and the first
+    write after RESUME_S tries again, so it resumes by itself once space returns. A capture
+    opened on a full disk starts paused. A folder that is missing or read-only still raises
+    OSError at open: that is a setting to fix, not a fault to ride out.
     """
+
+    RESUME_S = 1.0
 
     def __init__(
         self,
@@ -122,20 +137,48 @@ class CaptureWriter:
     ) -> None:
         self.path = Path(path)
         self._fsync = fsync
-        self._file: BinaryIO | None = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        self._fd: int | None = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
         meta_bytes = json.dumps(meta or {}, sort_keys=True, separators=(",", ":")).encode()
         head = MAGIC + _HEAD.pack(VERSION, len(meta_bytes)) + meta_bytes
-        self._emit(head + _CRC.pack(zlib.crc32(head)))
+        self._header: bytes | None = head + _CRC.pack(zlib.crc32(head))  # None once written
+        self._good = 0  # bytes of whole records (and the header) in the file
         self.records = 0
+        self.dropped = 0
+        self.paused: str | None = None
+        self._retry_at = 0.0
+        self._emit(b"")
 
-    def _emit(self, blob: bytes) -> None:
-        f = self._file
-        if f is None:
+    def _emit(self, blob: bytes) -> bool:
+        """Write the header if it is still owed, then `blob`; False (and paused) on failure."""
+        if self._fd is None:
             raise ValueError(f"capture {self.path} is closed")
-        f.write(blob)
-        f.flush()
-        if self._fsync:
-            os.fsync(f.fileno())
+        if self.paused is not None and time.monotonic() < self._retry_at:
+            return False
+        data = (self._header or b"") + blob
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[os.write(self._fd, view) :]
+            if self._fsync:
+                os.fsync(self._fd)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                os.ftruncate(self._fd, self._good)
+                os.lseek(self._fd, self._good, os.SEEK_SET)
+            if self.paused is None:
+                full = exc.errno in (errno.ENOSPC, errno.EDQUOT)
+                self.paused = "capture paused: " + ("disk full" if full else str(exc.strerror))
+                log.warning(
+                    "%s (%s); records are dropped until it can write", self.paused, self.path
+                )
+            self._retry_at = time.monotonic() + self.RESUME_S
+            return False
+        if self.paused is not None:
+            log.warning("capture %s resumed after %d dropped records", self.path, self.dropped)
+            self.paused = None
+        self._good += len(data)
+        self._header = None
+        return True
 
     def write(
         self,
@@ -144,6 +187,7 @@ class CaptureWriter:
         mono_ns: int | None = None,
         wall_ns: int | None = None,
     ) -> None:
+        """Append one record, or count it in `dropped` while the writer is paused."""
         code = _DIR_CODE.get(direction)
         if code is None:
             raise ValueError(f"direction must be 'rx', 'tx' or 'tick', got {direction!r}")
@@ -154,13 +198,24 @@ class CaptureWriter:
         mono = time.monotonic_ns() if mono_ns is None else mono_ns
         wall = time.time_ns() if wall_ns is None else wall_ns
         rec = _REC.pack(code, len(data), mono, wall) + bytes(data)
-        self._emit(rec + _CRC.pack(zlib.crc32(rec)))
-        self.records += 1
+        if self._emit(rec + _CRC.pack(zlib.crc32(rec))):
+            self.records += 1
+        else:
+            self.dropped += 1
+
+    def stats(self) -> dict[str, Any]:
+        """For the health view: the file, records written and dropped, why it is paused."""
+        return {
+            "path": str(self.path),
+            "records": self.records,
+            "dropped": self.dropped,
+            "paused": self.paused,
+        }
 
     def close(self) -> None:
-        if self._file is not None:
-            self._file.close()
-            self._file = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
 
     def __enter__(self) -> CaptureWriter:
         return self
