@@ -29,6 +29,13 @@ class SerialSettings(BaseModel):
     baud: int = Field(default=115200, description="UART baud rate of the coordinator (XBee BD)")
     api_mode: Literal[1, 2] = Field(default=2, description="XBee AP setting of the coordinator")
     rtscts: bool = Field(default=False, description="hardware flow control")
+    latency_timer_ms: float = Field(
+        default=0.0,
+        ge=0,
+        le=255,
+        description="the USB serial adapter's latency timer, for the time-sync latency model "
+        "(docs/timesync.md): FTDI adapters default to 16 ms; 0 for a pty or a native UART",
+    )
     reconnect_s: float = Field(
         default=2.0, description="wait between attempts to reopen a lost port"
     )

@@ -204,6 +204,7 @@ class GatewayService:
                     broadcast=settings.sync.use_broadcast,
                     baud=settings.serial.baud,
                     api_mode=settings.serial.api_mode,
+                    usb_latency_timer_ms=settings.serial.latency_timer_ms,
                 ),
                 cameras=models,
                 method=settings.method,

@@ -25,8 +25,9 @@ followed by a PoseEstimated event when the group can be fused (gateway.core.fusi
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 from gateway.core.clustering import ClusterConfig, Clusterer
 from gateway.core.coordinator import QUERIED, CoordinatorInfo
@@ -84,6 +85,10 @@ class PipelineConfig:
     method: Method = "robust"
     motion_compensation: bool | None = None  # None: on for robust, off for the paper's methods
     edge_correction: bool | None = None  # border-cut boxes (fusion.py); None: as motion
+    # A node silent this long is forgotten (registry, clock model, beacons): node ids that
+    # corrupted frames invent, or nodes taken away, do not stay for good. At most 254 nodes
+    # (node ids 1..254) are ever known at once.
+    node_expiry_s: float = 600.0
 
     @classmethod
     def for_mode(
@@ -111,11 +116,31 @@ class PipelineStats:
     payload_errors: int = 0
     unknown_messages: int = 0
     ignored_frames: int = 0
+    frame_errors: int = 0  # any other failure while handling one frame (contained, counted)
+    reports_before_first_beacon: int = 0  # SYNCED, but stamped under beacon_seq 0 (local time)
+    reports_bad_timing: int = 0  # a key frame outside [K, K + SAMPLE_TOLERANCE_MS) of its instant
+    blocks_bad_signature: int = 0  # blocks whose signature no PIXY sends (phantoms)
+    nodes_expired: int = 0  # nodes silent for node_expiry_s, forgotten
+
+
+def valid_signature(sig: int) -> bool:
+    """A signature a PIXY can send: 1..7, or a colour code of 2..5 octal digits 1..7 with no
+    digit repeated next to itself (two adjacent blobs of one colour are one blob). 0, 0x7FFF
+    (octal 77777) and 0xFFFF, which corrupted or invented reports carry, are not."""
+    if 1 <= sig <= 7:
+        return True
+    digits = f"{sig:o}"
+    return (
+        2 <= len(digits) <= 5
+        and "0" not in digits
+        and all(a != b for a, b in itertools.pairwise(digits))
+    )
 
 
 class Pipeline:
     __slots__ = (
         "_first_report",
+        "_next_expiry",
         "_round_answers",
         "clusterer",
         "config",
@@ -135,6 +160,7 @@ class Pipeline:
         self._round_answers = 0
         self.stats = PipelineStats()
         self._first_report: float | None = None
+        self._next_expiry = 0.0
         c = self.config
         self.fusion: Fusion | None = (
             Fusion(
@@ -167,7 +193,18 @@ class Pipeline:
 
     # --- input -----------------------------------------------------------------------------
     def feed_received(self, rx_time: float, frame: Frame) -> list[Event]:
+        """Events from one received frame. Whatever goes wrong with this frame (a payload that
+        does not decode, or any exception further on) ends as one PayloadRejected and a
+        counter: the next frame, of the same serial chunk or not, is handled as usual."""
         self.stats.frames_received += 1
+        try:
+            return self._received(rx_time, frame)
+        except Exception as exc:  # one frame must never stop the data path
+            self.stats.frame_errors += 1
+            what = f"{type(exc).__name__} while handling a {type(frame).__name__}: {exc}"
+            return [PayloadRejected(rx_time, int(getattr(frame, "src64", 0)), what)]
+
+    def _received(self, rx_time: float, frame: Frame) -> list[Event]:
         if isinstance(frame, ReceivePacket | ExplicitRxIndicator):
             return self._rf_data(rx_time, frame.src64, frame.src16, frame.data)
         if isinstance(frame, TransmitStatus):
@@ -220,11 +257,49 @@ class Pipeline:
         ]
 
     def tick(self, now: float) -> list[Event]:
+        if now >= self._next_expiry:
+            self._expire(now)
+            self._next_expiry = now + 1.0
         self.clusterer.set_expected(self._expected(now))
         out = self._closed(self.clusterer.advance(int(now * 1000.0)))
         if self.config.generate_beacons:
             for tx in self.timesync.due_beacons(now, self.registry.addresses()):
                 out.append(SendFrame(tx, "beacon"))
+        return out
+
+    def _timing_holds(self, r: DetectionReport, now_ms: int) -> bool:
+        """SPEC.md 5.3: report period j holds key frame k at K = j * report_period_ms +
+        k * keyframe_period_ms, claimed in [K, K + SAMPLE_TOLERANCE_MS); both of one j."""
+        report_ms = self.config.timesync.report_period_ms
+        period = self.config.cluster.keyframe_period_ms
+        periods = set()
+        for k, kf in enumerate(r.key_frames):
+            if r.flags & (L.DR_FLAG_KF0_VALID << k):
+                j, offset = divmod(unwrap_u32(kf.time_ms, now_ms) - k * period, report_ms)
+                if offset >= L.SAMPLE_TOLERANCE_MS:
+                    return False
+                periods.add(j)
+        return len(periods) <= 1
+
+    def _expire(self, now: float) -> None:
+        for node_id in self.registry.silent(now, self.config.node_expiry_s):
+            self.registry.forget(node_id)
+            self.timesync.forget(node_id)
+            self.stats.nodes_expired += 1
+
+    def counters(self) -> dict[str, dict[str, int]]:
+        """Every counter of the data path, one snapshot for the health view and /metrics:
+        pipeline (frames, reports rejected and why), registry, timesync (unknown beacons,
+        stale mappings, ...), clustering (late, too late, out of window, duplicates) and
+        fusion. Plain ints, grouped by stage; names are stable."""
+        out = {
+            "pipeline": asdict(self.stats),
+            "registry": {**asdict(self.registry.stats), "nodes": len(self.registry.nodes)},
+            "timesync": asdict(self.timesync.stats),
+            "clustering": asdict(self.clusterer.stats),
+        }
+        if self.fusion is not None:
+            out["fusion"] = asdict(self.fusion.stats)
         return out
 
     def finish(self) -> list[Event]:
@@ -307,14 +382,22 @@ class Pipeline:
         if self._first_report is None:
             self._first_report = t
         synced = bool(r.flags & L.DR_FLAG_SYNCED)
+        now_ms = int(t * 1000.0)
+        period = self.config.cluster.keyframe_period_ms
+        if synced and not self._timing_holds(r, now_ms):
+            self.stats.reports_bad_timing += 1
+            return []  # neither a view nor a timing point for the clock model
         node.last_report_synced = synced
         node.last_report_time = t
         self.timesync.observe_report(r, t)
         if not synced:
             self.stats.unsynced_reports += 1
             return []
-        now_ms = int(t * 1000.0)
-        period = self.config.cluster.keyframe_period_ms
+        if r.beacon_seq == 0:
+            # The node set SYNCED when it sent, but these key frames were stamped before it
+            # had any beacon: in its local time, not gateway time (SPEC.md 5.3).
+            self.stats.reports_before_first_beacon += 1
+            return []
         views: list[View] = []
         covered: set[int] = set()
         for k, kf in enumerate(r.key_frames):
@@ -328,7 +411,10 @@ class Pipeline:
             est = self.timesync.estimate(r.node_id, kf.time_ms, now_ms, interpolated=interp)
             by_sig: dict[int, list[int]] = {}
             for i, b in enumerate(kf.blocks):
-                by_sig.setdefault(b.signature, []).append(i)
+                if valid_signature(b.signature):
+                    by_sig.setdefault(b.signature, []).append(i)
+                else:
+                    self.stats.blocks_bad_signature += 1
             for sig, idx in by_sig.items():
                 views.append(
                     View(

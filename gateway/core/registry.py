@@ -3,7 +3,9 @@
 A node is known by its node id (1..254, from the payloads); its 64- and 16-bit addresses
 come from the frames that carried its messages (the 16-bit one changes when it rejoins).
 Everything is keyed by node id, so the registry holds at most 254 entries; per node it
-keeps only the newest status and the newest ranging and vision rounds.
+keeps only the newest status and the newest ranging and vision rounds. A node silent for
+long is forgotten (`forget`, driven by the pipeline's `node_expiry_s`), so ids that corrupted
+frames invent do not stay for good.
 """
 
 from __future__ import annotations
@@ -89,6 +91,16 @@ class Registry:
             and r.last_report_time is not None
             and now - r.last_report_time <= within_s
         )
+
+    def silent(self, now: float, for_s: float) -> list[int]:
+        """Nodes not heard from for more than `for_s` seconds."""
+        return [n for n, r in self.nodes.items() if now - r.last_seen > for_s]
+
+    def forget(self, node_id: int) -> None:
+        """Drop a node (silent too long); it is new again if it ever speaks."""
+        rec = self.nodes.pop(node_id, None)
+        if rec is not None and self._by64.get(rec.src64) == node_id:
+            del self._by64[rec.src64]
 
     def keep_measurement(self, message: RangingReport | VisionReport) -> None:
         rec = self.nodes.get(message.node_id)

@@ -89,6 +89,11 @@ class TimesyncConfig:
     # beacon: the firmware's main-loop latency (the emulator's paper-room1 draws it uniformly
     # in 0..3 ms). Neither end can see it; unmodelled, every estimate is this much early.
     node_rx_ms: float = 1.5
+    # The host side of the serial line: a USB adapter holds received bytes until its buffer
+    # fills or its latency timer runs out (FTDI: 16 ms by default, settable down to 1 ms), so
+    # the 0x8B that times a beacon is read this late on average, half the timer (the frame
+    # ends at a uniformly random phase of it). 0 for a pty or a native UART; docs/timesync.md.
+    usb_latency_timer_ms: float = 0.0
     fit_pairs: int = 8  # FTSP keeps 8 pairs
     outlier_ms: float = 2.0  # a pair further than this (and 5 residual RMS) from the line goes
     reset_ms: float = float(
@@ -268,6 +273,7 @@ class TimesyncStats:
     unknown_beacons: int = 0
     pairs_added: int = 0
     stale_mappings: int = 0  # reports naming one beacon with another's receipt time
+    rejected_slopes: int = 0  # first-period rates beyond SKEW_LIMIT_PPM, not used
 
 
 class TimeSync:
@@ -308,6 +314,11 @@ class TimeSync:
             ns.rtt_radio = deque(maxlen=self.config.rtt_samples)
             self._nodes[node_id] = ns
         return ns
+
+    def forget(self, node_id: int) -> None:
+        """Drop a node's clock model and pending beacons (the node was silent too long)."""
+        self._nodes.pop(node_id, None)
+        self._pending = [p for p in self._pending if p[1] != node_id]
 
     def sizes(self) -> dict[str, int]:
         """Sizes of the growing structures, for memory-boundedness checks."""
@@ -375,8 +386,11 @@ class TimeSync:
         return rec.uart_tx_ms + one_way + rec.uart_node_ms + self.config.node_rx_ms
 
     def _radio_ms(self, rec: BeaconRecord, rtt_ms: float) -> float:
+        """The radio hop of a round trip: less both UART transfers, the acknowledgement's way
+        back and the host's read delay of the 0x8B (usb_latency_timer_ms / 2)."""
         status = self._uart_ms(_STATUS_FRAME_BYTES)
-        return rtt_ms - rec.uart_tx_ms - status - self.config.ack_return_ms
+        host = self.config.usb_latency_timer_ms / 2.0
+        return rtt_ms - rec.uart_tx_ms - status - self.config.ack_return_ms - host
 
     # --- beacons out -----------------------------------------------------------------------
     def due_beacons(self, now_s: float, nodes: list[tuple[int, int, int]]) -> list[TransmitRequest]:
@@ -597,7 +611,13 @@ class TimeSync:
             if len(below) < 3:
                 break
             pts = below
-        return fit.slope + b
+        slope = fit.slope + b
+        # A rate further from 1 than any clock the SPEC accepts (SKEW_LIMIT_PPM) is a bad
+        # envelope (one report stamped far off its instant, say), not the node's crystal.
+        if abs(slope - 1.0) > L.SKEW_LIMIT_PPM * 1e-6:
+            self.stats.rejected_slopes += 1
+            return None
+        return slope
 
     def _mapping_for(
         self, ns: _NodeSync, node_id: int, claimed: int

@@ -84,9 +84,11 @@ class PoseListener:
         self._thread.join(timeout=10)
 
 
-def _stored(db: Path) -> list[tuple[int, int]]:
+def _stored(db: Path) -> list[tuple[int | None, int]]:
+    """(run, index) of every pose in the file."""
     with sqlite3.connect(db) as conn:
-        return [(r, i) for r, i in conn.execute("SELECT run, body ->> 'index' FROM poses")]
+        bodies = [json.loads(b) for (b,) in conn.execute("SELECT body FROM poses")]
+    return [(b.get("run"), b["index"]) for b in bodies]
 
 
 def _poses_round(gw: Gateway, coordinator: Coordinator, ws: PoseListener, rounds: int) -> int:
@@ -152,7 +154,7 @@ def test_a_full_disk_under_database_and_captures_stops_nothing_and_loses_nothing
         finally:
             gw.stop()
         # Every pose the WebSocket saw is in the database, once.
-        seen = sorted((p["run"], p["index"]) for p in ws.poses)
+        seen = sorted((p.get("run"), p["index"]) for p in ws.poses)
         assert sorted(_stored(gw.db)) == seen
         # The capture reads back whole: cut back to whole records when the disk filled.
         from gateway.io.capture import read_capture
@@ -242,7 +244,7 @@ def test_another_process_holding_the_write_lock_stalls_nothing_and_loses_nothing
         ws.close()
     finally:
         assert gw.stop() == 0, gw.log_text()
-    assert sorted(_stored(gw.db)) == sorted((p["run"], p["index"]) for p in ws.poses)
+    assert sorted(_stored(gw.db)) == sorted((p.get("run"), p["index"]) for p in ws.poses)
 
 
 @pytest.mark.parametrize("case", ["missing folder", "read-only folder"])
