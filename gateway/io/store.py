@@ -153,15 +153,9 @@ class Store:
             "pruned_rows": 0,
         }
         self.last_error: str | None = None
-        writer = self._open()
         self.started_wall = self._wall()
         self.started_utc = datetime.fromtimestamp(self.started_wall, UTC).isoformat()
-        cur = writer.execute(
-            "INSERT INTO runs (started_utc, started_wall, version) VALUES (?, ?, ?)",
-            (self.started_utc, self.started_wall, __version__),
-        )
-        writer.commit()
-        self.run = int(cur.lastrowid or 0)
+        writer, self.run = self._open()
         self._closed = False
         self._thread = threading.Thread(
             target=self._write_loop, args=(writer,), name="store-writer", daemon=True
@@ -170,8 +164,9 @@ class Store:
         atexit.register(self.close)
 
     # --- opening --------------------------------------------------------------------------
-    def _open(self) -> sqlite3.Connection:
-        """The writer's connection, schema in place; StoreError for a path that cannot work."""
+    def _open(self) -> tuple[sqlite3.Connection, int]:
+        """The writer's connection, schema in place, and this run's id; StoreError for a path
+        that cannot work (waits up to 30 s for another process's write lock)."""
         folder = self.path.parent
         if not folder.is_dir():
             raise StoreError(self.path, f"the folder {folder} does not exist", errno.ENOENT)
@@ -193,11 +188,17 @@ class Store:
                 if "t_wall" not in have:
                     conn.execute(f"ALTER TABLE {table} ADD COLUMN t_wall REAL")
             conn.executescript(INDEXES)
+            cur = conn.execute(
+                "INSERT INTO runs (started_utc, started_wall, version) VALUES (?, ?, ?)",
+                (self.started_utc, self.started_wall, __version__),
+            )
             conn.commit()
             conn.execute(f"PRAGMA busy_timeout = {round(BUSY_TIMEOUT_S * 1000)}")
+        except sqlite3.OperationalError as exc:
+            raise StoreError(self.path, f"cannot be opened for writing ({exc})") from None
         except sqlite3.DatabaseError as exc:
             raise StoreError(self.path, f"cannot be used as a SQLite database ({exc})") from None
-        return conn
+        return conn, int(cur.lastrowid or 0)
 
     def _conn(self) -> sqlite3.Connection:
         conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
