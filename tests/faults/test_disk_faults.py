@@ -25,6 +25,7 @@ import pytest
 import websockets.sync.client
 from gateway_process import Coordinator, Gateway
 from live_gateway import wait_for
+from mqtt_broker import Broker, Subscriber
 
 
 @contextlib.contextmanager
@@ -104,19 +105,23 @@ def _poses_round(gw: Gateway, coordinator: Coordinator, ws: PoseListener, rounds
 
 
 def test_a_full_disk_under_database_and_captures_stops_nothing_and_loses_nothing(
-    coordinator: Coordinator, tmp_path: Path
+    coordinator: Coordinator, broker: Broker, tmp_path: Path
 ) -> None:
     with tmpfs(tmp_path / "disk", "6m") as disk:
         gw = Gateway(coordinator, tmp_path)
         gw.db = disk / "gw.sqlite3"
+        mqtt = None
         try:
-            gw.start("--capture-dir", str(disk / "captures"))
+            gw.start("--capture-dir", str(disk / "captures"), "--mqtt", f"127.0.0.1:{broker.port}")
+            mqtt = Subscriber(broker, "wmsn/robots/+/pose")
             ws = PoseListener(gw)
             coordinator.send_reports(0)
             _poses_round(gw, coordinator, ws, 1)
             filler = fill(disk)
 
             last = _poses_round(gw, coordinator, ws, 4)  # fusion and the WebSocket go on
+            on_mqtt = lambda: {json.loads(m.payload)["index"] for m in mqtt.received()}  # noqa: E731
+            wait_for(lambda: set(range(last - 7, last + 1)) <= on_mqtt(), "the poses on MQTT")
             health = wait_for(
                 lambda: (
                     (h := gw.get("/health"))
@@ -153,6 +158,8 @@ def test_a_full_disk_under_database_and_captures_stops_nothing_and_loses_nothing
             assert gw.stop() == 0, gw.log_text()
         finally:
             gw.stop()
+            if mqtt is not None:
+                mqtt.close()
         # Every pose the WebSocket saw is in the database, once.
         seen = sorted((p.get("run"), p["index"]) for p in ws.poses)
         assert sorted(_stored(gw.db)) == seen

@@ -6,20 +6,13 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
-from mqtt_broker import MOSQUITTO, Broker, Subscriber
+from mqtt_broker import Broker, Subscriber, running_broker
 
 
 @pytest.fixture
 def broker(tmp_path: Path) -> Iterator[Broker]:
-    if MOSQUITTO is None:
-        pytest.skip("mosquitto is not installed (Debian package `mosquitto`)")
-    b = Broker(tmp_path / "broker")
-    b.workdir.mkdir()
-    b.start()
-    try:
+    with running_broker(tmp_path / "broker") as b:
         yield b
-    finally:
-        b.stop()
 
 
 @pytest.fixture

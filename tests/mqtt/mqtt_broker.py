@@ -18,7 +18,7 @@ import signal
 import socket
 import subprocess
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -171,3 +171,19 @@ class Subscriber:
         with contextlib.suppress(Exception):
             self.client.disconnect()
         self.client.loop_stop()
+
+
+@contextlib.contextmanager
+def running_broker(workdir: Path) -> Iterator[Broker]:
+    """A started Broker in `workdir` (created), stopped at the end; skips without mosquitto."""
+    if MOSQUITTO is None:
+        import pytest
+
+        pytest.skip("mosquitto is not installed (Debian package `mosquitto`)")
+    b = Broker(workdir)
+    b.workdir.mkdir()
+    b.start()
+    try:
+        yield b
+    finally:
+        b.stop()
