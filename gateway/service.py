@@ -269,6 +269,7 @@ class GatewayService:
             ),
             "method": self.settings.method if self.pipeline.fusion is not None else None,
             "service": dict(self.counters),
+            "counters": self.pipeline.counters(),  # every stage's counters (Pipeline.counters)
             "store": self.store.stats(),
             "capture": self.capture.stats() if self.capture is not None else None,
             "sync_mode": self.settings.sync.mode,

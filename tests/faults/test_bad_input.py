@@ -58,6 +58,7 @@ def test_a_failing_report_never_takes_its_serial_chunk_neighbours(
         assert gw.stop() == 0, gw.log_text()
     assert [r["reports"] for r in nodes if r["node"] == 2] == [5]
     assert health["service"]["payload_rejected"] == 1  # the bad one, counted
+    assert health["counters"]["pipeline"]["reports"] == 5  # every stage's counters in health
     assert "Traceback" not in gw.log_text()
 
 
