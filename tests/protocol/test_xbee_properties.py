@@ -222,6 +222,13 @@ def corrupted(draw: st.DrawFn, mode: int, clean: bool) -> bytes:
     return bytes(wire)
 
 
+@fast
+@given(corrupted(1, clean=True))
+def test_clean_corrupted_frames_keep_no_inner_delimiter(wire: bytes) -> None:
+    # The AP=1 swallow claim rests on this; a truncated frame used to skip the clean step.
+    assert 0x7E not in wire[1:]
+
+
 @st.composite
 def spliced_stream(draw: st.DrawFn, mode: int) -> list[Piece]:
     pieces: list[Piece] = []
