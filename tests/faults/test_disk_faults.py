@@ -170,6 +170,28 @@ def test_a_full_disk_under_database_and_captures_stops_nothing_and_loses_nothing
         assert read_capture(capture).damage is None
 
 
+def test_sigterm_on_a_full_disk_is_a_clean_exit_that_says_what_was_not_written(
+    coordinator: Coordinator, tmp_path: Path
+) -> None:
+    with tmpfs(tmp_path / "disk", "4m") as disk:
+        gw = Gateway(coordinator, tmp_path)
+        gw.db = disk / "gw.sqlite3"
+        try:
+            gw.start()
+            ws = PoseListener(gw)
+            coordinator.send_reports(0)
+            _poses_round(gw, coordinator, ws, 1)
+            fill(disk)
+            _poses_round(gw, coordinator, ws, 2)
+            wait_for(lambda: gw.get("/health")["store"]["write_failures"] > 0, "a failed write")
+            ws.close()
+        finally:
+            code = gw.stop()
+    log = gw.log_text()
+    assert code == 0 and "Traceback" not in log, log
+    assert "rows could not be written: database or disk is full" in log
+
+
 def test_a_full_capture_disk_at_start_pauses_the_capture_not_the_gateway(
     coordinator: Coordinator, tmp_path: Path
 ) -> None:
