@@ -45,8 +45,11 @@ def test_a_failing_report_never_takes_its_serial_chunk_neighbours(
     gw = Gateway(coordinator, tmp_path)
     try:
         gw.start()
-        chunk = encode_frame(_wrapped_report(1), api_mode=2)
-        for seq in range(1, 6):  # five good reports right behind it, in the same write
+        damaged = report(1, 10, 1000)
+        damaged = ReceivePacket(damaged.src64, damaged.src16, 0x01, damaged.data[:-1] + b"\x00")
+        chunk = encode_frame(_wrapped_report(1), api_mode=2)  # raised ValueError before
+        chunk += encode_frame(damaged, api_mode=2)  # a CRC that does not check
+        for seq in range(1, 6):  # five good reports right behind them, in the same write
             chunk += encode_frame(report(2, seq, 1000 * seq), api_mode=2)
         os.write(coordinator.master, chunk)
         nodes = wait_for(
@@ -57,8 +60,10 @@ def test_a_failing_report_never_takes_its_serial_chunk_neighbours(
     finally:
         assert gw.stop() == 0, gw.log_text()
     assert [r["reports"] for r in nodes if r["node"] == 2] == [5]
-    assert health["service"]["payload_rejected"] == 1  # the bad one, counted
-    assert health["counters"]["pipeline"]["reports"] == 5  # every stage's counters in health
+    # the wrapped report is one (SPEC.md's wrap rule), the damaged one is rejected and counted
+    assert [r["reports"] for r in nodes if r["node"] == 1] == [1]
+    assert health["service"]["payload_rejected"] == 1
+    assert health["counters"]["pipeline"]["reports"] == 6  # every stage's counters in health
     assert "Traceback" not in gw.log_text()
 
 
