@@ -55,6 +55,7 @@ def test_a_new_run_has_no_latest_pose_and_history_stays_apart(tmp_path: Path) ->
     first = Store(path, wall_clock=lambda: wall[0])
     for i in range(20):  # a long first run: t up to 9.5 s
         first.add_pose(_pose(1, i * 0.5, float(i)))
+    first.add_group({"type": "group", "robot": 1, "t": 1.0, "views": []})
     first.close()
     wall[0] += 60.0
     second = Store(path, wall_clock=lambda: wall[0])
@@ -73,6 +74,8 @@ def test_a_new_run_has_no_latest_pose_and_history_stays_apart(tmp_path: Path) ->
         (second.run, 0.5),
     ]
     assert [r["run"] for r in second.runs()] == [first.run, second.run]
+    first_groups = second.groups(1, run=first.run)
+    assert second.groups() == [] and [g["t"] for g in first_groups] == [1.0]
     assert second.count("poses") == 21 and second.count("poses", run=second.run) == 1
     second.close()
 
