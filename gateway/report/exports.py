@@ -32,12 +32,16 @@ _VEC = {"position": ("x", "y", "z"), "tracked": ("tracked_x", "tracked_y", "trac
 _VEC["velocity"] = ("vx", "vy", "vz")
 POSE_FIELDS: tuple[str, ...] = ("robot", "t", "index", "position", "views", "method")
 POSE_FIELDS += ("reproj_rms_px", "tracked", "velocity", "accepted", "latency_s", "revision")
+# The store's stamps (gateway/io/store.py): the run and the UTC instant; records that never
+# went through a store (replay) have none, and read back without them.
+STAMPS = ("run", "t_wall")
+POSE_FIELDS += STAMPS
 POSE_COLUMNS: tuple[str, ...] = tuple(c for f in POSE_FIELDS for c in _VEC.get(f, (f,)))
-GROUP_FIELDS = ("robot", "index", "t", "t_u_ms", "late", "revision", "spread_est_ms")
+GROUP_FIELDS = ("robot", "index", "t", "t_u_ms", "late", "revision", "spread_est_ms", *STAMPS)
 VIEW_FIELDS = ("node", "t_claimed", "t_est", "sigma")
 GROUP_COLUMNS: tuple[str, ...] = GROUP_FIELDS + VIEW_FIELDS
 
-_INT = {"robot", "index", "revision", "node"}
+_INT = {"robot", "index", "revision", "node", "run"}
 _BOOL = {"accepted", "late"}
 _STR = {"method"}
 
@@ -127,14 +131,15 @@ def from_csv(kind: str, text: str) -> list[dict[str, Any]]:
                     rec[f] = None if all(v is None for v in vals) else vals
                 elif f == "views":
                     rec[f] = [int(n) for n in cells[f].split()]
-                else:
+                elif f not in STAMPS or cells[f]:
                     rec[f] = _value(f, cells[f])
             out.append(rec)
         else:
-            g = {"type": "group", **{f: _value(f, cells[f]) for f in GROUP_FIELDS}}
+            g = {"type": "group"}
+            g.update((f, _value(f, cells[f])) for f in GROUP_FIELDS if f not in STAMPS or cells[f])
             view = {f: _value(f, cells[f]) for f in VIEW_FIELDS}
             prev = out[-1] if out else None
-            if prev is not None and all(prev[f] == g[f] for f in GROUP_FIELDS):
+            if prev is not None and all(prev.get(f) == g.get(f) for f in GROUP_FIELDS):
                 prev["views"].append(view)
             else:
                 out.append({**g, "views": [view]})
