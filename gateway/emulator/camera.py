@@ -18,6 +18,28 @@ the circle of the sphere seen from the camera), with Gaussian centroid noise, cu
 edge (the PIXY reports only the part inside the 320 x 200 image), quantised to integer pixels,
 and lost when its height is below `min_blob_height`. A helmet behind a nearer one of which more
 than `occlusion_fraction` of its box is covered is hidden.
+
+Hard-room effects (`CameraEffects`, off unless a node has one; each camera's own random
+stream, so the kind scenarios draw exactly what they drew before):
+
+- Lighting. The paper puts its low detection shares (Table 2) down to "lighting changes" from
+  a camera's orientation: in glare or shadow only part of the helmet keeps the signature's
+  hue, so the PIXY's blob covers only that part. A camera is in a lighting episode for a
+  share `lighting_loss` of the time (two-state Markov chain in true time, episodes of
+  `lighting_episode_ms` on average); in one, the blob keeps a fraction drawn in [0.2, 0.8] of
+  the helmet's height, on the side away from the light (its centroid moves with it), and is
+  lost when that is under `min_blob_height`. A blob hit so is never 25 px high (the paper's
+  threshold) for any helmet under 31 px.
+- Floor reflections. A glossy floor mirrors the helmet: a sphere at the mirrored height
+  (-z) seen through the floor. Its brightness is the floor's Fresnel reflectance at the
+  ray's incidence (unpolarised, refractive index `floor_index`), and the PIXY keeps it when
+  that is at least `reflection_min`; it then is a block of the helmet's signature.
+- Static objects of the helmet's colour (`decoys`: centre and radius, a signature): seen and
+  occluded like helmets, always.
+- Partial occlusion (`partial_occlusion`): a box less than `occlusion_fraction` covered by a
+  nearer one loses the covered part when the cover spans the box's full height or width (the
+  bounding box of the visible pixels), which moves its centroid; a cover inside the box or on
+  one corner leaves the bounding box as it was.
 """
 
 from __future__ import annotations
@@ -176,10 +198,108 @@ class BlobModel:
     max_range_m: float = 8.0
 
 
+@dataclass(slots=True)
+class CameraEffects:
+    """One camera's hard-room effects and their state (see the module docstring)."""
+
+    rng: random.Random
+    lighting_loss: float = 0.0
+    lighting_episode_ms: float = 1000.0
+    floor_index: float = 0.0  # 0: no floor reflections
+    reflection_min: float = 0.05
+    decoys: tuple[tuple[int, Vec3, float], ...] = ()  # (signature, centre, radius)
+    partial_occlusion: bool = False
+    _lit_bad: bool = False
+    _lit_until_us: int = -1
+    _lit_side: float = 1.0  # +1: the light eats the top of the blob, -1: the bottom
+
+    def in_lighting_episode(self, t_us: int) -> bool:
+        p = self.lighting_loss
+        if p <= 0.0:
+            return False
+        if p >= 1.0:
+            return True
+        if self._lit_until_us < 0:
+            self._lit_bad = self.rng.random() < p
+            self._lit_until_us = t_us + self._sojourn_us()
+        while t_us >= self._lit_until_us:
+            self._lit_bad = not self._lit_bad
+            if self._lit_bad:
+                self._lit_side = 1.0 if self.rng.random() < 0.5 else -1.0
+            self._lit_until_us += self._sojourn_us()
+        return self._lit_bad
+
+    def _sojourn_us(self) -> int:
+        mean_ms = self.lighting_episode_ms
+        if not self._lit_bad:
+            mean_ms *= (1.0 - self.lighting_loss) / self.lighting_loss
+        return max(1, int(self.rng.expovariate(1.0 / (mean_ms * 1000.0))))
+
+
+def fresnel_reflectance(cos_i: float, n: float) -> float:
+    """Unpolarised Fresnel reflectance of a dielectric of index n (from air) at incidence cos_i."""
+    cos_i = min(1.0, max(0.0, cos_i))
+    sin_t2 = (1.0 - cos_i * cos_i) / (n * n)
+    cos_t = math.sqrt(max(0.0, 1.0 - sin_t2))
+    rs = (cos_i - n * cos_t) / (cos_i + n * cos_t)
+    rp = (n * cos_i - cos_t) / (n * cos_i + cos_t)
+    return 0.5 * (rs * rs + rp * rp)
+
+
 def _overlap(a: tuple[float, float, float, float], b: tuple[float, float, float, float]) -> float:
     w = min(a[2], b[2]) - max(a[0], b[0])
     h = min(a[3], b[3]) - max(a[1], b[1])
     return w * h if w > 0 and h > 0 else 0.0
+
+
+def _cut(
+    bb: tuple[float, float, float, float], cover: tuple[float, float, float, float]
+) -> tuple[float, float, float, float]:
+    """bb minus a cover that spans its full height (cuts u) or full width (cuts v)."""
+    u0, v0, u1, v1 = bb
+    if cover[1] <= v0 and cover[3] >= v1:  # spans the height: remove the covered columns
+        if cover[0] <= u0 < cover[2]:
+            u0 = min(u1, cover[2])
+        elif cover[0] < u1 <= cover[2]:
+            u1 = max(u0, cover[0])
+    elif cover[0] <= u0 and cover[2] >= u1:  # spans the width: remove the covered rows
+        if cover[1] <= v0 < cover[3]:
+            v0 = min(v1, cover[3])
+        elif cover[1] < v1 <= cover[3]:
+            v1 = max(v0, cover[1])
+    return (u0, v0, u1, v1)
+
+
+def _effect_boxes(
+    camera: CameraModel,
+    helmets: list[tuple[int, Vec3, float]],
+    effects: CameraEffects,
+    t_us: int,
+    max_range: float,
+) -> list[tuple[int, tuple[float, float, float, float], float, str]]:
+    """(signature, box, depth, kind) of helmets ("helmet"), decoys and floor reflections."""
+    out: list[tuple[int, tuple[float, float, float, float], float, str]] = []
+    lit = effects.in_lighting_episode(t_us)
+    for sig, centre, radius in helmets:
+        box = camera.sphere_box(centre, radius)
+        if box is not None and box[4] <= max_range:
+            out.append((sig, (box[0], box[1], box[2], box[3]), box[4], "lit" if lit else "helmet"))
+        if effects.floor_index > 0.0 and centre[2] > 0.0:
+            mirrored = (centre[0], centre[1], -centre[2])
+            rbox = camera.sphere_box(mirrored, radius)
+            if rbox is None or rbox[4] > max_range:
+                continue
+            c = camera.position
+            # the ray from the camera to the mirrored centre meets the floor at incidence
+            # cos_i = (camera height + helmet height) / length of that ray
+            cos_i = (c[2] + centre[2]) / rbox[4]
+            if fresnel_reflectance(cos_i, effects.floor_index) >= effects.reflection_min:
+                out.append((sig, (rbox[0], rbox[1], rbox[2], rbox[3]), rbox[4], "reflection"))
+    for sig, centre, radius in effects.decoys:
+        box = camera.sphere_box(centre, radius)
+        if box is not None and box[4] <= max_range:
+            out.append((sig, (box[0], box[1], box[2], box[3]), box[4], "decoy"))
+    return out
 
 
 def detect(
@@ -187,23 +307,48 @@ def detect(
     helmets: list[tuple[int, Vec3, float]],
     model: BlobModel,
     rng: random.Random,
+    effects: CameraEffects | None = None,
+    t_us: int = 0,
 ) -> list[PixyBlob]:
-    """The blocks the PIXY reports for helmets [(signature, centre, radius)], largest first."""
-    boxes: list[tuple[int, tuple[float, float, float, float], float]] = []
-    for sig, centre, radius in helmets:
-        box = camera.sphere_box(centre, radius)
-        if box is None or box[4] > model.max_range_m:
-            continue
-        boxes.append((sig, (box[0], box[1], box[2], box[3]), box[4]))
+    """The blocks the PIXY reports for helmets [(signature, centre, radius)], largest first;
+    with `effects`, also what they add at true time `t_us` (module docstring)."""
+    boxes: list[tuple[int, tuple[float, float, float, float], float, str]] = []
+    if effects is None:
+        for sig, centre, radius in helmets:
+            box = camera.sphere_box(centre, radius)
+            if box is None or box[4] > model.max_range_m:
+                continue
+            boxes.append((sig, (box[0], box[1], box[2], box[3]), box[4], "helmet"))
+    else:
+        boxes = _effect_boxes(camera, helmets, effects, t_us, model.max_range_m)
     blobs: list[tuple[float, PixyBlob]] = []
-    for i, (sig, bb, depth) in enumerate(boxes):
+    for i, (sig, bb, depth, kind) in enumerate(boxes):
         area = (bb[2] - bb[0]) * (bb[3] - bb[1])
-        hidden = any(
-            j != i and d2 < depth and _overlap(bb, b2) > model.occlusion_fraction * area
-            for j, (_, b2, d2) in enumerate(boxes)
-        )
+        # a reflection lies under the floor: what stands on it is nearer, nothing hides a helmet
+        # behind its reflection
+        covers = [
+            b2
+            for j, (_, b2, d2, k2) in enumerate(boxes)
+            if j != i and d2 < depth and k2 != "reflection"
+        ]
+        hidden = any(_overlap(bb, b2) > model.occlusion_fraction * area for b2 in covers)
         if hidden:
             continue
+        if effects is not None:
+            if effects.partial_occlusion:
+                for b2 in covers:
+                    if _overlap(bb, b2) > 0.0:
+                        bb = _cut(bb, b2)
+                if bb[2] - bb[0] <= 0.0 or bb[3] - bb[1] <= 0.0:
+                    continue
+            if kind == "lit":
+                keep = effects.rng.uniform(0.2, 0.8)
+                h = (bb[3] - bb[1]) * keep
+                bb = (
+                    (bb[0], bb[3] - h, bb[2], bb[3])
+                    if effects._lit_side > 0
+                    else (bb[0], bb[1], bb[2], bb[1] + h)
+                )
         cu = (bb[0] + bb[2]) / 2.0 + rng.gauss(0.0, model.centroid_noise_px)
         cv = (bb[1] + bb[3]) / 2.0 + rng.gauss(0.0, model.centroid_noise_px)
         hw = max(0.5, (bb[2] - bb[0]) / 2.0 + rng.gauss(0.0, model.size_noise_px) / 2.0)

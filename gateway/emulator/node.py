@@ -23,7 +23,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
-from gateway.emulator.camera import BlobModel, CameraModel, detect
+from gateway.emulator.camera import BlobModel, CameraEffects, CameraModel, detect
 from gateway.emulator.clock import NodeClock
 from gateway.emulator.sim import Sim
 from gateway.emulator.world import Robot
@@ -173,6 +173,7 @@ class NodeConfig:
     baud: int = 115200
     blob_model: BlobModel = field(default_factory=BlobModel)
     detections: bool = True  # thesis-grid nodes send ranging/vision instead
+    effects: CameraEffects | None = None  # hard-room effects (camera.py); None: none
 
 
 class CameraNode:
@@ -267,7 +268,9 @@ class CameraNode:
         assert cam is not None
         t = self.sim.now_us / 1e6
         helmets = [(r.signature, r.position(t), r.helmet_radius) for r in self.robots]
-        blobs = detect(cam, helmets, self.cfg.blob_model, self.rng)
+        blobs = detect(
+            cam, helmets, self.cfg.blob_model, self.rng, self.cfg.effects, self.sim.now_us
+        )
         if not blobs:
             return  # a PIXY that sees nothing sends idle words: no frame is read
         self.pixy_frames += 1

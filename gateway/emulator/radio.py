@@ -15,7 +15,15 @@ the sender retries and the packet is delivered twice. Delivery latency is
 `reorder_prob` a route-repair delay of up to `reorder_ms`, so packets from different nodes, or
 successive packets of one node, can arrive out of order.
 
-Everything is drawn from the `random.Random` given, so one seed gives one history.
+Outages (off unless `outage_fraction` > 0): a second, slow Gilbert-Elliott layer for
+interference that lasts seconds rather than a packet's retries, such as a neighbouring
+room's Wi-Fi carrying a bulk transfer on an overlapping channel (the paper's explanation of
+its room-2 losses). While it is on, every attempt has the burst loss `burst_loss`; a retry
+100 us later meets the same outage, so a beacon sent into one is lost whole, and an outage
+longer than the beacon period loses several beacons in a row. Its state is drawn from the
+link's own `outage_rng`, so switching it on shifts no other random stream.
+
+Everything else is drawn from the `random.Random` given, so one seed gives one history.
 """
 
 from __future__ import annotations
@@ -46,11 +54,38 @@ class Link:
     _bad: bool = False
     _state_until_us: int = 0
     offline: list[tuple[int, int]] = field(default_factory=list)  # (from_us, to_us) drop-outs
+    outage_fraction: float = 0.0  # share of time in a long interference outage
+    outage_mean_ms: float = 10_000.0
+    outage_rng: random.Random | None = None
+    _outage_on: bool = False
+    _outage_until_us: int = -1
 
     def is_offline(self, t_us: int) -> bool:
         return any(a <= t_us < b for a, b in self.offline)
 
+    def in_outage(self, t_us: int) -> bool:
+        """Whether the slow interference layer is on at `t_us` (False when it is off)."""
+        if self.outage_fraction <= 0.0 or self.outage_rng is None:
+            return False
+        r = self.outage_rng
+        if self._outage_until_us < 0:  # stationary start, like the burst layer
+            self._outage_on = r.random() < self.outage_fraction
+            self._outage_until_us = self._outage_sojourn_us()
+        while t_us >= self._outage_until_us:
+            self._outage_on = not self._outage_on
+            self._outage_until_us += self._outage_sojourn_us()
+        return self._outage_on
+
+    def _outage_sojourn_us(self) -> int:
+        assert self.outage_rng is not None
+        mean_ms = self.outage_mean_ms
+        if not self._outage_on:
+            mean_ms *= (1.0 - self.outage_fraction) / self.outage_fraction
+        return max(1, int(self.outage_rng.expovariate(1.0 / (mean_ms * 1000.0))))
+
     def _loss_at(self, t_us: int, rng: random.Random) -> float:
+        if self.in_outage(t_us):
+            return self.burst_loss
         if self.burst_fraction <= 0.0:
             return self.loss
         if self.burst_fraction >= 1.0:

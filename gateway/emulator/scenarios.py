@@ -21,7 +21,7 @@ import random
 from dataclasses import dataclass, field
 from typing import Any
 
-from gateway.emulator.camera import BlobModel, CameraModel
+from gateway.emulator.camera import BlobModel, CameraEffects, CameraModel
 from gateway.emulator.clock import NodeClock
 from gateway.emulator.node import NodeConfig
 from gateway.emulator.radio import Link
@@ -96,6 +96,21 @@ class ScenarioParams:
     grid_vision_range: float = 3.1
     grid_ranging_error: float = 0.02
     grid_report_period_s: float = 10.0
+    # hard-room effects (all off by default; docs/emulator.md "Hard rooms" gives the sources).
+    # Each draws from its own random stream, so switching one on shifts no other draw.
+    clock_tolerance_pct: float = 0.0  # > 0: rates uniform in +/- this (replaces clock_rate_ppm)
+    clock_warm_ppm: float = 0.0  # rate change after warm-up, sign drawn per node
+    clock_warm_tau_s: float = 600.0  # warm-up time constant
+    outage_fraction: float = 0.0  # share of time in long interference outages (both ways)
+    outage_mean_ms: float = 10_000.0
+    cross_arms: tuple[float, ...] = ()  # cross arms along X and Y (empty: trajectory_size)
+    lighting_loss: tuple[float, ...] = ()  # per camera of a room: share of time in glare/shadow
+    lighting_episode_ms: float = 1000.0
+    floor_index: float = 0.0  # glossy floor's refractive index (0: no floor reflections)
+    reflection_min: float = 0.05  # least Fresnel reflectance the PIXY still keeps
+    decoy: tuple[float, ...] = ()  # x, y, z, radius from each room's floor corner: same colour
+    partial_occlusion: bool = False  # partly covered boxes lose the covered part
+    same_signature: bool = False  # every robot wears signature 1
 
 
 SCENARIOS: dict[str, ScenarioParams] = {
@@ -119,6 +134,35 @@ SCENARIOS: dict[str, ScenarioParams] = {
     ),
 }
 
+# The paper's room 1 and room 2 under the hard conditions of docs/emulator.md ("Hard rooms").
+# Lighting: 1 - Table 2's share of boxes >= 25 px per camera, circle and cross pooled.
+_HARD = dict(
+    trajectory="cross",
+    clock_tolerance_pct=0.5,
+    clock_warm_ppm=100.0,
+    outage_fraction=0.1,
+    outage_mean_ms=10_000.0,
+    floor_index=1.5,
+    reflection_min=0.05,
+    partial_occlusion=True,
+)
+SCENARIOS["paper-room1-hard"] = dataclasses.replace(
+    SCENARIOS["paper-room1"],
+    name="paper-room1-hard",
+    cross_arms=(1.5, 1.95),
+    lighting_loss=(1 - 71 / 104, 1 - 432 / 434, 1 - 512 / 537, 1 - 513 / 537),
+    decoy=(0.35, 2.25, 0.3, 0.12),
+    **_HARD,  # type: ignore[arg-type]
+)
+SCENARIOS["paper-room2-hard"] = dataclasses.replace(
+    SCENARIOS["paper-room2"],
+    name="paper-room2-hard",
+    cross_arms=(1.35, 1.95),
+    lighting_loss=(1 - 252 / 286, 1 - 350 / 478, 1 - 535 / 575, 1 - 321 / 473),
+    decoy=(0.35, 2.25, 0.3, 0.12),
+    **_HARD,  # type: ignore[arg-type]
+)
+
 ROOM_SIZES: dict[str, Vec3] = {"room1": (3.6, 4.5, 2.5), "room2": (3.3, 4.5, 2.5)}
 
 
@@ -126,6 +170,9 @@ def scenario(name: str, **overrides: Any) -> ScenarioParams:
     if name not in SCENARIOS:
         raise KeyError(f"unknown scenario {name!r}; known: {', '.join(sorted(SCENARIOS))}")
     return dataclasses.replace(SCENARIOS[name], **overrides) if overrides else SCENARIOS[name]
+
+
+_EMPTY_TUPLE_TYPES: dict[str, Any] = {"cross_arms": 0.0, "lighting_loss": 0.0, "decoy": 0.0}
 
 
 def parse_override(text: str) -> tuple[str, Any]:
@@ -137,6 +184,8 @@ def parse_override(text: str) -> tuple[str, Any]:
     if key not in fields:
         raise ValueError(f"unknown scenario parameter {key!r}; known: {', '.join(sorted(fields))}")
     default = getattr(ScenarioParams(), key)
+    if key in _EMPTY_TUPLE_TYPES:
+        default = (_EMPTY_TUPLE_TYPES[key],)
 
     def conv(proto: Any, s: str) -> Any:
         if isinstance(proto, bool):
@@ -236,6 +285,33 @@ def _link(
     )
 
 
+def _effects(
+    p: ScenarioParams, seed: int, node_id: int, k: int, rooms: list[Room], cam: CameraModel | None
+) -> CameraEffects | None:
+    """Node k's hard-room effects, or None when the scenario switches none on."""
+    if cam is None or not (
+        p.lighting_loss or p.floor_index > 0.0 or p.decoy or p.partial_occlusion
+    ):
+        return None
+    room = rooms[k // p.cameras_per_room] if rooms else None
+    decoys: tuple[tuple[int, Vec3, float], ...] = ()
+    if p.decoy and room is not None:
+        x, y, z, radius = p.decoy
+        decoys = ((1, (room.origin[0] + x, room.origin[1] + y, z), radius),)
+    loss = (
+        p.lighting_loss[(k % p.cameras_per_room) % len(p.lighting_loss)] if p.lighting_loss else 0.0
+    )
+    return CameraEffects(
+        rng=_rng(seed, f"effects:{node_id}"),
+        lighting_loss=loss,
+        lighting_episode_ms=p.lighting_episode_ms,
+        floor_index=p.floor_index,
+        reflection_min=p.reflection_min,
+        decoys=decoys,
+        partial_occlusion=p.partial_occlusion,
+    )
+
+
 def build(p: ScenarioParams, seed: int) -> World:
     """Concrete rooms, robots and nodes of scenario `p` for `seed`."""
     if p.sync not in ("coarse", "fine"):
@@ -244,17 +320,24 @@ def build(p: ScenarioParams, seed: int) -> World:
     rng_cam = _rng(seed, "cameras")
     rng_clock = _rng(seed, "clocks")
     rng_link = _rng(seed, "links")
+    if p.cross_arms and len(p.cross_arms) != 2:
+        raise ValueError(f"cross_arms takes two lengths (along X, along Y), got {p.cross_arms}")
+    if p.decoy and len(p.decoy) != 4:
+        raise ValueError(f"decoy takes x, y, z, radius, got {p.decoy}")
     robots: list[Robot] = []
     for r in range(p.robots):
         room = rooms[r % len(rooms)] if rooms else Room("none", (0.0, 0.0), (1.0, 1.0, 1.0))
+        size, size_y = p.cross_arms if p.cross_arms else (p.trajectory_size, 0.0)
         traj = Trajectory(
             p.trajectory,
             room.centre,
-            p.trajectory_size,
+            size if p.trajectory == "cross" else p.trajectory_size,
             p.speed,
             phase=0.5 * (r // max(1, len(rooms))),
+            size_y=size_y if p.trajectory == "cross" else 0.0,
         )
-        robots.append(Robot(r + 1, traj, p.robot_height, p.helmet_radius, r + 1))
+        sig = 1 if p.same_signature else r + 1
+        robots.append(Robot(r + 1, traj, p.robot_height, p.helmet_radius, sig))
     cameras: list[CameraModel | None] = []
     truths: list[dict[str, Any]] = []
     for room in rooms:
@@ -292,11 +375,17 @@ def build(p: ScenarioParams, seed: int) -> World:
     up: dict[int, Link] = {}
     down: dict[int, Link] = {}
     blob = BlobModel(centroid_noise_px=p.centroid_noise_px, min_blob_height=p.min_blob_height)
+    rng_res = _rng(seed, "resonators")
     for k, cam in enumerate(cameras):
         node_id = k + 1
         boot = rng_clock.uniform(*p.boot_spread_s) + (p.late_join_s if k in late else 0.0)
         join = boot + rng_clock.uniform(*p.join_delay_s)
         clock = NodeClock(int(boot * 1e6), rng_clock.gauss(0.0, p.clock_rate_ppm), p.loop_jitter_us)
+        if p.clock_tolerance_pct > 0.0:
+            clock.rate_ppm = rng_res.uniform(-1.0, 1.0) * p.clock_tolerance_pct * 1e4
+        if p.clock_warm_ppm != 0.0:
+            clock.warm_ppm = p.clock_warm_ppm * (1.0 if rng_res.random() < 0.5 else -1.0)
+            clock.warm_tau_us = p.clock_warm_tau_s * 1e6
         nodes.append(
             NodeConfig(
                 node_id=node_id,
@@ -311,11 +400,17 @@ def build(p: ScenarioParams, seed: int) -> World:
                 baud=p.node_baud,
                 blob_model=blob,
                 detections=cam is not None,
+                effects=_effects(p, seed, node_id, k, rooms, cam),
             )
         )
         offline = [(int(p.dropout_s[0] * 1e6), int(p.dropout_s[1] * 1e6))] if k in drop else []
         up[node_id] = _link(p, rng_link, node_id, offline)
         down[node_id] = dataclasses.replace(up[node_id], offline=list(offline))
+        if p.outage_fraction > 0.0:
+            for d, links in (("up", up), ("down", down)):
+                links[node_id].outage_fraction = p.outage_fraction
+                links[node_id].outage_mean_ms = p.outage_mean_ms
+                links[node_id].outage_rng = _rng(seed, f"outage:{d}:{node_id}")
         pos, heading = positions[k]
         truths.append({"type": "node", "node": node_id, "position": list(pos), "heading": heading})
     return World(p, rooms, robots, nodes, up, down, truths, grid)

@@ -8,18 +8,27 @@ Runs the scenario in fast mode (stand-in gateway beacons), decodes the port outp
 that have at least one block by key-frame index (SYNCED reports only). For each group of two or
 more views it prints how many views it has and t^u, the spread (max - min) of the claimed
 timestamps (the paper's measure, Figs. 11-13), and, from the ground truth, the spread of the
-true sampling instants of the same key frames. The figures in docs/emulator.md come from here.
+true sampling instants of the same key frames. It also prints, per node, the paper's Table 2
+measure: the share of samples (valid key frames with a block) whose helmet block is at least
+25 px high, in the PIXY's 320 x 200 block coordinates and, since the paper does not say in
+which image it counts pixels, at least 12.5 block px (25 px of the 640 x 400 frame the PIXY
+processes). The helmet block is the block nearest the helmet's true projection at the key
+frame's true sampling instant (within its own height, at least 6 px): a floor reflection or
+a static object of the helmet's colour is a sample, but not a detection. The figures in docs/emulator.md come from here.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import math
 import statistics
 from typing import Any
 
+from gateway.emulator.camera import CameraModel
 from gateway.emulator.fast import run_fast
-from gateway.emulator.scenarios import ScenarioParams, parse_override, scenario
+from gateway.emulator.scenarios import ScenarioParams, build, parse_override, scenario
+from gateway.emulator.world import Robot
 from protocol import layout as L
 from protocol import messages as M
 from protocol import xbee as X
@@ -45,9 +54,12 @@ def group_stats(params: ScenarioParams, seed: int, duration_s: float) -> dict[st
             true_t[(rec["node"], rec["index"])] = rec["t_true"]
 
     run_fast(params, seed, duration_s, capture=col, truth=_Sink(sink))
+    world = build(params, seed)
+    cams = {n.node_id: n.camera for n in world.nodes if n.camera is not None}
     dec = X.FrameDecoder(2)
     seen: set[tuple[int, int]] = set()
     groups: dict[int, dict[int, int]] = collections.defaultdict(dict)
+    heights: dict[int, list[int]] = collections.defaultdict(list)
     reports = duplicates = 0
     for chunk in col.rx:
         for f in dec.feed(chunk):
@@ -67,6 +79,10 @@ def group_stats(params: ScenarioParams, seed: int, duration_s: float) -> dict[st
                 valid = m.flags & (L.DR_FLAG_KF0_VALID if k == 0 else L.DR_FLAG_KF1_VALID)
                 if valid and kf.blocks:
                     groups[kf.time_ms // 500][m.node_id] = kf.time_ms
+                    t = true_t.get((m.node_id, kf.time_ms // 500))
+                    cam = cams.get(m.node_id)
+                    if t is not None and cam is not None:
+                        heights[m.node_id].append(_helmet_height(cam, world.robots, kf.blocks, t))
     views = collections.Counter(len(g) for g in groups.values())
     tu = [max(g.values()) - min(g.values()) for g in groups.values() if len(g) >= 2]
     spread = [
@@ -86,7 +102,31 @@ def group_stats(params: ScenarioParams, seed: int, duration_s: float) -> dict[st
         "true_spread_mean_ms": statistics.fmean(spread) if spread else 0.0,
         "true_spread_over_20ms": sum(1 for v in spread if v > 20) / len(spread) if spread else 0.0,
         "true_spread_max_ms": max(spread, default=0.0),
+        "table2_25px": {
+            n: round(sum(h >= 25 for h in hs) / len(hs), 3) for n, hs in sorted(heights.items())
+        },
+        "table2_12.5px": {
+            n: round(sum(2 * h >= 25 for h in hs) / len(hs), 3) for n, hs in sorted(heights.items())
+        },
+        "samples": {n: len(hs) for n, hs in sorted(heights.items())},
     }
+
+
+def _helmet_height(
+    cam: CameraModel, robots: list[Robot], blocks: tuple[M.Block, ...], t: float
+) -> int:
+    """Height (px) of the block that is a helmet at true time t, 0 when none is."""
+    best = 0
+    for r in robots:
+        uv = cam.project(r.position(t))
+        if uv is None:
+            continue
+        for b in blocks:
+            if b.signature != r.signature:
+                continue
+            if math.hypot(b.x - uv[0], b.y - uv[1]) <= max(6.0, float(b.height)):
+                best = max(best, b.height)
+    return best
 
 
 class _Sink:

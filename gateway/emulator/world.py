@@ -44,6 +44,7 @@ class Trajectory:
     size: float
     speed: float  # m/s along the path
     phase: float = 0.0  # fraction of the path at t = 0
+    size_y: float = 0.0  # cross only: the arms along Y (0: the same as along X, `size`)
 
     def __post_init__(self) -> None:
         if self.kind not in ("circle", "cross", "square", "still"):
@@ -53,15 +54,16 @@ class Trajectory:
         cx, cy = self.centre
         s = self.size
         if self.kind == "cross":
+            sy = self.size_y or s
             return [
                 (cx, cy),
                 (cx + s, cy),
                 (cx, cy),
-                (cx, cy + s),
+                (cx, cy + sy),
                 (cx, cy),
                 (cx - s, cy),
                 (cx, cy),
-                (cx, cy - s),
+                (cx, cy - sy),
                 (cx, cy),
             ]
         return [
