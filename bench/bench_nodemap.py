@@ -35,8 +35,7 @@ import numpy as np  # noqa: E402
 from gateway.calibration.nodemap import calibrate_nodes, parse_measurements  # noqa: E402
 from gateway.calibration.nodemap.association import associate_thesis  # noqa: E402
 from gateway.calibration.nodemap.idmap import RangeGraph  # noqa: E402
-from gateway.calibration.nodemap.merge import fit_transform  # noqa: E402
-from gateway.calibration.nodemap.metrics import score_map  # noqa: E402
+from gateway.calibration.nodemap.metrics import score_local_map, score_map  # noqa: E402
 from gateway.calibration.nodemap.nodemap import build_local_map, estimate_unit  # noqa: E402
 from gateway.emulator.grid_world import generate_grid  # noqa: E402
 
@@ -93,9 +92,11 @@ def vision_noise(vision_error: tuple[float, float]) -> dict[str, float]:
 
 def table2(seeds: int, vision_error: tuple[float, float]) -> None:
     """The thesis' Tables 2-3 on our grid: node 55's local map (the thesis' association on its
-    vision map) against truth after the best rigid alignment, 10 % error, radio 2 r."""
+    vision map) against truth, 10 % error, radio 2 r. Scored by one rigid fit WITHOUT
+    reflection (a mirrored map is a wrong map), with the share of IDs at the right place; the
+    MSE of a fit that may mirror the map (what this measure used to be) is printed beside."""
     for vr, reported in THESIS_TABLE23.items():
-        mse = []
+        scores = []
         for seed in range(seeds):
             w = generate_grid(
                 seed,
@@ -111,13 +112,22 @@ def table2(seeds: int, vision_error: tuple[float, float]) -> None:
                 meas, graph, k, associate_thesis, estimate_unit(meas, graph), refine=True
             )
             assert lm is not None
-            truth = w.truth.positions[lm.ids]
-            t = fit_transform(lm.xy, truth, scale=False, reflection=True)
-            mse.append(float(((t.apply(lm.xy) - truth) ** 2).sum(axis=1).mean()))
+            scores.append(score_local_map(lm.xy, w.truth.positions[lm.ids], 1.0))
+        mse = np.array([s.mse_r2 for s in scores])
+        share = np.array([s.share_correct for s in scores])
         print(
-            f"table 2/3: vision {vr} r, vision error {vision_error[0]:.0%} / {vision_error[1]:g} deg: "
-            f"node 55 local map true MSE {np.mean(mse):.4f} r^2 (mean of {seeds} seeds; "
-            f"thesis {reported})",
+            f"table 2/3: vision {vr} r, vision error {vision_error[0]:.0%} / {vision_error[1]:g} deg, "
+            f"{seeds} seeds: node 55 local map true MSE (no reflection) mean {mse.mean():.4f} "
+            f"median {np.median(mse):.4f} r^2, IDs correct mean {share.mean():.1%}, "
+            f"seeds with >= 90 % IDs correct {(share >= 0.9).sum()}/{seeds}, "
+            f"mirrored {sum(s.mirrored for s in scores)}/{seeds}; "
+            f"MSE allowing reflection {np.mean([s.mse_reflect_r2 for s in scores]):.4f} r^2 "
+            f"(thesis {reported})",
+            flush=True,
+        )
+        print(
+            "  per seed (IDs correct / MSE r^2): "
+            + ", ".join(f"{s.share_correct:.0%}/{s.mse_r2:.3f}" for s in scores),
             flush=True,
         )
 

@@ -4,6 +4,12 @@ The map is aligned to truth by the best rigid transform (no scale, no reflection
 map is a wrong map), fitted robustly: fit on all placed nodes, then twice more on the nodes
 within half a spacing of truth. A node is "correct" when it lands within half a spacing of its
 true position, i.e. its ID is at the right place on the grid.
+
+`score_local_map` scores one local map (the thesis' Tables 2-3 measure): its true MSE after
+one rigid fit on all its nodes, with no reflection, beside the share of its IDs that land at
+the right place; and, for comparison only, the MSE a fit that may mirror the map would report
+(the thesis' "rotation and reflection factor"), which scores a mirrored, mostly wrong
+association as a match.
 """
 
 from __future__ import annotations
@@ -29,6 +35,36 @@ class MapScore:
     mse_r2: float
     heading_median_deg: float
     map_correct: bool
+
+
+@dataclass(frozen=True, slots=True)
+class LocalMapScore:
+    """mse_r2: rigid fit (no reflection) on all nodes, r^2; share_correct: nodes within half a
+    spacing after that fit; mse_reflect_r2: the same fit allowed to mirror the map; mirrored:
+    the mirrored fit is the better one (the association came out as a reflection)."""
+
+    mse_r2: float
+    share_correct: float
+    mse_reflect_r2: float
+    mirrored: bool
+
+
+def score_local_map(xy: FloatArray, true_xy: FloatArray, spacing: float) -> LocalMapScore:
+    """xy, true_xy (K, 2) metres, K >= 3, row k of both is the same ID; spacing in metres."""
+    if xy.shape != true_xy.shape or xy.ndim != 2 or xy.shape[1] != 2 or xy.shape[0] < 3:
+        raise ValueError(f"need two (K, 2) arrays with K >= 3, got {xy.shape} and {true_xy.shape}")
+    rigid = fit_transform(xy, true_xy, scale=False, reflection=False)
+    err = np.linalg.norm(rigid.apply(xy) - true_xy, axis=1)
+    mirror = fit_transform(xy, true_xy, scale=False, reflection=True)
+    err_m = np.linalg.norm(mirror.apply(xy) - true_xy, axis=1)
+    mse = float((err**2).mean() / spacing**2)
+    mse_m = float((err_m**2).mean() / spacing**2)
+    return LocalMapScore(
+        mse_r2=mse,
+        share_correct=float((err < 0.5 * spacing).mean()),
+        mse_reflect_r2=mse_m,
+        mirrored=mse_m < mse - 1e-12,
+    )
 
 
 def score_map(
