@@ -45,6 +45,17 @@ exceed 200 mm (room 1) or 300 mm (room 2). The paper gives no robot speed; the e
 matters more.
 
     python bench/bench_fusion.py [--duration 120] [--seed 1] [--quick] [--paper-origin room|board]
+    python bench/bench_fusion.py --hard [--duration 120] [--seed 1]
+
+--hard runs the hard rooms instead (docs/emulator.md, "Hard rooms"): paper-room1-hard and
+paper-room2-hard with their one robot on the paper's cross, and paper-room1-hard with two
+robots on crosses, of two colours and of one colour. Per case: the paper chain (paper cameras,
+coarse sync; ls, rls, ta, taa) and ours (refined cameras, robust, fine sync), each with mean /
+p90 / max error, the share of instants with a pose (final poses over robots x key-frame
+instants of the run), the largest error among poses of three or more views, and the run's
+coarse-sync figures from gateway.emulator.stats (t^u, true spread, Table 2's detection share
+per camera at 25 and 12.5 block px). For one colour, the share of poses given to the right
+robot: the pose's robot label is the robot nearest it at t (truth) and within 150 mm of it.
 
 --paper-origin board gives the paper's chain the board points from the first board's first
 corner instead of the room's floor corner: m34 = 1 of eq. 5-11 then fixes another scale for
@@ -95,6 +106,7 @@ class Case:
     trajectory: str
     robots: int
     speed: float | None = None  # m/s; None: the scenario's (0.25)
+    sets: tuple[str, ...] = ()  # more --set name=value for the emulator
 
     @property
     def category(self) -> str:
@@ -107,7 +119,8 @@ class Case:
     @property
     def name(self) -> str:
         fast = f" {self.speed:g}m/s" if self.speed is not None else ""
-        return f"{self.scenario.removeprefix('paper-')} {self.trajectory} x{self.robots}{fast}"
+        one = " 1 colour" if "same_signature=true" in self.sets else ""
+        return f"{self.scenario.removeprefix('paper-')} {self.trajectory} x{self.robots}{fast}{one}"
 
 
 # Our cameras: ls is left out (eq. 15-18 started from the LS optimum give LS; the paper
@@ -134,7 +147,9 @@ def run(cmd: list[str]) -> None:
 
 def emulate(d: Path, case: Case, sync: str, duration: float, seed: int) -> tuple[Path, Path, Path]:
     """(capture, truth, OBS.json) of one emulated run."""
-    stem = d / f"{case.scenario}-{case.trajectory}-{case.robots}-{case.speed}-{sync}"
+    stem = (
+        d / f"{case.scenario}-{case.trajectory}-{case.robots}-{case.speed}-{len(case.sets)}-{sync}"
+    )
     cap, truth, obs = (Path(f"{stem}.{e}") for e in ("wcap", "truth", "obs"))
     cmd = ["emulate", "--scenario", case.scenario, "--fast", "--duration", str(duration)]
     cmd += ["--sync", sync, "--seed", str(seed), "--capture", str(cap), "--truth", str(truth)]
@@ -142,6 +157,8 @@ def emulate(d: Path, case: Case, sync: str, duration: float, seed: int) -> tuple
     cmd += ["--set", f"robots={case.robots}"]
     if case.speed is not None:
         cmd += ["--set", f"speed={case.speed}"]
+    for kv in case.sets:
+        cmd += ["--set", kv]
     run(cmd)
     return cap, truth, obs
 
@@ -323,6 +340,115 @@ def pooled_mean(rs: list[dict[str, float]]) -> float:
     return sum(r["mean"] * r["poses"] for r in rs) / n if n else float("nan")
 
 
+HARD_CASES = [
+    Case("paper-room1-hard", "cross", 1),
+    Case("paper-room2-hard", "cross", 1),
+    Case("paper-room1-hard", "cross", 2),
+    Case("paper-room1-hard", "cross", 2, sets=("same_signature=true",)),
+]
+
+
+def final_poses(poses: list[PoseEstimated]) -> list[PoseEstimated]:
+    final: dict[tuple[int, int], PoseEstimated] = {}
+    for p in poses:
+        final[(p.robot, p.index)] = p
+    return list(final.values())
+
+
+def hard_errors(
+    poses: list[PoseEstimated], truth: Truth, robots: int, duration: float, origin: np.ndarray
+) -> dict[str, float]:
+    """Errors (mm) against the labelled robot; share of instants with a pose; the largest
+    error of poses from 3+ views; the share given to the right robot (nearest at t, <= 150 mm)."""
+    final = final_poses(poses)
+    err, err3, right = [], [], 0
+    for p in final:
+        pos = np.array(p.position) + origin
+        d = {r: 1000.0 * float(np.linalg.norm(pos - truth.at(r, p.t))) for r in truth.truth.times}
+        if p.robot not in d:
+            continue
+        err.append(d[p.robot])
+        if len(p.views) >= 3:
+            err3.append(d[p.robot])
+        right += min(d, key=lambda r: d[r]) == p.robot and d[p.robot] <= 150.0
+    instants = robots * duration / 0.5
+    return {
+        "poses": len(err),
+        "mean": statistics.fmean(err) if err else float("nan"),
+        "p90": pct(err, 90),
+        "max": max(err, default=float("nan")),
+        "max3": max(err3, default=float("nan")),
+        "share_instants": len({(p.robot, p.index) for p in final}) / instants,
+        "right": right / len(err) if err else float("nan"),
+    }
+
+
+def hard_main(duration: float, seed: int, extra: tuple[str, ...] = (), only: str = "") -> int:
+    from gateway.emulator.scenarios import parse_override
+    from gateway.emulator.scenarios import scenario as make_scenario
+    from gateway.emulator.stats import group_stats
+
+    t0 = time.perf_counter()
+    out: list[tuple[Case, dict[str, dict[str, float]], dict[str, object]]] = []
+    with tempfile.TemporaryDirectory() as d:
+        for case in HARD_CASES:
+            if only not in case.name:
+                continue
+            case = dataclasses.replace(case, sets=case.sets + extra)
+            res: dict[str, dict[str, float]] = {}
+            cap, truth_path, obs = emulate(Path(d), case, "coarse", duration, seed)
+            truth = Truth(truth_path)
+            paper_cams = load_cameras(calibrate(obs, "paper"))
+            for method in PAPER_METHODS:
+                poses, _ = replay(cap, "coarse", paper_cams, method, False)
+                res[f"paper {method}"] = hard_errors(
+                    poses, truth, case.robots, duration, np.zeros(3)
+                )
+            cap, truth_path, obs = emulate(Path(d), case, "fine", duration, seed)
+            truth = Truth(truth_path)
+            cams = load_cameras(calibrate(obs, "refined"))
+            poses, _ = replay(cap, "fine", cams, "robust", None)
+            res["ours"] = hard_errors(poses, truth, case.robots, duration, np.zeros(3))
+            over = dict(parse_override(kv) for kv in case.sets)
+            params = make_scenario(
+                case.scenario, trajectory=case.trajectory, robots=case.robots, **over
+            )
+            stats = group_stats(params, seed, duration)
+            out.append((case, res, stats))
+    print(
+        f"hard rooms, {duration:.0f} s emulated per run, seed {seed}; 3D error in mm vs truth at t"
+    )
+    print(
+        "case                          chain       poses  instants   mean    p90     max  max(3+v)  right"
+    )
+    for case, res, _ in out:
+        for name, r in res.items():
+            print(
+                f"{case.name:29s} {name:10s} {r['poses']:6.0f}  {r['share_instants']:7.1%} "
+                f"{r['mean']:7.1f} {r['p90']:6.1f} {r['max']:7.0f} {r['max3']:8.0f}  {r['right']:6.1%}"
+            )
+        ratio = res["ours"]["mean"] / res["paper rls"]["mean"]
+        print(
+            f"{'':29s} ours / paper rls {ratio:.3f}; ours p90 / mean "
+            f"{res['ours']['p90'] / res['ours']['mean']:.2f}"
+        )
+    print()
+    print("coarse-sync figures of each case (gateway.emulator.stats, same seed and duration)")
+    for case, _, st in out:
+        print(
+            f"{case.name:29s} groups {st['groups']}  t^u mean {st['t_u_mean_ms']:.2f} ms, "
+            f"> 20 ms {st['t_u_over_20ms']:.1%}, max {st['t_u_max_ms']} ms; true spread mean "
+            f"{st['true_spread_mean_ms']:.1f} ms, > 20 ms {st['true_spread_over_20ms']:.1%}, "
+            f"max {st['true_spread_max_ms']:.0f} ms"
+        )
+        print(
+            f"{'':29s} Table 2 share per camera: >= 25 block px {st['table2_25px']}; "
+            f">= 12.5 block px {st['table2_12.5px']}; samples {st['samples']}"
+        )
+    print(f"total {time.perf_counter() - t0:.1f} s")
+    return 0
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--duration", type=float, default=120.0, help="emulated seconds per run")
@@ -335,7 +461,15 @@ def main() -> int:
         help="world origin of the paper's chain: the room's floor corner (the emulator's frame) "
         "or the first board's first corner (m34 = 1 of eq. 5-11 then fixes another scale)",
     )
+    ap.add_argument("--hard", action="store_true", help="the hard rooms instead (see above)")
+    ap.add_argument(
+        "--set", action="append", default=[], help="--hard: one more name=value for every case"
+    )
+    ap.add_argument("--only", default="", help="--hard: only the cases whose name contains this")
     args = ap.parse_args()
+    if args.hard:
+        duration = 30.0 if args.quick else args.duration
+        return hard_main(duration, args.seed, tuple(args.set), args.only)
     duration = 30.0 if args.quick else args.duration
     t0 = time.perf_counter()
     rows: list[tuple[Case, str, str, dict[str, float]]] = []
