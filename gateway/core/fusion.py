@@ -49,6 +49,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gateway.core.association import BlockSelector
 from gateway.core.events import PoseEstimated, View, ViewGroup
 from gateway.geometry.camera import CameraModel
 from gateway.geometry.tracking import RobotTracker, TrackedState, TrackerSnapshot
@@ -167,6 +168,7 @@ class _Track:
 
 class Fusion:
     __slots__ = (
+        "_blocks",
         "_recent",
         "_trackers",
         "accel_std",
@@ -210,6 +212,7 @@ class Fusion:
         self._recent: OrderedDict[tuple[int, int], dict[int, tuple[tuple[float, float], float]]]
         self._recent = OrderedDict()
         self._trackers: OrderedDict[int, _Track] = OrderedDict()
+        self._blocks = BlockSelector()  # which block of each view is the robot (association.py)
 
     def observe(self, views: Sequence[View]) -> None:
         """Remember the views' key frames, for motion compensation of later groups."""
@@ -240,6 +243,7 @@ class Fusion:
     def on_group(self, g: ViewGroup) -> PoseEstimated | None:
         """The pose of one closed group, or None (counted) when it cannot be fused."""
         self.stats.groups += 1
+        g = self._blocks.select(g, self.cameras, self._trackers.get(g.signature))
         obs: list[ViewObservation] = []
         corners: list[ViewObservation] = []
         seen: set[int] = set()

@@ -1,0 +1,114 @@
+"""Block selection across views: a blob of the helmet's colour that is not the helmet."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from gateway.core.association import select_blocks
+from gateway.core.events import View, ViewGroup
+from gateway.geometry.camera import CameraModel
+from protocol.messages import Block
+
+F = 277.0
+
+
+def _cams() -> dict[int, CameraModel]:
+    target = (1.8, 2.25, 1.0)
+    spots = [(0.15, 0.15, 2.3), (3.45, 0.15, 2.3), (3.45, 4.35, 2.3), (0.15, 4.35, 2.3)]
+    return {
+        k + 1: CameraModel.looking_at(c, target, (F, F), (160.0, 100.0), image_size=(320, 200))
+        for k, c in enumerate(spots)
+    }
+
+
+def _block(cam: CameraModel, p: tuple[float, float, float], size: int) -> Block:
+    u, v = cam.project(np.array([p]))[0]
+    return Block(1, round(float(u)), round(float(v)), size, size)
+
+
+def _group(views: list[View]) -> ViewGroup:
+    return ViewGroup(1, 10, 5.0, 5.0, 3.0, 3.0, tuple(views), False, 0, 6.0, "complete")
+
+
+def _view(node: int, blocks: tuple[Block, ...]) -> View:
+    return View(node, 1, 10, 1, 5.0, 5.0, 0.001, False, blocks, 5.5)
+
+
+HELMET = (2.0, 2.0, 0.75)
+DECOY = (0.35, 2.25, 0.3)
+
+
+def test_the_consistent_blocks_win_over_the_largest() -> None:
+    cams = _cams()
+    views = []
+    for n, cam in cams.items():
+        helmet = _block(cam, HELMET, 20)
+        if n in (2, 3):  # these see the object as the larger blob
+            views.append(_view(n, (_block(cam, DECOY, 24), helmet)))
+        else:
+            views.append(_view(n, (helmet,)))
+    out = select_blocks(_group(views), cams)
+    for v in out.views:
+        assert v.blocks[0] == _block(cams[v.node_id], HELMET, 20)
+    # more views first: a track near the object does not outvote four consistent views
+    near = select_blocks(_group(views), cams, track=(0.4, 2.2, 0.3))
+    assert near == out
+
+
+def test_between_equally_seen_points_the_track_decides() -> None:
+    cams = {n: c for n, c in _cams().items() if n in (2, 3)}
+    views = [_view(n, (_block(c, DECOY, 24), _block(c, HELMET, 20))) for n, c in cams.items()]
+    for track, want in (((2.05, 2.0, 0.75), HELMET), ((0.4, 2.2, 0.3), DECOY), (None, DECOY)):
+        out = select_blocks(_group(views), cams, track=track)
+        size = 20 if want is HELMET else 24
+        for v in out.views:
+            assert v.blocks[0] == _block(cams[v.node_id], want, size)
+
+
+def test_groups_with_one_block_per_view_come_back_unchanged() -> None:
+    cams = _cams()
+    g = _group([_view(n, (_block(c, HELMET, 20),)) for n, c in cams.items()])
+    assert select_blocks(g, cams) is g
+
+
+def test_a_view_whose_only_blob_is_the_object_is_left_out() -> None:
+    cams = _cams()
+    views = [_view(n, (_block(c, HELMET, 20), _block(c, DECOY, 10))) for n, c in cams.items()]
+    views[0] = _view(1, (_block(cams[1], (3.0, 3.5, 0.3), 20),))  # something else entirely
+    views[1] = _view(2, (_block(cams[2], HELMET, 20), _block(cams[2], DECOY, 24)))
+    out = select_blocks(_group(views), cams)
+    assert out.views[0].blocks == ()
+    for v in out.views[1:]:
+        assert v.blocks[0] == _block(cams[v.node_id], HELMET, 20)
+
+
+def test_a_point_that_never_moves_loses_to_one_that_does() -> None:
+    from gateway.core.association import STATIC_SPAN, BlockSelector
+
+    cams = {n: c for n, c in _cams().items() if n in (2, 3)}
+    sel = BlockSelector()
+    picked = []
+    for i in range(3 * STATIC_SPAN):
+        helmet = (1.2 + 0.02 * i, 2.0, 0.75)  # moving at 0.04 m/s
+        views = [_view(n, (_block(c, DECOY, 24), _block(c, helmet, 20))) for n, c in cams.items()]
+        g = dataclasses.replace(_group(views), index=i)
+        out = sel.select(g, cams)
+        picked.append(out.views[0].blocks[0].width)
+    assert picked[0] == 24  # at first the larger blob
+    assert set(picked[STATIC_SPAN + 1 :]) == {20}  # once the object is known static: the helmet
+
+
+def test_a_static_point_far_from_the_track_gives_no_pose_near_it_stays() -> None:
+    from gateway.core.association import STATIC_SPAN, BlockSelector
+
+    cams = {n: c for n, c in _cams().items() if n in (2, 3)}
+    sel = BlockSelector()
+    only_object = [_view(n, (_block(c, DECOY, 24),)) for n, c in cams.items()]
+    for i in range(STATIC_SPAN + 2):
+        g = dataclasses.replace(_group(only_object), index=i)
+        assert sel.select(g, cams, track=DECOY) is g  # a robot standing there: kept
+    g = dataclasses.replace(_group(only_object), index=STATIC_SPAN + 3)
+    dropped = sel.select(g, cams, track=HELMET)  # the robot is tracked elsewhere
+    assert all(v.blocks == () for v in dropped.views)
