@@ -28,7 +28,9 @@ out) so that the chosen blocks are the images of one 3D point:
 Rooms without such blobs and with moving robots fuse exactly as before. When no combination
 is consistent the group comes back unchanged. This is not a tracker: it does not tell two robots of one colour
 apart (they share one track), and a static object seen consistently by every view can win
-before the robot has a track. Pure computation: no I/O, deterministic.
+before it is known static (the first `STATIC_SPAN` key frames). The fusion uses it for
+``robust`` only; the paper's methods take the largest block, as the paper does. Pure
+computation: no I/O, deterministic.
 """
 
 from __future__ import annotations
@@ -70,15 +72,18 @@ class _Point:
 class BlockSelector:
     """`select_blocks` with the memory of static points (module note); one per fusion."""
 
-    __slots__ = ("max_reproj_px", "points")
+    __slots__ = ("enabled", "max_reproj_px", "points")
 
-    def __init__(self, max_reproj_px: float = MAX_REPROJ_PX) -> None:
+    def __init__(self, enabled: bool = True, max_reproj_px: float = MAX_REPROJ_PX) -> None:
+        self.enabled = enabled  # off: every group comes back as it is (the paper's methods)
         self.max_reproj_px = max_reproj_px
         self.points: dict[int, list[_Point]] = {}
 
     def select(
         self, g: ViewGroup, cameras: Mapping[int, CameraModel], track: object | None = None
     ) -> ViewGroup:
+        if not self.enabled:
+            return g
         return select_blocks(g, cameras, track, self.max_reproj_px, self)
 
     def _is_static(self, signature: int, xyz: np.ndarray) -> bool:

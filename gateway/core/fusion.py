@@ -212,7 +212,7 @@ class Fusion:
         self._recent: OrderedDict[tuple[int, int], dict[int, tuple[tuple[float, float], float]]]
         self._recent = OrderedDict()
         self._trackers: OrderedDict[int, _Track] = OrderedDict()
-        self._blocks = BlockSelector()  # which block of each view is the robot (association.py)
+        self._blocks = BlockSelector(method == "robust")  # which block is the robot: association.py
 
     def observe(self, views: Sequence[View]) -> None:
         """Remember the views' key frames, for motion compensation of later groups."""
