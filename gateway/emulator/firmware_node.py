@@ -345,6 +345,7 @@ class FirmwareCamera:
             rate_ppm=cfg.clock.rate_ppm,
             pixy_phase_us=cfg.pixy_phase_us,
             harness=harness,
+            focal_dpx=cfg.focal_dpx if cfg.markers else None,
         )
         # The harness's PIXY timer: first tick at the phase (0: one period), then every period,
         # counted in CPU cycles at the nominal 16 MHz of a resonator off by rate_ppm.
@@ -370,6 +371,8 @@ class FirmwareCamera:
         assert cam is not None
         t = t_us / 1e6
         helmets = [(r.signature, r.position(t), r.helmet_radius) for r in self.robots]
+        radius = L.MARKER_DIAMETER_MM / 2000.0
+        helmets += [(L.MARKER_SIGNATURE, m, radius) for m in self.cfg.markers]
         blobs = detect(cam, helmets, self.cfg.blob_model, self.rng)
         return tuple(Block(b.signature, b.x, b.y, b.width, b.height) for b in blobs)
 

@@ -52,6 +52,34 @@ def rdiv(num: int, den: int) -> int:
     return cdiv(num + half if num >= 0 else num - half, den)
 
 
+# atan(2^-i) in units of 1e-4 rad / 16: the firmware's CORDIC table (src/node.cpp).
+ATAN_TABLE = (125664, 74184, 39197, 19897, 9987, 4998, 2500, 1250, 625, 312, 156, 78, 39, 20, 10, 5)
+
+
+def atan_ratio(y: int, x: int) -> int:
+    """atan(y / x) for x > 0 in 1e-4 rad, by the firmware's 16 integer CORDIC steps."""
+    x <<= 8
+    y <<= 8
+    z = 0
+    for i, a in enumerate(ATAN_TABLE):
+        xs, ys = x >> i, y >> i  # arithmetic shifts, as the AVR's on int32
+        if y > 0:
+            x, y, z = x + ys, y - xs, z + a
+        else:
+            x, y, z = x - ys, y + xs, z - a
+    return cdiv(z + 8, 16) if z >= 0 else cdiv(z - 8, 16)
+
+
+def marker_observation(block: M.Block, focal_dpx: int) -> M.VisionEntry | None:
+    """Range and bearing of a node marker's block, as the firmware computes them (SPEC.md 5.5,
+    a CMUcam5: centre column 160)."""
+    if block.height == 0 or focal_dpx == 0:
+        return None
+    den = 10 * block.height
+    range_mm = min(0xFFFF, (focal_dpx * L.MARKER_DIAMETER_MM + den // 2) // den)
+    return M.VisionEntry(range_mm, atan_ratio(10 * (160 - block.x), focal_dpx))
+
+
 def s32(v: int) -> int:
     v &= 0xFFFFFFFF
     return v - (1 << 32) if v & 0x80000000 else v
@@ -174,6 +202,8 @@ class NodeConfig:
     blob_model: BlobModel = field(default_factory=BlobModel)
     detections: bool = True  # thesis-grid nodes send ranging/vision instead
     effects: CameraEffects | None = None  # hard-room effects (camera.py); None: none
+    markers: tuple[tuple[float, float, float], ...] = ()  # other nodes' markers (SPEC.md 5.5)
+    focal_dpx: int = L.DEFAULT_FOCAL_DPX  # EEPROM bytes 1-2: the camera's fx in 0.1 px
 
 
 class CameraNode:
@@ -222,6 +252,12 @@ class CameraNode:
         self._wake_gen = 0
         self.extra_messages: list[bytes] = []  # queued non-detection messages (thesis grid)
         self._pixy_k = 0
+        # node markers seen (SPEC.md 5.5): the latest frame's, when, and the VisionReport rate
+        self.vision: tuple[M.VisionEntry, ...] = ()
+        self.vision_seen_l = 0
+        self.vision_sent_l: int | None = None
+        self.vision_seq = 0
+        self.vision_due = False
 
     # --- lifecycle ------------------------------------------------------------------------
     def boot(self) -> None:
@@ -268,11 +304,16 @@ class CameraNode:
         assert cam is not None
         t = self.sim.now_us / 1e6
         helmets = [(r.signature, r.position(t), r.helmet_radius) for r in self.robots]
+        radius = L.MARKER_DIAMETER_MM / 2000.0
+        helmets += [(L.MARKER_SIGNATURE, m, radius) for m in self.cfg.markers]
         blobs = detect(
             cam, helmets, self.cfg.blob_model, self.rng, self.cfg.effects, self.sim.now_us
         )
         if not blobs:
             return  # a PIXY that sees nothing sends idle words: no frame is read
+        if self.cfg.markers:
+            self._keep_markers([b for b in blobs if b.signature == L.MARKER_SIGNATURE], lm)
+            blobs = [b for b in blobs if b.signature != L.MARKER_SIGNATURE]
         self.pixy_frames += 1
         self.have_pixy = True
         self.last_pixy_l = lm
@@ -291,6 +332,21 @@ class CameraNode:
         self.prev_blocks = cur
         self.prev_T = T
         self._loop()
+
+    def _keep_markers(self, blobs: list[Any], lm: int) -> None:
+        kept = [
+            e
+            for b in blobs[: L.MARKERS_PER_FRAME]
+            if (
+                e := marker_observation(
+                    M.Block(b.signature, b.x, b.y, b.width, b.height), self.cfg.focal_dpx
+                )
+            )
+            is not None
+        ]
+        if kept:
+            self.vision = tuple(kept)
+            self.vision_seen_l = lm
 
     # --- key frames and reports -----------------------------------------------------------
     def _restart_schedule(self, T: int) -> None:
@@ -370,12 +426,26 @@ class CameraNode:
                 self.next_report += 1
                 if self.boot_status_sent and lm - self.last_status_l >= L.STATUS_PERIOD_MS:
                     self.status_due = True
+                if (
+                    self.vision
+                    and lm - self.vision_seen_l <= L.VISION_MAX_AGE_MS
+                    and (
+                        self.vision_sent_l is None or lm - self.vision_sent_l >= L.VISION_PERIOD_MS
+                    )
+                ):
+                    self.vision_due = True  # SPEC.md 5.5: right after this report
             elif not self.boot_status_sent and (self.joined or lm >= BOOT_STATUS_DELAY_MS):
                 self._send_status(lm)
                 self.boot_status_sent = True
             elif self.status_due:
                 self._send_status(lm)
                 self.status_due = False
+            elif self.vision_due:
+                report = M.VisionReport(self.cfg.node_id, self.vision_seq, self.vision)
+                self._send(M.encode(report))
+                self.vision_seq = (self.vision_seq + 1) & 0xFFFF
+                self.vision_sent_l = lm
+                self.vision_due = False
             elif self.extra_messages:
                 self._send(self.extra_messages.pop(0))
         self._schedule_wake()

@@ -111,6 +111,23 @@ class ScenarioParams:
     decoy: tuple[float, ...] = ()  # x, y, z, radius from each room's floor corner: same colour
     partial_occlusion: bool = False  # partly covered boxes lose the covered part
     same_signature: bool = False  # every robot wears signature 1
+    # --- node markers (SPEC.md 5.5): a sphere of signature 7 on every camera node -------
+    markers: bool = False  # nodes carry markers and send VisionReports of those they see
+    marker_below_m: float = 0.5  # the marker hangs this far below its node's camera
+
+
+def _place_markers(nodes: list[NodeConfig], below_m: float) -> None:
+    """Give every camera node the markers of the other camera nodes (SPEC.md 5.5) and the
+    focal length its EEPROM would hold after commissioning (its camera's fx, in 0.1 px)."""
+    spots = {
+        n.node_id: (n.camera.position[0], n.camera.position[1], n.camera.position[2] - below_m)
+        for n in nodes
+        if n.camera is not None
+    }
+    for n in nodes:
+        if n.camera is not None:
+            n.markers = tuple(m for i, m in sorted(spots.items()) if i != n.node_id)
+            n.focal_dpx = round(n.camera.fx * 10)
 
 
 SCENARIOS: dict[str, ScenarioParams] = {
@@ -413,4 +430,6 @@ def build(p: ScenarioParams, seed: int) -> World:
                 links[node_id].outage_rng = _rng(seed, f"outage:{d}:{node_id}")
         pos, heading = positions[k]
         truths.append({"type": "node", "node": node_id, "position": list(pos), "heading": heading})
+    if p.markers:
+        _place_markers(nodes, p.marker_below_m)
     return World(p, rooms, robots, nodes, up, down, truths, grid)

@@ -24,6 +24,7 @@ from gateway.calibration.nodemap import load_measurements
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.core.timesync import TimeSync, TimesyncConfig
 from gateway.emulator.firmware_node import FirmwareNode
+from gateway.emulator.node import marker_observation
 from gateway.service import measurements_from_registry
 from protocol import layout as L
 from protocol import pixy, xbee
@@ -203,3 +204,16 @@ def test_calibrate_nodes_reads_the_firmware_vision_through_the_pipeline(
     k = loaded.index_of(NODE_ID)
     assert loaded.vision[k].shape == (len(MARKERS), 2)
     assert loaded.vision[k][:, 0].tolist() == [e.range_mm / 1000 for e in want]
+
+
+@pytest.mark.parametrize("focal_dpx", [L.DEFAULT_FOCAL_DPX, 2771])
+def test_emulator_node_model_computes_markers_as_the_firmware(
+    host: HostDriver, focal_dpx: int
+) -> None:
+    # gateway/emulator/node.py models the firmware's integer arithmetic exactly (CMUcam5).
+    for x in range(0, 320, 3):
+        for h in (1, 5, 9, 40, 200):
+            got = host.one(f"marker 1 {focal_dpx} 7 {x} 100 {h} {h} 0").split()
+            model = marker_observation(Block(L.MARKER_SIGNATURE, x, 100, h, h), focal_dpx)
+            assert model is not None
+            assert (model.range_mm, model.bearing) == (int(got[0]), int(got[1])), (x, h)
