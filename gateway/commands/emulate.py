@@ -61,7 +61,8 @@ def register(sub: Any) -> None:
         action="append",
         default=[],
         metavar="NAME=VALUE",
-        help="override a scenario parameter (repeatable)",
+        help="override a scenario parameter, or the coordinator's radio with xbee.ap=0|1|2, "
+        "xbee.function=router, xbee.silent=NODE,... (repeatable)",
     )
     p.add_argument(
         "--firmware",
@@ -109,6 +110,7 @@ def run(args: argparse.Namespace) -> int:
     import json
 
     from gateway.emulator.beacons import calibration_observations, grid_measurements, write_json
+    from gateway.emulator.coordinator import split_radio_settings
     from gateway.emulator.engine import Emulator
     from gateway.emulator.fast import WALL_EPOCH_NS, run_fast
     from gateway.emulator.firmware_node import FirmwareError
@@ -118,6 +120,7 @@ def run(args: argparse.Namespace) -> int:
 
     overrides: dict[str, Any] = {}
     try:
+        radio, args.set = split_radio_settings(args.set)  # xbee.NAME=VALUE: the coordinator's
         for item in args.set:
             k, v = parse_override(item)
             overrides[k] = v
@@ -127,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
         world = build(params, args.seed)
     except (ValueError, KeyError, TypeError) as exc:
         raise CommandError(str(exc).strip("'\"")) from None
+    if args.fast and radio:
+        raise CommandError("xbee.* settings are for the pty (without --fast)")
     if args.fast and args.duration is None:
         raise CommandError("--fast needs --duration (simulated seconds)")
     firmware = _firmware_spec(args, world)
@@ -193,6 +198,7 @@ def run(args: argparse.Namespace) -> int:
                 firmware=firmware,
             )
             stack.enter_context(closing(emu))
+            emu.coordinator.configure(radio)
             run_pty(emu, args.duration, capture=cap, stop_event=_parent_watch(args))
         except FirmwareError as exc:
             raise CommandError(f"firmware node failed: {exc}") from None

@@ -17,13 +17,27 @@ requests to itself get a 0x91 with status 0x84 (not supported).
 Into the serial port: frames are decoded with `protocol.xbee.FrameDecoder` once their last byte
 has crossed the UART at the configured baud. Bytes leave the UART in order, 10 bits per byte,
 so a burst of frames queues behind the coordinator's UART like on the real device.
+
+Misconfigured radios, for commissioning tests (`emulate --set xbee.NAME=VALUE`, `configure`):
+
+    xbee.ap=0         transparent mode: no API frames; the nodes' RF data comes out raw; `+++`
+                      framed by the guard time GT (1 s) of silence enters command mode ("OK\r"),
+                      then `ATxx[value]\r` lines are answered in text until ATCN or CT (10 s)
+    xbee.function=router   ZigBee Router API firmware (VR 23A7): it finds no network to join
+                      (AI 0x21), so no node is heard and ND finds nothing
+    xbee.silent=2,3   these nodes' radios join, answer ND and remote AT, but pass on nothing
+                      from their Arduino (the XBee shield's serial switch on USB)
+
+BD changes made with AT commands take effect after the answer has left at the old rate;
+`baud_at(t)` says at which rate the UART was running at t (the pty garbles bytes when the
+other side of the port runs at another rate, gateway/emulator/pty.py).
 """
 
 from __future__ import annotations
 
 import random
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from protocol import layout as L
 from protocol import xbee as X
@@ -48,8 +62,49 @@ COORDINATOR_NODE_DESCRIPTOR = bytes(
 )
 
 
+GUARD_TIME_US = 1_000_000  # GT default (0x3E8 ms)
+COMMAND_TIMEOUT_US = 10_000_000  # CT default (0x64 x 100 ms)
+FIRMWARE_VR = {"coordinator": 0x21A7, "router": 0x23A7}  # ZigBee Coordinator / Router API
+AI_NO_PAN = 0x21  # association indication: the scan found no PAN to join
+RADIO_PREFIX = "xbee."
+
+
 def byte_time_us(nbytes: int, baud: int) -> int:
     return (nbytes * 10 * 1_000_000) // baud
+
+
+def split_radio_settings(items: list[str]) -> tuple[dict[str, Any], list[str]]:
+    """`--set` items: the `xbee.NAME=VALUE` ones as settings for `Coordinator.configure`, and
+    the others (scenario parameters) unchanged. ValueError naming a bad one."""
+    radio: dict[str, Any] = {}
+    rest: list[str] = []
+    for item in items:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not key.startswith(RADIO_PREFIX):
+            rest.append(item)
+            continue
+        name, value = key[len(RADIO_PREFIX) :].lower(), value.strip()
+        if not sep:
+            raise ValueError(f"expected {key}=VALUE, got {item!r}")
+        if name == "ap":
+            if value not in ("0", "1", "2"):
+                raise ValueError(f"{key}: expected 0, 1 or 2, got {value!r}")
+            radio["ap"] = int(value)
+        elif name == "function":
+            if value not in FIRMWARE_VR:
+                raise ValueError(f"{key}: expected coordinator or router, got {value!r}")
+            radio["function"] = value
+        elif name == "silent":
+            try:
+                radio["silent"] = frozenset(int(v) for v in value.split(",") if v.strip())
+            except ValueError:
+                raise ValueError(f"{key}: expected node ids like 2,3, got {value!r}") from None
+        else:
+            raise ValueError(
+                f"unknown radio setting {key!r}; known: xbee.ap, xbee.function, xbee.silent"
+            )
+    return radio, rest
 
 
 class Coordinator:
@@ -85,10 +140,54 @@ class Coordinator:
         self.nodes: dict[int, NodeRuntime] = {}  # by 64-bit address
         self._queued: list[tuple[bytes, bytes]] = []
         self.send_to_node: Callable[[NodeRuntime, bytes, int], None] | None = None
+        self.function = "coordinator"
+        self.silent: frozenset[int] = frozenset()  # node ids whose Arduino is not heard
+        self.nj = 0xFF
+        self._baud_changes: list[tuple[int, int]] = []  # (from when, baud) after the first
+        self._initial_baud = baud
+        # transparent mode (AP=0): `+++` detection and command mode
+        self._last_in_us = -GUARD_TIME_US  # the end of the last byte received
+        self._plus: list[int] = []  # end times of the `+` received so far
+        self._command_mode = False
+        self._line = bytearray()
+        self._pending: dict[bytes, int] = {}  # AP and BD set in command mode, applied at CN/AC
+
+    def configure(self, settings: dict[str, Any]) -> None:
+        """Start as a misconfigured radio (module docstring); before the emulator runs."""
+        if "ap" in settings:
+            self._set_api_mode(int(settings["ap"]))
+        self.function = str(settings.get("function", self.function))
+        self.silent = frozenset(settings.get("silent", self.silent))
+
+    def baud_at(self, t_us: int) -> int:
+        """The UART's rate for a byte completing at `t_us`."""
+        baud = self._initial_baud
+        for since, b in self._baud_changes:
+            if since < t_us:
+                baud = b
+        return baud
+
+    def _set_api_mode(self, mode: int) -> None:
+        self.api_mode = mode
+        if mode and self.decoder.api_mode != mode:
+            self.decoder = X.FrameDecoder(mode)
+        self._command_mode = False
+        self._plus.clear()
+
+    def _set_baud(self, baud: int) -> None:
+        if baud != self.baud:
+            self.baud = baud
+            self._baud_changes.append((self._uart_out_free, baud))
 
     # --- serial side ----------------------------------------------------------------------
     def emit(self, frame: X.Frame) -> None:
-        wire = X.encode_frame(frame, self.api_mode)
+        if self.api_mode == 0:
+            return  # a transparent-mode radio sends no API frames
+        if self.function != "coordinator" and isinstance(frame, X.ModemStatus):
+            return  # a router that found no network has nothing to report
+        self._emit_wire(X.encode_frame(frame, self.api_mode))
+
+    def _emit_wire(self, wire: bytes) -> None:
         start = max(self._now(), self._uart_out_free)
         done = start + byte_time_us(len(wire), self.baud)
         self._uart_out_free = done
@@ -98,11 +197,96 @@ class Coordinator:
         start = max(at_us, self._uart_in_free)
         done = start + byte_time_us(len(data), self.baud)
         self._uart_in_free = done
-        self._at(done, self._parse, bytes(data))
+        self._at(done, self._parse, bytes(data), start)
 
-    def _parse(self, data: bytes) -> None:
+    def _parse(self, data: bytes, start_us: int) -> None:
+        if self.api_mode == 0:
+            self._transparent_in(data, start_us)
+            return
         for frame in self.decoder.feed(data):
             self._handle(frame)
+
+    # --- transparent mode (AP=0) ------------------------------------------------------------
+    def _transparent_in(self, data: bytes, start_us: int) -> None:
+        for i, b in enumerate(data):
+            begin = start_us + byte_time_us(i, self.baud)
+            end = start_us + byte_time_us(i + 1, self.baud)
+            if self._command_mode:
+                self._command_byte(b)
+            elif b == ord("+") and (
+                (not self._plus and begin - self._last_in_us >= GUARD_TIME_US)
+                or (0 < len(self._plus) < 3 and begin - self._plus[-1] < GUARD_TIME_US)
+            ):
+                self._plus.append(end)
+                if len(self._plus) == 3:
+                    self._at(end + GUARD_TIME_US, self._guard_passed, end)
+            else:
+                self._plus.clear()  # data for the air; DH/DL of a coordinator point nowhere
+            self._last_in_us = end
+        if self._command_mode:
+            self._at(self._last_in_us + COMMAND_TIMEOUT_US, self._command_timeout, self._last_in_us)
+
+    def _guard_passed(self, third_plus_us: int) -> None:
+        if self._last_in_us == third_plus_us and len(self._plus) == 3 and self.api_mode == 0:
+            self._plus.clear()
+            self._command_mode = True
+            self._line.clear()
+            self._emit_wire(b"OK\r")
+            self._at(third_plus_us + COMMAND_TIMEOUT_US, self._command_timeout, third_plus_us)
+
+    def _command_timeout(self, last_in_us: int) -> None:
+        if self._command_mode and self._last_in_us == last_in_us:
+            self._leave_command_mode()
+
+    def _leave_command_mode(self) -> None:
+        self._command_mode = False
+        self._apply_pending()
+
+    def _apply_pending(self) -> None:
+        pending, self._pending = self._pending, {}
+        if b"BD" in pending:
+            self._set_baud(CODE_BAUDS.get(pending[b"BD"], pending[b"BD"]))
+        if b"AP" in pending:
+            self._set_api_mode(pending[b"AP"])
+
+    def _command_byte(self, b: int) -> None:
+        if b != 0x0D:
+            self._line.append(b)
+            return
+        line, self._line = bytes(self._line).strip(), bytearray()
+        answer = self._text_command(line)
+        self._emit_wire(answer + b"\r")
+        cmd = line[2:4].upper()
+        if answer == b"OK" and cmd == b"CN":
+            self._leave_command_mode()
+        elif answer == b"OK" and cmd == b"AC":
+            self._apply_pending()
+
+    def _text_command(self, line: bytes) -> bytes:
+        """One `ATxx[value]` line of command mode -> the radio's text answer."""
+        if line.upper() == b"AT":
+            return b"OK"
+        if len(line) < 4 or line[:2].upper() != b"AT":
+            return b"ERROR"
+        cmd, text = line[2:4].upper(), line[4:].strip()
+        if cmd in (b"CN", b"AC", b"WR"):
+            return b"OK"
+        if not text:
+            if cmd == b"NI":
+                return b"COORDINATOR"
+            value = self._value(cmd)
+            return b"ERROR" if value is None else b"%X" % int.from_bytes(value, "big")
+        try:
+            v = int(text, 16)
+        except ValueError:
+            return b"ERROR"
+        if cmd in (b"AP", b"BD"):
+            if (cmd == b"AP" and v not in (0, 1, 2)) or (cmd == b"BD" and v not in CODE_BAUDS):
+                return b"ERROR"
+            self._pending[cmd] = v
+            return b"OK"
+        status = self._apply(cmd, v.to_bytes(max(1, (v.bit_length() + 7) // 8), "big"))
+        return b"OK" if status == X.AtStatus.OK else b"ERROR"
 
     def _later(self, delay_us: int, frame: X.Frame) -> None:
         self._at(self._now() + delay_us, self.emit, frame)
@@ -135,16 +319,18 @@ class Coordinator:
             b"BD": BAUD_CODES.get(self.baud, self.baud).to_bytes(4, "big"),
             b"SH": (self.address64 >> 32).to_bytes(4, "big"),
             b"SL": (self.address64 & 0xFFFFFFFF).to_bytes(4, "big"),
-            b"MY": b"\x00\x00",
+            b"MY": b"\x00\x00" if self.function == "coordinator" else b"\xff\xfe",
             b"NP": MAX_PAYLOAD.to_bytes(2, "big"),
-            b"VR": b"\x21\xa7",  # Zigbee coordinator, API firmware
+            b"VR": FIRMWARE_VR[self.function].to_bytes(2, "big"),
             b"HV": b"\x1e\x46",  # XBee S2 (ZB)
             b"ID": self.pan_id.to_bytes(8, "big"),
             b"CH": bytes([self.channel]),
             b"NI": b"COORDINATOR",
             b"NT": bytes([self.nt]),
             b"NO": bytes([self.no]),
-            b"AI": b"\x00",  # association indication: the network is up
+            # association indication: the network is up, or a router found none to join
+            b"AI": b"\x00" if self.function == "coordinator" else bytes([AI_NO_PAN]),
+            b"NJ": bytes([self.nj]),
             b"OP": self.pan_id.to_bytes(8, "big"),  # operating PAN ID
         }
         return values.get(bytes(cmd).upper())
@@ -154,10 +340,9 @@ class Coordinator:
         c = bytes(cmd).upper()
         v = int.from_bytes(param, "big")
         if c == b"AP":
-            if v not in (1, 2):
+            if v not in (0, 1, 2):
                 return X.AtStatus.INVALID_PARAMETER
-            self.api_mode = v
-            self.decoder = X.FrameDecoder(v)
+            self._set_api_mode(v)
         elif c == b"AO":
             if v not in (0, 1, 3):
                 return X.AtStatus.INVALID_PARAMETER
@@ -166,7 +351,7 @@ class Coordinator:
             baud = CODE_BAUDS.get(v, v if v > 8 else 0)
             if baud <= 0:
                 return X.AtStatus.INVALID_PARAMETER
-            self.baud = baud
+            self._set_baud(baud)
         elif c == b"ID":
             self.pan_id = v
         elif c == b"CH":
@@ -177,6 +362,8 @@ class Coordinator:
             if not 0x20 <= v <= 0xFF:
                 return X.AtStatus.INVALID_PARAMETER
             self.nt = v
+        elif c == b"NJ":
+            self.nj = v & 0xFF
         elif c == b"NO":
             if not 0 <= v <= 7:
                 return X.AtStatus.INVALID_PARAMETER
@@ -198,13 +385,14 @@ class Coordinator:
         if c in (b"AC", b"WR"):
             status, data = X.AtStatus.OK, b""
         elif param:
-            mode_before = self.api_mode
+            mode_before, baud_before, changes = self.api_mode, self.baud, len(self._baud_changes)
             status, data = int(self._apply(c, param)), b""
-            if frame_id:  # the answer still goes out in the mode the command came in
-                wire_mode, self.api_mode = self.api_mode, mode_before
-                self._later_in_mode(
-                    PROCESS_US, X.AtCommandResponse(frame_id, cmd, status, data), wire_mode
-                )
+            # the answer still goes out in the mode and at the rate the command came in
+            wire_mode, self.api_mode = self.api_mode, mode_before
+            wire_baud, self.baud = self.baud, baud_before
+            del self._baud_changes[changes:]
+            answer = X.AtCommandResponse(frame_id, cmd, status, data) if frame_id else None
+            self._later_in_mode(PROCESS_US, answer, wire_mode, wire_baud)
             return
         else:
             value = self._value(c)
@@ -214,16 +402,22 @@ class Coordinator:
         if frame_id:
             self._later(PROCESS_US, X.AtCommandResponse(frame_id, cmd, status, data))
 
-    def _later_in_mode(self, delay_us: int, frame: X.Frame, mode_after: int) -> None:
+    def _later_in_mode(
+        self, delay_us: int, frame: X.Frame | None, mode_after: int, baud_after: int
+    ) -> None:
         def go() -> None:
-            self.emit(frame)
-            self.api_mode = mode_after
+            if frame is not None:
+                self.emit(frame)
+            self._set_api_mode(mode_after)
+            self._set_baud(baud_after)
 
         self._at(self._now() + delay_us, go)
 
     def _node_discovery(self, frame_id: int) -> None:
         t = self._now()
         joined = [n for n in self.nodes.values() if n.joined and not n.down_link.is_offline(t)]
+        if self.function != "coordinator":
+            joined = []  # no network
         delays = sorted(self.rng.randint(20_000, 900_000) for _ in joined)
         for n, d in zip(sorted(joined, key=lambda n: n.cfg.node_id), delays, strict=True):
             data = (
@@ -273,7 +467,7 @@ class Coordinator:
         n = self.nodes.get(f.dest64)
         if not f.frame_id:
             return
-        if n is None or not n.joined:
+        if n is None or not n.joined or self.function != "coordinator":
             self._later(
                 50_000,
                 X.RemoteAtResponse(
@@ -288,6 +482,9 @@ class Coordinator:
             b"MY": n.cfg.address16.to_bytes(2, "big"),
             b"NI": n.name.encode("ascii"),
             b"AP": b"\x02",
+            b"VR": FIRMWARE_VR["router"].to_bytes(2, "big"),
+            # -dBm of the last hop: a stand-in that grows with the link's loss rate
+            b"DB": bytes([min(95, 40 + round(300 * n.up_link.loss))]),
         }
         value = values.get(c)
         status = X.AtStatus.OK if value is not None else X.AtStatus.INVALID_COMMAND
@@ -327,7 +524,11 @@ class Coordinator:
 
     # --- frames from the nodes ------------------------------------------------------------
     def received(self, n: NodeRuntime, rf: bytes) -> None:
-        if self.ao & 1:
+        if self.function != "coordinator" or n.cfg.node_id in self.silent:
+            return
+        if self.api_mode == 0:
+            self._emit_wire(rf)  # transparent mode: the payload as it came over the air
+        elif self.ao & 1:
             self.emit(
                 X.ExplicitRxIndicator(
                     n.cfg.address64, n.cfg.address16, 0xE8, 0xE8, 0x0011, PROFILE_DIGI, 0x01, rf
@@ -337,6 +538,8 @@ class Coordinator:
             self.emit(X.ReceivePacket(n.cfg.address64, n.cfg.address16, 0x01, rf))
 
     def joined(self, n: NodeRuntime) -> None:
+        if self.function != "coordinator":
+            return
         self.emit(
             X.NodeIdentification(
                 n.cfg.address64,
