@@ -5,6 +5,7 @@ from __future__ import annotations
 # Modules listed here are imported by gateway.cli; each defines register(subparsers).
 COMMAND_MODULES: tuple[str, ...] = ("demo", "run", "calibrate", "replay", "emulate", "record")
 COMMAND_MODULES += ("report",)
+COMMAND_MODULES += ("doctor",)
 
 
 class CommandError(Exception):
