@@ -1,0 +1,1 @@
+"""tests/doctor imports its helpers from this folder."""
