@@ -21,10 +21,11 @@ from pydantic_settings import (
 
 
 class SerialSettings(BaseModel):
-    port: str = Field(
-        default="emulator",
+    port: str | None = Field(
+        default=None,
         description="serial device (prefer /dev/serial/by-id/...), a pyserial URL such as "
-        "socket://host:port, or 'emulator' to start the built-in emulator on a pty",
+        "socket://host:port, or 'emulator' to start the built-in emulator on a pty; no "
+        "default: `run` without one lists the ports",
     )
     baud: int = Field(default=115200, description="UART baud rate of the coordinator (XBee BD)")
     api_mode: Literal[1, 2] = Field(default=2, description="XBee AP setting of the coordinator")

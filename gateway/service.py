@@ -47,6 +47,7 @@ from gateway.core.events import (
 from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
 from gateway.core.timesync import TimesyncConfig
 from gateway.io.capture import CaptureWriter
+from gateway.io.doctor import RunMonitor
 from gateway.io.store import Store
 from gateway.mqtt import MqttBridge
 from protocol import layout as L
@@ -183,7 +184,10 @@ class GatewayService:
 
     def __init__(self, settings: Settings, port: str | None = None) -> None:
         self.settings = settings
-        self.port = port or settings.serial.port
+        chosen = port or settings.serial.port
+        if chosen is None:
+            raise ValueError("no serial port: pass one or set serial.port")
+        self.port = chosen
         # Gateway time is kept in integer nanoseconds since start: the pipeline gets ns / 1e9
         # and a capture records the same ns, so `replay` hands the pipeline the very same
         # floats the live service did.
@@ -223,6 +227,7 @@ class GatewayService:
             "events_dropped_slow_clients": 0,
         }
         self.link: SerialLink | None = None
+        self.monitor = RunMonitor(self.port, settings.serial.baud, settings.serial.api_mode)
         self._queried_reconnects = 0
         self.mqtt: MqttBridge | None = MqttBridge(settings.mqtt) if settings.mqtt.enabled else None
 
@@ -368,6 +373,7 @@ class GatewayService:
             self.capture.write("rx", data, mono_ns=rx_ns)
         rx_time = rx_ns / 1e9
         for frame in self.decoder.feed(data):
+            self.monitor.frame(rx_time, frame)
             self._handle(self.pipeline.feed_received(rx_time, frame))
 
     def _tick(self) -> None:
@@ -379,6 +385,7 @@ class GatewayService:
         if self.capture is not None:
             self.capture.write("tick", b"", mono_ns=t_ns)  # replay ticks where we did
         self._handle(self.pipeline.tick(t_ns / 1e9))
+        self.monitor.tick(t_ns / 1e9, self.pipeline.coordinator, link.bytes_in if link else 0)
 
     def _handle(self, events: list[Event]) -> None:
         for ev in events:
@@ -389,6 +396,7 @@ class GatewayService:
                 log.exception("error while handling %s", type(ev).__name__)
 
     def _handle_one(self, ev: Event) -> None:
+        self.monitor.event(ev)
         if isinstance(ev, SendFrame):
             raw = encode_frame(ev.frame, api_mode=self.settings.serial.api_mode)
             if self.link is not None and self.link.write(raw):
@@ -418,10 +426,6 @@ class GatewayService:
         elif isinstance(ev, MeasurementReceived):
             pass  # kept by the registry; the node map is recomputed on request
         elif isinstance(ev, CoordinatorChecked):
-            a64 = ev.state.get("address64")
-            log.info(
-                "coordinator %s: %s", a64, {k: v for k, v in ev.state.items() if k != "warnings"}
-            )
             for w in ev.warnings:
                 log.warning("%s", w)
         elif isinstance(ev, PayloadRejected):

@@ -109,6 +109,10 @@ def run(args: argparse.Namespace) -> int:
         level=settings.log_level.upper(), format="%(asctime)s %(levelname)s %(name)s: %(message)s"
     )
     port = settings.serial.port
+    if port is None:
+        from gateway.io.doctor import no_port_configured
+
+        raise CommandError(no_port_configured())
     emulator = None
     if port == "emulator":
         from gateway.commands.demo import start_emulator

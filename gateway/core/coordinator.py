@@ -41,6 +41,8 @@ class CoordinatorInfo:
     asked_at: float | None = None
     queries_sent: int = 0
     answers: int = 0
+    # set by the service's watch (gateway/io/doctor.py RunMonitor) while no answer has come
+    silence: str | None = None
 
     def queries(self, now: float) -> list[AtCommand]:
         """The AT queries to write now (a fresh round: earlier answers are kept until replaced)."""
@@ -73,7 +75,7 @@ class CoordinatorInfo:
 
     @property
     def warnings(self) -> list[str]:
-        out = []
+        out = [self.silence] if self.silence and not self.values else []
         ap = self.values.get("AP")
         if ap is not None and ap != self.api_mode:
             hint = "ATAP2 in XCTU" if self.api_mode == 2 else f"ATAP{self.api_mode}"
@@ -102,6 +104,7 @@ class CoordinatorInfo:
         a64 = self.address64
         v = self.values
         return {
+            "status": "answering" if v else ("not answering" if self.silence else "asked"),
             "answered": bool(v),
             "address64": f"{a64:016X}" if a64 is not None else None,
             "api_mode": v.get("AP"),

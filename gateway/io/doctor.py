@@ -378,3 +378,166 @@ def write_settings(port: str, found_baud: int, found_mode: int, want: Wanted) ->
         return done
     finally:
         radio.close()
+
+
+# --- what `run` says on the bench -----------------------------------------------------------
+_MESSAGE_NAMES = {
+    L.MSG_DETECTION_REPORT: "DetectionReport",
+    L.MSG_SYNC_BEACON: "SyncBeacon",
+    L.MSG_RANGING_REPORT: "RangingReport",
+    L.MSG_VISION_REPORT: "VisionReport",
+    L.MSG_NODE_STATUS: "NodeStatus",
+}
+SILENT_WARNING_S = 5.0  # how long `run` waits for the coordinator's answers before it warns
+LEFT_S = 15.0  # a node not heard this long has left (it reports every second)
+
+
+class RunMonitor:
+    """The live service's bench log, and its watch on a silent coordinator.
+
+    INFO, one line of text each: a node joins (its first message, or a reboot), leaves (not
+    heard for LEFT_S) and comes back; its first message of each type (NodeStatus with firmware
+    and camera); the coordinator's settings once it has answered; and, when the coordinator
+    has not answered SILENT_WARNING_S after it was asked, a warning with
+    `commissioning.not_answering`'s sentence, which health keeps showing
+    (`coordinator.status`: "not answering") until it answers. DEBUG: every frame received, by
+    type, and every frame sent (beacons, queries). The service calls `frame`, `event` and
+    `tick`; nothing here touches the port.
+    """
+
+    def __init__(self, port: str, baud: int, api_mode: int) -> None:
+        import logging
+
+        self.log = logging.getLogger("wmsn.network")
+        self.port, self.baud, self.api_mode = port, baud, api_mode
+        self._names: dict[int, int] = {}  # src64 -> node id
+        self._heard: dict[int, float] = {}  # src64 -> last rx time
+        self._left: set[int] = set()
+        self._firsts: set[tuple[int, int]] = set()  # (src64, message type) seen
+        self._warned_round: float | None = None
+
+    def _who(self, src64: int) -> str:
+        node = self._names.get(src64)
+        return f"node {node} ({src64:016X})" if node is not None else f"radio {src64:016X}"
+
+    def frame(self, rx_time: float, frame: X.Frame) -> None:
+        """A frame read from the port."""
+        import logging
+
+        data = getattr(frame, "data", b"")
+        src64 = getattr(frame, "src64", None)
+        if self.log.isEnabledFor(logging.DEBUG):
+            kind = _MESSAGE_NAMES.get(data[0], f"type {data[0]}") if data else ""
+            where = f" from {src64:016X}" if src64 is not None else ""
+            self.log.debug(
+                "rx 0x%02X %s%s%s",
+                frame.frame_type,
+                type(frame).__name__,
+                where,
+                f" ({len(data)} bytes, {kind})" if kind else "",
+            )
+        if isinstance(frame, X.NodeIdentification):
+            self.log.info(
+                "radio %s (%016X) announced itself (0x95 node identification)",
+                frame.node_id or "?",
+                frame.remote64,
+            )
+        if not isinstance(frame, X.ReceivePacket | X.ExplicitRxIndicator) or not data:
+            return
+        self._heard[frame.src64] = rx_time
+        if frame.src64 in self._left:
+            self._left.discard(frame.src64)
+            self.log.info("%s is heard again", self._who(frame.src64))
+        if (frame.src64, data[0]) not in self._firsts and data[0] != L.MSG_NODE_STATUS:
+            self._firsts.add((frame.src64, data[0]))
+            if frame.src64 in self._names:
+                name = _MESSAGE_NAMES.get(data[0], f"message type {data[0]}")
+                self.log.info("%s: first %s", self._who(frame.src64), name)
+
+    def event(self, ev: object) -> None:
+        """An event of the pipeline."""
+        from gateway.core.events import CoordinatorChecked, NodeJoined, SendFrame, StatusReceived
+
+        if isinstance(ev, NodeJoined):
+            first = ev.src64 not in self._names
+            self._names[ev.src64] = ev.node_id
+            self._heard[ev.src64] = ev.time
+            self.log.info(
+                "node %d %s: %016X, 16-bit %04X",
+                ev.node_id,
+                "rebooted" if ev.rebooted else ("joined" if first else "is back"),
+                ev.src64,
+                ev.src16,
+            )
+        elif isinstance(ev, StatusReceived):
+            s = ev.status
+            src = next((a for a, n in self._names.items() if n == s.node_id), None)
+            key = (src if src is not None else -s.node_id, L.MSG_NODE_STATUS)
+            if key not in self._firsts:
+                self._firsts.add(key)
+                self.log.info(
+                    "node %d: first NodeStatus: firmware %d.%d, camera %s, up %.1f s, "
+                    "%d reports sent, %d transmit failures",
+                    s.node_id,
+                    s.fw_major,
+                    s.fw_minor,
+                    CAMERAS.get(s.pixy_type, f"type {s.pixy_type}"),
+                    s.uptime_ms / 1000,
+                    s.reports_sent,
+                    s.tx_failures,
+                )
+        elif isinstance(ev, CoordinatorChecked):
+            st = ev.state
+            self.log.info(
+                "coordinator %s answers: firmware %s, hardware %s, AP=%s, AO=%s, %s baud, "
+                "PAN %s, channel %s",
+                st.get("address64"),
+                st.get("firmware"),
+                st.get("hardware"),
+                st.get("api_mode"),
+                st.get("api_options"),
+                st.get("baud"),
+                st.get("pan_id"),
+                st.get("channel"),
+            )
+        elif isinstance(ev, SendFrame):
+            f = ev.frame
+            dest = getattr(f, "dest64", None)
+            self.log.debug(
+                "tx 0x%02X %s (%s)%s",
+                f.frame_type,
+                type(f).__name__,
+                ev.reason,
+                f" to {dest:016X}" if dest is not None else "",
+            )
+
+    def tick(self, now: float, info: object, bytes_in: int) -> None:
+        """Every service tick: the silent-coordinator watch and the nodes that left."""
+        from gateway.core.commissioning import not_answering
+        from gateway.core.coordinator import CoordinatorInfo
+
+        assert isinstance(info, CoordinatorInfo)
+        asked = info.asked_at
+        if info.values:
+            info.silence = None
+        elif asked is not None and now - asked >= SILENT_WARNING_S:
+            sentence = not_answering(self.port, now - asked, bytes_in, self.baud, self.api_mode)
+            info.silence = sentence
+            if self._warned_round != asked:
+                self._warned_round = asked
+                self.log.warning("%s", sentence)
+        for src64, t in self._heard.items():
+            if src64 not in self._left and now - t >= LEFT_S and src64 in self._names:
+                self._left.add(src64)
+                self.log.info("%s not heard for %.0f s: it has left", self._who(src64), now - t)
+
+
+def no_port_configured() -> str:
+    """`run`'s sentence when neither --serial nor serial.port names a port."""
+    ports = list_serial_ports()
+    listing = "; ".join(p.describe() for p in ports) if ports else "none found"
+    return (
+        f"no serial port given: pass --serial PORT or set serial.port in the config (ports "
+        f"present: {listing}; `wmsn-gateway doctor` tells which one is the coordinator, and "
+        "--serial emulator runs the built-in emulator)"
+    )

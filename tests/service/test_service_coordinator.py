@@ -33,6 +33,8 @@ def _coordinator_state(tmp_path: Path, emu_api_mode: int, emu_baud: int) -> tupl
                 state = health["coordinator"]
                 if state["answered"] and state["firmware"] is not None:
                     break
+                if state["status"] == "not answering":
+                    break
             except httpx.TransportError:
                 pass
             time.sleep(0.2)
@@ -56,7 +58,9 @@ def test_the_gateway_knows_its_coordinator_and_finds_nothing_wrong(tmp_path: Pat
     ("api_mode", "baud", "warning"),
     [
         (1, 115200, "runs API mode AP=1 but the gateway is configured for AP=2"),
-        (2, 9600, "BD=3 (9600 baud) but the port is opened at 115200 baud"),
+        # a 9600-baud radio read at 115200 is garbage (the emulator's pty resamples the bytes as
+        # a UART would), so the gateway can only say that nothing answers and why that may be
+        (2, 9600, "bytes arrived but none formed an answer, the mark of a wrong baud rate"),
     ],
 )
 def test_a_coordinator_set_up_differently_is_named_in_health_and_log(
