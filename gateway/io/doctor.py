@@ -415,6 +415,7 @@ class RunMonitor:
         self._left: set[int] = set()
         self._firsts: set[tuple[int, int]] = set()  # (src64, message type) seen
         self._warned_round: float | None = None
+        self._last_type: dict[int, int] = {}  # src64 -> type of its latest message
 
     def _who(self, src64: int) -> str:
         node = self._names.get(src64)
@@ -424,18 +425,16 @@ class RunMonitor:
         """A frame read from the port."""
         import logging
 
-        data = getattr(frame, "data", b"")
-        src64 = getattr(frame, "src64", None)
+        data = frame.data if isinstance(frame, X.ReceivePacket | X.ExplicitRxIndicator) else b""
         if self.log.isEnabledFor(logging.DEBUG):
-            kind = _MESSAGE_NAMES.get(data[0], f"type {data[0]}") if data else ""
-            where = f" from {src64:016X}" if src64 is not None else ""
-            self.log.debug(
-                "rx 0x%02X %s%s%s",
-                frame.frame_type,
-                type(frame).__name__,
-                where,
-                f" ({len(data)} bytes, {kind})" if kind else "",
-            )
+            src64 = getattr(frame, "src64", None)
+            command = getattr(frame, "command", None)
+            detail = f" from {src64:016X}" if src64 is not None else ""
+            if data:
+                detail += f" ({len(data)} bytes, {_MESSAGE_NAMES.get(data[0], f'type {data[0]}')})"
+            elif isinstance(command, bytes):
+                detail += f" AT{command.decode('ascii', 'replace')}"
+            self.log.debug("rx 0x%02X %s%s", frame.frame_type, type(frame).__name__, detail)
         if isinstance(frame, X.NodeIdentification):
             self.log.info(
                 "radio %s (%016X) announced itself (0x95 node identification)",
@@ -445,12 +444,14 @@ class RunMonitor:
         if not isinstance(frame, X.ReceivePacket | X.ExplicitRxIndicator) or not data:
             return
         self._heard[frame.src64] = rx_time
+        self._last_type[frame.src64] = data[0]
         if frame.src64 in self._left:
             self._left.discard(frame.src64)
             self.log.info("%s is heard again", self._who(frame.src64))
-        if (frame.src64, data[0]) not in self._firsts and data[0] != L.MSG_NODE_STATUS:
-            self._firsts.add((frame.src64, data[0]))
-            if frame.src64 in self._names:
+        first = (frame.src64, data[0])
+        if frame.src64 in self._names and first not in self._firsts:
+            self._firsts.add(first)
+            if data[0] != L.MSG_NODE_STATUS:  # logged with its contents by `event`
                 name = _MESSAGE_NAMES.get(data[0], f"message type {data[0]}")
                 self.log.info("%s: first %s", self._who(frame.src64), name)
 
@@ -462,12 +463,16 @@ class RunMonitor:
             first = ev.src64 not in self._names
             self._names[ev.src64] = ev.node_id
             self._heard[ev.src64] = ev.time
+            kind = self._last_type.get(ev.src64)
+            if kind is not None and kind != L.MSG_NODE_STATUS:
+                self._firsts.add((ev.src64, kind))
             self.log.info(
-                "node %d %s: %016X, 16-bit %04X",
+                "node %d %s: %016X, 16-bit %04X, first message %s",
                 ev.node_id,
                 "rebooted" if ev.rebooted else ("joined" if first else "is back"),
                 ev.src64,
                 ev.src16,
+                _MESSAGE_NAMES.get(kind, "?") if kind is not None else "?",
             )
         elif isinstance(ev, StatusReceived):
             s = ev.status
@@ -490,7 +495,7 @@ class RunMonitor:
             st = ev.state
             self.log.info(
                 "coordinator %s answers: firmware %s, hardware %s, AP=%s, AO=%s, %s baud, "
-                "PAN %s, channel %s",
+                "PAN %s, channel 0x%02X",
                 st.get("address64"),
                 st.get("firmware"),
                 st.get("hardware"),
@@ -498,7 +503,7 @@ class RunMonitor:
                 st.get("api_options"),
                 st.get("baud"),
                 st.get("pan_id"),
-                st.get("channel"),
+                st.get("channel") or 0,
             )
         elif isinstance(ev, SendFrame):
             f = ev.frame

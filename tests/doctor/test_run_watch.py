@@ -67,3 +67,42 @@ def test_a_coordinator_that_never_answers_is_named_in_the_log_and_in_health(
     warning = [ln for ln in log.splitlines() if sentence in ln]
     assert len(warning) == 1 and " WARNING " in warning[0], log
     assert gw.returncode == 0, log
+
+
+def test_the_bench_log_says_joins_first_reports_and_every_frame_in_lines_of_text(
+    tmp_path: Path,
+) -> None:
+    port = free_port()
+    cmd = [sys.executable, "-m", "gateway", "run", "--serial", "emulator", "--port", str(port)]
+    cmd += ["--db", str(tmp_path / "gw.sqlite3"), "--log-level", "DEBUG"]
+    with tempfile.TemporaryFile(mode="w+") as err:
+        gw = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=err, text=True, env=_env())
+        try:
+
+            def reporting() -> bool:
+                try:
+                    nodes = httpx.get(f"http://127.0.0.1:{port}/api/v1/nodes", timeout=1).json()
+                except httpx.TransportError:
+                    return False
+                return len(nodes) == 4 and all(n["reports"] > 0 for n in nodes)
+
+            wait_for(reporting, "four nodes with reports")
+        finally:
+            gw.send_signal(signal.SIGTERM)
+            gw.wait(timeout=20)
+        err.seek(0)
+        log = err.read().splitlines()
+    info = [ln.split(" INFO ", 1)[1] for ln in log if " INFO wmsn.network: " in ln]
+    assert any(ln.startswith("wmsn.network: coordinator 0013A20040B0C0DE answers: ") for ln in info)
+    for node in (1, 2, 3, 4):
+        assert any(ln.startswith(f"wmsn.network: node {node} joined: ") for ln in info), info
+        assert any(f"node {node}" in ln and "first DetectionReport" in ln for ln in info) or any(
+            ln.startswith(f"wmsn.network: node {node} joined: ")
+            and ln.endswith("first message DetectionReport")
+            for ln in info
+        ), info
+    assert not any("{" in ln for ln in info), info  # text, not a dict's repr
+    debug = [ln for ln in log if " DEBUG wmsn.network: " in ln]
+    assert any("rx 0x90 ReceivePacket from " in ln and "DetectionReport)" in ln for ln in debug)
+    assert any("rx 0x88 AtCommandResponse AT" in ln for ln in debug)
+    assert any("tx 0x10 TransmitRequest (beacon) to " in ln for ln in debug)
