@@ -159,7 +159,7 @@ def _print_survey(s: Any, out: TextIO) -> None:
         print(
             f"  {n.name}  {n.address64:016X}  16-bit {n.address16:04X}  {db}  {status}  "
             f"DetectionReports {n.reports}  firmware {n.firmware or '?'}  "
-            f"camera {n.camera or '?'}",
+            f"camera {_camera(n.camera)}",
             file=out,
         )
 
@@ -197,3 +197,9 @@ def _report(problems: list[str], out: TextIO) -> int:
     for p in problems:
         print(f"  - {p}", file=out)
     return 1
+
+
+def _camera(name: str | None) -> str:
+    if name == "none":  # pixy_type 0: not recognised yet at boot, or lost (SPEC.md 5.3)
+        return "none yet (if the next NodeStatus says so too, check the PIXY's ICSP cable)"
+    return name or "?"

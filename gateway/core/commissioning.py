@@ -188,11 +188,6 @@ def diagnose(s: Survey, want: Wanted) -> list[str]:
                 "is flashed (make -C firmware/arduino upload) and that the node's radio runs "
                 "AP=2 at BD=7 (115200)"
             )
-        elif n.camera == "none":
-            out.append(
-                f"node {n.name} reports no camera: check the PIXY's ribbon cable on the UNO's "
-                "ICSP header and the PIXY's power, then reset the node"
-            )
     return out
 
 
