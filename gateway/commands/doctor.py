@@ -158,7 +158,8 @@ def _print_survey(s: Any, out: TextIO) -> None:
         status = f"NodeStatus {n.statuses}" if n.statuses else "no NodeStatus yet (every 60 s)"
         print(
             f"  {n.name}  {n.address64:016X}  16-bit {n.address16:04X}  {db}  {status}  "
-            f"DetectionReports {n.reports}  firmware {n.firmware or '?'}  "
+            f"DetectionReports {n.reports}{f'  other {n.other}' if n.other else ''}  "
+            f"firmware {n.firmware or '?'}  "
             f"camera {_camera(n.camera)}",
             file=out,
         )
