@@ -213,22 +213,33 @@ class RadioPort:
         self.ser.flush()
         return b"OK\r" in self.read_raw(GUARD_S + 0.5)
 
-    def text_command(self, line: str) -> bytes:
-        """One `ATxx` line in command mode; the radio's answer up to its CR (b"" if none).
-        Text answers share the line with whatever RF data the radio passes on meanwhile, so
-        only OK/ERROR and hex answers are looked for."""
+    def text_command(self, line: str) -> list[bytes]:
+        """One `ATxx` line in command mode; the answers it may have had, each a CR-ended
+        token that is OK, ERROR or hex digits. Text answers share the line with whatever RF
+        data the radio passes on meanwhile, so a reader asks whether OK is among them, or
+        takes the longest hex token for a value."""
         self.ser.reset_input_buffer()
         self.ser.write(line.encode("ascii") + b"\r")
         got = self.read_raw(ANSWER_S)
-        for token in got.split(b"\r"):
-            tail = token[-8:]
-            for start in range(len(tail)):
-                piece = tail[start:]
-                if piece in (b"OK", b"ERROR") or (
-                    piece and all(c in b"0123456789ABCDEF" for c in piece)
-                ):
-                    return piece
-        return b""
+        tokens = []
+        for token in got.split(b"\r")[:-1]:  # the part after the last CR is unfinished
+            if token.endswith((b"OK", b"ERROR")):
+                tokens.append(b"OK" if token.endswith(b"OK") else b"ERROR")
+                continue
+            k = len(token)
+            while k > 0 and token[k - 1 : k] in _HEX:
+                k -= 1
+            if k < len(token):
+                tokens.append(token[k:])
+        return tokens
+
+    def text_value(self, command: str) -> int | None:
+        """A parameter read in command mode (None when no answer could be read)."""
+        values = [t for t in self.text_command(f"AT{command}") if t not in (b"OK", b"ERROR")]
+        return int(max(values, key=len), 16) if values else None
+
+
+_HEX = {bytes([c]) for c in b"0123456789ABCDEF"}
 
 
 @dataclass(slots=True)
@@ -266,9 +277,9 @@ def find_radio(radio: RadioPort, bauds: tuple[int, ...]) -> Found:
         if radio.command_mode():
             found = Found(baud, 0, garbage, {"AP": 0})
             for cmd in ("VR", "BD"):
-                answer = radio.text_command(f"AT{cmd}")
-                if answer and answer not in (b"OK", b"ERROR"):
-                    found.settings[cmd] = int(answer, 16)
+                value = radio.text_value(cmd)
+                if value is not None:
+                    found.settings[cmd] = value
             radio.text_command("ATCN")
             return found
     return Found(None, None, garbage)
@@ -360,7 +371,7 @@ def write_settings(port: str, found_baud: int, found_mode: int, want: Wanted) ->
             if not radio.command_mode():
                 raise RuntimeError("the radio did not enter command mode (+++)")
             for line in (f"ATAP{want.api_mode}", f"ATBD{code:X}", "ATWR", "ATCN"):
-                if radio.text_command(line) != b"OK":
+                if b"OK" not in radio.text_command(line):
                     raise RuntimeError(f"the radio did not accept {line}")
                 done.append(line)
             return done
