@@ -5,10 +5,13 @@ from __future__ import annotations
 
 import os
 import tty
+from pathlib import Path
 
+import pytest
 from doctor_helpers import doctor, problems, radio
 
 from gateway.emulator.pty import uart_resample
+from gateway.io.doctor import list_serial_ports
 
 
 def test_fix_turns_a_factory_radio_into_the_gateways_coordinator() -> None:
@@ -66,3 +69,30 @@ def test_the_pty_reads_a_wrong_baud_as_garbage_and_the_right_one_as_sent() -> No
     # (a framing error, 0x00); the receiver starts again at once, its bits 0-6 land on sent
     # data bits 5-8 (low) and its bit 7 on the sent stop bit (high): 0x80, stop bit high.
     assert uart_resample(b"\x00", 9600, 19200) == b"\x00\x80"
+
+
+def test_fix_on_a_terminal_asks_and_a_no_writes_nothing() -> None:
+    master, slave = os.openpty()  # the doctor's stdin is a terminal; the answer is typed ahead
+    os.write(master, b"n\n")
+    try:
+        with radio("--api-mode", "1") as port:
+            code, out = doctor(port, "--fix", stdin=slave)
+            assert "write AP=2, BD=7 (115200 baud) and WR to the coordinator? [y/N]" in out
+            assert "nothing written" in out and "wrote " not in out
+            assert code == 1
+            code, out = doctor(port)
+    finally:
+        os.close(slave)
+        os.close(master)
+    assert problems(out)[0].startswith("the coordinator runs API mode AP=1")
+
+
+def test_ports_are_listed_with_their_by_id_names(tmp_path: Path) -> None:
+    ports = list_serial_ports(tmp_path)
+    if not ports:
+        pytest.skip("this machine has no serial port for pyserial to list")
+    link = tmp_path / "usb-FTDI_FT231X_USB_UART_D30ABCDE-if00-port0"
+    link.symlink_to(ports[0].device)
+    again = list_serial_ports(tmp_path)
+    assert again[0].by_id == str(link)
+    assert again[0].describe().startswith(f"{ports[0].device}  ({link})")
