@@ -18,6 +18,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from gateway.core.coordinator import BAUD_CODES
+from protocol import layout as L
 
 __all__ = [
     "CODE_OF_BAUD",
@@ -29,7 +30,7 @@ __all__ = [
     "not_answering",
 ]
 
-CODE_OF_BAUD = {b: c for c, b in BAUD_CODES.items()}
+CODE_OF_BAUD = L.BAUD_CODES  # baud -> ATBD parameter (protocol/layout.py)
 _FUNCTIONS = {
     0x20: "ZigBee Coordinator AT",
     0x21: "ZigBee Coordinator API",
