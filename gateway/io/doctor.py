@@ -11,7 +11,8 @@ network and listens to it, and returns a `gateway.core.commissioning.Survey` for
    GT (1 s) of silence, `+++`, GT again, and looks for "OK\\r". So a radio that answers nothing
    costs about 2.5 s per rate.
 2. Settings: VR HV CE ID CH AP AO BD NJ SH SL MY AI NI NT, one query at a time.
-3. Network: ND, waiting the radio's own discovery time NT; then a remote AT DB per node.
+3. Network: ND, waiting the radio's own discovery time NT, plus every radio that announced
+   its joining (0x95) meanwhile; then a remote AT DB per node.
 4. Listening: every RF payload heard from the first query on counts for its sender
    (NodeStatus, DetectionReport, other), until `listen_s` have passed since discovery began.
 
@@ -129,6 +130,7 @@ class RadioPort:
         self.decoder = X.FrameDecoder(2)
         self._next_id = 0x20
         self.rf: list[tuple[int, bytes]] = []  # (src64, RF data) heard so far
+        self.announced: list[X.NodeIdentification] = []  # 0x95: radios that joined meanwhile
 
     @property
     def baud(self) -> int:
@@ -176,6 +178,8 @@ class RadioPort:
                 out.append(f)
                 if isinstance(f, X.ReceivePacket | X.ExplicitRxIndicator):
                     self.rf.append((f.src64, f.data))
+                elif isinstance(f, X.NodeIdentification):
+                    self.announced.append(f)
                 if callable(stop) and stop(f):
                     return out
         return out
@@ -331,6 +335,7 @@ def _discover(radio: RadioPort, s: Survey, listen_s: float) -> None:
             a64 = int.from_bytes(f.data[2:10], "big")
             name = f.data[10:].split(b"\x00", 1)[0].decode("ascii", "replace")
             nodes[a64] = NodeSurvey(name or f"{a64:016X}", a64, a16)
+    _add_announced(radio, nodes)
     for n in nodes.values():
         answer = radio.remote_at(n.address64, b"DB")
         if answer is not None and answer.status == X.AtStatus.OK and answer.data:
@@ -338,6 +343,7 @@ def _discover(radio: RadioPort, s: Survey, listen_s: float) -> None:
     left = listen_s - (time.monotonic() - start)
     if left > 0:
         radio.frames(left)
+    _add_announced(radio, nodes)  # (no DB for those: they joined in the last seconds)
     s.listened_s = time.monotonic() - start
     s.nodes = sorted(nodes.values(), key=lambda n: n.name)
     for src64, data in radio.rf:
@@ -358,6 +364,14 @@ def _discover(radio: RadioPort, s: Survey, listen_s: float) -> None:
             node.reports += 1
         else:
             node.other += 1
+
+
+def _add_announced(radio: RadioPort, nodes: dict[int, NodeSurvey]) -> None:
+    """The radios that announced their joining (0x95) and ND did not list."""
+    for ann in radio.announced:
+        if ann.remote64 not in nodes:
+            name = ann.node_id or f"{ann.remote64:016X}"
+            nodes[ann.remote64] = NodeSurvey(name, ann.remote64, ann.remote16)
 
 
 def write_settings(port: str, found_baud: int, found_mode: int, want: Wanted) -> list[str]:
