@@ -11,6 +11,7 @@ import importlib
 from typing import Any
 
 from gateway.commands.calibrate_cameras import register_cameras
+from gateway.commands.calibrate_images import register_images
 
 
 def register(sub: Any) -> None:
@@ -20,6 +21,7 @@ def register(sub: Any) -> None:
     calib_sub = p.add_subparsers(dest="calibrate_command", metavar="WHAT")
     calib_sub.required = True
     register_cameras(calib_sub)
+    register_images(calib_sub)
     try:
         nodes = importlib.import_module("gateway.commands.calibrate_nodes")
     except ModuleNotFoundError as exc:

@@ -49,6 +49,9 @@ def register(sub: Any) -> None:
     p.add_argument("--capture", metavar="FILE", help="write a capture of the port traffic")
     p.add_argument("--truth", metavar="FILE", help="write ground truth as JSON lines")
     p.add_argument("--calibration-obs", metavar="FILE", help="write OBS.json of the boards")
+    p.add_argument(
+        "--calibration-images", metavar="DIR", help="write PNG frames of the boards and BOARDS.json"
+    )
     p.add_argument("--measurements", metavar="FILE", help="write MEAS.json (thesis-grid)")
     p.add_argument(
         "--exit-with-parent",
@@ -132,6 +135,10 @@ def run(args: argparse.Namespace) -> int:
     firmware = _firmware_spec(args, world)
     if args.calibration_obs:
         write_json(args.calibration_obs, calibration_observations(world, args.seed))
+    if args.calibration_images:
+        from gateway.emulator.render import write_calibration_images
+
+        write_calibration_images(world, args.seed, args.calibration_images)
     if args.measurements:
         try:
             write_json(args.measurements, grid_measurements(world))
