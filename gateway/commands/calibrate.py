@@ -12,6 +12,7 @@ from typing import Any
 
 from gateway.commands.calibrate_cameras import register_cameras
 from gateway.commands.calibrate_images import register_images
+from gateway.commands.calibrate_wand import register_wand
 
 
 def register(sub: Any) -> None:
@@ -22,6 +23,7 @@ def register(sub: Any) -> None:
     calib_sub.required = True
     register_cameras(calib_sub)
     register_images(calib_sub)
+    register_wand(calib_sub)
     try:
         nodes = importlib.import_module("gateway.commands.calibrate_nodes")
     except ModuleNotFoundError as exc:

@@ -52,6 +52,8 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--calibration-images", metavar="DIR", help="write PNG frames of the boards and BOARDS.json"
     )
+    p.add_argument("--session", choices=("wand",), help="a calibration session (docs/emulator.md)")
+    p.add_argument("--points", metavar="FILE", help="with --session wand: write POINTS.json")
     p.add_argument("--measurements", metavar="FILE", help="write MEAS.json (thesis-grid)")
     p.add_argument(
         "--exit-with-parent",
@@ -130,7 +132,7 @@ def run(args: argparse.Namespace) -> int:
         world = build(params, args.seed)
     except (ValueError, KeyError, TypeError) as exc:
         raise CommandError(str(exc).strip("'\"")) from None
-    if args.fast and args.duration is None:
+    if args.fast and args.duration is None and args.session is None:
         raise CommandError("--fast needs --duration (simulated seconds)")
     firmware = _firmware_spec(args, world)
     if args.calibration_obs:
@@ -165,6 +167,21 @@ def run(args: argparse.Namespace) -> int:
             truth = stack.enter_context(open(args.truth, "w")) if args.truth else None
         except OSError as exc:
             raise CommandError(f"cannot write {exc.filename}: {exc.strerror}") from None
+        if args.fast and args.session == "wand":
+            from gateway.emulator.wand import run_wand_session
+
+            run_wand_session(
+                params,
+                args.seed,
+                args.duration,
+                api_mode=args.api_mode,
+                baud=args.baud,
+                ao=args.ao,
+                capture=cap,
+                truth=truth,
+                points=args.points,
+            )
+            return 0
         if args.fast:
             try:
                 run_fast(

@@ -1,0 +1,104 @@
+"""Wand calibration from emulated sessions: centres against the emulator's cameras, the
+two-view geometry against OpenCV, and the command's errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gateway.calibration.camera_files import load_cameras
+from gateway.calibration.wand import WandSample, relative_pose, still_segments, umeyama
+from gateway.cli import main
+from gateway.emulator.scenarios import build, scenario
+
+cv2 = pytest.importorskip("cv2")
+
+
+def _session(d: Path, seed: int) -> tuple[Path, Path, Path]:
+    cap, pts, obs = d / f"w{seed}.wcap", d / f"p{seed}.json", d / f"o{seed}.json"
+    argv = ["emulate", "--scenario", "paper-room1", "--seed", str(seed), "--session", "wand"]
+    argv += ["--fast", "--capture", str(cap), "--points", str(pts), "--calibration-obs", str(obs)]
+    assert main(argv) == 0
+    return cap, pts, obs
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
+def test_wand_centres_within_20_mm(tmp_path: Path, seed: int) -> None:
+    cap, pts, obs = _session(tmp_path, seed)
+    intr = tmp_path / "boards.json"
+    assert main(["calibrate", "cameras", str(obs), "--out", str(intr)]) == 0
+    out = tmp_path / "wand.json"
+    argv = ["calibrate", "wand", str(cap), "--points", str(pts), "--intrinsics", str(intr)]
+    assert main([*argv, "--out", str(out)]) == 0
+    cams = load_cameras(out)
+    world = build(scenario("paper-room1"), seed)
+    assert sorted(cams) == [n.node_id for n in world.nodes]
+    for n in world.nodes:
+        err = np.linalg.norm(cams[n.node_id].center - np.array(n.camera.position))
+        assert err < 0.020, f"seed {seed} camera {n.node_id}: {1000 * err:.1f} mm"
+    doc = json.loads(pts.read_text())
+    assert len(doc["points"]) == 4
+
+
+def test_relative_pose_agrees_with_opencv() -> None:
+    rng = np.random.default_rng(7)
+    X = rng.uniform([-1, -1, 3], [1, 1, 5], (60, 3))
+    R_true, _ = cv2.Rodrigues(np.array([0.1, -0.3, 0.05]))
+    t_true = np.array([1.0, 0.1, 0.2])
+    x1 = X[:, :2] / X[:, 2:]
+    Y = X @ R_true.T + t_true
+    x2 = Y[:, :2] / Y[:, 2:] + rng.normal(0, 1e-3, (60, 2))
+    R, t, inl = relative_pose(x1, x2, 3e-3, rng)
+    E, _ = cv2.findEssentialMat(x1, x2, np.eye(3), method=cv2.RANSAC, threshold=3e-3)
+    _, Rcv, tcv, _ = cv2.recoverPose(E, x1, x2, np.eye(3))
+    assert np.degrees(np.arccos((np.trace(R @ Rcv.T) - 1) / 2)) < 0.5
+    assert float(t @ tcv.reshape(3)) > 0.999
+    assert inl.sum() >= 55
+
+
+def test_umeyama_recovers_similarity() -> None:
+    rng = np.random.default_rng(3)
+    src = rng.normal(size=(4, 3))
+    src[:, 2] = 0.0  # coplanar marks, as floor points are
+    R, _ = cv2.Rodrigues(np.array([0.3, 0.2, -1.0]))
+    dst = 2.5 * src @ R.T + np.array([1.0, 2.0, 3.0])
+    s, Rf, T = umeyama(src, dst)
+    assert s == pytest.approx(2.5) and np.allclose(Rf, R) and np.allclose(T, [1, 2, 3])
+
+
+def test_still_segments_found_in_order() -> None:
+    samples = []
+    t = 0.0
+    for k in range(3):
+        for _ in range(10):  # moving: 20 px per sample
+            t += 0.5
+            samples.append(WandSample(t, {1: (20.0 * t, 50.0), 2: (100.0, 10 * t)}))
+        for j in range(8):  # held still, 0.5 px jitter
+            t += 0.5
+            samples.append(WandSample(t, {1: (float(k), 0.5 * (j % 2)), 2: (5.0, 5.0)}))
+    runs = still_segments(samples)
+    assert len(runs) == 3
+    assert all(len(r) == 8 for r in runs)
+
+
+def test_too_few_points_is_one_sentence(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    pts = tmp_path / "p.json"
+    pts.write_text(json.dumps({"points": [{"name": "P1", "position": [0, 0, 1]}]}))
+    assert (
+        main(
+            [
+                "calibrate",
+                "wand",
+                str(tmp_path / "none.wcap"),
+                "--points",
+                str(pts),
+                "--out",
+                str(tmp_path / "c.json"),
+            ]
+        )
+        == 2
+    )
+    assert "at least 3 points" in capsys.readouterr().err
