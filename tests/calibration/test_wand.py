@@ -52,10 +52,17 @@ def test_relative_pose_agrees_with_opencv() -> None:
     Y = X @ R_true.T + t_true
     x2 = Y[:, :2] / Y[:, 2:] + rng.normal(0, 1e-3, (60, 2))
     R, t, inl = relative_pose(x1, x2, 3e-3, rng)
-    E, _ = cv2.findEssentialMat(x1, x2, np.eye(3), method=cv2.RANSAC, threshold=3e-3)
+    E, _ = cv2.findEssentialMat(x1, x2, np.eye(3), method=cv2.LMEDS)
     _, Rcv, tcv, _ = cv2.recoverPose(E, x1, x2, np.eye(3))
-    assert np.degrees(np.arccos((np.trace(R @ Rcv.T) - 1) / 2)) < 0.5
+
+    def angle(A: np.ndarray, B: np.ndarray) -> float:
+        return float(np.degrees(np.arccos(np.clip((np.trace(A @ B.T) - 1) / 2, -1, 1))))
+
+    # OpenCV's five-point solver is the oracle: ours is as close to the truth as it is
+    assert angle(R, R_true) <= max(0.5, 1.5 * angle(Rcv, R_true))
+    assert angle(R, Rcv) < 1.0
     assert float(t @ tcv.reshape(3)) > 0.999
+    assert float(t @ t_true) / np.linalg.norm(t_true) > 0.999
     assert inl.sum() >= 55
 
 
