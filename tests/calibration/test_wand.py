@@ -25,8 +25,32 @@ def _session(d: Path, seed: int) -> tuple[Path, Path, Path]:
     return cap, pts, obs
 
 
+def _replay_error_mm(capture: Path, truth: Path, cameras: dict[int, object]) -> float:
+    """Mean distance (mm) of a replay's poses (robust fusion, coarse sync) from the truth."""
+    from gateway.commands.replay import CaptureFeeder
+    from gateway.core.events import PoseEstimated
+    from gateway.core.pipeline import Pipeline, PipelineConfig
+    from gateway.emulator.truth import read_truth
+    from gateway.io.capture import read_capture
+
+    cfg = PipelineConfig.for_mode("coarse", generate_beacons=False, cameras=cameras)  # type: ignore[arg-type]
+    rec = read_capture(capture)
+    events = CaptureFeeder(Pipeline(cfg), 2).replay(rec.records)
+    final = {(e.robot, e.index): e for e in events if isinstance(e, PoseEstimated)}
+    tr = read_truth(truth)
+    errs = []
+    for e in final.values():
+        p = tr.robot_at(e.robot, e.t)
+        if p is not None:
+            errs.append(1000 * float(np.linalg.norm(np.array(e.position) - np.array(p))))
+    assert len(errs) > 50
+    return float(np.mean(errs))
+
+
 @pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
 def test_wand_centres_within_20_mm(tmp_path: Path, seed: int) -> None:
+    """Must hold: centres within 20 mm, and a replay's poses within 1.3 x the error of the
+    board-calibrated cameras (the same 40 s capture, one robot on the circle)."""
     cap, pts, obs = _session(tmp_path, seed)
     intr = tmp_path / "boards.json"
     assert main(["calibrate", "cameras", str(obs), "--out", str(intr)]) == 0
@@ -41,6 +65,12 @@ def test_wand_centres_within_20_mm(tmp_path: Path, seed: int) -> None:
         assert err < 0.020, f"seed {seed} camera {n.node_id}: {1000 * err:.1f} mm"
     doc = json.loads(pts.read_text())
     assert len(doc["points"]) == 4
+    rcap, rtruth = tmp_path / "r.wcap", tmp_path / "r.truth"
+    argv = ["emulate", "--scenario", "paper-room1", "--seed", str(seed), "--fast"]
+    assert main([*argv, "--duration", "40", "--capture", str(rcap), "--truth", str(rtruth)]) == 0
+    wand_err = _replay_error_mm(rcap, rtruth, cams)  # type: ignore[arg-type]
+    board_err = _replay_error_mm(rcap, rtruth, load_cameras(intr))  # type: ignore[arg-type]
+    assert wand_err <= 1.3 * board_err, f"seed {seed}: {wand_err:.1f} vs {board_err:.1f} mm"
 
 
 def test_relative_pose_agrees_with_opencv() -> None:
