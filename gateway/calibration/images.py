@@ -25,12 +25,15 @@ What `calibrate_from_views` does:
    the placed boards) and one pose per hand-held view.
 
 It returns the intrinsics and the placed boards' corner pixels in the boards' point order,
-which is what OBS.json holds; `calibrate cameras` then computes the pose from them. It does
-not detect outlying corners (the detector either finds the whole board or nothing).
+which is what OBS.json holds; `calibrate cameras` then computes the pose from them. A hand-held
+view whose corners fit worse than 0.5 px and 5 x the median view (a misdetected frame) is
+left out and the fit repeated once, with a warning naming the file; placed views are never
+left out. Single outlying corners within a view are not detected.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -53,6 +56,8 @@ FloatArray = NDArray[np.float64]
 
 PIXY_IMAGE_SIZE = (320, 200)
 PIXY_HFOV_DEG = 60.0
+OUTLIER_VIEW_PX = 0.5  # a hand-held view fitting worse than this and
+OUTLIER_VIEW_FACTOR = 5.0  # this many times the median view is left out
 
 
 class BoardsFileError(ValueError):
@@ -345,6 +350,22 @@ def calibrate_from_views(
     for (b, pix), c, v in zip(hand, cams[1:], [v for v in views if not v.placed], strict=True):
         view_rms[v.source] = reprojection_rms_px(c, b.plane_points(), pix)
     rms = float(np.sqrt(np.mean(sol.fun.reshape(-1, 2) ** 2) * 2))
+    typical = float(np.median(list(view_rms.values())))
+    bad = {
+        v.source
+        for v in views
+        if not v.placed and view_rms[v.source] > max(OUTLIER_VIEW_PX, OUTLIER_VIEW_FACTOR * typical)
+    }
+    if bad:  # a misdetected hand-held frame: fit again without it, once
+        again = calibrate_from_views(
+            camera_id, [v for v in views if v.source not in bad], boards, image_size
+        )
+        dropped = tuple(
+            f"{src}: left out, its corners fit {view_rms[src]:.2f} px (the others "
+            f"{typical:.2f} px): probably misdetected"
+            for src in sorted(bad)
+        )
+        return dataclasses.replace(again, warnings=dropped + again.warnings)
     warnings = []
     if not hand:
         warnings.append("no hand-held views: intrinsics and distortion from the placed boards only")

@@ -153,7 +153,7 @@ def run(args: argparse.Namespace) -> int:
         results.append(r)
         i = r.intrinsics
         print(
-            f"camera {cid}: {len(views)} views ({sum(v.placed for v in views)} placed), "
+            f"camera {cid}: {len(r.view_rms_px)} views ({sum(v.placed for v in views)} placed), "
             f"rms {r.rms_px:.3f} px, fc ({i.fc[0]:.1f}, {i.fc[1]:.1f}), cc ({i.cc[0]:.1f}, "
             f"{i.cc[1]:.1f}), kc ({', '.join(f'{k:.4f}' for k in i.kc)})"
         )

@@ -118,3 +118,35 @@ def test_boards_file_errors_name_the_field() -> None:
                 ]
             }
         )
+
+
+def test_misdetected_handheld_view_is_left_out() -> None:
+    """Corners projected by the emulator's camera (0.05 px noise); one hand-held view gets
+    corners shifted by a pixel: it is left out with a warning and the intrinsics stay right."""
+    import random
+
+    from gateway.calibration.images import Board, BoardView, calibrate_from_views
+    from gateway.emulator.render import handheld_poses
+
+    world = build(scenario("paper-room1"), 2)
+    cam = world.nodes[1].camera
+    noise = np.random.default_rng(4)
+    board = Board("A", 9, 6, 0.10, (1.35, 2.0, 0.75), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
+    upright = Board("B", 9, 6, 0.12, (1.32, 2.25, 1.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0), 2)
+    boards = {"A": board, "B": upright}
+
+    def project(points: np.ndarray) -> np.ndarray:
+        px = np.array([cam.project((p[0], p[1], p[2])) for p in points])
+        return px + noise.normal(0, 0.05, px.shape)
+
+    views = [BoardView(b.name, True, project(b.world_points()), b.name) for b in (board, upright)]
+    for k, b in enumerate(handheld_poses(cam, 9, 6, 0.10, 12, random.Random(1))):
+        px = project(np.array(b.points()))
+        if k == 3:
+            px[::5] += 1.5  # every fifth corner misplaced
+        views.append(BoardView("A", False, px, f"A-hand{k}"))
+    r = calibrate_from_views(2, views, boards)
+    assert any(w.startswith("A-hand3: left out") for w in r.warnings)
+    assert "A-hand3" not in r.view_rms_px
+    assert abs(r.intrinsics.fc[0] - cam.fx) < 1.0
+    assert abs(r.intrinsics.cc[0] - cam.cx) < 1.0 and abs(r.intrinsics.cc[1] - cam.cy) < 1.0
