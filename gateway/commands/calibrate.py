@@ -11,6 +11,8 @@ import importlib
 from typing import Any
 
 from gateway.commands.calibrate_cameras import register_cameras
+from gateway.commands.calibrate_images import register_images
+from gateway.commands.calibrate_wand import register_wand
 
 
 def register(sub: Any) -> None:
@@ -20,6 +22,8 @@ def register(sub: Any) -> None:
     calib_sub = p.add_subparsers(dest="calibrate_command", metavar="WHAT")
     calib_sub.required = True
     register_cameras(calib_sub)
+    register_images(calib_sub)
+    register_wand(calib_sub)
     try:
         nodes = importlib.import_module("gateway.commands.calibrate_nodes")
     except ModuleNotFoundError as exc:
