@@ -78,7 +78,6 @@ from pathlib import Path
 import numpy as np
 
 from gateway.calibration.camera_files import load_cameras
-from gateway.commands.replay import CaptureFeeder
 from gateway.core.events import PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.emulator.truth import read_truth
@@ -91,6 +90,7 @@ from gateway.geometry.triangulation import (
     triangulate_points,
 )
 from gateway.io.capture import read_capture
+from gateway.io.replay import CaptureFeeder
 
 PAPER_RLS_MM = {
     ("paper-room1", "circle"): 88.53,

@@ -1,39 +1,54 @@
-"""The live gateway: serial port <-> core pipeline <-> store, WebSocket and API.
+"""The live gateway: lifecycle and wiring of serial link, pipeline, store, API and MQTT.
 
-One asyncio loop owns the pipeline. A reader thread blocks on the serial port and hands
-each chunk, stamped with its receive time, to the loop; the loop appends it to the capture
-(when recording), decodes frames, feeds the pipeline, writes the frames the pipeline asks
-for, and fans events out to the store and the WebSocket subscribers. A timer ticks the
-pipeline every 100 ms (watermarks, beacons). When the port disappears (USB unplugged,
-ttyUSB0 re-enumerated), the reader closes it and reopens it every `reconnect_s` until it
-is back; nothing already accepted is lost, and the state is visible in /api/v1/health.
+One asyncio loop owns the pipeline and everything it keeps. The serial link's reader thread
+(gateway/io/serial.py) hands each chunk, stamped with its receive time, to the loop; the
+loop appends it to the capture (when recording), decodes frames, feeds the pipeline, writes
+the frames the pipeline asks for, and hands each event to the handler its type is registered
+with (`_handlers`, one entry per event type of gateway/core/events.py): store, WebSocket
+subscribers, log. A timer ticks the pipeline every 100 ms (watermarks, beacons). The HTTP
+server (uvicorn) and the MQTT bridge run on the same loop.
+
+The API's views (`health()`, `nodes()`, the node map) are typed records (gateway/api/
+models.py) built on the loop from the state it owns, whichever thread asks: a reader never
+walks the registry or the clock models while the loop changes them.
 
 Gateway time is seconds since the service started (time.monotonic), so it never jumps.
-Under systemd (Type=notify) the service reports READY=1 once the port and the HTTP server
-are up, and pings WATCHDOG=1 while the reader thread is alive.
+Under systemd (Type=notify, gateway/io/systemd.py) the service reports READY=1 once the port
+and the HTTP server are up, and pings WATCHDOG=1 while the reader thread is alive.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
+import copy
 import json
 import logging
-import os
-import socket
-import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
-
-import serial
+from typing import Any, TypeVar
 
 from gateway import __version__
+from gateway.api.models import (
+    CamerasDocument,
+    CaptureView,
+    CoordinatorView,
+    DecoderView,
+    Health,
+    MqttView,
+    Node,
+    NodeMap,
+    ServiceCounters,
+    StageCounters,
+    StoreView,
+)
 from gateway.calibration.camera_files import load_cameras
+from gateway.calibration.nodemap import calibrate_nodes
+from gateway.calibration.nodemap.received import measurements_from_nodes
 from gateway.config import Settings
 from gateway.core.events import (
+    BeaconSent,
     CameraChanged,
     CoordinatorChecked,
     Event,
@@ -41,14 +56,18 @@ from gateway.core.events import (
     MeasurementReceived,
     NodeJoined,
     PayloadRejected,
+    PoseEstimated,
     SendFrame,
     StatusReceived,
 )
-from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
-from gateway.core.timesync import TimesyncConfig
+from gateway.core.pipeline import Pipeline, group_record
 from gateway.io.capture import CaptureWriter
+from gateway.io.process import process_stats
+from gateway.io.serial import SerialLink, SerialLinkStats
 from gateway.io.store import Store
+from gateway.io.systemd import sd_notify
 from gateway.mqtt import MqttBridge
+from gateway.pipeline_config import from_settings
 from protocol import layout as L
 from protocol.xbee import FrameDecoder, encode_frame
 
@@ -56,126 +75,10 @@ log = logging.getLogger("wmsn.service")
 
 TICK_S = 0.1
 FLUSH_S = 0.5
+T = TypeVar("T")
+E = TypeVar("E")
 
-
-def sd_notify(message: str) -> None:
-    """Send a systemd notification when running under Type=notify; no-op otherwise."""
-    addr = os.environ.get("NOTIFY_SOCKET")
-    if not addr:
-        return
-    if addr.startswith("@"):
-        addr = "\0" + addr[1:]
-    with contextlib.suppress(OSError), socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM) as s:
-        s.connect(addr)
-        s.sendall(message.encode())
-
-
-class SerialLink:
-    """A serial port read by a thread; reopens the port when it goes away."""
-
-    def __init__(
-        self,
-        port: str,
-        baud: int,
-        rtscts: bool,
-        reconnect_s: float,
-        on_chunk: Callable[[int, bytes], None],
-        clock: Callable[[], int],
-    ) -> None:
-        self.port, self.baud, self.rtscts, self.reconnect_s = port, baud, rtscts, reconnect_s
-        self._on_chunk = on_chunk
-        self._clock = clock
-        self._serial: serial.Serial | None = None
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="serial-reader", daemon=True)
-        self._write_lock = threading.Lock()
-        self.connected = False
-        self.reconnects = 0
-        self.last_error: str | None = None
-        self.bytes_in = 0
-        self.bytes_out = 0
-
-    def start(self) -> None:
-        self._open()
-        self._thread.start()
-
-    def _open(self) -> None:
-        self._serial = serial.serial_for_url(
-            self.port, baudrate=self.baud, rtscts=self.rtscts, timeout=0.05, exclusive=True
-        )
-        self.connected = True
-        self.last_error = None
-
-    def alive(self) -> bool:
-        return self._thread.is_alive()
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            ser = self._serial
-            if ser is None:
-                if self._stop.wait(self.reconnect_s):
-                    return
-                try:
-                    self._open()
-                    self.reconnects += 1
-                    log.warning("serial port %s is back", self.port)
-                except (serial.SerialException, OSError) as exc:
-                    self.last_error = str(exc)
-                continue
-            try:
-                data = ser.read(max(1, ser.in_waiting))
-            except (serial.SerialException, OSError, TypeError) as exc:
-                log.error("serial port %s failed: %s; reopening", self.port, exc)
-                self._drop(str(exc))
-                continue
-            if data:
-                self.bytes_in += len(data)
-                self._on_chunk(self._clock(), data)
-
-    def _drop(self, reason: str) -> None:
-        self.connected = False
-        self.last_error = reason
-        ser, self._serial = self._serial, None
-        if ser is not None:
-            with contextlib.suppress(Exception):
-                ser.close()
-
-    def write(self, data: bytes) -> bool:
-        ser = self._serial
-        if ser is None:
-            return False
-        with self._write_lock:
-            try:
-                ser.write(data)
-            except (serial.SerialException, OSError) as exc:
-                self._drop(str(exc))
-                return False
-        self.bytes_out += len(data)
-        return True
-
-    def close(self) -> None:
-        self._stop.set()
-        if self._thread.is_alive():
-            self._thread.join(timeout=2.0)
-        self._drop("closed")
-
-
-def _process_stats() -> dict[str, Any]:
-    """Resident memory (MB, /proc/self/statm; peak RSS where there is no /proc), CPU seconds
-    (user + system) and threads of this process."""
-    try:
-        pages = int(Path("/proc/self/statm").read_text().split()[1])
-        rss_mb = pages * os.sysconf("SC_PAGE_SIZE") / 1e6
-    except (OSError, ValueError, IndexError):
-        import resource
-
-        rss_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e3  # kB on Linux
-    t = os.times()
-    return {
-        "rss_mb": round(rss_mb, 1),
-        "cpu_s": round(t.user + t.system, 2),
-        "threads": threading.active_count(),
-    }
+CAMERA_NAMES = {L.PIXY_NONE: "none", L.PIXY_CMUCAM5: "Pixy (CMUcam5)", L.PIXY_PIXY2: "Pixy2"}
 
 
 class GatewayService:
@@ -190,42 +93,36 @@ class GatewayService:
         self.t0_ns = time.monotonic_ns()
         self.t0 = self.t0_ns / 1e9
         self.store = Store(settings.database, retention=settings.retention)
-        self._cameras: dict[str, Any] | None = None
+        self._cameras: CamerasDocument | None = None
         models = None
         if settings.cameras is not None:
             # CameraFileError (a ValueError naming the file and field) when missing or invalid
             models = load_cameras(settings.cameras)
-            self._cameras = json.loads(Path(settings.cameras).read_text())
-        self.pipeline = Pipeline(
-            PipelineConfig(
-                timesync=TimesyncConfig(
-                    mode=settings.sync.mode,
-                    sync_period_ms=round(settings.sync.period_s * 1000),
-                    broadcast=settings.sync.use_broadcast,
-                    baud=settings.serial.baud,
-                    api_mode=settings.serial.api_mode,
-                    usb_latency_timer_ms=settings.serial.latency_timer_ms,
-                ),
-                cameras=models,
-                method=settings.method,
+            self._cameras = CamerasDocument.model_validate(
+                json.loads(Path(settings.cameras).read_text())
             )
-        )
+        self.pipeline = Pipeline(from_settings(settings, models))
         self.decoder = FrameDecoder(api_mode=settings.serial.api_mode)
         self.capture: CaptureWriter | None = None
         self._subscribers: set[asyncio.Queue[dict[str, Any]]] = set()
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._nodemap: dict[str, Any] | None = self.store.document("nodemap")
-        self.counters = {
-            "chunks": 0,
-            "groups": 0,
-            "poses": 0,
-            "payload_rejected": 0,
-            "handler_errors": 0,
-            "events_dropped_slow_clients": 0,
-        }
+        stored = self.store.document("nodemap")
+        self._nodemap: NodeMap | None = NodeMap.model_validate(stored) if stored else None
+        self.counters = {name: 0 for name in ServiceCounters.model_fields}
         self.link: SerialLink | None = None
         self._queried_reconnects = 0
         self.mqtt: MqttBridge | None = MqttBridge(settings.mqtt) if settings.mqtt.enabled else None
+        self._handlers: dict[type[Any], Callable[[Any], None]] = {}
+        self._on(SendFrame, self._send_frame)
+        self._on(GroupClosed, self._group_closed)
+        self._on(PoseEstimated, self._pose_estimated)
+        self._on(NodeJoined, lambda ev: self._node_changed(ev.node_id, ev.time))
+        self._on(StatusReceived, lambda ev: self._node_changed(ev.status.node_id, ev.time))
+        self._on(CameraChanged, self._camera_changed)
+        self._on(CoordinatorChecked, self._coordinator_checked)
+        self._on(PayloadRejected, self._payload_rejected)
+        self._on(MeasurementReceived, _ignore)  # kept by the registry; the map is on request
+        self._on(BeaconSent, _ignore)  # timesync keeps it; nothing to fan out
 
     def now_ns(self) -> int:
         return time.monotonic_ns() - self.t0_ns
@@ -233,115 +130,82 @@ class GatewayService:
     def now(self) -> float:
         return self.now_ns() / 1e9
 
-    # --- Runtime interface --------------------------------------------------------------
-    def health(self) -> dict[str, Any]:
+    # --- Runtime interface: views built on the loop --------------------------------------
+    def health(self) -> Health:
+        return self._on_loop(self._health)
+
+    def _health(self) -> Health:
         link = self.link
+        serial = link.stats() if link is not None else None
         d = self.decoder.stats
-        ok = link is not None and link.connected
-        return {
-            "status": "ok" if ok else "degraded",
-            "version": __version__,
-            "uptime_s": round(self.now(), 3),
-            "process": _process_stats(),
-            "mqtt": self.mqtt.stats() if self.mqtt is not None else None,
-            "coordinator": self.pipeline.coordinator.state(),
-            "serial": {
-                "port": self.port,
-                "connected": ok,
-                "reconnects": link.reconnects if link else 0,
-                "last_error": link.last_error if link else None,
-                "bytes_in": link.bytes_in if link else 0,
-                "bytes_out": link.bytes_out if link else 0,
-            },
-            "decoder": {
-                "frames": d.frames,
-                "bytes": d.bytes,
-                "checksum_errors": d.checksum_errors,
-                "discarded_bytes": d.discarded_bytes,
-                "oversize_frames": d.oversize_frames,
-                "parse_errors": d.parse_errors,
-            },
-            "pipeline": dataclasses.asdict(self.pipeline.stats),
-            "fusion": (
-                dataclasses.asdict(self.pipeline.fusion.stats)
-                if self.pipeline.fusion is not None
-                else None
+        fusion = self.pipeline.fusion
+        connected = serial is not None and serial.connected
+        return Health(
+            status="ok" if connected else "degraded",
+            version=__version__,
+            uptime_s=round(self.now(), 3),
+            process=process_stats(),
+            mqtt=MqttView.model_validate(self.mqtt.stats()) if self.mqtt is not None else None,
+            coordinator=CoordinatorView.model_validate(self.pipeline.coordinator.state()),
+            serial=serial or SerialLinkStats(self.port, False, 0, None, 0, 0),
+            decoder=DecoderView(
+                frames=d.frames,
+                bytes=d.bytes,
+                checksum_errors=d.checksum_errors,
+                discarded_bytes=d.discarded_bytes,
+                oversize_frames=d.oversize_frames,
+                parse_errors=d.parse_errors,
             ),
-            "method": self.settings.method if self.pipeline.fusion is not None else None,
-            "service": dict(self.counters),
-            "counters": self.pipeline.counters(),  # every stage's counters (Pipeline.counters)
-            "store": self.store.stats(),
-            "capture": self.capture.stats() if self.capture is not None else None,
-            "sync_mode": self.settings.sync.mode,
-        }
+            pipeline=copy.copy(self.pipeline.stats),
+            fusion=copy.copy(fusion.stats) if fusion is not None else None,
+            method=self.settings.method if fusion is not None else None,
+            service=ServiceCounters(**self.counters),
+            counters=StageCounters.model_validate(self.pipeline.counters()),
+            store=StoreView.model_validate(self.store.stats()),
+            capture=CaptureView.model_validate(self.capture.stats()) if self.capture else None,
+            sync_mode=self.settings.sync.mode,
+        )
 
-    def nodes(self) -> list[dict[str, Any]]:
+    def nodes(self) -> list[Node]:
+        return self._on_loop(self._nodes)
+
+    def _nodes(self) -> list[Node]:
         now = self.now()
-        out = []
-        for node_id, rec in sorted(self.pipeline.registry.nodes.items()):
-            clock = self.pipeline.timesync.clock_state(node_id, now)
-            item: dict[str, Any] = {
-                "node": node_id,
-                "address64": f"{rec.src64:016X}",
-                "address16": f"{rec.src16:04X}",
-                "first_seen": round(rec.first_seen, 3),
-                "last_seen": round(rec.last_seen, 3),
-                "age_s": round(now - rec.last_seen, 3),
-                "messages": rec.messages,
-                "reports": rec.reports,
-                "duplicates": rec.duplicates,
-                "reboots": rec.reboots,
-                "beacons_sent": rec.beacons_sent,
-                "beacons_delivered": rec.beacons_delivered,
-                "beacons_failed": rec.beacons_failed,
-                "synced": rec.last_report_synced,
-            }
-            if clock is not None:
-                item.update(_clock_fields(clock))
-            if rec.status is not None:
-                s = rec.status
-                item["status"] = {
-                    "firmware": f"{s.fw_major}.{s.fw_minor}",
-                    "uptime_ms": s.uptime_ms,
-                    "free_ram": s.free_ram,
-                    "pixy_type": s.pixy_type,
-                    "tx_failures": s.tx_failures,
-                    "pixy_errors": s.pixy_errors,
-                }
-            out.append(item)
-        return out
+        timesync = self.pipeline.timesync
+        return [
+            Node.of(rec, timesync.clock_state(node_id, now), now)
+            for node_id, rec in sorted(self.pipeline.registry.nodes.items())
+        ]
 
-    def nodemap(self) -> dict[str, Any] | None:
+    def nodemap(self) -> NodeMap | None:
         return self._nodemap
 
-    def recompute_nodemap(self, method: str) -> dict[str, Any]:
-        from gateway.calibration.nodemap import calibrate_nodes
-
-        # FastAPI runs this in a worker thread: read the registry on the loop that owns it.
-        meas = self._on_loop(lambda: measurements_from_registry(self.pipeline.registry))
+    def recompute_nodemap(self, method: str) -> NodeMap:
+        meas = self._on_loop(lambda: measurements_from_nodes(self.pipeline.registry.nodes))
         if len(meas["nodes"]) < 3 or not meas["ranges"]:
             raise ValueError("not enough ranging measurements for a node map (need 3 nodes)")
-        result = calibrate_nodes(meas, method=method).to_json()
+        result = NodeMap.model_validate(calibrate_nodes(meas, method=method).to_json())
+        document = result.model_dump(mode="json")
         self._nodemap = result
-        self.store.put_document("nodemap", result, self.now())
+        self.store.put_document("nodemap", document, self.now())
         self.store.flush()
-        event = {"type": "nodemap", **result}
-        self._on_loop(lambda: self._publish(event))
+        self._on_loop(lambda: self._publish({"type": "nodemap", **document}))
         return result
 
-    def _on_loop(self, fn: Callable[[], Any]) -> Any:
-        """Run `fn` on the service's loop thread (at once when already there) and return its
-        result: the pipeline's state and the subscriber queues belong to that thread."""
+    def _on_loop(self, fn: Callable[[], T]) -> T:
+        """Run `fn` on the service's loop thread (at once when already there, or when the
+        loop is not running) and return its result: the pipeline's state and the subscriber
+        queues belong to that thread."""
         loop = self._loop
         if loop is None or not loop.is_running() or _running_loop() is loop:
             return fn()
 
-        async def call() -> Any:
+        async def call() -> T:
             return fn()
 
         return asyncio.run_coroutine_threadsafe(call(), loop).result(timeout=30)
 
-    def cameras(self) -> dict[str, Any] | None:
+    def cameras(self) -> CamerasDocument | None:
         return self._cameras
 
     def subscribe(self) -> asyncio.Queue[dict[str, Any]]:
@@ -384,82 +248,93 @@ class GatewayService:
             self.capture.write("tick", b"", mono_ns=t_ns)  # replay ticks where we did
         self._handle(self.pipeline.tick(t_ns / 1e9))
 
+    # --- event fan-out: one handler per event type -------------------------------------
+    def _on(self, kind: type[E], handler: Callable[[E], None]) -> None:
+        self._handlers[kind] = handler
+
+    def handled_event_types(self) -> frozenset[type[Any]]:
+        """The event types with a handler (every type of gateway.core.events.Event)."""
+        return frozenset(self._handlers)
+
     def _handle(self, events: list[Event]) -> None:
         for ev in events:
             try:
-                self._handle_one(ev)
+                self._handlers[type(ev)](ev)
             except Exception:  # a handler bug must not stop the data path
                 self.counters["handler_errors"] += 1
                 log.exception("error while handling %s", type(ev).__name__)
 
-    def _handle_one(self, ev: Event) -> None:
-        if isinstance(ev, SendFrame):
-            raw = encode_frame(ev.frame, api_mode=self.settings.serial.api_mode)
-            if self.link is not None and self.link.write(raw):
-                t_ns = self.now_ns()
-                if self.capture is not None:
-                    self.capture.write("tx", raw, mono_ns=t_ns)
-                self._handle(self.pipeline.feed_sent(t_ns / 1e9, ev.frame))
-        elif isinstance(ev, GroupClosed):
-            rec = group_record(ev.group)
-            self.counters["groups"] += 1
-            self.store.add_group(rec)
-            self._publish(rec)
-        elif isinstance(ev, NodeJoined | StatusReceived):
-            node = ev.node_id if isinstance(ev, NodeJoined) else ev.status.node_id
-            self._publish({"type": "node", "node": node, "t": ev.time})
-        elif isinstance(ev, CameraChanged):
-            names = {L.PIXY_NONE: "none", L.PIXY_CMUCAM5: "Pixy (CMUcam5)", L.PIXY_PIXY2: "Pixy2"}
-            old, new = names.get(ev.old, str(ev.old)), names.get(ev.new, str(ev.new))
-            if ev.new == L.PIXY_NONE:
-                log.warning(
-                    "node %d lost its camera (was %s): no detections until it is back",
-                    ev.node_id,
-                    old,
-                )
-            else:
-                log.info("node %d camera: %s (was %s)", ev.node_id, new, old)
-        elif isinstance(ev, MeasurementReceived):
-            pass  # kept by the registry; the node map is recomputed on request
-        elif isinstance(ev, CoordinatorChecked):
-            a64 = ev.state.get("address64")
-            log.info(
-                "coordinator %s: %s", a64, {k: v for k, v in ev.state.items() if k != "warnings"}
+    def _send_frame(self, ev: SendFrame) -> None:
+        raw = encode_frame(ev.frame, api_mode=self.settings.serial.api_mode)
+        if self.link is not None and self.link.write(raw):
+            t_ns = self.now_ns()
+            if self.capture is not None:
+                self.capture.write("tx", raw, mono_ns=t_ns)
+            self._handle(self.pipeline.feed_sent(t_ns / 1e9, ev.frame))
+
+    def _group_closed(self, ev: GroupClosed) -> None:
+        rec = group_record(ev.group)
+        self.counters["groups"] += 1
+        self.store.add_group(rec)
+        self._publish(rec)
+
+    def _pose_estimated(self, ev: PoseEstimated) -> None:
+        pose = ev.pose_record()
+        self.counters["poses"] += 1
+        self.store.add_pose(pose)
+        self._publish(pose)
+
+    def _node_changed(self, node: int, t: float) -> None:
+        self._publish({"type": "node", "node": node, "t": t})
+
+    def _camera_changed(self, ev: CameraChanged) -> None:
+        old = CAMERA_NAMES.get(ev.old, str(ev.old))
+        new = CAMERA_NAMES.get(ev.new, str(ev.new))
+        if ev.new == L.PIXY_NONE:
+            log.warning(
+                "node %d lost its camera (was %s): no detections until it is back",
+                ev.node_id,
+                old,
             )
-            for w in ev.warnings:
-                log.warning("%s", w)
-        elif isinstance(ev, PayloadRejected):
-            self.counters["payload_rejected"] += 1
-            log.warning("rejected payload from %016X: %s", ev.src64, ev.error)
-        record = getattr(ev, "pose_record", None)
-        if callable(record):
-            pose = record()
-            self.counters["poses"] += 1
-            self.store.add_pose(pose)
-            self._publish(pose)
+        else:
+            log.info("node %d camera: %s (was %s)", ev.node_id, new, old)
+
+    def _coordinator_checked(self, ev: CoordinatorChecked) -> None:
+        a64 = ev.state.get("address64")
+        log.info("coordinator %s: %s", a64, {k: v for k, v in ev.state.items() if k != "warnings"})
+        for w in ev.warnings:
+            log.warning("%s", w)
+
+    def _payload_rejected(self, ev: PayloadRejected) -> None:
+        self.counters["payload_rejected"] += 1
+        log.warning("rejected payload from %016X: %s", ev.src64, ev.error)
 
     # --- lifecycle ----------------------------------------------------------------------
     async def run(self, stop: asyncio.Event, serve_http: bool = True) -> None:
         self._loop = asyncio.get_running_loop()
-        if self.settings.capture_dir is not None:
-            self.settings.capture_dir.mkdir(parents=True, exist_ok=True)
+        s = self.settings
+        if s.capture_dir is not None:
+            s.capture_dir.mkdir(parents=True, exist_ok=True)
             stamp = time.strftime("%Y%m%dT%H%M%S")
             meta = {
                 "source": "gateway",
                 "version": __version__,
                 "port": self.port,
-                "api_mode": self.settings.serial.api_mode,
-                "baud": self.settings.serial.baud,
-                "sync": self.settings.sync.mode,
+                "api_mode": s.serial.api_mode,
+                "baud": s.serial.baud,
+                "sync": s.sync.mode,
+                "sync_period_s": s.sync.period_s,
+                "broadcast": s.sync.use_broadcast,
+                "latency_timer_ms": s.serial.latency_timer_ms,
                 "time_base": "mono_ns = gateway time in ns since the service started",
                 "started_wall_ns": time.time_ns(),
             }
-            self.capture = CaptureWriter(self.settings.capture_dir / f"capture-{stamp}.wcap", meta)
+            self.capture = CaptureWriter(s.capture_dir / f"capture-{stamp}.wcap", meta)
         self.link = SerialLink(
             self.port,
-            self.settings.serial.baud,
-            self.settings.serial.rtscts,
-            self.settings.serial.reconnect_s,
+            s.serial.baud,
+            s.serial.rtscts,
+            s.serial.reconnect_s,
             self.on_chunk,
             self.now_ns,
         )
@@ -474,11 +349,11 @@ class GatewayService:
                 await asyncio.sleep(0.01)
             if not server.started:
                 self.link.close()
-                http = self.settings.http
                 raise OSError(
-                    f"nothing could listen on {http.host}:{http.port} (in use by another program?)"
+                    f"nothing could listen on {s.http.host}:{s.http.port} "
+                    "(in use by another program?)"
                 )
-        mqtt_task = asyncio.create_task(self.mqtt.run(self, stop)) if self.mqtt else None
+        mqtt_task = asyncio.create_task(self.mqtt.run(JsonViews(self), stop)) if self.mqtt else None
         sd_notify("READY=1")
         self._log_start(serve_http)
         next_flush = self.now() + FLUSH_S
@@ -555,41 +430,32 @@ class GatewayService:
         stopping.cancel()
 
 
-def _clock_fields(clock: Any) -> dict[str, Any]:
-    fields = {}
-    for name in ("offset_ms", "rate_ppm", "jitter_ms", "beacon_age_s", "synced", "pairs"):
-        value = getattr(clock, name, None)
-        if value is not None:
-            fields[name] = round(value, 3) if isinstance(value, float) else value
-    return fields
+class JsonViews:
+    """The service's views as the JSON records the REST API sends (what the MQTT bridge,
+    gateway/mqtt.py BridgeRuntime, publishes), and its event stream."""
+
+    def __init__(self, service: GatewayService) -> None:
+        self._service = service
+
+    def health(self) -> dict[str, Any]:
+        return self._service.health().model_dump(mode="json")
+
+    def nodes(self) -> list[dict[str, Any]]:
+        return [n.model_dump(mode="json") for n in self._service.nodes()]
+
+    def nodemap(self) -> dict[str, Any] | None:
+        nm = self._service.nodemap()
+        return nm.model_dump(mode="json") if nm is not None else None
+
+    def subscribe(self) -> asyncio.Queue[dict[str, Any]]:
+        return self._service.subscribe()
+
+    def unsubscribe(self, queue: asyncio.Queue[dict[str, Any]]) -> None:
+        self._service.unsubscribe(queue)
 
 
-def measurements_from_registry(registry: Any) -> dict[str, Any]:
-    """MEAS.json (docs/nodemap.md) from the newest ranging and vision rounds kept per node."""
-    nodes: list[int] = []
-    ranges: list[list[float]] = []
-    vision: list[dict[str, Any]] = []
-    compass: dict[str, float] = {}
-    for node_id, rec in sorted(registry.nodes.items()):
-        if not rec.ranging and not rec.vision:
-            continue
-        nodes.append(node_id)
-        for part in rec.ranging.values():
-            for e in part.entries:
-                ranges.append([node_id, e.neighbour, e.distance_mm / 1000.0])
-        seen: list[list[float]] = []
-        for part in rec.vision.values():
-            seen.extend([e.range_mm / 1000.0, e.bearing / L.ANGLE_SCALE] for e in part.entries)
-            if part.compass is not None:
-                compass[str(node_id)] = part.compass / L.ANGLE_SCALE
-        if rec.vision:
-            vision.append({"node": node_id, "seen": seen})
-    known = set(nodes)
-    ranges = [r for r in ranges if r[1] in known]
-    out: dict[str, Any] = {"nodes": nodes, "ranges": ranges, "vision": vision}
-    if compass:
-        out["compass"] = compass
-    return out
+def _ignore(_ev: object) -> None:
+    return None
 
 
 def _running_loop() -> asyncio.AbstractEventLoop | None:

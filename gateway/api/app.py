@@ -12,94 +12,20 @@ import asyncio
 import contextlib
 import hmac
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, WebSocket
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
-from pydantic import BaseModel, ConfigDict, Field
 from starlette.websockets import WebSocketDisconnect
 
 from gateway import __version__
 from gateway.api.docs import install_docs
 from gateway.api.exports import install_exports
+from gateway.api.models import CamerasDocument, Health, Node, NodeMap, NodeMapRequest, Pose
 from gateway.api.runtime import Runtime
 
 STATIC = Path(__file__).resolve().parent / "static"
-
-
-# --- models ------------------------------------------------------------------------------
-class Pose(BaseModel):
-    """One fused robot position (the same object `replay --out` writes)."""
-
-    model_config = ConfigDict(
-        extra="allow",
-        json_schema_extra={
-            "example": {
-                "type": "pose",
-                "robot": 1,
-                "t": 12.5,
-                "index": 25,
-                "position": [1.8, 2.2, 0.3],
-                "views": [1, 2, 4],
-                "method": "robust",
-                "reproj_rms_px": 0.8,
-                "tracked": [1.79, 2.21, 0.3],
-                "velocity": [0.21, -0.05, 0.0],
-                "accepted": True,
-                "latency_s": 2.32,
-                "revision": 0,
-            }
-        },
-    )
-    type: Literal["pose"] = "pose"
-    robot: int = Field(description="robot id: the PIXY signature of its helmet")
-    t: float = Field(description="gateway time of the key-frame instant (s)")
-    index: int = Field(description="key-frame index: t / key-frame period")
-    position: list[float] = Field(description="fused position, metres, world frame")
-    views: list[int] = Field(description="nodes whose views were used")
-    method: str
-    reproj_rms_px: float | None = None
-    tracked: list[float] | None = Field(None, description="Kalman-tracked position, metres")
-    velocity: list[float] | None = Field(None, description="Kalman-tracked velocity, m/s")
-    accepted: bool | None = Field(
-        None, description="the tracker took this estimate (false: an implausible jump)"
-    )
-    latency_s: float | None = Field(
-        None, description="gateway time from the key-frame instant to the pose (s)"
-    )
-    revision: int | None = Field(
-        None, description="0; higher when late views revised the pose of this index"
-    )
-
-
-class Node(BaseModel):
-    model_config = ConfigDict(
-        extra="allow",
-        json_schema_extra={
-            "example": {
-                "node": 3,
-                "address64": "0013A20040A1B2C3",
-                "last_seen": 120.4,
-                "reports": 118,
-                "synced": True,
-                "offset_ms": 2.1,
-                "rate_ppm": -1840.0,
-            }
-        },
-    )
-    node: int = Field(description="node id (1..254)")
-
-
-class Health(BaseModel):
-    model_config = ConfigDict(extra="allow")
-    status: Literal["ok", "degraded"]
-    version: str
-    uptime_s: float
-
-
-class NodeMapRequest(BaseModel):
-    method: Literal["thesis", "ours"] = "ours"
 
 
 # --- dependencies ------------------------------------------------------------------------
@@ -160,14 +86,14 @@ nodes = APIRouter(prefix="/nodes", tags=["nodes"])
 
 @nodes.get("", summary="Every node with link and clock statistics")
 def list_nodes(rt: RuntimeDep) -> list[Node]:
-    return [Node.model_validate(n) for n in rt.nodes()]
+    return rt.nodes()
 
 
 @nodes.get("/{node}", summary="One node")
 def get_node(node: int, rt: RuntimeDep) -> Node:
     for n in rt.nodes():
-        if n["node"] == node:
-            return Node.model_validate(n)
+        if n.node == node:
+            return n
     raise HTTPException(404, f"node {node} is not known")
 
 
@@ -175,7 +101,7 @@ calibration = APIRouter(tags=["calibration"])
 
 
 @calibration.get("/nodemap", summary="The node map: where every node stands and faces")
-def get_nodemap(rt: RuntimeDep) -> dict[str, Any]:
+def get_nodemap(rt: RuntimeDep) -> NodeMap:
     nm = rt.nodemap()
     if nm is None:
         raise HTTPException(404, "no node map yet: no ranging or vision measurements received")
@@ -183,7 +109,7 @@ def get_nodemap(rt: RuntimeDep) -> dict[str, Any]:
 
 
 @calibration.post("/nodemap", summary="Recompute the node map from the kept measurements")
-def post_nodemap(body: NodeMapRequest, rt: RuntimeDep) -> dict[str, Any]:
+def post_nodemap(body: NodeMapRequest, rt: RuntimeDep) -> NodeMap:
     try:
         return rt.recompute_nodemap(body.method)
     except ValueError as exc:
@@ -191,7 +117,7 @@ def post_nodemap(body: NodeMapRequest, rt: RuntimeDep) -> dict[str, Any]:
 
 
 @calibration.get("/cameras", summary="The calibrated cameras in use")
-def get_cameras(rt: RuntimeDep) -> dict[str, Any]:
+def get_cameras(rt: RuntimeDep) -> CamerasDocument:
     cams = rt.cameras()
     if cams is None:
         raise HTTPException(404, "no cameras loaded: start the gateway with --cameras CAMERAS.json")
@@ -203,7 +129,7 @@ health = APIRouter(tags=["health"])
 
 @health.get("/health", summary="Liveness, link state and counters of every drop")
 def get_health(rt: RuntimeDep) -> Health:
-    return Health.model_validate(rt.health())
+    return rt.health()
 
 
 # --- app --------------------------------------------------------------------------------

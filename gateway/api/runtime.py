@@ -1,7 +1,8 @@
 """What the API needs from the running gateway, as a protocol the service implements.
 
 Tests and other front ends can provide their own `Runtime` (a real one over a replayed
-capture, for instance); the routers only depend on this interface.
+capture, for instance); the routers only depend on this interface. Views are the typed
+records of gateway/api/models.py, each a snapshot a router can serialise on any thread.
 """
 
 from __future__ import annotations
@@ -9,29 +10,30 @@ from __future__ import annotations
 import asyncio
 from typing import Any, Protocol
 
+from gateway.api.models import CamerasDocument, Health, Node, NodeMap
 from gateway.io.store import Store
 
 
 class Runtime(Protocol):
     store: Store
 
-    def health(self) -> dict[str, Any]:
+    def health(self) -> Health:
         """Uptime, serial link state, decoder and pipeline counters."""
         ...
 
-    def nodes(self) -> list[dict[str, Any]]:
+    def nodes(self) -> list[Node]:
         """Every node the gateway knows, with link and clock statistics."""
         ...
 
-    def nodemap(self) -> dict[str, Any] | None:
+    def nodemap(self) -> NodeMap | None:
         """The latest node map (NODEMAP.json form), or None."""
         ...
 
-    def recompute_nodemap(self, method: str) -> dict[str, Any]:
-        """Recompute the node map from the kept measurements."""
+    def recompute_nodemap(self, method: str) -> NodeMap:
+        """Recompute the node map from the kept measurements (ValueError: too few)."""
         ...
 
-    def cameras(self) -> dict[str, Any] | None:
+    def cameras(self) -> CamerasDocument | None:
         """The calibrated cameras in use (CAMERAS.json form), or None."""
         ...
 

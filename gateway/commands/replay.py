@@ -15,21 +15,22 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Iterable, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
 
 from gateway.calibration.camera_files import CameraFileError, load_cameras
 from gateway.commands import CommandError
 from gateway.core.events import Event, GroupClosed, PoseEstimated
-from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
+from gateway.core.pipeline import Pipeline, group_record
 from gateway.core.timesync import SyncMode
 from gateway.geometry.camera import CameraModel
 from gateway.geometry.triangulation import METHODS, Method
-from gateway.io.capture import Capture, CaptureError, CaptureRecord, read_capture
+from gateway.io.capture import Capture, CaptureError, read_capture
+from gateway.io.replay import CaptureFeeder
+from gateway.pipeline_config import SYNC_MODES, for_capture
 from gateway.report.analysis import check_truth_file, truth_summary
 from gateway.report.exports import record_writer
-from protocol.xbee import FrameDecoder
 
 
 def register(sub: Any) -> None:
@@ -47,15 +48,12 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--cameras", type=Path, help="CAMERAS.json from `calibrate cameras`: fuse groups into poses"
     )
-    p.add_argument(
-        "--method", choices=METHODS, default="robust", help="fusion method (default robust)"
-    )
+    p.add_argument("--method", choices=METHODS, help="fusion method (default robust)")
     p.add_argument("--groups", type=Path, help="write closed view groups as JSON lines here")
     p.add_argument(
         "--sync",
-        choices=("coarse", "fine"),
-        default="fine",
-        help="time-sync scheme of the gateway (fine)",
+        choices=SYNC_MODES,
+        help="time-sync scheme of the gateway (default: the capture's, else fine)",
     )
     p.add_argument(
         "--api-mode", type=int, choices=(1, 2), default=None, help="XBee AP mode (capture's or 2)"
@@ -65,49 +63,19 @@ def register(sub: Any) -> None:
     p.set_defaults(func=run)
 
 
-class CaptureFeeder:
-    """Feeds capture records into a pipeline in file order, the one replay loop (the command,
-    bench/ and tests use it): rx records through one FrameDecoder into `feed_received`, tx
-    records through another into `feed_sent`, times from `mono_ns`. The pipeline's timer ticks
-    where the live service ticked when the capture recorded it (`recorded_ticks`: its tick
-    records), else before each record."""
-
-    def __init__(self, pipeline: Pipeline, api_mode: int, recorded_ticks: bool = False) -> None:
-        self.pipeline = pipeline
-        self.rx, self.tx = FrameDecoder(api_mode), FrameDecoder(api_mode)
-        self.recorded_ticks = recorded_ticks
-
-    def feed(self, rec: CaptureRecord) -> list[Event]:
-        t = rec.mono_ns / 1e9
-        ticks_here = rec.direction == "tick" or not self.recorded_ticks
-        events = self.pipeline.tick(t) if ticks_here else []
-        if rec.direction == "rx":
-            for frame in self.rx.feed(rec.data):
-                events += self.pipeline.feed_received(t, frame)
-        elif rec.direction == "tx":
-            for frame in self.tx.feed(rec.data):
-                events += self.pipeline.feed_sent(t, frame)
-        return events
-
-    def replay(self, records: Iterable[CaptureRecord]) -> list[Event]:
-        """Every event of the records and of the end of input (`finish`)."""
-        events: list[Event] = []
-        for rec in records:
-            events += self.feed(rec)
-        return events + self.pipeline.finish()
-
-
 def replay_feeder(
     capture: Capture,
-    api_mode: int,
-    sync: SyncMode,
+    api_mode: int | None,
+    sync: SyncMode | None,
     cameras: Mapping[int, CameraModel] | None,
-    method: Method,
+    method: Method | None,
 ) -> CaptureFeeder:
-    """The pipeline (no beacons) and feeder `replay` runs a capture through (`report` too)."""
-    config = PipelineConfig.for_mode(sync, generate_beacons=False, cameras=cameras, method=method)
+    """The pipeline (no beacons) and feeder `replay` runs a capture through (`report` too),
+    configured from the capture's metadata (gateway/pipeline_config.py); the arguments given
+    (not None) win over it."""
+    setup = for_capture(capture.meta, sync=sync, api_mode=api_mode, cameras=cameras, method=method)
     ticks = any(r.direction == "tick" for r in capture.records)
-    return CaptureFeeder(Pipeline(config), api_mode, recorded_ticks=ticks)
+    return CaptureFeeder(Pipeline(setup.config), setup.api_mode, recorded_ticks=ticks)
 
 
 class _Progress:
@@ -165,17 +133,16 @@ def run(args: argparse.Namespace) -> int:
             raise CommandError(str(exc)) from None
         except OSError as exc:
             raise CommandError(f"cannot read cameras file {args.cameras}: {exc.strerror}") from None
-    api_mode = args.api_mode or int(capture.meta.get("api_mode", 2))
-    sync: SyncMode = args.sync
-    meta_sync = capture.meta.get("sync")
-    if meta_sync in ("coarse", "fine") and meta_sync != sync:
+    feeder = replay_feeder(capture, args.api_mode, args.sync, cameras, args.method)
+    pipeline = feeder.pipeline
+    sync = pipeline.config.timesync.mode
+    recorded = capture.meta.get("sync")
+    if recorded in SYNC_MODES and recorded != sync:
         print(
-            f"wmsn-gateway replay: note: the capture's nodes ran {meta_sync} sync and the "
-            f"gateway replays in {sync} mode (--sync {meta_sync} to match them)",
+            f"wmsn-gateway replay: note: the capture's nodes ran {recorded} sync and the "
+            f"gateway replays in {sync} mode (--sync {recorded} to match them)",
             file=sys.stderr,
         )
-    feeder = replay_feeder(capture, api_mode, sync, cameras, args.method)
-    pipeline = feeder.pipeline
     rx, tx = feeder.rx, feeder.tx
     groups_out = open(args.groups, "w", encoding="utf-8") if args.groups else None  # noqa: SIM115
     poses_out = open(args.out, "w", encoding="utf-8") if args.out else None  # noqa: SIM115
@@ -236,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
     if fu is not None:
         fs = fu.stats
         print(
-            f"fusion ({args.method}): {n_poses} poses from {fs.groups} groups; "
+            f"fusion ({fu.method}): {n_poses} poses from {fs.groups} groups; "
             f"{fs.too_few_views} with fewer than 2 calibrated views, {fs.degenerate} degenerate, "
             f"{fs.errors} failed, {fs.unknown_camera_views} views of uncalibrated nodes, "
             f"{fs.tracker_rejected} gated out by the tracker"

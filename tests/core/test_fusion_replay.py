@@ -12,10 +12,10 @@ import pytest
 
 from gateway.calibration.camera_files import load_cameras
 from gateway.cli import main
-from gateway.commands.replay import CaptureFeeder
 from gateway.core.events import GroupClosed, PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.io.capture import read_capture
+from gateway.io.replay import CaptureFeeder
 
 DURATION_S = "30"
 

@@ -14,8 +14,18 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from gateway.api.app import Health, Node, Pose
+from gateway.api.models import (
+    CoordinatorView,
+    DecoderView,
+    Health,
+    Node,
+    Pose,
+    ServiceCounters,
+)
 from gateway.config import MqttSettings
+from gateway.core.pipeline import PipelineStats
+from gateway.io.process import ProcessStats
+from gateway.io.serial import SerialLinkStats
 from gateway.mqtt import MqttBridge
 
 
@@ -46,19 +56,49 @@ def node_record(node: int, reports: int) -> dict[str, Any]:
         "age_s": 0.2,
         "messages": reports,
         "reports": reports,
+        "duplicates": 0,
+        "reboots": 0,
+        "beacons_sent": reports,
+        "beacons_delivered": reports,
+        "beacons_failed": 0,
         "synced": True,
         "offset_ms": 2.1,
         "rate_ppm": -1840.0,
+        "jitter_ms": 0.4,
+        "pairs": 8,
+        "beacon_age_s": 1.2,
+        "status": None,
     }
     Node.model_validate(rec)
     return rec
 
 
+def health_record() -> dict[str, Any]:
+    """A health record of the REST shape: a service up for 1.5 s that has seen nothing."""
+    coordinator = CoordinatorView.model_validate(
+        dict.fromkeys(CoordinatorView.model_fields) | {"answered": False, "warnings": []}
+    )
+    return Health(
+        status="ok",
+        version="test",
+        uptime_s=1.5,
+        process=ProcessStats(50.0, 1.0, 3),
+        mqtt=None,
+        coordinator=coordinator,
+        serial=SerialLinkStats("loop://", True, 0, None, 0, 0),
+        decoder=DecoderView.model_validate(dict.fromkeys(DecoderView.model_fields, 0)),
+        pipeline=PipelineStats(),
+        fusion=None,
+        method=None,
+        service=ServiceCounters.model_validate(dict.fromkeys(ServiceCounters.model_fields, 0)),
+        sync_mode="fine",
+    ).model_dump(mode="json")
+
+
 class RecordRuntime:
     def __init__(self) -> None:
         self.node_records: dict[int, dict[str, Any]] = {}
-        self.health_record: dict[str, Any] = {"status": "ok", "version": "test", "uptime_s": 1.5}
-        Health.model_validate(self.health_record)
+        self.health_record: dict[str, Any] = health_record()
         self.nodemap_record: dict[str, Any] | None = None
         self.queues: set[asyncio.Queue[dict[str, Any]]] = set()
 
