@@ -13,22 +13,21 @@ What it does, in the order a real installation would:
    emulator's ground truth.
 
 Files go to --workdir (default: a new temporary folder, kept and named at the end).
-`start_emulator` is also what `run --serial emulator` uses.
+The emulator process is gateway/emulator/process.py's, as for `run --serial emulator`.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 from typing import Any
 
 from gateway.commands import CommandError
-from gateway.commands.run import add_gateway_options, serve, settings_from_args
+from gateway.commands.common import add_gateway_options, serve, settings_from_args
+from gateway.emulator.process import EmulatorProcess, EmulatorStartError
 from gateway.emulator.truth import Truth, read_truth
 
 PROGRESS_EVERY_S = 5.0
@@ -55,68 +54,6 @@ def register(sub: Any) -> None:
     p.add_argument("--workdir", type=Path, help="folder for OBS/CAMERAS/truth/SQLite files")
     add_gateway_options(p)
     p.set_defaults(func=run)
-
-
-class EmulatorProcess:
-    """`wmsn-gateway emulate` in a child process; `path` is its pty (like /dev/ttyUSB0)."""
-
-    def __init__(
-        self,
-        scenario: str,
-        seed: int,
-        api_mode: int,
-        baud: int,
-        sync: str,
-        truth: Path | None = None,
-        calibration_obs: Path | None = None,
-    ) -> None:
-        cmd = [sys.executable, "-m", "gateway", "emulate", "--scenario", scenario]
-        cmd += ["--seed", str(seed), "--api-mode", str(api_mode), "--baud", str(baud)]
-        cmd += ["--sync", sync, "--exit-with-parent"]
-        if truth is not None:
-            cmd += ["--truth", str(truth)]
-        if calibration_obs is not None:
-            cmd += ["--calibration-obs", str(calibration_obs)]
-        # stderr goes to a file: a pipe nobody reads would stall the emulator when full.
-        self.log = tempfile.TemporaryFile(mode="w+", prefix="wmsn-emulator-")  # noqa: SIM115
-        # Its own session: a Ctrl-C or systemd's SIGTERM to our group must not stop the
-        # emulated coordinator before the gateway has shut down in order (close() stops it).
-        self.proc = subprocess.Popen(
-            cmd, stdout=subprocess.PIPE, stderr=self.log, text=True, start_new_session=True
-        )
-        assert self.proc.stdout is not None
-        line = self.proc.stdout.readline().strip()
-        # The emulator's simulated clock starts right after it prints the path, and
-        # CLOCK_MONOTONIC is shared by every process: this maps simulated to our time.
-        self.started_monotonic = time.monotonic()
-        if not line.startswith("/dev/"):
-            self.proc.wait(timeout=5)
-            self.log.seek(0)
-            err = self.log.read()
-            raise CommandError(f"the emulator did not start: {(err or line).strip()}")
-        self.path = line
-
-    def close(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait()
-        self.log.close()
-
-
-def start_emulator(settings: Any) -> tuple[EmulatorProcess, str]:
-    """For `run --serial emulator`: the configured scenario on a pty; returns (handle, path)."""
-    emu = EmulatorProcess(
-        settings.scenario,
-        0,
-        settings.serial.api_mode,
-        settings.serial.baud,
-        settings.sync.mode,
-    )
-    return emu, emu.path
 
 
 def calibrate(obs: Path, out: Path) -> list[str]:
@@ -170,15 +107,18 @@ def run(args: argparse.Namespace) -> int:
         f"wmsn-gateway demo: scenario {args.scenario}, seed {args.seed}, "
         f"sync {settings.sync.mode}, method {settings.method}; files in {workdir}"
     )
-    emu = EmulatorProcess(
-        args.scenario,
-        args.seed,
-        settings.serial.api_mode,
-        settings.serial.baud,
-        settings.sync.mode,
-        truth=truth_path,
-        calibration_obs=obs,
-    )
+    try:
+        emu = EmulatorProcess(
+            args.scenario,
+            args.seed,
+            settings.serial.api_mode,
+            settings.serial.baud,
+            settings.sync.mode,
+            truth=truth_path,
+            calibration_obs=obs,
+        )
+    except EmulatorStartError as exc:
+        raise CommandError(str(exc)) from None
     try:
         print(f"  emulated XBee coordinator on {emu.path} (emulator pid {emu.proc.pid})")
         if args.cameras is None:

@@ -23,13 +23,39 @@ from __future__ import annotations
 
 import random
 from collections.abc import Callable
-from typing import TYPE_CHECKING
+from typing import Generic, Protocol, TypeVar
 
+from gateway.emulator.radio import Link
 from protocol import layout as L
 from protocol import xbee as X
 
-if TYPE_CHECKING:
-    from gateway.emulator.engine import NodeRuntime
+
+class NodeAddress(Protocol):
+    """A node's identity on the radio."""
+
+    @property
+    def node_id(self) -> int: ...
+    @property
+    def address16(self) -> int: ...
+    @property
+    def address64(self) -> int: ...
+
+
+class RadioNode(Protocol):
+    """What the coordinator needs of a node it serves (engine.NodeRuntime is one): its
+    addresses, its NI string, whether it has joined, and its downlink's state."""
+
+    @property
+    def cfg(self) -> NodeAddress: ...
+    @property
+    def name(self) -> str: ...
+    @property
+    def joined(self) -> bool: ...
+    @property
+    def down_link(self) -> Link: ...
+
+
+N = TypeVar("N", bound=RadioNode)
 
 BAUD_CODES = L.BAUD_CODES
 CODE_BAUDS = L.BAUD_RATES
@@ -52,7 +78,7 @@ def byte_time_us(nbytes: int, baud: int) -> int:
     return (nbytes * 10 * 1_000_000) // baud
 
 
-class Coordinator:
+class Coordinator(Generic[N]):
     def __init__(
         self,
         sim_at: Callable[..., None],
@@ -82,9 +108,9 @@ class Coordinator:
         self.out: list[tuple[int, bytes]] = []
         self._uart_out_free = 0
         self._uart_in_free = 0
-        self.nodes: dict[int, NodeRuntime] = {}  # by 64-bit address
+        self.nodes: dict[int, N] = {}  # by 64-bit address
         self._queued: list[tuple[bytes, bytes]] = []
-        self.send_to_node: Callable[[NodeRuntime, bytes, int], None] | None = None
+        self.send_to_node: Callable[[N, bytes, int], None] | None = None
 
     # --- serial side ----------------------------------------------------------------------
     def emit(self, frame: X.Frame) -> None:
@@ -326,7 +352,7 @@ class Coordinator:
         self.send_to_node(dest, f.data, f.frame_id)
 
     # --- frames from the nodes ------------------------------------------------------------
-    def received(self, n: NodeRuntime, rf: bytes) -> None:
+    def received(self, n: N, rf: bytes) -> None:
         if self.ao & 1:
             self.emit(
                 X.ExplicitRxIndicator(
@@ -336,7 +362,7 @@ class Coordinator:
         else:
             self.emit(X.ReceivePacket(n.cfg.address64, n.cfg.address16, 0x01, rf))
 
-    def joined(self, n: NodeRuntime) -> None:
+    def joined(self, n: N) -> None:
         self.emit(
             X.NodeIdentification(
                 n.cfg.address64,

@@ -134,7 +134,7 @@ class Emulator:
             self._truth_sink = self.truth.append if truth else None
         self._coordinator_events: list[int] = []  # heap: when the coordinator acts next
         self.firmware_nodes: list[NodeRuntime] = []
-        self.coordinator = Coordinator(
+        self.coordinator: Coordinator[NodeRuntime] = Coordinator(
             self._coordinator_at,
             lambda: self.sim.now_us,
             api_mode,
@@ -326,7 +326,7 @@ class Emulator:
     def _uplink(self, node: CameraNode, rf: bytes) -> int:
         """The node writes a 0x10 to its XBee; returns when the node's UART is free again."""
         rt = self.nodes[node.cfg.node_id]
-        fid = node._next_frame_id()
+        fid = node.next_frame_id()
         wire = X.encode_frame(X.TransmitRequest(fid, X.COORDINATOR64, X.UNKNOWN16, 0, 0, rf), 2)
         now = self.sim.now_us
         uart_done = now + byte_time_us(len(wire), node.cfg.baud)
@@ -432,7 +432,7 @@ class Emulator:
             )
         assert rt.node is not None  # grid nodes have no camera, so never run the firmware
         rt.node.extra_messages.extend(M.encode(m) for m in msgs)
-        rt.node._loop()
+        rt.node.poll()
         self.sim.at(self.sim.now_us + grid.period_us, self._grid_report, rt, entries, seen, rnd + 1)
 
 

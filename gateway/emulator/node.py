@@ -479,7 +479,12 @@ class CameraNode:
         if gen == self._wake_gen:
             self._loop()
 
-    def _next_frame_id(self) -> int:
+    def poll(self) -> None:
+        """One pass of the main loop now (the engine added `extra_messages` to send)."""
+        self._loop()
+
+    def next_frame_id(self) -> int:
+        """The frame id of the node's next 0x10 (1..255, never 0: 0 asks for no 0x8B)."""
         self.frame_id = self.frame_id % 255 + 1
         return self.frame_id
 

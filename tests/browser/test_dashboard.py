@@ -33,7 +33,8 @@ class Gateway:
 
 @pytest.fixture
 def gateway(tmp_path: Path) -> Iterator[Gateway]:
-    from gateway.commands.demo import EmulatorProcess, calibrate
+    from gateway.commands.demo import calibrate
+    from gateway.emulator.process import EmulatorProcess
 
     obs, cameras = tmp_path / "OBS.json", tmp_path / "CAMERAS.json"
     emu = EmulatorProcess("paper-room1", 0, 2, 115200, "fine", calibration_obs=obs)

@@ -201,7 +201,8 @@ def test_poses_of_the_emulated_room_reach_the_broker_as_the_websocket_sends_them
     broker: Broker, tmp_path: Path, subscribe: Callable[..., Subscriber]
 ) -> None:
     """The whole chain: the emulator behind a pty, cameras calibrated from its boards, fusion."""
-    from gateway.commands.demo import EmulatorProcess, calibrate
+    from gateway.commands.demo import calibrate
+    from gateway.emulator.process import EmulatorProcess
 
     obs, cameras = tmp_path / "OBS.json", tmp_path / "CAMERAS.json"
     emu = EmulatorProcess("paper-room1", 0, 2, 115200, "fine", calibration_obs=obs)

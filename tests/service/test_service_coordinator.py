@@ -14,8 +14,8 @@ import httpx
 import pytest
 from live_gateway import free_port
 
-from gateway.commands.demo import EmulatorProcess
 from gateway.emulator.engine import COORDINATOR64
+from gateway.emulator.process import EmulatorProcess
 
 
 def _coordinator_state(tmp_path: Path, emu_api_mode: int, emu_baud: int) -> tuple[Any, str]:

@@ -15,7 +15,7 @@ import httpx
 import numpy as np
 from live_gateway import free_port
 
-from gateway.commands.demo import EmulatorProcess
+from gateway.emulator.process import EmulatorProcess
 
 
 def _rigid_mse(est: np.ndarray, true: np.ndarray) -> float:
