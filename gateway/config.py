@@ -19,6 +19,10 @@ from pydantic_settings import (
     TomlConfigSettingsSource,
 )
 
+from gateway.core.timesync import SyncMode
+from gateway.emulator.scenarios import SCENARIOS
+from gateway.geometry.triangulation import DEFAULT_METHOD, Method
+
 
 class SerialSettings(BaseModel):
     port: str = Field(
@@ -42,9 +46,7 @@ class SerialSettings(BaseModel):
 
 
 class SyncSettings(BaseModel):
-    mode: Literal["coarse", "fine"] = Field(
-        default="fine", description="time-sync scheme (SPEC.md 5)"
-    )
+    mode: SyncMode = Field(default="fine", description="time-sync scheme (SPEC.md 5)")
     period_s: float = Field(default=5.0, description="interval between sync beacons")
     broadcast: bool | None = Field(
         default=None,
@@ -134,11 +136,14 @@ class Settings(BaseSettings):
     http: HttpSettings = Field(default_factory=HttpSettings)
     mqtt: MqttSettings = Field(default_factory=MqttSettings)
     scenario: str = Field(
-        default="paper-room1", description="emulator scenario when serial.port = emulator"
+        default="paper-room1",
+        description="emulator scenario when serial.port = emulator "
+        "(gateway/emulator/scenarios.py SCENARIOS)",
     )
     cameras: Path | None = Field(default=None, description="CAMERAS.json from `calibrate cameras`")
-    method: Literal["ls", "rls", "ta", "taa", "robust"] = Field(
-        default="robust", description="fusion"
+    method: Method = Field(
+        default=DEFAULT_METHOD,
+        description="fusion method (gateway/geometry/triangulation.py METHODS, docs/cameras.md)",
     )
     database: Path = Field(
         default=Path("wmsn-gateway.sqlite3"), description="SQLite file of results"
@@ -146,6 +151,13 @@ class Settings(BaseSettings):
     retention: RetentionSettings = Field(default_factory=RetentionSettings)
     capture_dir: Path | None = Field(default=None, description="write a capture of the port here")
     log_level: str = Field(default="INFO", description="logging level")
+
+    @field_validator("scenario")
+    @classmethod
+    def _check_scenario(cls, v: str) -> str:
+        if v not in SCENARIOS:
+            raise ValueError(f"unknown scenario {v!r}; known: {', '.join(sorted(SCENARIOS))}")
+        return v
 
     @classmethod
     def settings_customise_sources(

@@ -21,6 +21,8 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from gateway.calibration.nodemap import DEFAULT_METHOD as DEFAULT_NODEMAP_METHOD
+from gateway.calibration.nodemap import NodeMapMethod
 from gateway.core.clustering import ClusterStats
 from gateway.core.fusion import FusionStats
 from gateway.core.pipeline import PipelineStats
@@ -340,7 +342,7 @@ class NodeMap(Record):
 
 
 class NodeMapRequest(BaseModel):
-    method: Literal["thesis", "ours"] = "ours"
+    method: NodeMapMethod = Field(DEFAULT_NODEMAP_METHOD, description="node-map method")
 
 
 Matrix = list[list[float]]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
+from gateway.calibration.nodemap import DEFAULT_METHOD, METHODS
 from gateway.commands import CommandError
 
 
@@ -23,9 +24,9 @@ def register_nodes(calib_sub: Any) -> None:
     )
     p.add_argument(
         "--method",
-        choices=("ours", "thesis"),
-        default="ours",
-        help="ours (default) or the thesis' algorithm",
+        choices=METHODS,
+        default=DEFAULT_METHOD,
+        help=f"node-map method (default {DEFAULT_METHOD}; docs/nodemap.md)",
     )
     p.set_defaults(func=run_nodes)
 

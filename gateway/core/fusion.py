@@ -53,7 +53,13 @@ from gateway.core.association import BlockSelector
 from gateway.core.events import PoseEstimated, View, ViewGroup
 from gateway.geometry.camera import CameraModel
 from gateway.geometry.tracking import RobotTracker, TrackedState, TrackerSnapshot
-from gateway.geometry.triangulation import METHODS, Method, ViewObservation, triangulate
+from gateway.geometry.triangulation import (
+    MOTION_COMPENSATED,
+    Method,
+    ViewObservation,
+    check_method,
+    triangulate,
+)
 
 __all__ = ["Fusion", "FusionStats"]
 
@@ -196,12 +202,12 @@ class Fusion:
         accel_std: float = 0.5,
         max_robots: int = 256,
     ) -> None:
-        if method not in METHODS:
-            raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+        check_method(method)
         self.cameras = dict(cameras)
         self.method: Method = method
-        self.compensate = method == "robust" if motion_compensation is None else motion_compensation
-        self.edges = method == "robust" if edge_correction is None else edge_correction
+        default = method in MOTION_COMPENSATED
+        self.compensate = default if motion_compensation is None else motion_compensation
+        self.edges = default if edge_correction is None else edge_correction
         self.replay_window = replay_window
         self.accel_std = accel_std
         self.max_robots = max_robots

@@ -39,7 +39,7 @@ import functools
 import itertools
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Literal, get_args
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -50,8 +50,20 @@ from gateway.geometry.dlt import triangulate_dlt
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
-METHODS: tuple[str, ...] = ("ls", "rls", "ta", "taa", "robust")
+# The fusion methods' registry: CLI choices, settings and docs derive from these lines.
 Method = Literal["ls", "rls", "ta", "taa", "robust"]
+METHODS: tuple[Method, ...] = get_args(Method)
+DEFAULT_METHOD: Method = "robust"
+MOTION_COMPENSATED: frozenset[Method] = frozenset({"robust"})  # by default (and edges)
+
+
+def check_method(name: str) -> Method:
+    """`name` if it is a fusion method; ValueError naming the methods otherwise."""
+    if name not in METHODS:
+        raise ValueError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}")
+    return name
+
+
 Loss = Literal["soft_l1", "huber", "linear"]
 
 RLS_P1 = 10.0  # P(1) = 10 I (paper, before eq. 16)
@@ -469,8 +481,7 @@ def triangulate_points(
     pix = np.asarray(pixels, dtype=np.float64)
     if pix.ndim != 3 or pix.shape[2] != 2 or pix.shape[0] != len(cameras):
         raise ValueError(f"pixels must be (V={len(cameras)}, N, 2), got {pix.shape}")
-    if method not in METHODS:
-        raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
+    check_method(method)
     V, N = pix.shape[0], pix.shape[1]
     cams = _array(cameras)
     avail = np.all(np.isfinite(pix), axis=2).T  # (N, V)
@@ -541,7 +552,9 @@ def triangulate(
         return None
     cams = camera_array(tuple(cameras[v.camera_id] for v in views))
     pix = np.array([v.pixel for v in views], dtype=np.float64)
-    compensate = method == "robust" if motion_compensation is None else motion_compensation
+    compensate = (
+        method in MOTION_COMPENSATED if motion_compensation is None else motion_compensation
+    )
     if compensate:
         t_ref = float(np.mean([v.t for v in views])) if t_group is None else float(t_group)
         npix = np.array(

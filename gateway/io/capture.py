@@ -43,7 +43,7 @@ import os
 import struct
 import time
 import zlib
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -63,6 +63,7 @@ __all__ = [
 ]
 
 Direction = Literal["rx", "tx", "tick"]
+CaptureFormat = Literal["wcap", "raw", "xctu"]  # the readers' registry: CAPTURE_READERS
 
 MAGIC = b"\x89WCAP\r\n\x1a"
 VERSION = 1
@@ -105,7 +106,7 @@ class Capture:
     """A capture as read: records in file order, the format, and the first damage if any."""
 
     records: list[CaptureRecord]
-    format: Literal["wcap", "raw", "xctu"]
+    format: CaptureFormat
     damage: CaptureDamage | None = None
     meta: dict[str, Any] = field(default_factory=dict)
     damages: list[CaptureDamage] = field(default_factory=list)
@@ -231,23 +232,18 @@ def read_capture(
     path: str | os.PathLike[str],
     *,
     baud: int = 115200,
-    format: Literal["auto", "wcap", "raw", "xctu"] = "auto",
+    format: CaptureFormat | Literal["auto"] = "auto",
 ) -> Capture:
-    """Read a capture, a raw dump or an XCTU log; `baud` sets synthetic times of a raw dump."""
+    """Read a capture, a raw dump or an XCTU log; `baud` sets synthetic times of a raw dump.
+    "auto" takes the first reader of CAPTURE_READERS that recognises the bytes."""
     blob = Path(path).read_bytes()
-    kind = format
-    if kind == "auto":
-        if blob.startswith(MAGIC):
-            kind = "wcap"
-        elif _looks_like_xctu(blob):
-            kind = "xctu"
-        else:
-            kind = "raw"
-    if kind == "wcap":
-        return _read_wcap(blob)
-    if kind == "xctu":
-        return _read_xctu(blob)
-    return _read_raw(blob, baud)
+    for reader in CAPTURE_READERS:
+        if reader.format == format or (format == "auto" and reader.recognises(blob)):
+            return reader.read(blob, baud)
+    raise ValueError(
+        f"unknown capture format {format!r}; expected auto or one of "
+        + ", ".join(r.format for r in CAPTURE_READERS)
+    )
 
 
 def iter_records(capture: Capture, direction: Direction | None = None) -> Iterator[CaptureRecord]:
@@ -459,3 +455,21 @@ def _read_xctu(blob: bytes) -> Capture:
     elif meta.get("xctu_session") in ("API", "API2"):
         meta["api_mode"] = 2 if meta["xctu_session"] == "API2" else 1
     return Capture(records, "xctu", damages[0] if damages else None, meta, damages)
+
+
+@dataclass(frozen=True, slots=True)
+class CaptureReader:
+    """One capture format: how to recognise its bytes and how to read them (`baud`: the line
+    rate for formats without times of their own)."""
+
+    format: CaptureFormat
+    recognises: Callable[[bytes], bool]
+    read: Callable[[bytes, int], Capture]
+
+
+# The capture readers' registry, in the order "auto" tries them; raw takes anything.
+CAPTURE_READERS: tuple[CaptureReader, ...] = (
+    CaptureReader("wcap", lambda blob: blob.startswith(MAGIC), lambda blob, _: _read_wcap(blob)),
+    CaptureReader("xctu", _looks_like_xctu, lambda blob, _: _read_xctu(blob)),
+    CaptureReader("raw", lambda _: True, _read_raw),
+)

@@ -7,7 +7,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal, get_args
 
 from gateway.calibration.nodemap.measurements import (
     Measurements,
@@ -17,7 +17,10 @@ from gateway.calibration.nodemap.measurements import (
 )
 from gateway.calibration.nodemap.nodemap import NodeMap
 
-METHODS = ("ours", "thesis")
+# The node-map methods' registry: CLI choices, the API's request model and docs derive from it.
+NodeMapMethod = Literal["ours", "thesis"]
+METHODS: tuple[NodeMapMethod, ...] = get_args(NodeMapMethod)
+DEFAULT_METHOD: NodeMapMethod = "ours"
 
 
 def calibrate_nodes(
