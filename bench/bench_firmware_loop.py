@@ -1,4 +1,4 @@
-"""Firmware in the loop: simulated seconds per wall second for N firmware nodes (issue 7).
+"""Firmware in the loop: simulated seconds per wall second for N firmware nodes.
 
 Runs paper-room1 (fine sync, seed 1) in `--fast` mode (gateway/emulator/fast.py's run_fast,
 the code behind `emulate --fast`) for --duration simulated seconds, first with every node

@@ -1,4 +1,4 @@
-"""3D fusion against the emulator's truth (issue 5): the paper's chain against ours, and
+"""3D fusion against the emulator's truth (docs/cameras.md): the paper's chain against ours, and
 every method under coarse and fine sync.
 
 For each case (room, trajectory, robots) and each sync mode, this runs

@@ -1,4 +1,4 @@
-"""Time sync and clustering against the emulator's truth (issue 4).
+"""Time sync and clustering against the emulator's truth (docs/timesync.md).
 
 Runs `wmsn-gateway emulate --scenario paper-room1 --fast` for coarse and fine nodes, replays
 each capture in-process through the Pipeline in the matching gateway mode, matches every view

@@ -1,6 +1,6 @@
 """The gateway's pure core: time sync, clustering, registry and the pipeline that joins them.
 
-No I/O, no clocks, deterministic: every input carries its time (ARCHITECTURE.md).
+No I/O, no clocks, deterministic: every input carries its time (docs/architecture.md, L2).
 """
 
 from gateway.core.clustering import ClusterConfig, Clusterer

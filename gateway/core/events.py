@@ -110,8 +110,8 @@ class PoseEstimated:
     closed_at: float
 
     def pose_record(self) -> dict[str, object]:
-        """The JSON-lines record (`replay --out`, REST, WebSocket, MQTT, SQLite): issue 5's
-        fields, then what a motion-capture stream carries besides (docs/cameras.md)."""
+        """The JSON-lines record (`replay --out`, REST, WebSocket, MQTT, SQLite): the pose
+        fields first, then what a motion-capture stream carries besides (docs/cameras.md)."""
         return {
             "type": "pose",
             "robot": self.robot,

@@ -1,4 +1,4 @@
-"""The gateway's one data path, as a pure state machine (ARCHITECTURE.md "the one path").
+"""The gateway's one data path, as a pure state machine (docs/architecture.md, "the one path").
 
     Pipeline.feed_received(rx_time, frame)  frames read from the radio
     Pipeline.feed_sent(tx_time, frame)      frames written to the radio (the shell reports

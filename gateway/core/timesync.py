@@ -1,4 +1,4 @@
-"""Time sync: the beacon schedule and a clock model per node (issue 4, SPEC.md section 5).
+"""Time sync: the beacon schedule and a clock model per node (SPEC.md section 5).
 
 What it is for. Nodes stamp key frames with a synchronised time `T` they derive from the
 gateway's SyncBeacons. The gateway has to (a) decide when to send which beacon, (b) learn,

@@ -236,7 +236,7 @@ def _room_boards(world: World, r: int) -> list[_Board]:
 
 
 def calibration_observations(world: World, seed: int, noise_px: float = 0.3) -> dict[str, Any]:
-    """OBS.json (issue 5): two boards per room, seen by every camera of the room.
+    """OBS.json (docs/cameras.md): two boards per room, seen by every camera of the room.
 
     Each camera observes the boards of its own room only (walls hide the others): a corner
     is seen when it projects inside the image and no board hides it (`_Board.blocks`), with

@@ -117,9 +117,9 @@ def test_replay_notes_when_the_capture_s_nodes_ran_another_sync_mode(
     args = ["emulate", "--scenario", "paper-room1", "--fast", "--duration", "8"]
     assert main([*args, "--sync", "coarse", "--capture", str(cap)]) == 0
     capsys.readouterr()
-    assert main(["replay", str(cap)]) == 0  # fine is the gateway's default (issue 4)
+    assert main(["replay", str(cap), "--sync", "fine"]) == 0  # fine: the settings' default
     out = capsys.readouterr()
     assert "fine sync" in out.out and "nodes ran coarse sync" in out.err
-    assert main(["replay", str(cap), "--sync", "coarse"]) == 0
+    assert main(["replay", str(cap)]) == 0  # without --sync: the capture's mode
     out = capsys.readouterr()
     assert "coarse sync" in out.out and "nodes ran" not in out.err

@@ -1,4 +1,4 @@
-"""The command line of issue 3: emulate, record, replay (Must hold 2 and 4), --help everywhere.
+"""The command line: emulate, record, replay (byte-identical replays, damaged files), --help everywhere.
 
 Commands run in process through `gateway.cli.main` (the same code as the installed
 `wmsn-gateway`), except one real `wmsn-gateway emulate` subprocess whose first stdout line must

@@ -1,4 +1,4 @@
-"""Must hold 1 and 2 of issue 3: the emulator on a real pty, read with pyserial.
+"""The emulator on a real pty, read with pyserial.
 
 Must hold 1: AT AP / AT NP get 0x88 answers with the coordinator's values, and the 0x90 frames
 decode (with `protocol`) into valid DetectionReports whose blocks are where the emulator's own
