@@ -128,6 +128,15 @@ class Rule:
         return bad
 
 
+# what wires the API to a running gateway, and the programs around it
+ABOVE_THE_API = (
+    "gateway.service",
+    "gateway.mqtt",
+    "gateway.commands",
+    "gateway.cli",
+    "gateway.emulator",
+)
+
 RULES = [
     Rule("L1", ("protocol",), may_import=("protocol",), stdlib_only=True),
     Rule(
@@ -153,29 +162,8 @@ RULES = [
         ("gateway.emulator",),
         may_import=("gateway.emulator", "gateway.io.capture", "protocol"),
     ),
-    Rule(
-        "L6",
-        ("gateway.io",),
-        must_not_import=(
-            "gateway.api",
-            "gateway.service",
-            "gateway.mqtt",
-            "gateway.commands",
-            "gateway.cli",
-            "gateway.emulator",
-        ),
-    ),
-    Rule(
-        "L7",
-        ("gateway.api",),
-        must_not_import=(
-            "gateway.service",
-            "gateway.mqtt",
-            "gateway.commands",
-            "gateway.cli",
-            "gateway.emulator",
-        ),
-    ),
+    Rule("L6", ("gateway.io",), must_not_import=("gateway.api", *ABOVE_THE_API)),
+    Rule("L7", ("gateway.api",), must_not_import=ABOVE_THE_API),
     Rule(
         "L8",
         ("gateway.service", "gateway.mqtt", "gateway.config", "gateway.pipeline_config"),

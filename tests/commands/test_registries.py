@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -65,3 +66,16 @@ def test_a_scenario_unknown_to_the_registry_is_one_sentence(tmp_path: Path) -> N
     assert done.returncode == 2
     assert "bad setting scenario" in done.stderr and "unknown scenario 'nowhere'" in done.stderr
     assert len(done.stderr.strip().splitlines()) == 1 and "Traceback" not in done.stderr
+
+
+def _table_names(doc: str, after: str, before: str) -> tuple[str, ...]:
+    """The names in the first column (`name`) of the table between two headings' texts."""
+    text = (Path(__file__).resolve().parents[2] / "docs" / doc).read_text(encoding="utf-8")
+    section = text.split(after, 1)[1].split(before, 1)[0]
+    return tuple(re.findall(r"(?m)^\| `([\w-]+)` \|", section))
+
+
+def test_the_docs_tables_list_exactly_the_registered_names() -> None:
+    assert _table_names("cameras.md", "## Fusion", "Every method works") == METHODS
+    presets = _table_names("emulator.md", "the other presets", "| `name` |")
+    assert sorted(presets) == sorted(SCENARIOS)
