@@ -21,11 +21,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gateway.calibration.nodemap import load_measurements
+from gateway.calibration.nodemap.received import measurements_from_nodes
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.core.timesync import TimeSync, TimesyncConfig
 from gateway.emulator.firmware_node import FirmwareNode
 from gateway.emulator.node import marker_observation
-from gateway.service import measurements_from_registry
 from protocol import layout as L
 from protocol import pixy, xbee
 from protocol.messages import (
@@ -192,7 +192,7 @@ def test_calibrate_nodes_reads_the_firmware_vision_through_the_pipeline(
     for t_us, f in sent:
         rx = xbee.ReceivePacket(NODE64, 0x1004, 0x01, f.data)
         pipeline.feed_received(EPOCH_MS / 1000 + t_us / 1e6, rx)
-    meas = measurements_from_registry(pipeline.registry)
+    meas = measurements_from_nodes(pipeline.registry.nodes)
     assert meas["nodes"] == [NODE_ID]
     (seen,) = meas["vision"]
     want = [expected_entry(b, FOCAL_DPX) for b in MARKERS]
