@@ -19,6 +19,8 @@ from live_gateway import get_json, live_service, wait_for
 
 from gateway.service import GatewayService
 
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
+
 # dashboard.js draws robot r in colours[(r - 1) % 7] and the nodes in #555.
 PALETTE = [[0xD6, 0x27, 0x28], [0x1F, 0x77, 0xB4], [0x2C, 0xA0, 0x2C], [0x94, 0x67, 0xBD]]
 PALETTE += [[0xFF, 0x7F, 0x0E], [0x8C, 0x56, 0x4B], [0xE3, 0x77, 0xC2]]

@@ -23,6 +23,8 @@ from protocol import layout as L
 from protocol.messages import Block, DetectionReport, KeyFrame, encode
 from protocol.xbee import ReceivePacket, encode_frame
 
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
+
 TOKEN = "s3cret/+&=token"
 
 

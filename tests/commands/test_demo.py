@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 from live_gateway import free_port
 
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
+
 
 def test_demo_produces_poses_close_to_the_emulators_truth(tmp_path: Path) -> None:
     cmd = [sys.executable, "-m", "gateway", "demo", "--duration", "8", "--seed", "3"]

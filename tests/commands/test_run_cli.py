@@ -14,6 +14,8 @@ import httpx
 import pytest
 from live_gateway import free_port
 
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
+
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
     cmd = [sys.executable, "-m", "gateway", "run", *args]

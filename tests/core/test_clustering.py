@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import pytest
+
 from gateway.core.clustering import ClusterConfig, Clusterer
 from gateway.core.events import GroupClosed, View
 from gateway.core.pipeline import Pipeline, PipelineConfig
@@ -101,6 +103,7 @@ def test_far_future_and_too_old_key_frames_are_dropped() -> None:
     assert c.stats.too_late == 1
 
 
+@pytest.mark.slow
 def test_an_hour_of_lossy_duplicated_reordered_traffic_keeps_groups_clean_and_memory_flat() -> None:
     tr = make_traffic(
         n_nodes=4, duration_s=3600.0, fine=False, loss=0.10, dup=0.02, reorder_ms=600.0, seed=7

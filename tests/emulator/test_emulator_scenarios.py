@@ -27,6 +27,7 @@ class _Rx:
         self.records.append((direction, mono_ns, data))
 
 
+@pytest.mark.slow
 def test_paper_room1_coarse_mixes_2_3_4_views_with_the_papers_t_u() -> None:
     """Must hold 3, on the figures docs/emulator.md quotes (seed 0, 600 simulated seconds).
 

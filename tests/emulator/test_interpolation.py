@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from fractions import Fraction
 
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -39,6 +40,7 @@ def _interp_one(
     return b.x, b.y
 
 
+@pytest.mark.slow
 @SEEDED
 @given(
     x0=st.integers(0, 319),
@@ -95,6 +97,7 @@ def test_rounding_examples_for_motion_left_and_right() -> None:
     assert _interp_one((7, 100), (7, 55), 0, 45, 1) == (7, 99)
 
 
+@pytest.mark.slow
 def test_mean_rounding_error_of_leftward_motion_mirrors_rightward() -> None:
     # Every (span, part) the node can meet, motion of 1..40 px either way: the mean error
     # against the exact value is the same size and opposite sign for the two directions, and
@@ -113,6 +116,7 @@ def test_mean_rounding_error_of_leftward_motion_mirrors_rightward() -> None:
     assert 0 < err[1] / count < Fraction(1, 50)
 
 
+@pytest.mark.slow
 @SEEDED
 @given(num=st.integers(-(2**30), 2**30), den=spans)
 def test_rdiv_is_round_half_away_from_zero(num: int, den: int) -> None:

@@ -147,6 +147,7 @@ def test_robust_keeps_every_view_when_none_is_an_outlier() -> None:
     assert np.all(res.views_used)
 
 
+@pytest.mark.slow
 def test_covariance_matches_the_spread_of_the_estimates() -> None:
     rng = np.random.default_rng(8)
     X = np.tile([[3.0, 2.5, 0.5]], (4000, 1))
@@ -193,6 +194,7 @@ def _pixy(cam: CameraModel, X: np.ndarray) -> np.ndarray:
     return np.round(cam.project(X))
 
 
+@pytest.mark.slow
 def test_robust_with_motion_compensation_beats_rls_on_a_moving_target() -> None:
     """Views sampled up to 100 ms apart (coarse sync) with their sampling instants known to
     2 ms (fine sync), integer PIXY pixels, neighbouring key frames 500 ms before or after."""

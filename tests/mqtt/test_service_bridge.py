@@ -32,6 +32,8 @@ from protocol import layout as L
 from protocol.messages import Block, DetectionReport, KeyFrame, SyncBeacon, decode, encode
 from protocol.xbee import FrameDecoder, ReceivePacket, TransmitRequest, encode_frame
 
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
+
 ADDRESSES = {1: 0x0013A20040000001, 2: 0x0013A20040000002}
 # Fields that change every second (clock estimates, ages, the beacons of each sync round).
 VOLATILE = {"age_s", "beacon_age_s", "offset_ms", "rate_ppm", "jitter_ms", "pairs", "synced"}

@@ -50,6 +50,7 @@ def test_ours_at_thirty_percent_still_correct() -> None:
 
 
 # Seeds 0 and 11 at 5 %: every node wrong before merging kept to nodes in the global map.
+@pytest.mark.slow
 @pytest.mark.parametrize(
     ("seed", "error"), [(0, 0.05), (11, 0.05), (0, 0.10), (3, 0.10), (1, 0.20)]
 )
@@ -74,6 +75,7 @@ def test_ours_places_a_node_with_two_radio_neighbours_by_vision() -> None:
     assert s.map_correct and s.share_placed == 1.0
 
 
+@pytest.mark.slow
 def test_ours_on_a_thousand_nodes() -> None:
     w = generate_grid(4, n=32, placement_error=0.10)
     nm = calibrate_nodes(w.measurements())

@@ -11,6 +11,8 @@ import pytest
 
 from gateway.emulator.grid_world import generate_grid
 
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
+
 
 def _run(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(

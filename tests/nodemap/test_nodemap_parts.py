@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
 from gateway.calibration.nodemap import parse_measurements
 from gateway.calibration.nodemap.association import associate_anchored, associate_thesis
@@ -89,6 +90,7 @@ def test_thesis_association_can_be_mirrored_by_the_grid_symmetry() -> None:
         assert hit.mean() > 0.9 and np.array_equal(got[hit], truth[hit])
 
 
+@pytest.mark.slow
 def test_growth_is_locally_consistent_before_any_adjustment() -> None:
     w, meas, graph = _world(5, n=24)
     unit = estimate_unit(meas, graph)
@@ -120,6 +122,7 @@ def test_place_by_vision_uses_blobs_the_map_does_not_explain() -> None:
     assert not np.isfinite(none[91]).any()
 
 
+@pytest.mark.slow
 def test_thesis_merge_takes_only_maps_of_nodes_already_in_the_global_map() -> None:
     # Thesis 3.3 step 1: the next map is a *neighbouring* node's, one the partial global map
     # already holds. Seed 0 at 5 %: the far node 52 shares only 3 (nearly collinear, on a grid

@@ -17,6 +17,8 @@ from live_gateway import free_port
 from gateway.emulator.engine import COORDINATOR64
 from gateway.emulator.process import EmulatorProcess
 
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
+
 
 def _coordinator_state(tmp_path: Path, emu_api_mode: int, emu_baud: int) -> tuple[Any, str]:
     emu = EmulatorProcess("paper-room1", 0, emu_api_mode, emu_baud, "fine")

@@ -13,9 +13,12 @@ from pathlib import Path
 
 import httpx
 import numpy as np
+import pytest
 from live_gateway import free_port
 
 from gateway.emulator.process import EmulatorProcess
+
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
 
 
 def _rigid_mse(est: np.ndarray, true: np.ndarray) -> float:

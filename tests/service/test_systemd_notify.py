@@ -14,7 +14,10 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 from live_gateway import free_port
+
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
 
 
 def test_ready_watchdog_and_stopping_reach_the_notify_socket(tmp_path: Path) -> None:
