@@ -34,7 +34,6 @@ from gateway.api.models import (
     CamerasDocument,
     CaptureView,
     CoordinatorView,
-    DecoderView,
     Health,
     MqttView,
     Node,
@@ -137,7 +136,6 @@ class GatewayService:
     def _health(self) -> Health:
         link = self.link
         serial = link.stats() if link is not None else None
-        d = self.decoder.stats
         fusion = self.pipeline.fusion
         connected = serial is not None and serial.connected
         return Health(
@@ -148,14 +146,7 @@ class GatewayService:
             mqtt=MqttView.model_validate(self.mqtt.stats()) if self.mqtt is not None else None,
             coordinator=CoordinatorView.model_validate(self.pipeline.coordinator.state()),
             serial=serial or SerialLinkStats(self.port, False, 0, None, 0, 0),
-            decoder=DecoderView(
-                frames=d.frames,
-                bytes=d.bytes,
-                checksum_errors=d.checksum_errors,
-                discarded_bytes=d.discarded_bytes,
-                oversize_frames=d.oversize_frames,
-                parse_errors=d.parse_errors,
-            ),
+            decoder=copy.copy(self.decoder.stats),
             pipeline=copy.copy(self.pipeline.stats),
             fusion=copy.copy(fusion.stats) if fusion is not None else None,
             method=self.settings.method if fusion is not None else None,

@@ -4,7 +4,7 @@ Each model declares all its fields (none allows extra keys), so `/docs` and `/op
 document every field a client can receive, and a response that carried an undeclared key
 would be a bug the service tests catch (tests/service/test_api_models.py compares the live
 service's answers with these declarations). Counters the core keeps in its own dataclasses
-(pipeline, fusion, decoder, serial link, process) are embedded as those dataclasses, so a
+(pipeline, fusion, frame decoder, serial link, process) are embedded as those dataclasses, so a
 counter added there is documented here without a second list.
 
 The service builds the records on its event loop (`GatewayService.health()`, `nodes()`): a
@@ -30,12 +30,12 @@ from gateway.core.registry import NodeRecord, RegistryStats
 from gateway.core.timesync import ClockState, TimesyncStats
 from gateway.io.process import ProcessStats
 from gateway.io.serial import SerialLinkStats
+from protocol.xbee import DecoderStats
 
 __all__ = [
     "CameraEntry",
     "CamerasDocument",
     "CoordinatorView",
-    "DecoderView",
     "Health",
     "MqttView",
     "Node",
@@ -199,17 +199,6 @@ class Node(Record):
         )
 
 
-class DecoderView(Record):
-    """The serial frame decoder's counters."""
-
-    frames: int = Field(description="API frames decoded")
-    bytes: int = Field(description="bytes read from the port")
-    checksum_errors: int
-    discarded_bytes: int = Field(description="garbage between frames")
-    oversize_frames: int
-    parse_errors: int = Field(description="checksum fine, data did not fit the frame type")
-
-
 class CoordinatorView(Record):
     """The coordinator's settings, as its AT answers gave them, and what is wrong."""
 
@@ -313,7 +302,7 @@ class Health(Record):
     mqtt: MqttView | None = Field(description="null when the bridge is off")
     coordinator: CoordinatorView
     serial: SerialLinkStats
-    decoder: DecoderView
+    decoder: DecoderStats
     pipeline: PipelineStats
     fusion: FusionStats | None = Field(description="null without cameras (no fusion)")
     method: str | None = Field(description="fusion method; null without cameras")

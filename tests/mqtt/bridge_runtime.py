@@ -16,7 +16,6 @@ from typing import Any
 
 from gateway.api.models import (
     CoordinatorView,
-    DecoderView,
     Health,
     Node,
     Pose,
@@ -27,6 +26,7 @@ from gateway.core.pipeline import PipelineStats
 from gateway.io.process import ProcessStats
 from gateway.io.serial import SerialLinkStats
 from gateway.mqtt import MqttBridge
+from protocol.xbee import DecoderStats
 
 
 def pose_record(robot: int, index: int) -> dict[str, Any]:
@@ -86,7 +86,7 @@ def health_record() -> dict[str, Any]:
         mqtt=None,
         coordinator=coordinator,
         serial=SerialLinkStats("loop://", True, 0, None, 0, 0),
-        decoder=DecoderView.model_validate(dict.fromkeys(DecoderView.model_fields, 0)),
+        decoder=DecoderStats(),
         pipeline=PipelineStats(),
         fusion=None,
         method=None,
