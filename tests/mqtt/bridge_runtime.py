@@ -12,7 +12,7 @@ import asyncio
 import concurrent.futures
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
 from gateway.api.models import (
     CoordinatorView,
@@ -47,27 +47,19 @@ def pose_record(robot: int, index: int) -> dict[str, Any]:
 
 
 def node_record(node: int, reports: int) -> dict[str, Any]:
+    """The Node model's documented example, renumbered (the model checks the result)."""
+    extra = cast(dict[str, Any], Node.model_config["json_schema_extra"])
+    example = cast(dict[str, Any], extra["example"])
     rec: dict[str, Any] = {
+        **example,
         "node": node,
         "address64": f"0013A200400000{node:02X}",
         "address16": f"{0x1000 + node:04X}",
-        "first_seen": 1.0,
         "last_seen": 1.0 + reports,
-        "age_s": 0.2,
         "messages": reports,
         "reports": reports,
-        "duplicates": 0,
-        "reboots": 0,
         "beacons_sent": reports,
         "beacons_delivered": reports,
-        "beacons_failed": 0,
-        "synced": True,
-        "offset_ms": 2.1,
-        "rate_ppm": -1840.0,
-        "jitter_ms": 0.4,
-        "pairs": 8,
-        "beacon_age_s": 1.2,
-        "status": None,
     }
     Node.model_validate(rec)
     return rec
