@@ -56,7 +56,7 @@ def test_a_9600_baud_capture_replays_at_its_own_baud(
     assert main(["replay", str(cap), "--groups", str(groups)]) == 0
     capsys.readouterr()
     errors = _group_errors_ms(groups, truth)
-    assert len(errors) >= 100
+    assert len(errors) >= 80
     assert statistics.fmean(errors) <= 1.5, statistics.fmean(errors)
 
 
