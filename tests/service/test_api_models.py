@@ -68,7 +68,7 @@ _SCALARS = {
 }
 
 
-def _matches(value: Any, schema: Schema, root: Schema, where: str) -> None:
+def matches_schema(value: Any, schema: Schema, root: Schema, where: str) -> None:
     """Fails unless `value` is exactly what `schema` declares (every key, no other)."""
     schema = _resolve(schema, root)
     if "anyOf" in schema:
@@ -81,7 +81,7 @@ def _matches(value: Any, schema: Schema, root: Schema, where: str) -> None:
             if b.get("type") == "null":
                 continue
             try:
-                _matches(value, b, root, where)
+                matches_schema(value, b, root, where)
                 return
             except AssertionError as exc:
                 errors.append(str(exc))
@@ -95,11 +95,11 @@ def _matches(value: Any, schema: Schema, root: Schema, where: str) -> None:
             f"missing {sorted(declared - set(value))}"
         )
         for key, item in value.items():
-            _matches(item, schema["properties"][key], root, f"{where}.{key}")
+            matches_schema(item, schema["properties"][key], root, f"{where}.{key}")
     elif kind == "array":
         assert isinstance(value, list), f"{where}: expected a list, got {value!r}"
         for i, item in enumerate(value):
-            _matches(item, schema.get("items", {}), root, f"{where}[{i}]")
+            matches_schema(item, schema.get("items", {}), root, f"{where}[{i}]")
     elif kind in _SCALARS:
         ok = isinstance(value, _SCALARS[kind]) and (kind == "boolean") == isinstance(value, bool)
         assert ok, f"{where}: expected {kind}, got {value!r}"
@@ -111,7 +111,7 @@ def _matches(value: Any, schema: Schema, root: Schema, where: str) -> None:
         raise AssertionError(f"{where}: schema without a type: {schema}")
 
 
-def _response_schema(root: Schema, path: str, method: str = "get") -> Schema:
+def response_schema(root: Schema, path: str, method: str = "get") -> Schema:
     content = root["paths"][path][method]["responses"]["200"]["content"]
     schema: Schema = content["application/json"]["schema"]
     return schema
@@ -128,7 +128,7 @@ def test_every_response_schema_declares_its_fields(tmp_path: Path) -> None:
     routes = [(p, m) for p, ops in spec["paths"].items() for m in ops]
     assert len(routes) >= 9
     for path, method in routes:
-        _declared_objects(_response_schema(spec, path, method), spec, f"{method} {path}", set())
+        _declared_objects(response_schema(spec, path, method), spec, f"{method} {path}", set())
 
 
 def test_every_event_type_of_the_core_has_a_handler(tmp_path: Path) -> None:
@@ -187,7 +187,7 @@ def test_the_live_services_answers_are_exactly_the_declared_fields(live: Any) ->
         "/api/v1/cameras": _get(api + "/cameras"),
     }
     for path, answer in answers.items():
-        _matches(answer, _response_schema(spec, path), spec, path)
+        matches_schema(answer, response_schema(spec, path), spec, path)
     health = answers["/api/v1/health"]
     assert health["fusion"]["poses"] >= 1 and health["method"] == "robust"
     assert len(answers["/api/v1/cameras"]["cameras"]) == 4
@@ -226,7 +226,7 @@ def test_a_node_status_is_declared_field_by_field(tmp_path: Path) -> None:
         while not (nodes := _get(running.base + "/api/v1/nodes")) and time.monotonic() < end:
             time.sleep(0.1)
         spec = _get(running.base + "/openapi.json")
-    _matches(nodes, _response_schema(spec, "/api/v1/nodes"), spec, "nodes")
+    matches_schema(nodes, response_schema(spec, "/api/v1/nodes"), spec, "nodes")
     assert nodes[0]["status"] == {
         "firmware": "1.4",
         "uptime_ms": 123_000,

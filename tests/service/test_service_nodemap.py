@@ -15,6 +15,7 @@ import httpx
 import numpy as np
 import pytest
 from live_gateway import free_port
+from test_api_models import matches_schema, response_schema
 
 from gateway.emulator.process import EmulatorProcess
 
@@ -50,6 +51,9 @@ def test_live_node_map_from_the_nodes_reports_matches_the_grid(tmp_path: Path) -
         # the last map computed is the one served and kept
         served = httpx.get(base + "/nodemap", timeout=5).json()
         assert served["method"] == "thesis" and served == maps["thesis"]
+        spec = httpx.get(f"http://127.0.0.1:{port}/openapi.json", timeout=5).json()
+        for method in ("get", "post"):  # every field the node map has is declared
+            matches_schema(served, response_schema(spec, "/api/v1/nodemap", method), spec, method)
     finally:
         gw.send_signal(signal.SIGTERM)
         _, err = gw.communicate(timeout=20)
