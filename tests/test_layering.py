@@ -223,8 +223,9 @@ def test_L10_no_import_cycle() -> None:
 
 
 def _private_uses(module: str) -> list[str]:
-    """`_name`s used on another object than self/cls, or imported, that the module does not
-    define itself."""
+    """`_name`s used on another object than self/cls that the module does not define itself,
+    and `_name`s imported from a module outside its own package (the modules of one package,
+    such as protocol/xbee/, may share their internals by import)."""
     path = MODULES[module]
     source = path.read_text(encoding="utf-8")
     tree = ast.parse(source, str(path))
@@ -244,7 +245,14 @@ def _private_uses(module: str) -> list[str]:
         return any(re.search(d, source) for d in definitions)
 
     for node in ast.walk(tree):
-        if isinstance(node, ast.ImportFrom) and (node.module or "").partition(".")[0] in PACKAGES:
+        source_module = node.module or "" if isinstance(node, ast.ImportFrom) else ""
+        own_package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+        if (
+            isinstance(node, ast.ImportFrom)
+            and _ours(source_module)
+            and source_module.rpartition(".")[0] != own_package
+            and source_module != own_package
+        ):
             bad += [
                 f"{path.relative_to(ROOT)}:{node.lineno} imports {a.name} from {node.module}"
                 for a in node.names
