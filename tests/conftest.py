@@ -1,5 +1,6 @@
 """Puts tests/ on sys.path (pytest's prepend import mode), so every test folder can import
-the shared helpers here, such as live_gateway; and sets how hypothesis runs.
+the shared helpers here, such as live_gateway; sets how hypothesis runs; and marks the
+firmware tests `slow`.
 
 Hypothesis profiles:
 
@@ -19,9 +20,20 @@ Hypothesis profiles:
 ``--hypothesis-seed`` only matters under ``random`` and ``explore``; ``ci`` ignores it by design.
 """
 
+from __future__ import annotations
+
+import pytest
 from hypothesis import settings
 
 settings.register_profile("ci", derandomize=True, database=None, print_blob=True)
 settings.register_profile("random", derandomize=False, database=None, print_blob=True)
 settings.register_profile("explore", derandomize=False, max_examples=1000, print_blob=True)
 settings.load_profile("ci")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Firmware tests (the AVR build and simavr runs) are also `slow`: the fast loop,
+    `pytest -m "not slow"`, leaves them out (docs/architecture.md, "Tests")."""
+    for item in items:
+        if item.get_closest_marker("firmware") is not None:
+            item.add_marker(pytest.mark.slow)

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-pytestmark = [pytest.mark.firmware, pytest.mark.slow]
+pytestmark = pytest.mark.firmware
 
 FLASH_BYTES = 32_256  # 32 KB less the 0.5 KB boot loader
 RAM_BYTES = 2_048

@@ -32,7 +32,7 @@ from protocol.messages import (
 if TYPE_CHECKING:
     from conftest import HostDriver
 
-pytestmark = [pytest.mark.firmware, pytest.mark.slow]
+pytestmark = pytest.mark.firmware
 FAST = settings(
     max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
 )

@@ -39,7 +39,7 @@ from protocol import messages as M
 from protocol import xbee as X
 from protocol.messages import Block
 
-pytestmark = [pytest.mark.firmware, pytest.mark.slow]
+pytestmark = pytest.mark.firmware
 
 SEED = 0
 SIM_S = 12

@@ -22,7 +22,7 @@ from protocol import layout as L
 from protocol import xbee
 from protocol.messages import Block, DetectionReport, NodeStatus, SyncBeacon, decode
 
-pytestmark = [pytest.mark.firmware, pytest.mark.slow]
+pytestmark = pytest.mark.firmware
 
 NODE_ID = 3
 RATE_PPM = 1500.0

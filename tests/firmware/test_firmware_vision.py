@@ -40,7 +40,7 @@ from protocol.messages import (
 if TYPE_CHECKING:
     from conftest import HostDriver
 
-pytestmark = [pytest.mark.firmware, pytest.mark.slow]
+pytestmark = pytest.mark.firmware
 
 
 def expected_entry(block: Block, focal_dpx: int, pixy_type: int = L.PIXY_CMUCAM5) -> VisionEntry:
