@@ -18,12 +18,14 @@ from dataclasses import dataclass
 from typing import Any, cast, get_args
 
 from gateway.config import Settings
-from gateway.core.pipeline import PipelineConfig
+from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.core.timesync import SyncMode, TimesyncConfig
 from gateway.geometry.camera import CameraModel
 from gateway.geometry.triangulation import Method
+from gateway.io.capture import Capture
+from gateway.io.replay import CaptureFeeder
 
-__all__ = ["CaptureRun", "for_capture", "from_settings", "pipeline_config"]
+__all__ = ["CaptureRun", "for_capture", "from_settings", "pipeline_config", "replay_feeder"]
 
 _DEFAULTS = Settings.model_construct()  # the defaults of every setting, no file or env read
 SYNC_MODES: tuple[str, ...] = get_args(SyncMode)
@@ -115,6 +117,20 @@ def for_capture(
         generate_beacons=False,
     )
     return CaptureRun(config, api, recorded_sync)
+
+
+def replay_feeder(
+    capture: Capture,
+    api_mode: int | None,
+    sync: SyncMode | None,
+    cameras: Mapping[int, CameraModel] | None,
+    method: Method | None,
+) -> CaptureFeeder:
+    """The pipeline (no beacons) and feeder `replay` and `report` run a capture through,
+    configured by `for_capture` from its metadata; the arguments given (not None) win."""
+    setup = for_capture(capture.meta, sync=sync, api_mode=api_mode, cameras=cameras, method=method)
+    ticks = any(r.direction == "tick" for r in capture.records)
+    return CaptureFeeder(Pipeline(setup.config), setup.api_mode, recorded_ticks=ticks)
 
 
 def _int(value: object, default: int) -> int:

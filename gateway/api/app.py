@@ -14,12 +14,13 @@ import hmac
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, Request, WebSocket
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, WebSocket
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.websockets import WebSocketDisconnect
 
 from gateway import __version__
+from gateway.api.deps import RuntimeDep, require_token
 from gateway.api.docs import install_docs
 from gateway.api.exports import install_exports
 from gateway.api.models import CamerasDocument, Health, Node, NodeMap, NodeMapRequest, Pose
@@ -27,24 +28,6 @@ from gateway.api.runtime import Runtime
 
 STATIC = Path(__file__).resolve().parent / "static"
 
-
-# --- dependencies ------------------------------------------------------------------------
-def get_runtime(request: Request) -> Runtime:
-    runtime: Runtime = request.app.state.runtime
-    return runtime
-
-
-def require_token(request: Request) -> None:
-    token: str | None = request.app.state.token
-    if token is None:
-        return
-    header = request.headers.get("authorization", "")
-    scheme, _, value = header.partition(" ")
-    if scheme.lower() != "bearer" or not hmac.compare_digest(value.encode(), token.encode()):
-        raise HTTPException(401, "missing or wrong bearer token", {"WWW-Authenticate": "Bearer"})
-
-
-RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
 
 # --- routers -------------------------------------------------------------------------------
 robots = APIRouter(prefix="/robots", tags=["robots"])

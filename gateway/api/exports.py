@@ -19,6 +19,8 @@ from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from starlette.middleware.base import BaseHTTPMiddleware, RequestResponseEndpoint
 from starlette.responses import Response
 
+from gateway.api.deps import require_token
+from gateway.api.models import Group
 from gateway.report.exports import to_csv
 
 _CSV_PATHS = (
@@ -54,8 +56,6 @@ class CsvExport(BaseHTTPMiddleware):
 
 
 def _groups_router() -> APIRouter:
-    from gateway.api.app import require_token
-
     router = APIRouter(prefix="/api/v1", dependencies=[Depends(require_token)], tags=["groups"])
 
     @router.get("/groups", summary="Closed view groups (JSON, or CSV with ?format=csv)")
@@ -64,9 +64,9 @@ def _groups_router() -> APIRouter:
         robot: Annotated[int | None, Query(description="only this signature")] = None,
         since: Annotated[float | None, Query(description="from this gateway time (s)")] = None,
         limit: Annotated[int, Query(ge=1, le=100_000)] = 1000,
-    ) -> list[dict[str, Any]]:
+    ) -> list[Group]:
         groups: list[dict[str, Any]] = request.app.state.runtime.store.groups(robot, since, limit)
-        return groups
+        return [Group.model_validate(g) for g in groups]
 
     return router
 

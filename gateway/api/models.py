@@ -36,6 +36,8 @@ __all__ = [
     "CameraEntry",
     "CamerasDocument",
     "CoordinatorView",
+    "Group",
+    "GroupView",
     "Health",
     "MqttView",
     "Node",
@@ -96,6 +98,30 @@ class Pose(Record):
     revision: int | None = Field(
         None, description="0; higher when late views revised the pose of this index"
     )
+
+
+class GroupView(Record):
+    """One node's view in a group."""
+
+    node: int = Field(description="node id")
+    t_claimed: float = Field(description="the key frame's time as the node stamped it (s)")
+    t_est: float = Field(description="the gateway's estimate of the true sampling instant (s)")
+    sigma: float = Field(description="standard uncertainty of t_est (s)")
+
+
+class Group(Record):
+    """A closed view group: the views of one robot at one key-frame instant (the same object
+    `replay --groups` writes and the WebSocket sends)."""
+
+    type: Literal["group"] = "group"
+    robot: int = Field(description="robot id: the PIXY signature of its helmet")
+    index: int = Field(description="key-frame index")
+    t: float = Field(description="mean of the views' t_est (s)")
+    t_u_ms: float = Field(description="the paper's t^u: spread of the claimed times (ms)")
+    late: bool = Field(description="reopened by a late key frame and emitted again")
+    revision: int = Field(description="0, counting up with each late reopening")
+    spread_est_ms: float = Field(description="spread of the estimated sampling instants (ms)")
+    views: list[GroupView]
 
 
 class NodeStatusView(Record):

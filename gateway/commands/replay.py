@@ -15,20 +15,16 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
 
 from gateway.calibration.camera_files import CameraFileError, load_cameras
 from gateway.commands import CommandError
 from gateway.core.events import Event, GroupClosed, PoseEstimated
-from gateway.core.pipeline import Pipeline, group_record
-from gateway.core.timesync import SyncMode
-from gateway.geometry.camera import CameraModel
-from gateway.geometry.triangulation import METHODS, Method
-from gateway.io.capture import Capture, CaptureError, read_capture
-from gateway.io.replay import CaptureFeeder
-from gateway.pipeline_config import SYNC_MODES, for_capture
+from gateway.core.pipeline import group_record
+from gateway.geometry.triangulation import METHODS
+from gateway.io.capture import CaptureError, read_capture
+from gateway.pipeline_config import SYNC_MODES, replay_feeder
 from gateway.report.analysis import check_truth_file, truth_summary
 from gateway.report.exports import record_writer
 
@@ -61,21 +57,6 @@ def register(sub: Any) -> None:
     p.add_argument("--truth", type=Path, help="emulator truth file: print the 3D error summary")
     p.add_argument("--format", choices=("jsonl", "csv"), default="jsonl", help="--out/--groups")
     p.set_defaults(func=run)
-
-
-def replay_feeder(
-    capture: Capture,
-    api_mode: int | None,
-    sync: SyncMode | None,
-    cameras: Mapping[int, CameraModel] | None,
-    method: Method | None,
-) -> CaptureFeeder:
-    """The pipeline (no beacons) and feeder `replay` runs a capture through (`report` too),
-    configured from the capture's metadata (gateway/pipeline_config.py); the arguments given
-    (not None) win over it."""
-    setup = for_capture(capture.meta, sync=sync, api_mode=api_mode, cameras=cameras, method=method)
-    ticks = any(r.direction == "tick" for r in capture.records)
-    return CaptureFeeder(Pipeline(setup.config), setup.api_mode, recorded_ticks=ticks)
 
 
 class _Progress:

@@ -1,7 +1,7 @@
 """The numbers of a report: a capture replayed per method and sync mode, against the truth.
 
 `replay_run` replays a capture through `replay`'s own pipeline and feeder
-(`gateway.commands.replay.replay_feeder`) and keeps what the figures need: the final pose of
+(`gateway.pipeline_config.replay_feeder`) and keeps what the figures need: the final pose of
 every (robot, key-frame index) (the last revision counts, as a consumer of the stream would
 keep it), every closed group, and each node's link counters. `summarize` turns runs into the
 summary table (`summary.json`); every number in it is computed here from those poses, groups
@@ -82,7 +82,7 @@ def replay_run(
     api_mode: int | None = None,
 ) -> Run:
     """Replay `capture` as `wmsn-gateway replay --cameras ... --method M --sync S` does."""
-    from gateway.commands.replay import replay_feeder
+    from gateway.pipeline_config import replay_feeder
 
     mode = api_mode or int(capture.meta.get("api_mode", 2))
     feeder = replay_feeder(capture, mode, sync, cameras, method)  # type: ignore[arg-type]

@@ -22,7 +22,7 @@ import pytest
 from browser_harness import external_requests, page_errors, requests_made
 from live_gateway import live_service, wait_for
 
-from gateway.commands.demo import EmulatorProcess
+from gateway.emulator.process import EmulatorProcess
 
 
 @pytest.fixture

@@ -111,6 +111,7 @@ def test_summary_numbers_equal_those_of_replay_and_truth(
         poses_path, groups_path = tmp_path / f"{row['method']}.jsonl", tmp_path / "groups.jsonl"
         args = ["replay", str(room1.capture), "--cameras", str(room1.cameras)]
         args += ["--method", row["method"], "--out", str(poses_path), "--groups", str(groups_path)]
+        args += ["--sync", row["sync"]]  # the run's sync (replay's own default is the capture's)
         assert main(args) == 0
         poses = last_revisions(jsonl(poses_path))
         groups = jsonl(groups_path)

@@ -1,0 +1,36 @@
+"""The API's request dependencies: the running gateway (`RuntimeDep`) and the bearer token.
+
+Every router under /api/v1 (gateway/api/app.py, gateway/api/exports.py) takes them from
+here. When the app was created with a token, `require_token` answers 401 to a request
+without `Authorization: Bearer <token>`, comparing in constant time; without a token it lets
+everything through.
+"""
+
+from __future__ import annotations
+
+import hmac
+from typing import Annotated
+
+from fastapi import Depends, HTTPException, Request
+
+from gateway.api.runtime import Runtime
+
+__all__ = ["RuntimeDep", "get_runtime", "require_token"]
+
+
+def get_runtime(request: Request) -> Runtime:
+    runtime: Runtime = request.app.state.runtime
+    return runtime
+
+
+def require_token(request: Request) -> None:
+    token: str | None = request.app.state.token
+    if token is None:
+        return
+    header = request.headers.get("authorization", "")
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() != "bearer" or not hmac.compare_digest(value.encode(), token.encode()):
+        raise HTTPException(401, "missing or wrong bearer token", {"WWW-Authenticate": "Bearer"})
+
+
+RuntimeDep = Annotated[Runtime, Depends(get_runtime)]
