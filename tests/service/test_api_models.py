@@ -185,6 +185,7 @@ def test_the_live_services_answers_are_exactly_the_declared_fields(live: Any) ->
         "/api/v1/robots/{robot}": _get(f"{api}/robots/{robot}"),
         "/api/v1/robots/{robot}/poses": _get(f"{api}/robots/{robot}/poses?limit=5"),
         "/api/v1/cameras": _get(api + "/cameras"),
+        "/api/v1/groups": _get(api + "/groups?limit=5"),
     }
     for path, answer in answers.items():
         matches_schema(answer, response_schema(spec, path), spec, path)
