@@ -108,7 +108,7 @@ def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any
     try:
         from gateway.io.capture import CaptureFeeder  # type: ignore[attr-defined]
     except ImportError:
-        from gateway.commands.replay import CaptureFeeder
+        from gateway.io.replay import CaptureFeeder
 
     records = read_capture(capture).records
     cams = load_cameras(cameras) if cameras is not None else None

@@ -16,12 +16,12 @@ import gateway.core.fusion as fusion_module
 import gateway.geometry.triangulation as triangulation
 from gateway.calibration.camera_files import load_cameras
 from gateway.cli import main
-from gateway.commands.replay import CaptureFeeder
 from gateway.core.events import PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.geometry.camera import CameraArray
 from gateway.geometry.triangulation import METHODS, triangulate_points
 from gateway.io.capture import read_capture
+from gateway.io.replay import CaptureFeeder
 
 TOL_M = 1e-5  # 0.01 mm
 
