@@ -156,6 +156,7 @@ def _get(url: str) -> Any:
     return r.json()
 
 
+@pytest.mark.slow  # the emulator on a pty, its cameras calibrated
 def test_the_live_services_answers_are_exactly_the_declared_fields(live: Any) -> None:
     _, base = live
     api = base + "/api/v1"
@@ -194,6 +195,7 @@ def test_the_live_services_answers_are_exactly_the_declared_fields(live: Any) ->
     assert len(answers["/api/v1/cameras"]["cameras"]) == 4
 
 
+@pytest.mark.slow  # the emulator on a pty, its cameras calibrated
 def test_reads_of_the_pipeline_state_run_on_the_services_loop(
     live: Any, monkeypatch: pytest.MonkeyPatch
 ) -> None:
