@@ -98,6 +98,10 @@ class Pose(Record):
     revision: int | None = Field(
         None, description="0; higher when late views revised the pose of this index"
     )
+    run: int | None = Field(
+        None, description="the gateway run (one start) that produced it; null outside the store"
+    )
+    t_wall: float | None = Field(None, description="t as UTC seconds since 1970 (the store's)")
 
 
 class GroupView(Record):
@@ -122,6 +126,10 @@ class Group(Record):
     revision: int = Field(description="0, counting up with each late reopening")
     spread_est_ms: float = Field(description="spread of the estimated sampling instants (ms)")
     views: list[GroupView]
+    run: int | None = Field(
+        None, description="the gateway run (one start) that produced it; null outside the store"
+    )
+    t_wall: float | None = Field(None, description="t as UTC seconds since 1970 (the store's)")
 
 
 class NodeStatusView(Record):

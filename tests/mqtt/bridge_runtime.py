@@ -19,10 +19,15 @@ from gateway.api.models import (
     Health,
     Node,
     Pose,
+    RegistryCounters,
     ServiceCounters,
+    StageCounters,
+    StoreView,
 )
 from gateway.config import MqttSettings
+from gateway.core.clustering import ClusterStats
 from gateway.core.pipeline import PipelineStats
+from gateway.core.timesync import TimesyncStats
 from gateway.io.process import ProcessStats
 from gateway.io.serial import SerialLinkStats
 from gateway.mqtt import MqttBridge
@@ -83,6 +88,18 @@ def health_record() -> dict[str, Any]:
         fusion=None,
         method=None,
         service=ServiceCounters.model_validate(dict.fromkeys(ServiceCounters.model_fields, 0)),
+        counters=StageCounters(
+            pipeline=PipelineStats(),
+            registry=RegistryCounters(),
+            timesync=TimesyncStats(),
+            clustering=ClusterStats(),
+        ),
+        store=StoreView.model_validate(
+            dict.fromkeys(StoreView.model_fields, 0)
+            | {"path": "gw.sqlite3", "run_started_utc": "2026-01-01T00:00:00+00:00"}
+            | {"writing": True, "failing_for_s": None, "last_error": None, "max_size_mb": None}
+        ),
+        capture=None,
         sync_mode="fine",
     ).model_dump(mode="json")
 
