@@ -26,7 +26,6 @@ from gateway.calibration.wand import WandSample, calibrate_wand
 from gateway.commands import CommandError
 from gateway.core.events import GroupClosed, ViewGroup
 from gateway.core.fusion import DEFAULT_IMAGE_SIZE, block_pixel
-from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.geometry.camera import CameraModel
 from gateway.io.capture import CaptureError, read_capture
 
@@ -81,7 +80,7 @@ def read_points(path: Path) -> np.ndarray:
 
 def wand_groups(capture_path: Path, sync: str | None) -> tuple[list[ViewGroup], str]:
     """The capture's closed view groups (last revision of each), through the pipeline."""
-    from gateway.commands.replay import CaptureFeeder
+    from gateway.pipeline_config import replay_feeder
 
     try:
         capture = read_capture(capture_path)
@@ -89,8 +88,7 @@ def wand_groups(capture_path: Path, sync: str | None) -> tuple[list[ViewGroup], 
         raise CommandError(f"cannot read {capture_path}: {exc}") from None
     meta_sync = sync or capture.meta.get("sync")
     mode: Literal["coarse", "fine"] = "coarse" if meta_sync == "coarse" else "fine"
-    pipeline = Pipeline(PipelineConfig.for_mode(mode, generate_beacons=False))
-    feeder = CaptureFeeder(pipeline, int(capture.meta.get("api_mode", 2)))
+    feeder = replay_feeder(capture, None, mode, None, None)
     final: dict[tuple[int, int], ViewGroup] = {}
     for ev in feeder.replay(capture.records):
         if isinstance(ev, GroupClosed):

@@ -12,11 +12,26 @@ import asyncio
 import concurrent.futures
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, cast
 
-from gateway.api.app import Health, Node, Pose
+from gateway.api.models import (
+    CoordinatorView,
+    Health,
+    Node,
+    Pose,
+    RegistryCounters,
+    ServiceCounters,
+    StageCounters,
+    StoreView,
+)
 from gateway.config import MqttSettings
+from gateway.core.clustering import ClusterStats
+from gateway.core.pipeline import PipelineStats
+from gateway.core.timesync import TimesyncStats
+from gateway.io.process import ProcessStats
+from gateway.io.serial import SerialLinkStats
 from gateway.mqtt import MqttBridge
+from protocol.xbee import DecoderStats
 
 
 def pose_record(robot: int, index: int) -> dict[str, Any]:
@@ -37,28 +52,62 @@ def pose_record(robot: int, index: int) -> dict[str, Any]:
 
 
 def node_record(node: int, reports: int) -> dict[str, Any]:
+    """The Node model's documented example, renumbered (the model checks the result)."""
+    extra = cast(dict[str, Any], Node.model_config["json_schema_extra"])
+    example = cast(dict[str, Any], extra["example"])
     rec: dict[str, Any] = {
+        **example,
         "node": node,
         "address64": f"0013A200400000{node:02X}",
         "address16": f"{0x1000 + node:04X}",
-        "first_seen": 1.0,
         "last_seen": 1.0 + reports,
-        "age_s": 0.2,
         "messages": reports,
         "reports": reports,
-        "synced": True,
-        "offset_ms": 2.1,
-        "rate_ppm": -1840.0,
+        "beacons_sent": reports,
+        "beacons_delivered": reports,
     }
     Node.model_validate(rec)
     return rec
 
 
+def health_record() -> dict[str, Any]:
+    """A health record of the REST shape: a service up for 1.5 s that has seen nothing."""
+    coordinator = CoordinatorView.model_validate(
+        dict.fromkeys(CoordinatorView.model_fields) | {"answered": False, "warnings": []}
+    )
+    return Health(
+        status="ok",
+        version="test",
+        uptime_s=1.5,
+        process=ProcessStats(50.0, 1.0, 3),
+        mqtt=None,
+        coordinator=coordinator,
+        serial=SerialLinkStats("loop://", True, 0, None, 0, 0),
+        decoder=DecoderStats(),
+        pipeline=PipelineStats(),
+        fusion=None,
+        method=None,
+        service=ServiceCounters.model_validate(dict.fromkeys(ServiceCounters.model_fields, 0)),
+        counters=StageCounters(
+            pipeline=PipelineStats(),
+            registry=RegistryCounters(),
+            timesync=TimesyncStats(),
+            clustering=ClusterStats(),
+        ),
+        store=StoreView.model_validate(
+            dict.fromkeys(StoreView.model_fields, 0)
+            | {"path": "gw.sqlite3", "run_started_utc": "2026-01-01T00:00:00+00:00"}
+            | {"writing": True, "failing_for_s": None, "last_error": None, "max_size_mb": None}
+        ),
+        capture=None,
+        sync_mode="fine",
+    ).model_dump(mode="json")
+
+
 class RecordRuntime:
     def __init__(self) -> None:
         self.node_records: dict[int, dict[str, Any]] = {}
-        self.health_record: dict[str, Any] = {"status": "ok", "version": "test", "uptime_s": 1.5}
-        Health.model_validate(self.health_record)
+        self.health_record: dict[str, Any] = health_record()
         self.nodemap_record: dict[str, Any] | None = None
         self.queues: set[asyncio.Queue[dict[str, Any]]] = set()
 

@@ -32,6 +32,8 @@ from protocol import layout as L
 from protocol.messages import Block, DetectionReport, KeyFrame, SyncBeacon, decode, encode
 from protocol.xbee import FrameDecoder, ReceivePacket, TransmitRequest, encode_frame
 
+pytestmark = pytest.mark.slow  # an end-to-end run of real processes
+
 ADDRESSES = {1: 0x0013A20040000001, 2: 0x0013A20040000002}
 # Fields that change every second (clock estimates, ages, the beacons of each sync round).
 VOLATILE = {"age_s", "beacon_age_s", "offset_ms", "rate_ppm", "jitter_ms", "pairs", "synced"}
@@ -201,7 +203,8 @@ def test_poses_of_the_emulated_room_reach_the_broker_as_the_websocket_sends_them
     broker: Broker, tmp_path: Path, subscribe: Callable[..., Subscriber]
 ) -> None:
     """The whole chain: the emulator behind a pty, cameras calibrated from its boards, fusion."""
-    from gateway.commands.demo import EmulatorProcess, calibrate
+    from gateway.commands.demo import calibrate
+    from gateway.emulator.process import EmulatorProcess
 
     obs, cameras = tmp_path / "OBS.json", tmp_path / "CAMERAS.json"
     emu = EmulatorProcess("paper-room1", 0, 2, 115200, "fine", calibration_obs=obs)
