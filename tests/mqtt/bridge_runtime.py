@@ -73,7 +73,8 @@ def node_record(node: int, reports: int) -> dict[str, Any]:
 def health_record() -> dict[str, Any]:
     """A health record of the REST shape: a service up for 1.5 s that has seen nothing."""
     coordinator = CoordinatorView.model_validate(
-        dict.fromkeys(CoordinatorView.model_fields) | {"answered": False, "warnings": []}
+        dict.fromkeys(CoordinatorView.model_fields)
+        | {"status": "asked", "answered": False, "warnings": []}
     )
     return Health(
         status="ok",
