@@ -27,11 +27,11 @@ def _session(d: Path, seed: int) -> tuple[Path, Path, Path]:
 
 def _replay_error_mm(capture: Path, truth: Path, cameras: dict[int, object]) -> float:
     """Mean distance (mm) of a replay's poses (robust fusion, coarse sync) from the truth."""
-    from gateway.io.replay import CaptureFeeder
     from gateway.core.events import PoseEstimated
     from gateway.core.pipeline import Pipeline, PipelineConfig
     from gateway.emulator.truth import read_truth
     from gateway.io.capture import read_capture
+    from gateway.io.replay import CaptureFeeder
 
     cfg = PipelineConfig.for_mode("coarse", generate_beacons=False, cameras=cameras)  # type: ignore[arg-type]
     rec = read_capture(capture)
