@@ -63,6 +63,7 @@ from gateway.core.pipeline import Pipeline, group_record
 from gateway.io.capture import CaptureWriter
 from gateway.io.doctor import RunMonitor
 from gateway.io.process import process_stats
+from gateway.io.replay import LIVE_TICK_S
 from gateway.io.serial import SerialLink, SerialLinkStats
 from gateway.io.store import Store
 from gateway.io.systemd import sd_notify
@@ -73,7 +74,7 @@ from protocol.xbee import FrameDecoder, encode_frame
 
 log = logging.getLogger("wmsn.service")
 
-TICK_S = 0.1
+TICK_S = LIVE_TICK_S  # replay imitates this timer (gateway/io/replay.py)
 FLUSH_S = 0.5
 T = TypeVar("T")
 E = TypeVar("E")
