@@ -407,6 +407,7 @@ class CameraArray:
         "centers",
         "co",
         "co_points",
+        "coefficients",
         "fc",
         "kc",
         "ray_map",
@@ -418,12 +419,13 @@ class CameraArray:
         self.A = np.ascontiguousarray(self.Mn[:, :, :3])  # (V, 3, 3) Kn R
         self.b = np.ascontiguousarray(self.Mn[:, :, 3])  # (V, 3) Kn t
         self.M = np.stack([c.M for c in self.cameras])  # (V, 3, 4), m34 = 1
-        self.fc = np.array([c.fc for c in self.cameras]).T  # (2, V)
-        self.cc = np.array([c.cc for c in self.cameras]).T  # (2, V)
+        self.fc = np.ascontiguousarray(np.array([c.fc for c in self.cameras]).T)  # (2, V)
+        self.cc = np.ascontiguousarray(np.array([c.cc for c in self.cameras]).T)  # (2, V)
         self.alpha = np.array([c.alpha_c for c in self.cameras])  # (V,)
         self.kc = np.array([c.kc for c in self.cameras]).T  # (5, V)
         self.co = _coefficients(self.kc)  # each (V,)
         self.co_points = tuple(c[:, None] for c in self.co)  # each (V, 1)
+        self.coefficients = np.ascontiguousarray(np.stack(self.co))  # (9, V), for kernels
         self.centers = np.stack([c.center for c in self.cameras])  # (V, 3)
         # world direction of the ray through normalized (x, y): (x, y, 1) @ ray_map[v]
         self.ray_map = np.stack(

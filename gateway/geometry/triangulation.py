@@ -44,8 +44,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from gateway.geometry import robust_kernel
 from gateway.geometry.camera import CameraArray, CameraModel
-from gateway.geometry.dlt import triangulate_dlt
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -238,18 +238,6 @@ def _pairwise_midpoints(
 # -- robust: LM on reprojection error ---------------------------------------------------------
 
 
-def _loss_weights(s: FloatArray, loss: Loss) -> tuple[FloatArray, FloatArray]:
-    """rho(s) and rho'(s) for s = (r / f_scale)^2, as scipy.optimize.least_squares defines them."""
-    if loss == "soft_l1":
-        root = np.sqrt(1.0 + s)
-        return 2.0 * (root - 1.0), 1.0 / root
-    if loss == "huber":
-        big = s > 1.0
-        root = np.sqrt(np.where(big, s, 1.0))
-        return np.where(big, 2.0 * root - 1.0, s), np.where(big, 1.0 / root, 1.0)
-    return s, np.ones_like(s)
-
-
 def _residuals(
     cameras: CameraSet, pixels: FloatArray, used: BoolArray, X: FloatArray
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -270,9 +258,10 @@ def _rms(r: FloatArray, used: BoolArray) -> FloatArray:
     return out
 
 
-# refine_reprojection stops when every step is below this (metres): 1e-4 mm, a hundredth of
-# the 0.01 mm to which the results are kept equal to a full convergence
-REFINE_XTOL_M = 1e-7
+# refine_reprojection stops before a step below this (metres, relative to 1 + |X|): 1e-7 mm,
+# near full convergence (a point's few extra iterations cost microseconds in the compiled
+# kernel), so positions and their reprojection rms match a full convergence closely
+REFINE_XTOL_M = 1e-10
 
 
 def refine_reprojection(
@@ -288,59 +277,13 @@ def refine_reprojection(
     error of the used views, batched: one step for all N points and their V views at once.
     pixels (V, N, 2), used (N, V), X0 (N, 3) -> (N, 3). Stops when every step is at most
     REFINE_XTOL_M (1 + |X|) (that last step is not taken) or after `iterations` steps."""
-    return _refine(_array(cameras), pixels, used, X0, loss, f_scale_px, iterations)[0]
-
-
-def _refine(
-    cams: CameraArray,
-    pixels: FloatArray,
-    used: BoolArray,
-    X0: FloatArray,
-    loss: Loss,
-    f_scale_px: float,
-    iterations: int,
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """`refine_reprojection`, also returning `_residuals` (r, J, depth) at the result."""
-    X = X0.copy()
-    ok = np.all(np.isfinite(X), axis=1)
-    lam = np.full(len(X), 1e-3)
-    inv_f2 = 1.0 / f_scale_px**2
-
-    def cost(Xc: FloatArray) -> tuple[FloatArray, ...]:
-        """Robust cost (N,), the normal equations' H (N, 3, 3) and g (N, 3) of the residuals
-        and Jacobians scaled by sqrt(rho'), for IRLS, and r, J, depth of `_residuals`."""
-        r, J, depth = _residuals(cams, pixels, used, Xc)
-        rho, w = _loss_weights(np.einsum("nvi,nvi->nv", r, r) * inv_f2, loss)
-        Jw = J * w[..., None, None]
-        H = np.einsum("nvia,nvib->nab", Jw, J)
-        g = np.einsum("nvia,nvi->na", Jw, r)
-        return (rho * used).sum(axis=1), H, g, r, J, depth
-
-    c, H, g, r, J, depth = cost(X)
-    eye = np.eye(3)
-    for _ in range(iterations):
-        scale = np.trace(H, axis1=1, axis2=2) / 3.0
-        Hd = H + (lam * scale)[:, None, None] * eye
-        step, solvable = _solve3(Hd, -g)
-        good = ok & solvable
-        if not np.any(good):
-            break
-        step = np.where(good[:, None], step, 0.0)
-        small = np.linalg.norm(step, axis=1) <= REFINE_XTOL_M * (1.0 + np.linalg.norm(X, axis=1))
-        if np.all(~good | small):
-            break
-        Xn = X + step
-        cn, Hn, gn, rn, Jn, dn = cost(Xn)
-        better = good & (cn <= c)
-        X = np.where(better[:, None], Xn, X)
-        c = np.where(better, cn, c)
-        H = np.where(better[:, None, None], Hn, H)
-        g = np.where(better[:, None], gn, g)
-        r = np.where(better[:, None, None], rn, r)
-        J = np.where(better[:, None, None, None], Jn, J)
-        depth = np.where(better[:, None], dn, depth)
-        lam = np.where(better, lam * 0.3, lam * 10.0)
-    return X, r, J, depth
+    c = _array(cameras)
+    return robust_kernel.refine_points(
+        c.A, c.b, c.fc, c.cc, c.alpha, c.coefficients,
+        np.ascontiguousarray(pixels, dtype=np.float64), np.ascontiguousarray(used, dtype=bool),
+        np.ascontiguousarray(X0, dtype=np.float64), robust_kernel.LOSS_CODES[loss],
+        float(f_scale_px), int(iterations), REFINE_XTOL_M,
+    )  # fmt: skip
 
 
 def _covariance(J: FloatArray, used: BoolArray, pixel_sigma: float) -> FloatArray:
@@ -356,87 +299,6 @@ def _covariance(J: FloatArray, used: BoolArray, pixel_sigma: float) -> FloatArra
         if regular.any():
             inv[regular] = np.linalg.inv(H[regular])
     return np.asarray(pixel_sigma**2 * inv, dtype=np.float64)
-
-
-def _robust(
-    cameras: CameraArray,
-    pixels: FloatArray,
-    avail: BoolArray,
-    loss: Loss,
-    f_scale_px: float,
-    outlier_px: float,
-    max_outliers: int,
-) -> tuple[FloatArray, BoolArray, FloatArray, FloatArray]:
-    """All candidate view subsets of one outlier level (every point's subsets of the same
-    size, in combination order) are refined in one batched LM; a point keeps its subset of
-    least rms (the first on ties). Returns positions (N, 3), views used (N, V), and the
-    residuals (N, V, 2) and Jacobians (N, V, 2, 3) there, as `_residuals` gives them."""
-    N, V = avail.shape
-    xn = cameras.undistort(pixels)
-    n_avail = avail.sum(axis=1)
-    best_X = np.full((N, 3), np.nan)
-    best_used = np.zeros((N, V), dtype=bool)
-    best_r = np.zeros((N, V, 2))
-    best_J = np.zeros((N, V, 2, 3))
-    decided = np.zeros(N, dtype=bool)
-    full_rms = np.full(N, np.inf)
-    for drop in range(max_outliers + 1):
-        target = n_avail - drop
-        active = ~decided & (target >= 2)
-        if not np.any(active):
-            break
-        if drop == 0:  # the full set of each point: one candidate per point
-            idx = np.flatnonzero(active)
-            used = avail[idx]
-        else:
-            idx_parts, used_parts = [], []
-            for size in np.unique(target[active]):
-                for subset in itertools.combinations(range(V), int(size)):
-                    cols = list(subset)
-                    pts = np.flatnonzero(active & (target == size) & np.all(avail[:, cols], axis=1))
-                    if len(pts):
-                        mask = np.zeros((len(pts), V), dtype=bool)
-                        mask[:, cols] = True
-                        idx_parts.append(pts)
-                        used_parts.append(mask)
-            if not idx_parts:
-                break
-            idx = np.concatenate(idx_parts)
-            used = np.concatenate(used_parts)
-        sub_pix = pixels[:, idx]
-        sub_xn = np.where(used.T[..., None], xn[:, idx], np.nan)
-        X0 = triangulate_dlt(cameras.Mn, sub_xn)
-        X, r, J, depth = _refine(cameras, sub_pix, used, X0, loss, f_scale_px, 20)
-        rms = np.where(np.all(depth > 0, axis=1), _rms(r, used), np.inf)
-        rms = np.where(np.all(np.isfinite(X), axis=1), rms, np.inf)
-        # per point, the candidate of least rms, the first in candidate order on ties
-        order = np.lexsort((np.arange(len(idx)), rms, idx))
-        first = np.ones(len(order), dtype=bool)
-        first[1:] = idx[order][1:] != idx[order][:-1]
-        pick = order[first]
-        level_X = np.full((N, 3), np.nan)
-        level_used = np.zeros((N, V), dtype=bool)
-        level_rms = np.full(N, np.inf)
-        level_r = np.zeros((N, V, 2))
-        level_J = np.zeros((N, V, 2, 3))
-        sel = idx[pick]
-        keep = rms[pick] < np.inf
-        level_X[sel[keep]] = X[pick[keep]]
-        level_used[sel[keep]] = used[pick[keep]]
-        level_rms[sel[keep]] = rms[pick[keep]]
-        level_r[sel[keep]] = r[pick[keep]]
-        level_J[sel[keep]] = J[pick[keep]]
-        if drop == 0:
-            full_rms = level_rms.copy()
-        # A subset replaces the full set only if it fits within outlier_px and clearly better.
-        accept = active & (level_rms <= outlier_px) & ((drop == 0) | (level_rms < 0.5 * full_rms))
-        take = accept | (active & (drop == 0))
-        best_X[take] = level_X[take]
-        best_used[take] = level_used[take]
-        best_r[take] = level_r[take]
-        best_J[take] = level_J[take]
-        decided |= accept
-    return best_X, best_used, best_r, best_J
 
 
 # -- entry points ------------------------------------------------------------------------------
@@ -477,36 +339,40 @@ def triangulate_points(
     enough = avail.sum(axis=1) >= 2
     used = avail & enough[:, None]
     if method == "robust":
-        X, used, r, J = _robust(cams, pix, used, loss, f_scale_px, outlier_px, max_outliers)
+        X, used, rms, cov = robust_kernel.robust_points(
+            cams.A, cams.b, cams.Mn, cams.fc, cams.cc, cams.alpha, cams.coefficients,
+            np.ascontiguousarray(pix), used, robust_kernel.LOSS_CODES[loss], float(f_scale_px),
+            float(outlier_px), int(max_outliers), float(pixel_sigma), 20, REFINE_XTOL_M,
+        )  # fmt: skip
+        return TriangulationResult(positions=X, reproj_rms_px=rms, views_used=used, covariance=cov)
+    xn = cams.undistort(np.where(used.T[..., None], pix, np.nan))
+    if method in ("ls", "rls"):
+        A, B = ls_system(cams.M, xn)
+        X = solve_ls(A, B) if method == "ls" else solve_rls(A, B)
     else:
-        xn = cams.undistort(np.where(used.T[..., None], pix, np.nan))
-        if method in ("ls", "rls"):
-            A, B = ls_system(cams.M, xn)
-            X = solve_ls(A, B) if method == "ls" else solve_rls(A, B)
+        pair_list, mids = _pairwise_midpoints(cams, xn)
+        pairs = list(zip(pair_list, mids, strict=True))
+        X = np.full((N, 3), np.nan)
+        if method == "ta":
+            used_ta = np.zeros((N, V), dtype=bool)
+            for (a, b), Xp in reversed(pairs):  # the first valid pair wins
+                ok = used[:, a] & used[:, b]
+                X[ok] = Xp[ok]
+                used_ta[ok] = False
+                used_ta[ok, a] = True
+                used_ta[ok, b] = True
+            used = used_ta
         else:
-            pair_list, mids = _pairwise_midpoints(cams, xn)
-            pairs = list(zip(pair_list, mids, strict=True))
-            X = np.full((N, 3), np.nan)
-            if method == "ta":
-                used_ta = np.zeros((N, V), dtype=bool)
-                for (a, b), Xp in reversed(pairs):  # the first valid pair wins
-                    ok = used[:, a] & used[:, b]
-                    X[ok] = Xp[ok]
-                    used_ta[ok] = False
-                    used_ta[ok, a] = True
-                    used_ta[ok, b] = True
-                used = used_ta
-            else:
-                total = np.zeros((N, 3))
-                count = np.zeros(N)
-                for (a, b), Xp in pairs:
-                    ok = used[:, a] & used[:, b] & np.all(np.isfinite(Xp), axis=1)
-                    total[ok] += Xp[ok]
-                    count[ok] += 1
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    X = np.where(count[:, None] > 0, total / count[:, None], np.nan)
-        X = np.where(enough[:, None], X, np.nan)
-        r, J, _ = _residuals(cams, pix, used, X)
+            total = np.zeros((N, 3))
+            count = np.zeros(N)
+            for (a, b), Xp in pairs:
+                ok = used[:, a] & used[:, b] & np.all(np.isfinite(Xp), axis=1)
+                total[ok] += Xp[ok]
+                count[ok] += 1
+            with np.errstate(invalid="ignore", divide="ignore"):
+                X = np.where(count[:, None] > 0, total / count[:, None], np.nan)
+    X = np.where(enough[:, None], X, np.nan)
+    r, J, _ = _residuals(cams, pix, used, X)
     rms = np.where(np.all(np.isfinite(X), axis=1), _rms(r, used), np.nan)
     cov = _covariance(J, used, pixel_sigma)
     return TriangulationResult(positions=X, reproj_rms_px=rms, views_used=used, covariance=cov)
