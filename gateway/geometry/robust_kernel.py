@@ -484,3 +484,28 @@ def refine_points(
             iterations, xtol, r, J, depth,
         )  # fmt: skip
     return out
+
+
+@_jit
+def compensate_views(
+    pixels: FloatArray,
+    t: FloatArray,
+    neighbour_pixels: FloatArray,
+    neighbour_t: FloatArray,
+    t_group: FloatArray,
+    max_fraction: float,
+) -> FloatArray:
+    """Motion compensation of K pixels (K, 2) sampled at t (K,) towards their neighbour key
+    frames (K, 2) at neighbour_t (K,), to t_group (K,): p + f (p_n - p) with f = (t_group - t)
+    / (t_n - t) clipped to [-max_fraction, max_fraction]; a non-finite f or neighbour pixel
+    leaves p unchanged (triangulation.compensate_motion's note)."""
+    out = pixels.copy()
+    for k in range(pixels.shape[0]):
+        dt = neighbour_t[k] - t[k]
+        frac = (t_group[k] - t[k]) / dt if dt != 0.0 else math.nan
+        nu, nv = neighbour_pixels[k, 0], neighbour_pixels[k, 1]
+        if math.isfinite(frac) and math.isfinite(nu) and math.isfinite(nv):
+            frac = min(max(frac, -max_fraction), max_fraction)
+            out[k, 0] = pixels[k, 0] + frac * (nu - pixels[k, 0])
+            out[k, 1] = pixels[k, 1] + frac * (nv - pixels[k, 1])
+    return out

@@ -10,12 +10,19 @@ restarted at the newest measurement: the robot was really there and the track wa
 
 The tracker is deterministic and keeps no clock: time only comes in with `update`.
 Measurements older than the last one accepted are rejected (out of order).
+
+The filter's arithmetic (prediction, gate, Joseph-form update) is one compiled numba kernel
+(`_kalman_step`, scalar loops on the 6 x 6 matrices; see robust_kernel.py for why): the fusion
+updates a tracker per pose, and numpy on 6 x 6 arrays costs its call overhead, about 130 us an
+update against about 10 us compiled.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -44,6 +51,93 @@ class TrackedState:
     accepted: bool
     reset: bool
     mahalanobis2: float
+
+
+@numba.njit(cache=True, nogil=True)
+def _predict(x: FloatArray, P: FloatArray, dt: float, q: float) -> tuple[FloatArray, FloatArray]:
+    """x (6,), P (6, 6) -> F x, F P F^T + Q for a step of dt seconds, spectral density q."""
+    xp = x.copy()
+    for i in range(3):
+        xp[i] += dt * x[i + 3]
+    # F P F^T with F = [[I, dt I], [0, I]]: first rows/columns gain dt times the velocity ones
+    T = P.copy()
+    for i in range(3):
+        for j in range(6):
+            T[i, j] += dt * P[i + 3, j]
+    Pp = T.copy()
+    for i in range(6):
+        for j in range(3):
+            Pp[i, j] += dt * T[i, j + 3]
+    q3, q2, q1 = q * dt**3 / 3.0, q * dt**2 / 2.0, q * dt
+    for i in range(3):
+        Pp[i, i] += q3
+        Pp[i, i + 3] += q2
+        Pp[i + 3, i] += q2
+        Pp[i + 3, i + 3] += q1
+    return xp, Pp
+
+
+@numba.njit(cache=True, nogil=True)
+def _kalman_step(
+    x: FloatArray, P: FloatArray, dt: float, q: float, z: FloatArray, R: FloatArray
+) -> tuple[FloatArray, FloatArray, float, float, FloatArray, FloatArray]:
+    """Prediction by dt, the gate and the update with measurement z (3,), covariance R (3, 3):
+    returns x_pred (6,), P_pred (6, 6), the squared Mahalanobis distance of the innovation,
+    the jump |z - x[:3]| (metres), and the updated x (6,), P (6, 6) (Joseph form)."""
+    xp, Pp = _predict(x, P, dt, q)
+    S = Pp[:3, :3] + R
+    c00 = S[1, 1] * S[2, 2] - S[1, 2] * S[2, 1]
+    c01 = S[1, 2] * S[2, 0] - S[1, 0] * S[2, 2]
+    c02 = S[1, 0] * S[2, 1] - S[1, 1] * S[2, 0]
+    det = S[0, 0] * c00 + S[0, 1] * c01 + S[0, 2] * c02
+    Si = np.empty((3, 3))
+    Si[0, 0], Si[1, 0], Si[2, 0] = c00 / det, c01 / det, c02 / det
+    Si[0, 1] = (S[0, 2] * S[2, 1] - S[0, 1] * S[2, 2]) / det
+    Si[1, 1] = (S[0, 0] * S[2, 2] - S[0, 2] * S[2, 0]) / det
+    Si[2, 1] = (S[0, 1] * S[2, 0] - S[0, 0] * S[2, 1]) / det
+    Si[0, 2] = (S[0, 1] * S[1, 2] - S[0, 2] * S[1, 1]) / det
+    Si[1, 2] = (S[0, 2] * S[1, 0] - S[0, 0] * S[1, 2]) / det
+    Si[2, 2] = (S[0, 0] * S[1, 1] - S[0, 1] * S[1, 0]) / det
+    innov = z - xp[:3]
+    d2 = 0.0
+    jump2 = 0.0
+    for i in range(3):
+        jump2 += (z[i] - x[i]) ** 2
+        for j in range(3):
+            d2 += innov[i] * Si[i, j] * innov[j]
+    K = np.zeros((6, 3))
+    for i in range(6):
+        for j in range(3):
+            for k in range(3):
+                K[i, j] += Pp[i, k] * Si[k, j]
+    xn = xp.copy()
+    for i in range(6):
+        for j in range(3):
+            xn[i] += K[i, j] * innov[j]
+    IKH = np.eye(6)
+    for i in range(6):
+        for j in range(3):
+            IKH[i, j] -= K[i, j]
+    A = np.zeros((6, 6))  # IKH P_pred
+    for i in range(6):
+        for j in range(6):
+            for k in range(6):
+                A[i, j] += IKH[i, k] * Pp[k, j]
+    KR = np.zeros((6, 3))
+    for i in range(6):
+        for j in range(3):
+            for k in range(3):
+                KR[i, j] += K[i, k] * R[k, j]
+    Pn = np.zeros((6, 6))  # A IKH^T + K R K^T
+    for i in range(6):
+        for j in range(6):
+            s = 0.0
+            for k in range(6):
+                s += A[i, k] * IKH[j, k]
+            for k in range(3):
+                s += KR[i, k] * K[j, k]
+            Pn[i, j] = s
+    return xp, Pp, d2, math.sqrt(jump2), xn, Pn
 
 
 class RobotTracker:
@@ -100,15 +194,7 @@ class RobotTracker:
         """State (6,) and covariance (6, 6) predicted to time t (seconds) without updating."""
         if self._x is None:
             raise RuntimeError("tracker has no measurement yet")
-        dt = max(t - self._t, 0.0)
-        F = np.eye(6)
-        F[:3, 3:] = np.eye(3) * dt
-        q = self.accel_std**2
-        Q = np.zeros((6, 6))
-        Q[:3, :3] = np.eye(3) * q * dt**3 / 3.0
-        Q[:3, 3:] = Q[3:, :3] = np.eye(3) * q * dt**2 / 2.0
-        Q[3:, 3:] = np.eye(3) * q * dt
-        return F @ self._x, F @ self._P @ F.T + Q
+        return _predict(self._x, self._P, max(t - self._t, 0.0), self.accel_std**2)
 
     def _state(
         self,
@@ -146,13 +232,11 @@ class RobotTracker:
             return self._state(t, z, True, True, 0.0)
         if t < self._t:
             return self._state(self._t, z, False, False, float("inf"))
-        x_pred, P_pred = self.predict(t)
-        S = P_pred[:3, :3] + R
-        innov = z - x_pred[:3]
-        d2 = float(innov @ np.linalg.solve(S, innov))
         dt = t - self._t
-        jump = float(np.linalg.norm(z - self._x[:3]))
-        slack = 3.0 * float(np.sqrt(np.trace(R)))
+        x_pred, P_pred, d2, jump, x_new, P_new = _kalman_step(
+            self._x, self._P, dt, self.accel_std**2, z, R
+        )
+        slack = 3.0 * math.sqrt(R[0, 0] + R[1, 1] + R[2, 2])
         too_fast = jump > self.max_speed * dt + slack
         if d2 > self.gate_chi2 or too_fast:
             self._rejected += 1
@@ -160,12 +244,7 @@ class RobotTracker:
                 self._start(t, z, R)
                 return self._state(t, z, True, True, d2)
             return self._state(t, z, False, False, d2, x_pred, P_pred)
-        K = P_pred[:, :3] @ np.linalg.inv(S)
-        self._x = x_pred + K @ innov
-        IKH = np.eye(6)
-        IKH[:, :3] -= K
-        # Joseph form keeps P symmetric and positive.
-        self._P = IKH @ P_pred @ IKH.T + K @ R @ K.T
+        self._x, self._P = x_new, P_new  # Joseph form: P stays symmetric and positive
         self._t = t
         self._rejected = 0
         return self._state(t, z, True, False, d2)

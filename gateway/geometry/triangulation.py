@@ -71,13 +71,20 @@ class ViewObservation:
     neighbour: tuple[ArrayLike, float] | None = None  # stored as ((u, v), t)
 
     def __post_init__(self) -> None:
-        u, v = (float(c) for c in np.asarray(self.pixel, dtype=np.float64).reshape(2))
-        object.__setattr__(self, "pixel", (u, v))
+        object.__setattr__(self, "pixel", _pair(self.pixel))
         if self.neighbour is not None:
             npix, nt = self.neighbour
-            nu, nv = (float(c) for c in np.asarray(npix, dtype=np.float64).reshape(2))
-            object.__setattr__(self, "neighbour", ((nu, nv), float(nt)))
+            object.__setattr__(self, "neighbour", (_pair(npix), float(nt)))
         object.__setattr__(self, "t", float(self.t))
+
+
+def _pair(a: ArrayLike) -> tuple[float, float]:
+    """Two coordinates as floats, from a (u, v) pair (the fusion's case, without numpy) or
+    anything numpy reshapes to (2,)."""
+    if isinstance(a, tuple) and len(a) == 2:
+        return float(a[0]), float(a[1])
+    u, v = (float(c) for c in np.asarray(a, dtype=np.float64).reshape(2))
+    return u, v
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -119,17 +126,23 @@ def compensate_motion(
     A NaN neighbour or neighbour_t == t leaves the pixel unchanged. The interpolation
     fraction (t_group - t) / (neighbour_t - t) is clipped to [-max_fraction, max_fraction].
     """
-    p = np.asarray(pixels, dtype=np.float64)
-    pn = np.asarray(neighbour_pixels, dtype=np.float64)
-    t0 = np.asarray(t, dtype=np.float64)
-    t1 = np.asarray(neighbour_t, dtype=np.float64)
-    dt = t1 - t0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        frac = (np.asarray(t_group, dtype=np.float64) - t0) / dt
-    ok = np.isfinite(frac) & np.all(np.isfinite(pn), axis=-1)
-    frac = np.where(ok, np.clip(frac, -max_fraction, max_fraction), 0.0)
-    delta = np.where(ok[..., None], pn - p, 0.0)
-    out: FloatArray = p + frac[..., None] * delta
+    p, pn = np.broadcast_arrays(
+        np.asarray(pixels, dtype=np.float64), np.asarray(neighbour_pixels, dtype=np.float64)
+    )
+    t0, t1, tg = np.broadcast_arrays(
+        np.asarray(t, dtype=np.float64),
+        np.asarray(neighbour_t, dtype=np.float64),
+        np.asarray(t_group, dtype=np.float64),
+        p[..., 0],
+    )[:3]
+    out: FloatArray = robust_kernel.compensate_views(
+        np.ascontiguousarray(p).reshape(-1, 2),
+        np.ascontiguousarray(t0).ravel(),
+        np.ascontiguousarray(pn).reshape(-1, 2),
+        np.ascontiguousarray(t1).ravel(),
+        np.ascontiguousarray(tg).ravel(),
+        float(max_fraction),
+    ).reshape(p.shape)
     return out
 
 
@@ -409,12 +422,14 @@ def triangulate(
     pix = np.array([v.pixel for v in views], dtype=np.float64)
     compensate = method == "robust" if motion_compensation is None else motion_compensation
     if compensate:
-        t_ref = float(np.mean([v.t for v in views])) if t_group is None else float(t_group)
-        npix = np.array(
-            [v.neighbour[0] if v.neighbour else (np.nan, np.nan) for v in views], dtype=np.float64
-        )
+        ts = [v.t for v in views]
+        t_ref = sum(ts) / len(ts) if t_group is None else float(t_group)
+        nan2 = (np.nan, np.nan)
+        npix = np.array([v.neighbour[0] if v.neighbour else nan2 for v in views])
         nt = np.array([v.neighbour[1] if v.neighbour else np.nan for v in views])
-        pix = compensate_motion(pix, [v.t for v in views], npix, nt, t_ref)
+        pix = robust_kernel.compensate_views(
+            pix, np.array(ts), npix, nt, np.full(len(views), t_ref), 1.0
+        )
     res = triangulate_points(
         pix[:, None, :],
         cams,

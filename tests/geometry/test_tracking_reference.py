@@ -1,0 +1,83 @@
+"""The compiled Kalman step of RobotTracker against the numpy formulas it replaced (kept here
+as the reference): the same states, gate decisions and resets on a noisy track with jumps,
+gaps and an out-of-order measurement."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from gateway.geometry.tracking import RobotTracker, TrackedState
+
+
+class NumpyTracker(RobotTracker):
+    """RobotTracker with the former numpy prediction and update."""
+
+    def predict(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        assert self._x is not None
+        dt = max(t - self._t, 0.0)
+        F = np.eye(6)
+        F[:3, 3:] = np.eye(3) * dt
+        q = self.accel_std**2
+        Q = np.zeros((6, 6))
+        Q[:3, :3] = np.eye(3) * q * dt**3 / 3.0
+        Q[:3, 3:] = Q[3:, :3] = np.eye(3) * q * dt**2 / 2.0
+        Q[3:, 3:] = np.eye(3) * q * dt
+        return F @ self._x, F @ self._P @ F.T + Q
+
+    def update(self, t: float, position: ArrayLike, covariance: ArrayLike) -> TrackedState:
+        z = np.asarray(position, dtype=np.float64).reshape(3).copy()
+        R = self._measurement_cov(covariance)
+        if self._x is None:
+            self._start(t, z, R)
+            return self._state(t, z, True, True, 0.0)
+        if t < self._t:
+            return self._state(self._t, z, False, False, float("inf"))
+        x_pred, P_pred = self.predict(t)
+        S = P_pred[:3, :3] + R
+        innov = z - x_pred[:3]
+        d2 = float(innov @ np.linalg.solve(S, innov))
+        dt = t - self._t
+        jump = float(np.linalg.norm(z - self._x[:3]))
+        too_fast = jump > self.max_speed * dt + 3.0 * float(np.sqrt(np.trace(R)))
+        if d2 > self.gate_chi2 or too_fast:
+            self._rejected += 1
+            if self._rejected >= self.reset_after:
+                self._start(t, z, R)
+                return self._state(t, z, True, True, d2)
+            return self._state(t, z, False, False, d2, x_pred, P_pred)
+        K = P_pred[:, :3] @ np.linalg.inv(S)
+        self._x = x_pred + K @ innov
+        IKH = np.eye(6)
+        IKH[:, :3] -= K
+        self._P = IKH @ P_pred @ IKH.T + K @ R @ K.T
+        self._t = t
+        self._rejected = 0
+        return self._state(t, z, True, False, d2)
+
+
+def test_compiled_kalman_step_matches_the_numpy_formulas() -> None:
+    rng = np.random.default_rng(3)
+    t = np.cumsum(rng.uniform(0.2, 0.6, 400))
+    t[150:153] += 5.0  # a gap
+    t[200] = t[199] - 0.1  # out of order
+    truth = np.stack([np.sin(0.1 * t), np.cos(0.07 * t), 0.3 + 0.0 * t], axis=1)
+    z = truth + rng.normal(0, 0.01, truth.shape)
+    z[60] += 2.0  # one jump (gated out)
+    z[300:305] += 1.5  # a lasting jump (reset)
+    new, old = RobotTracker(), NumpyTracker()
+    n_rejected = n_reset = 0
+    for k in range(len(t)):
+        cov = np.diag(rng.uniform(1e-5, 4e-4, 3))
+        a, b = new.update(t[k], z[k], cov), old.update(t[k], z[k], cov)
+        assert (a.accepted, a.reset, a.t) == (b.accepted, b.reset, b.t)
+        assert np.allclose(a.position, b.position, rtol=0, atol=1e-12)
+        assert np.allclose(a.velocity, b.velocity, rtol=0, atol=1e-10)
+        assert np.allclose(a.covariance, b.covariance, rtol=1e-9, atol=1e-18)
+        assert np.isclose(a.mahalanobis2, b.mahalanobis2, rtol=1e-9)
+        n_rejected += not a.accepted
+        n_reset += a.reset
+    xp, Pp = new.predict(t[-1] + 0.7)
+    xq, Pq = old.predict(t[-1] + 0.7)
+    assert np.allclose(xp, xq, rtol=0, atol=1e-12) and np.allclose(Pp, Pq, rtol=1e-12)
+    assert n_rejected >= 3 and n_reset >= 2  # the gate and the reset were exercised
