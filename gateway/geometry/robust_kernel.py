@@ -317,7 +317,6 @@ def robust_points(
     alpha: FloatArray,
     co: FloatArray,
     pixels: FloatArray,
-    avail: NDArray[np.bool_],
     loss: int,
     f_scale_px: float,
     outlier_px: float,
@@ -326,8 +325,8 @@ def robust_points(
     iterations: int,
     xtol: float,
 ) -> tuple[FloatArray, NDArray[np.bool_], FloatArray, FloatArray]:
-    """``robust`` for N points of V views (module note). pixels (V, N, 2); avail (N, V) the
-    views to consider (at least two, else the point gives nan). Returns positions (N, 3),
+    """``robust`` for N points of V views (module note). pixels (V, N, 2), NaN where a view
+    did not see a point; a point seen in fewer than two views gives nan. Returns positions (N, 3),
     views used (N, V), reprojection rms (N,) px (nan where no position) and covariance
     (N, 3, 3) m^2."""
     V, N = pixels.shape[0], pixels.shape[1]
@@ -348,7 +347,7 @@ def robust_points(
     for n in range(N):
         m = 0
         for v in range(V):
-            if avail[n, v]:
+            if math.isfinite(pixels[v, n, 0]) and math.isfinite(pixels[v, n, 1]):
                 views[m] = v
                 m += 1
                 xn[v, 0], xn[v, 1] = undistort_view(

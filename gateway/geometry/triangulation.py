@@ -37,6 +37,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -348,16 +349,16 @@ def triangulate_points(
         raise ValueError(f"unknown method {method!r}; expected one of {', '.join(METHODS)}")
     V, N = pix.shape[0], pix.shape[1]
     cams = _array(cameras)
-    avail = np.all(np.isfinite(pix), axis=2).T  # (N, V)
-    enough = avail.sum(axis=1) >= 2
-    used = avail & enough[:, None]
     if method == "robust":
         X, used, rms, cov = robust_kernel.robust_points(
             cams.A, cams.b, cams.Mn, cams.fc, cams.cc, cams.alpha, cams.coefficients,
-            np.ascontiguousarray(pix), used, robust_kernel.LOSS_CODES[loss], float(f_scale_px),
+            np.ascontiguousarray(pix), robust_kernel.LOSS_CODES[loss], float(f_scale_px),
             float(outlier_px), int(max_outliers), float(pixel_sigma), 20, REFINE_XTOL_M,
         )  # fmt: skip
         return TriangulationResult(positions=X, reproj_rms_px=rms, views_used=used, covariance=cov)
+    avail = np.all(np.isfinite(pix), axis=2).T  # (N, V)
+    enough = avail.sum(axis=1) >= 2
+    used = avail & enough[:, None]
     xn = cams.undistort(np.where(used.T[..., None], pix, np.nan))
     if method in ("ls", "rls"):
         A, B = ls_system(cams.M, xn)
@@ -441,7 +442,7 @@ def triangulate(
         pixel_sigma=pixel_sigma,
     )
     position = res.positions[0]
-    if not np.all(np.isfinite(position)):
+    if not math.isfinite(position[0] + position[1] + position[2]):
         return None
     return PoseEstimate(
         position=position,
