@@ -43,6 +43,7 @@ what the radio delivers: a group with fewer than two calibrated views, a degener
 from __future__ import annotations
 
 import bisect
+import math
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -286,7 +287,7 @@ class Fusion:
         except Exception:  # a numerical corner case must not stop the pipeline: counted
             self.stats.errors += 1
             return None
-        if pose is None or not np.all(np.isfinite(pose.position)):
+        if pose is None or not _finite(pose.position):
             self.stats.degenerate += 1
             return None
         track = self._trackers.get(g.signature)
@@ -296,7 +297,7 @@ class Fusion:
                 self._trackers.popitem(last=False)
         else:
             self._trackers.move_to_end(g.signature)
-        cov = pose.covariance if np.all(np.isfinite(pose.covariance)) else np.eye(3)
+        cov = pose.covariance if _finite(pose.covariance) else np.eye(3)
         state, late = track.update(g.t, g.index, pose.position, cov)
         if late:
             self.stats.out_of_order += 1
@@ -327,5 +328,13 @@ class Fusion:
 
 
 def _triple(a: object) -> tuple[float, float, float]:
-    x, y, z = (float(c) for c in np.asarray(a, dtype=np.float64).reshape(3))
+    if isinstance(a, np.ndarray) and a.shape == (3,):
+        x, y, z = (float(c) for c in a.tolist())  # the fusion's case, without a conversion
+    else:
+        x, y, z = (float(c) for c in np.asarray(a, dtype=np.float64).reshape(3))
     return x, y, z
+
+
+def _finite(a: np.ndarray) -> bool:
+    """Whether every entry of a small float array is finite (one sum, no temporaries)."""
+    return math.isfinite(float(a.sum()))

@@ -54,6 +54,21 @@ class TrackedState:
 
 
 @numba.njit(cache=True, nogil=True)
+def _measurement_cov(R: FloatArray, floor: float) -> FloatArray:
+    """(R + R^T) / 2 + floor I of a (3, 3) covariance; 1e6 I + floor I when R is not finite."""
+    finite = True
+    for i in range(3):
+        for j in range(3):
+            finite = finite and math.isfinite(R[i, j])
+    out = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = 0.5 * (R[i, j] + R[j, i]) if finite else (1e6 if i == j else 0.0)
+        out[i, i] += floor
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _predict(x: FloatArray, P: FloatArray, dt: float, q: float) -> tuple[FloatArray, FloatArray]:
     """x (6,), P (6, 6) -> F x, F P F^T + Q for a step of dt seconds, spectral density q."""
     xp = x.copy()
@@ -177,10 +192,7 @@ class RobotTracker:
 
     def _measurement_cov(self, covariance: ArrayLike) -> FloatArray:
         R = np.asarray(covariance, dtype=np.float64).reshape(3, 3)
-        if not np.all(np.isfinite(R)):
-            R = np.eye(3) * 1e6
-        out: FloatArray = 0.5 * (R + R.T) + np.eye(3) * self.min_meas_std**2
-        return out
+        return _measurement_cov(R, self.min_meas_std**2)
 
     def _start(self, t: float, z: FloatArray, R: FloatArray) -> None:
         self._x = np.concatenate([z, np.zeros(3)])
