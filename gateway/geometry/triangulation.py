@@ -19,14 +19,15 @@ the same node's adjacent key frame (pixel, t). The pixel is moved to the group i
 ``t_group`` by linear interpolation (or extrapolation, at most one key-frame interval) in
 pixel space before solving. By default ``robust`` compensates and the paper's methods do not.
 
-Vectorised: the batch function `triangulate_points` takes (V, N, 2) pixels and evaluates the
-camera model for all V views and N points at once (`CameraArray`); ``robust`` refines every
-candidate view subset of an outlier level in one batched Levenberg-Marquardt, stopping when
-the steps are below REFINE_XTOL_M (1e-7 m). There is no loop over points, and none over views
-but the pairs of ``ta``/``taa`` and the rows of eq. 15-18. NaN pixels mark missing views.
-`triangulate` is the per-group entry point the pipeline calls; it keeps the CameraArray of
-each set of cameras it has seen (`camera_array`). The results equal those of the former
-per-camera, per-view code to 0.01 mm (tests/geometry/test_fusion_reference.py).
+The batch function `triangulate_points` takes (V, N, 2) pixels; NaN pixels mark missing
+views. ``robust`` runs as one compiled kernel (gateway.geometry.robust_kernel: numba, scalar
+loops over the points, their views and candidate subsets; the LM stops before a step below
+REFINE_XTOL_M), because the pipeline fuses one group of a few views at a time and numpy on
+arrays that small costs its per-call overhead. The paper's methods stay array code over all
+V views and N points at once (`CameraArray`). `triangulate` is the per-group entry point the
+pipeline calls; it keeps the CameraArray of each set of cameras it has seen
+(`camera_array`). The results equal those of the former per-camera, per-view code to
+0.01 mm (tests/geometry/test_fusion_reference.py).
 
 The covariance of every estimate is first-order: pixel_sigma^2 (J^T J)^-1 with J the
 Jacobian of the reprojections (pixels per metre) of the views used; it ignores calibration
