@@ -288,22 +288,58 @@ def refine_point(
 @_jit
 def _dlt(Mn: FloatArray, xn: FloatArray, used: NDArray[np.bool_]) -> FloatArray:
     """DLT of the used views' normalized coordinates xn (V, 2) with Mn (V, 3, 4) -> (3,)
-    (nan when the solution is at infinity), as dlt.triangulate_dlt."""
-    k = 0
+    (nan when the solution is at infinity), as dlt.triangulate_dlt: the right singular
+    vector of the smallest singular value of the rows x Mn[2] - Mn[0], y Mn[2] - Mn[1],
+    computed as the eigenvector of the smallest eigenvalue of their 4 x 4 normal matrix by
+    cyclic Jacobi rotations (accurate for symmetric matrices, and no LAPACK call)."""
+    S = np.zeros((4, 4))
+    row = np.empty(4)
     for v in range(used.shape[0]):
-        k += used[v]
-    rows = np.zeros((max(2 * k, 4), 4))
-    i = 0
-    for v in range(used.shape[0]):
-        if used[v]:
+        if not used[v]:
+            continue
+        for i in range(2):
             for j in range(4):
-                rows[i, j] = xn[v, 0] * Mn[v, 2, j] - Mn[v, 0, j]
-                rows[i + 1, j] = xn[v, 1] * Mn[v, 2, j] - Mn[v, 1, j]
-            i += 2
-    _, _, vt = np.linalg.svd(rows)
+                row[j] = xn[v, i] * Mn[v, 2, j] - Mn[v, i, j]
+            for a_ in range(4):
+                for b_ in range(4):
+                    S[a_, b_] += row[a_] * row[b_]
+    E = np.eye(4)
+    for _ in range(30):
+        off = 0.0
+        diag = 0.0
+        for p in range(4):
+            diag += S[p, p] * S[p, p]
+            for q in range(p + 1, 4):
+                off += S[p, q] * S[p, q]
+        if not off > 1e-34 * diag:
+            break
+        for p in range(3):
+            for q in range(p + 1, 4):
+                if S[p, q] == 0.0:
+                    continue
+                theta = (S[q, q] - S[p, p]) / (2.0 * S[p, q])
+                t = (1.0 if theta >= 0.0 else -1.0) / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                c = 1.0 / math.sqrt(t * t + 1.0)
+                sn = t * c
+                for k in range(4):  # S <- J^T S J, columns then rows
+                    skp, skq = S[k, p], S[k, q]
+                    S[k, p] = c * skp - sn * skq
+                    S[k, q] = sn * skp + c * skq
+                for k in range(4):
+                    spk, sqk = S[p, k], S[q, k]
+                    S[p, k] = c * spk - sn * sqk
+                    S[q, k] = sn * spk + c * sqk
+                for k in range(4):
+                    ekp, ekq = E[k, p], E[k, q]
+                    E[k, p] = c * ekp - sn * ekq
+                    E[k, q] = sn * ekp + c * ekq
+    m = 0
+    for k in range(1, 4):
+        if S[k, k] < S[m, m]:
+            m = k
     out = np.empty(3)
     for j in range(3):
-        out[j] = vt[3, j] / vt[3, 3]
+        out[j] = E[j, m] / E[3, m]
     return out
 
 

@@ -1,6 +1,7 @@
-"""The compiled Kalman step of RobotTracker against the numpy formulas it replaced (kept here
-as the reference): the same states, gate decisions and resets on a noisy track with jumps,
-gaps and an out-of-order measurement."""
+"""Compiled kernels against the code they replaced: RobotTracker's Kalman step against the
+former numpy formulas (kept here as the reference: the same states, gate decisions and resets
+on a noisy track with jumps, gaps and an out-of-order measurement), and the robust kernel's
+DLT start against dlt.triangulate_dlt."""
 
 from __future__ import annotations
 
@@ -81,3 +82,27 @@ def test_compiled_kalman_step_matches_the_numpy_formulas() -> None:
     xq, Pq = old.predict(t[-1] + 0.7)
     assert np.allclose(xp, xq, rtol=0, atol=1e-12) and np.allclose(Pp, Pq, rtol=1e-12)
     assert n_rejected >= 3 and n_reset >= 2  # the gate and the reset were exercised
+
+
+def test_kernel_dlt_by_jacobi_matches_the_svd_dlt() -> None:
+    """The robust kernel's DLT start (Jacobi eigenvector of the 4 x 4 normal matrix) against
+    dlt.triangulate_dlt (LAPACK SVD) on noisy views and view subsets."""
+    from geom_scene import points_in_room, room_cameras
+
+    from gateway.geometry import robust_kernel
+    from gateway.geometry.camera import CameraArray
+    from gateway.geometry.dlt import triangulate_dlt
+
+    rng = np.random.default_rng(0)
+    cams = CameraArray(room_cameras())
+    X = points_in_room(rng, 200)
+    pix = np.stack([c.project(X) for c in cams.cameras]) + rng.normal(0, 1.0, (4, 200, 2))
+    xn = cams.undistort(pix)
+    subsets = [np.ones(4, bool), np.array([1, 1, 0, 0], bool), np.array([0, 1, 1, 1], bool)]
+    worst = 0.0
+    for n in range(200):
+        for used in subsets:
+            ref = triangulate_dlt(cams.Mn, np.where(used[:, None, None], xn[:, n : n + 1], np.nan))
+            new = robust_kernel._dlt(cams.Mn, np.ascontiguousarray(xn[:, n]), used)
+            worst = max(worst, float(np.max(np.abs(new - ref[0]))))
+    assert worst < 1e-9
