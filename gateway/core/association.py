@@ -44,6 +44,7 @@ import numpy as np
 
 from gateway.core.events import View, ViewGroup
 from gateway.geometry.camera import CameraModel
+from gateway.geometry.triangulation import camera_array, linear_point
 from protocol.messages import Block
 
 __all__ = ["BlockSelector", "select_blocks"]
@@ -121,25 +122,9 @@ class BlockSelector:
 def _triangulate(
     cams: Sequence[CameraModel], pixels: Sequence[tuple[float, float]]
 ) -> tuple[np.ndarray, float] | None:
-    """(point (3,), max reprojection error px) of a linear DLT over the views, or None."""
-    rows = []
-    for cam, px in zip(cams, pixels, strict=True):
-        xn = cam.undistort(np.array([px], dtype=np.float64))[0]
-        P = cam.normalized_projection
-        rows.append(xn[0] * P[2] - P[0])
-        rows.append(xn[1] * P[2] - P[1])
-    _, _, vt = np.linalg.svd(np.array(rows))
-    h = vt[-1]
-    if abs(h[3]) < 1e-12:
-        return None
-    X = h[:3] / h[3]
-    worst = 0.0
-    for cam, px in zip(cams, pixels, strict=True):
-        if float(cam.depth(X[None, :])[0]) <= 0.0:
-            return None
-        uv = cam.project(X[None, :])[0]
-        worst = max(worst, float(np.hypot(uv[0] - px[0], uv[1] - px[1])))
-    return X, worst
+    """(point (3,), max reprojection error px) of a linear DLT over the views, or None
+    (geometry.triangulation.linear_point: compiled, one call per combination)."""
+    return linear_point(camera_array(tuple(cams)), pixels)
 
 
 def select_blocks(

@@ -287,8 +287,18 @@ def refine_point(
 
 @_jit
 def _dlt(Mn: FloatArray, xn: FloatArray, used: NDArray[np.bool_]) -> FloatArray:
-    """DLT of the used views' normalized coordinates xn (V, 2) with Mn (V, 3, 4) -> (3,)
-    (nan when the solution is at infinity), as dlt.triangulate_dlt: the right singular
+    """`_dlt_homogeneous` divided by its fourth coordinate -> (3,)."""
+    h = _dlt_homogeneous(Mn, xn, used)
+    out = np.empty(3)
+    for j in range(3):
+        out[j] = h[j] / h[3]
+    return out
+
+
+@_jit
+def _dlt_homogeneous(Mn: FloatArray, xn: FloatArray, used: NDArray[np.bool_]) -> FloatArray:
+    """DLT of the used views' normalized coordinates xn (V, 2) with Mn (V, 3, 4) -> the unit
+    homogeneous point (4,), as dlt.triangulate_dlt_homogeneous up to sign: the right singular
     vector of the smallest singular value of the rows x Mn[2] - Mn[0], y Mn[2] - Mn[1],
     computed as the eigenvector of the smallest eigenvalue of their 4 x 4 normal matrix by
     cyclic Jacobi rotations (accurate for symmetric matrices, and no LAPACK call)."""
@@ -337,9 +347,9 @@ def _dlt(Mn: FloatArray, xn: FloatArray, used: NDArray[np.bool_]) -> FloatArray:
     for k in range(1, 4):
         if S[k, k] < S[m, m]:
             m = k
-    out = np.empty(3)
-    for j in range(3):
-        out[j] = E[j, m] / E[3, m]
+    out = np.empty(4)  # unit, as the SVD's
+    for j in range(4):
+        out[j] = E[j, m]
     return out
 
 
@@ -544,3 +554,37 @@ def compensate_views(
             out[k, 0] = pixels[k, 0] + frac * (nu - pixels[k, 0])
             out[k, 1] = pixels[k, 1] + frac * (nv - pixels[k, 1])
     return out
+
+
+@_jit
+def dlt_max_reprojection(
+    A: FloatArray,
+    b: FloatArray,
+    Mn: FloatArray,
+    fc: FloatArray,
+    cc: FloatArray,
+    alpha: FloatArray,
+    co: FloatArray,
+    pixels: FloatArray,
+) -> tuple[FloatArray, float, bool]:
+    """The DLT point (3,) of V views' pixels (V, 2), its largest reprojection error (px), and
+    whether it is usable: False when the homogeneous solution's fourth coordinate is below
+    1e-12 in magnitude or the point is not in front of every camera."""
+    V = pixels.shape[0]
+    xn = np.empty((V, 2))
+    for v in range(V):
+        xn[v, 0], xn[v, 1] = undistort_view(pixels[v, 0], pixels[v, 1], fc, cc, alpha, co, v)
+    h = _dlt_homogeneous(Mn, xn, np.ones(V, dtype=np.bool_))
+    X = np.empty(3)
+    if abs(h[3]) < 1e-12:
+        X[:] = np.nan
+        return X, np.inf, False
+    for j in range(3):
+        X[j] = h[j] / h[3]
+    pix, J = np.empty(2), np.empty((2, 3))
+    worst = 0.0
+    for v in range(V):
+        if not project_view(X, A, b, fc, cc, alpha, co, v, pix, J) > 0.0:
+            return X, np.inf, False
+        worst = max(worst, math.hypot(pix[0] - pixels[v, 0], pix[1] - pixels[v, 1]))
+    return X, worst, True

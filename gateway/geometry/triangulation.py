@@ -326,6 +326,19 @@ def camera_array(cameras: tuple[CameraModel, ...]) -> CameraArray:
     return CameraArray(cameras)
 
 
+def linear_point(
+    cameras: CameraSet, pixels: Sequence[tuple[float, float]]
+) -> tuple[FloatArray, float] | None:
+    """The DLT point (3,) metres of one point's pixels in V views (one (u, v) per camera, in
+    order) and its largest reprojection error in pixels; None when the solution is at
+    infinity (|h4| < 1e-12 of the unit homogeneous solution) or behind a camera."""
+    c = _array(cameras)
+    X, worst, ok = robust_kernel.dlt_max_reprojection(
+        c.A, c.b, c.Mn, c.fc, c.cc, c.alpha, c.coefficients, np.array(pixels, dtype=np.float64)
+    )
+    return (X, worst) if ok else None
+
+
 def triangulate_points(
     pixels: ArrayLike,
     cameras: CameraSet,
