@@ -106,3 +106,49 @@ def test_kernel_dlt_by_jacobi_matches_the_svd_dlt() -> None:
             new = robust_kernel._dlt(cams.Mn, np.ascontiguousarray(xn[:, n]), used)
             worst = max(worst, float(np.max(np.abs(new - ref[0]))))
     assert worst < 1e-9
+
+
+def _linear_point_reference(cams: list, pixels: list) -> tuple[np.ndarray, float] | None:
+    """The former per-camera numpy code of the block selector's DLT and reprojection check."""
+    rows = []
+    for cam, px in zip(cams, pixels, strict=True):
+        xn = cam.undistort(np.array([px], dtype=np.float64))[0]
+        P = cam.normalized_projection
+        rows.append(xn[0] * P[2] - P[0])
+        rows.append(xn[1] * P[2] - P[1])
+    h = np.linalg.svd(np.array(rows))[2][-1]
+    if abs(h[3]) < 1e-12:
+        return None
+    X = h[:3] / h[3]
+    worst = 0.0
+    for cam, px in zip(cams, pixels, strict=True):
+        if float(cam.depth(X[None, :])[0]) <= 0.0:
+            return None
+        uv = cam.project(X[None, :])[0]
+        worst = max(worst, float(np.hypot(uv[0] - px[0], uv[1] - px[1])))
+    return X, worst
+
+
+def test_linear_point_matches_the_per_camera_code() -> None:
+    from geom_scene import points_in_room, room_cameras
+
+    from gateway.geometry.triangulation import camera_array, linear_point
+
+    rng = np.random.default_rng(4)
+    cams = room_cameras()
+    X = points_in_room(rng, 120)
+    pix = np.stack([c.project(X) for c in cams]) + rng.normal(0, 1.0, (4, 120, 2))
+    pix[0, :30] += rng.normal(0, 40.0, (30, 2))  # inconsistent views
+    pix[1, 30:40] = [[-5000.0, 100.0]]  # rays that meet behind a camera or nowhere
+    n_none = 0
+    for n in range(120):
+        for sub in ([0, 1, 2, 3], [0, 1], [1, 3], [0, 2, 3]):
+            cs, px = [cams[i] for i in sub], [tuple(pix[i, n]) for i in sub]
+            old, new = _linear_point_reference(cs, px), linear_point(camera_array(tuple(cs)), px)
+            assert (old is None) == (new is None)
+            if old is None or new is None:
+                n_none += 1
+                continue
+            assert np.max(np.abs(new[0] - old[0])) < 1e-9
+            assert abs(new[1] - old[1]) <= 1e-6 * max(1.0, old[1])
+    assert n_none > 0
