@@ -54,8 +54,12 @@ coarse sync; ls, rls, ta, taa) and ours (refined cameras, robust, fine sync), ea
 p90 / max error, the share of instants with a pose (final poses over robots x key-frame
 instants of the run), the largest error among poses of three or more views, and the run's
 coarse-sync figures from gateway.emulator.stats (t^u, true spread, Table 2's detection share
-per camera at 25 and 12.5 block px). For one colour, the share of poses given to the right
-robot: the pose's robot label is the robot nearest it at t (truth) and within 150 mm of it.
+per camera at 25 and 12.5 block px). The share of poses given to the right robot: the robot the
+pose's label stands for is the one nearest it at t (truth), within 150 mm. With distinct colours
+a label stands for the robot of its signature; with one colour the gateway cannot know which
+physical robot a track is, so each label is mapped to one robot for the whole run, one-to-one,
+the mapping that makes the most poses right (`label_map`): a track that swaps robots is wrong
+after the swap, and its errors are measured against the robot it was mapped to.
 
 --paper-origin board gives the paper's chain the board points from the first board's first
 corner instead of the room's floor corner: m34 = 1 of eq. 5-11 then fixes another scale for
@@ -66,6 +70,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import json
 import statistics
 import subprocess
@@ -355,22 +360,62 @@ def final_poses(poses: list[PoseEstimated]) -> list[PoseEstimated]:
     return list(final.values())
 
 
+def label_map(
+    final: list[PoseEstimated], truth: Truth, origin: np.ndarray, same_colour: bool
+) -> dict[int, int]:
+    """Which truth robot each pose label stands for. Distinct colours: the label's signature
+    (its low 16 bits, docs/cameras.md) is the robot's, and the emulator gives robot r
+    signature r. One colour:
+    the gateway cannot know which physical robot a track is, so each label is mapped, once
+    for the whole run and one-to-one, to the robot that makes the most of its poses within
+    150 mm (the usual identity measure of multi-target tracking: a track that switches
+    robots is wrong for the part after the switch); labels left over map to no robot."""
+    labels = sorted({p.robot for p in final})
+    robots = sorted(truth.truth.times)
+    if not same_colour:
+        return {lab: lab & 0xFFFF for lab in labels if lab & 0xFFFF in truth.truth.times}
+    near: dict[tuple[int, int], int] = {}
+    for p in final:
+        pos = np.array(p.position) + origin
+        for r in robots:
+            ok = 1000.0 * float(np.linalg.norm(pos - truth.at(r, p.t))) <= 150.0
+            near[(p.robot, r)] = near.get((p.robot, r), 0) + ok
+    best: tuple[int, dict[int, int]] = (-1, {})
+    for perm in itertools.permutations(robots + [0] * len(labels), len(labels)):
+        m = {lab: r for lab, r in zip(labels, perm, strict=True) if r}
+        score = sum(near[(lab, r)] for lab, r in m.items())
+        if score > best[0]:
+            best = (score, m)
+    return best[1]
+
+
 def hard_errors(
-    poses: list[PoseEstimated], truth: Truth, robots: int, duration: float, origin: np.ndarray
+    poses: list[PoseEstimated],
+    truth: Truth,
+    robots: int,
+    duration: float,
+    origin: np.ndarray,
+    same_colour: bool = False,
 ) -> dict[str, float]:
-    """Errors (mm) against the labelled robot; share of instants with a pose; the largest
-    error of poses from 3+ views; the share given to the right robot (nearest at t, <= 150 mm)."""
+    """Errors (mm) against the robot the label stands for (`label_map`; a label that stands
+    for none: against the nearest robot); share of instants with a pose; the largest error of
+    poses from 3+ views; the share given to the right robot (the label's robot is the one
+    nearest the pose at t, within 150 mm)."""
     final = final_poses(poses)
-    err, err3, right = [], [], 0
+    to_robot = label_map(final, truth, origin, same_colour)
+    err, err3, near, right = [], [], [], 0
     for p in final:
         pos = np.array(p.position) + origin
         d = {r: 1000.0 * float(np.linalg.norm(pos - truth.at(r, p.t))) for r in truth.truth.times}
-        if p.robot not in d:
+        mine = to_robot.get(p.robot)
+        if mine is None and not same_colour:
             continue
-        err.append(d[p.robot])
+        e = d[mine] if mine is not None else min(d.values())
+        err.append(e)
+        near.append(min(d.values()))
         if len(p.views) >= 3:
-            err3.append(d[p.robot])
-        right += min(d, key=lambda r: d[r]) == p.robot and d[p.robot] <= 150.0
+            err3.append(e)
+        right += mine is not None and min(d, key=lambda r: d[r]) == mine and e <= 150.0
     instants = robots * duration / 0.5
     return {
         "poses": len(err),
@@ -380,6 +425,7 @@ def hard_errors(
         "max3": max(err3, default=float("nan")),
         "share_instants": len({(p.robot, p.index) for p in final}) / instants,
         "right": right / len(err) if err else float("nan"),
+        "mean_nearest": statistics.fmean(near) if near else float("nan"),
     }
 
 
@@ -395,6 +441,7 @@ def hard_main(duration: float, seed: int, extra: tuple[str, ...] = (), only: str
             if only not in case.name:
                 continue
             case = dataclasses.replace(case, sets=case.sets + extra)
+            one_colour = "same_signature=true" in case.sets
             res: dict[str, dict[str, float]] = {}
             cap, truth_path, obs = emulate(Path(d), case, "coarse", duration, seed)
             truth = Truth(truth_path)
@@ -402,13 +449,13 @@ def hard_main(duration: float, seed: int, extra: tuple[str, ...] = (), only: str
             for method in PAPER_METHODS:
                 poses, _ = replay(cap, "coarse", paper_cams, method, False)
                 res[f"paper {method}"] = hard_errors(
-                    poses, truth, case.robots, duration, np.zeros(3)
+                    poses, truth, case.robots, duration, np.zeros(3), one_colour
                 )
             cap, truth_path, obs = emulate(Path(d), case, "fine", duration, seed)
             truth = Truth(truth_path)
             cams = load_cameras(calibrate(obs, "refined"))
             poses, _ = replay(cap, "fine", cams, "robust", None)
-            res["ours"] = hard_errors(poses, truth, case.robots, duration, np.zeros(3))
+            res["ours"] = hard_errors(poses, truth, case.robots, duration, np.zeros(3), one_colour)
             over = dict(parse_override(kv) for kv in case.sets)
             params = make_scenario(
                 case.scenario, trajectory=case.trajectory, robots=case.robots, **over
@@ -430,7 +477,8 @@ def hard_main(duration: float, seed: int, extra: tuple[str, ...] = (), only: str
         ratio = res["ours"]["mean"] / res["paper rls"]["mean"]
         print(
             f"{'':29s} ours / paper rls {ratio:.3f}; ours p90 / mean "
-            f"{res['ours']['p90'] / res['ours']['mean']:.2f}"
+            f"{res['ours']['p90'] / res['ours']['mean']:.2f}; ours' mean against the nearest "
+            f"robot, whichever it is: {res['ours']['mean_nearest']:.1f}"
         )
     print()
     print("coarse-sync figures of each case (gateway.emulator.stats, same seed and duration)")

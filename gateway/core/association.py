@@ -25,12 +25,50 @@ out) so that the chosen blocks are the images of one 3D point:
   per view are triangulated for this too, and come back unchanged (the same object) unless
   they are such a group.
 
+- blocks that are the image of a known static point (within `max_reproj_px`) away from the
+  robot are dropped before the search: with the helmet in another view they would give a
+  two-view ghost (two rays nearly always meet);
+- a ground robot's helmet keeps its height: a point more than `HEIGHT_GATE_M` above or below
+  the median height of the robot's recent measurements is not the robot (ranked last, and the
+  group gives no pose if it is all there is). With no measurement in the last `DELETE_AFTER`
+  key frames there is no gate.
+
 Rooms without such blobs and with moving robots fuse exactly as before. When no combination
-is consistent the group comes back unchanged. This is not a tracker: it does not tell two robots of one colour
-apart (they share one track), and a static object seen consistently by every view can win
-before it is known static (the first `STATIC_SPAN` key frames). The fusion uses it for
-``robust`` only; the paper's methods take the largest block, as the paper does. Pure
-computation: no I/O, deterministic.
+is consistent the group comes back unchanged. A static object seen consistently by every
+view can win before it is known static (the first `STATIC_SPAN` key frames).
+
+Identities (`BlockSelector.split`): several robots may wear one colour. Each signature has
+identities, each a robot: its last point, a velocity over the floor (no vertical motion), and
+a slot. The robot id of slot k is ``signature + (k << 16)`` (`robot_id`): the colour's first
+robot keeps the signature as its id, as with one robot per colour, and ``robot & 0xFFFF`` is
+always the signature. An identity keeps its slot while it lives; the gateway cannot know which
+physical robot of a colour an identity is, only that its poses are one robot's.
+
+- While a colour has at most its first identity and the group shows at most one point of
+  three or more views, the group is `select`ed as above and given to slot 0: rooms with one
+  robot per colour are unchanged.
+- Otherwise the group's consistent points (no static ones) are assigned to the identities by
+  global nearest neighbour (`_assign`): points and identities are chosen together, no two
+  points sharing a block, each within its identity's gate (noise `GATE_M` plus what a full
+  turn at its speed and a speed-up at `ACCEL_MPS2` can move it since its last point, at most
+  `MAX_SPEED_MPS`) and height gate; the most identities served, then the most views, then the
+  least total distance.
+- Birth: a point left over (sharing no block with the assigned ones) of `BIRTH_VIEWS` or more
+  views at the colour's height starts a tentative identity. Two views alone never start one:
+  the ray of one robot in one view and of the other in another view meet at a ghost.
+- Confirmation: after `CONFIRM_HITS` points of three or more views and once it has moved
+  `CONFIRM_MOVED_M` from where it started (a static object of the colour never does), it
+  takes the lowest free slot and gives poses. Tentative identities give none.
+- Deletion: an identity without a point for `DELETE_AFTER` key frames ends (a tentative one
+  also at `STATIC_SPAN` key frames after birth); its slot is free again.
+
+What it cannot do: where two robots of one colour meet (closer than the gates), which one
+leaves in which direction is decided by the constant-velocity prediction only; paths that
+meet head-on or symmetrically (both arriving at one point at one instant and leaving at right
+angles) are a coin toss, and the two identities may swap robots there.
+
+The fusion uses it for ``robust`` only; the paper's methods take the largest block, as the
+paper does. Pure computation: no I/O, deterministic.
 """
 
 from __future__ import annotations
@@ -46,7 +84,7 @@ from gateway.core.events import View, ViewGroup
 from gateway.geometry.camera import CameraModel
 from protocol.messages import Block
 
-__all__ = ["BlockSelector", "select_blocks"]
+__all__ = ["BlockSelector", "robot_id", "select_blocks"]
 
 MAX_REPROJ_PX = 8.0  # centroid noise, motion within a group, blobs cut by light or cover
 STATIC_RADIUS_M = 0.05
@@ -55,6 +93,18 @@ STATIC_SHARE = 0.25  # of the key frames of that span
 FORGET_AFTER = 120  # key frames without a sighting
 MAX_POINTS = 16  # remembered points per signature
 ELSEWHERE_M = 0.5  # a static point this far from the robot's track is not the robot
+# robots of one colour (module note, "Identities")
+SLOT_SHIFT = 16  # robot id = signature + (slot << 16): a PIXY signature fits in 16 bits
+MAX_SLOTS = 8  # identities per signature
+BIRTH_VIEWS = 3  # two rays always nearly meet; three views that agree are a real point
+CONFIRM_HITS = 3  # key frames with the identity's point before it gives poses
+CONFIRM_MOVED_M = 2 * STATIC_RADIUS_M  # ... and it has moved that far from where it was born
+DELETE_AFTER = 10  # key frames without its point (5 s at the paper's 500 ms): gone
+GATE_M = 0.15  # position noise and a group's own motion
+HEIGHT_GATE_M = 0.15  # a ground robot's helmet keeps its height: the same noise, no motion
+ASSIGN_CANDIDATES = 12  # nearest points per identity searched by the assignment
+MAX_SPEED_MPS = 3.0  # the tracker's bound (gateway.geometry.tracking)
+ACCEL_MPS2 = 1.5  # 3 sigma of the tracker's acceleration noise (gateway.core.fusion: 0.5)
 
 
 @dataclass(slots=True)
@@ -69,22 +119,193 @@ class _Point:
         return span >= STATIC_SPAN and self.hits >= STATIC_SHARE * span
 
 
+@dataclass(slots=True)
+class _Identity:
+    """One robot of a colour: where its point was last seen, and how it moved."""
+
+    slot: int
+    xyz: np.ndarray
+    velocity: np.ndarray
+    t: float
+    index: int
+    born_xyz: np.ndarray
+    hits: int = 1
+    confirmed: bool = False
+    born: int = -1
+
+    def __post_init__(self) -> None:
+        if self.born < 0:
+            self.born = self.index
+
+    def predict(self, t: float) -> np.ndarray:
+        """Where the robot is at t: constant velocity over the floor (at most 1 s ahead)."""
+        return self.xyz + self.velocity * float(np.clip(t - self.t, -1.0, 1.0))
+
+    def gate(self, t: float) -> float:
+        """How far from `predict(t)` the robot can be: the noise, a full turn at its speed
+        (up to twice the distance it covers) and a speed-up at ACCEL_MPS2, at most what
+        MAX_SPEED_MPS allows."""
+        dt = abs(t - self.t)
+        speed = float(np.hypot(self.velocity[0], self.velocity[1]))
+        turn = (2.0 * speed + 0.5 * ACCEL_MPS2 * dt) * dt
+        return GATE_M + min(turn, MAX_SPEED_MPS * dt)
+
+    def update(self, xyz: np.ndarray, t: float, index: int, views: int = BIRTH_VIEWS) -> None:
+        """Seen at xyz from `views` views; only points of BIRTH_VIEWS or more count towards
+        confirmation (two rays nearly always meet somewhere: a ghost of two robots)."""
+        dt = t - self.t
+        if 0.0 < dt <= 2.0:
+            self.velocity = 0.5 * self.velocity + 0.5 * (xyz - self.xyz) / dt
+            self.velocity[2] = 0.0
+        self.xyz, self.t, self.index = xyz.copy(), t, max(self.index, index)
+        self.hits += views >= BIRTH_VIEWS
+        moved = float(np.linalg.norm(xyz - self.born_xyz)) > CONFIRM_MOVED_M
+        self.confirmed = self.confirmed or (self.hits >= CONFIRM_HITS and moved)
+
+
+def robot_id(signature: int, slot: int) -> int:
+    """The `robot` of a pose: the signature for a colour's first robot (slot 0), and
+    signature + (slot << 16) for the further robots of that colour (module note)."""
+    return signature + (slot << SLOT_SHIFT)
+
+
 class BlockSelector:
     """`select_blocks` with the memory of static points (module note); one per fusion."""
 
-    __slots__ = ("enabled", "max_reproj_px", "points")
+    __slots__ = ("enabled", "identities", "max_reproj_px", "points", "tentative")
 
     def __init__(self, enabled: bool = True, max_reproj_px: float = MAX_REPROJ_PX) -> None:
         self.enabled = enabled  # off: every group comes back as it is (the paper's methods)
         self.max_reproj_px = max_reproj_px
         self.points: dict[int, list[_Point]] = {}
+        self.identities: dict[int, dict[int, _Identity]] = {}  # signature -> slot -> identity
+        self.tentative: dict[int, list[_Identity]] = {}  # signature -> not yet confirmed
 
     def select(
         self, g: ViewGroup, cameras: Mapping[int, CameraModel], track: object | None = None
     ) -> ViewGroup:
         if not self.enabled:
             return g
+        last = _last_position(track)
+        g = self._drop_static_blocks(g, cameras, [] if last is None else [last])
         return select_blocks(g, cameras, track, self.max_reproj_px, self)
+
+    def _drop_static_blocks(
+        self, g: ViewGroup, cameras: Mapping[int, CameraModel], robots: Sequence[Sequence[float]]
+    ) -> ViewGroup:
+        """`g` without the blocks that are the image of a known static point of its colour
+        (within `max_reproj_px` of its projection) that is away from every robot of that
+        colour (more than ELSEWHERE_M from each position in `robots`): a view that sees the
+        object is no evidence of the robot, and with a helmet in another view it would make
+        a two-view ghost. With no robot position known nothing is dropped."""
+        if not robots:
+            return g
+        static = [
+            p.xyz
+            for p in self.points.get(g.signature, ())
+            if p.static() and all(_elsewhere(r, p.xyz) for r in robots)
+        ]
+        if not static:
+            return g
+        xyz = np.array(static)
+        views: list[View] = []
+        changed = False
+        for v in g.views:
+            cam = cameras.get(v.node_id)
+            if cam is None or not v.blocks:
+                views.append(v)
+                continue
+            front = cam.depth(xyz) > 0.0
+            uv = cam.project(xyz[front]) if np.any(front) else np.zeros((0, 2))
+            keep = tuple(
+                b
+                for b in v.blocks
+                if not np.any(np.hypot(uv[:, 0] - b.x, uv[:, 1] - b.y) <= self.max_reproj_px)
+            )
+            changed |= len(keep) != len(v.blocks)
+            views.append(_with_blocks(v, keep) if len(keep) != len(v.blocks) else v)
+        return _with_views(g, tuple(views)) if changed else g
+
+    def split(
+        self,
+        g: ViewGroup,
+        cameras: Mapping[int, CameraModel],
+        tracks: Mapping[int, object] | None = None,
+    ) -> list[tuple[int, ViewGroup]]:
+        """(robot id, the group with that robot's block of each view first and the views
+        without it emptied), one per confirmed robot of the colour the group shows (module
+        note, "Identities"). With no identity of the colour but the first, and at most one
+        point of it in the group, this is `select` with robot id = signature."""
+        tracks = tracks or {}
+        sig = g.signature
+        if not self.enabled:
+            return [(sig, g)]
+        ids = self.identities.setdefault(sig, {})
+        tentative = self.tentative.setdefault(sig, [])
+        for slot in [s for s, i in ids.items() if g.index - i.index > DELETE_AFTER]:
+            del ids[slot]
+        tentative[:] = [
+            i
+            for i in tentative
+            if g.index - i.index <= DELETE_AFTER and g.index - i.born < STATIC_SPAN
+        ]
+        robots: list[Sequence[float]] = [tuple(map(float, i.xyz)) for i in ids.values()]
+        last = _last_position(tracks.get(sig))
+        if not robots and last is not None:
+            robots = [last]
+        g = self._drop_static_blocks(g, cameras, robots)
+        views = [v for v in g.views if v.blocks and v.node_id in cameras]
+        if len(views) < 2:
+            return [(sig, g)]
+        cands = [
+            c
+            for c in _candidates(views, cameras, self.max_reproj_px)
+            if not self._is_static(sig, c[0])
+        ]
+        points = _disjoint(cands)
+        simple = not tentative and all(s == 0 for s in ids)
+        if simple and len([p for p in points if p[2] >= BIRTH_VIEWS]) <= 1:
+            picked = self.select(g, cameras, tracks.get(sig))
+            if points:
+                self._see(sig, points[0][0], g)
+            return [(sig, picked)]
+        self._remember(sig, g.index, [c[0] for c in cands])
+        known = [*sorted(ids.values(), key=lambda i: i.slot), *tentative]
+        chosen = _assign(cands, [(i.predict(g.t), i.gate(g.t)) for i in known])
+        used = {
+            (j, k) for c in chosen if c is not None for j, k in enumerate(c[3]) if k is not None
+        }
+        rest = _disjoint(
+            [c for c in cands if not used & {(j, k) for j, k in enumerate(c[3]) if k is not None}]
+        )
+        heights = [i.xyz[2] for i in ids.values()]
+        for X, _err, n, _combo in rest:  # seen by no identity: perhaps one more robot
+            same_height = not heights or abs(X[2] - float(np.median(heights))) <= HEIGHT_GATE_M
+            if n >= BIRTH_VIEWS and same_height and len(ids) + len(tentative) < MAX_SLOTS:
+                tentative.append(_Identity(-1, X.copy(), np.zeros(3), g.t, g.index, X.copy()))
+        out: list[tuple[int, ViewGroup]] = []
+        for ident, c in zip(known, chosen, strict=True):
+            if c is None:
+                continue
+            X, _err, n, combo = c
+            ident.update(X, g.t, g.index, n)
+            if ident.slot < 0 and ident.confirmed:
+                ident.slot = min(s for s in range(MAX_SLOTS) if s not in ids)
+                ids[ident.slot] = ident
+                tentative.remove(ident)
+            if ident.slot >= 0:
+                out.append((robot_id(sig, ident.slot), _chosen(g, views, combo)))
+        out.sort(key=lambda r: r[0])
+        return out
+
+    def _see(self, sig: int, xyz: np.ndarray, g: ViewGroup) -> None:
+        """The colour's first robot (slot 0) seen at xyz, outside the identities' matching."""
+        ids = self.identities.setdefault(sig, {})
+        ident = ids.get(0)
+        if ident is None:
+            ids[0] = _Identity(0, xyz.copy(), np.zeros(3), g.t, g.index, xyz.copy(), 1, True)
+        else:
+            ident.update(xyz, g.t, g.index)
 
     def _is_static(self, signature: int, xyz: np.ndarray) -> bool:
         return any(
@@ -154,6 +375,7 @@ def select_blocks(
     `track`: the robot's track in the fusion (its `window` of time-sorted measurements
     (t, index, position, covariance)), or a position (3,), or None."""
     last_position = _last_position(track)
+    height = _track_height(track, g.index)
     views = [v for v in g.views if v.blocks and v.node_id in cameras]
     if len(views) < 2:
         return g
@@ -168,39 +390,27 @@ def select_blocks(
             return g
         static = memory._is_static(g.signature, res[0])
         memory._remember(g.signature, g.index, [res[0]])
-        if static and _elsewhere(last_position, res[0]):
+        if (static and _elsewhere(last_position, res[0])) or _off_height(height, res[0]):
             return _with_views(g, tuple(_with_blocks(v, ()) for v in g.views))
         return g
-    options: list[list[int | None]] = [[*range(len(v.blocks)), None] for v in views]
-    candidates: list[tuple[np.ndarray, float, int, float, tuple[int | None, ...]]] = []
-    for combo in itertools.product(*options):
-        used = [(v, k) for v, k in zip(views, combo, strict=True) if k is not None]
-        if len(used) < 2:
-            continue
-        res = _triangulate(
-            [cameras[v.node_id] for v, _ in used],
-            [(float(v.blocks[k].x), float(v.blocks[k].y)) for v, k in used],
-        )
-        if res is None or res[1] > max_reproj_px:
-            continue
-        X, err = res
-        if last_position is not None:
-            pref = float(np.linalg.norm(X - np.asarray(last_position, dtype=np.float64)))
-        else:
-            pref = -float(sum(v.blocks[k].width * v.blocks[k].height for v, k in used))
-        candidates.append((X, err, len(used), pref, combo))
+    candidates = [
+        (X, err, n, _preference(X, n, combo, views, last_position), combo)
+        for X, err, n, combo in _candidates(views, cameras, max_reproj_px)
+    ]
     if not candidates:
         return g
     best: tuple[tuple[float, ...], tuple[int | None, ...]] | None = None
     for X, err, n, pref, combo in candidates:
         static = memory is not None and memory._is_static(g.signature, X)
-        key = (float(static), -float(n), pref, err)
+        key = (float(_off_height(height, X)), float(static), -float(n), pref, err)
         if best is None or key < best[0]:
             best = (key, combo)
     assert best is not None
     if memory is not None:
         memory._remember(g.signature, g.index, [c[0] for c in candidates])
-        if best[0][0] and _elsewhere(last_position, candidates_point(candidates, best[1])):
+        if best[0][0] or (
+            best[0][1] and _elsewhere(last_position, candidates_point(candidates, best[1]))
+        ):
             return _with_views(g, tuple(_with_blocks(v, ()) for v in g.views))
     chosen = {v.node_id: k for v, k in zip(views, best[1], strict=True)}
     out: list[View] = []
@@ -211,6 +421,119 @@ def select_blocks(
         k = chosen[v.node_id]
         blocks = () if k is None else (v.blocks[k], *v.blocks[:k], *v.blocks[k + 1 :])
         out.append(_with_blocks(v, blocks))
+    return _with_views(g, tuple(out))
+
+
+def _candidates(
+    views: Sequence[View], cameras: Mapping[int, CameraModel], max_reproj_px: float
+) -> list[tuple[np.ndarray, float, int, tuple[int | None, ...]]]:
+    """Every consistent combination of one block or none per view (at least two views):
+    (point (3,), max reprojection error px, views used, combination), in product order."""
+    options: list[list[int | None]] = [[*range(len(v.blocks)), None] for v in views]
+    out: list[tuple[np.ndarray, float, int, tuple[int | None, ...]]] = []
+    for combo in itertools.product(*options):
+        used = [(v, k) for v, k in zip(views, combo, strict=True) if k is not None]
+        if len(used) < 2:
+            continue
+        res = _triangulate(
+            [cameras[v.node_id] for v, _ in used],
+            [(float(v.blocks[k].x), float(v.blocks[k].y)) for v, k in used],
+        )
+        if res is None or res[1] > max_reproj_px:
+            continue
+        out.append((res[0], res[1], len(used), combo))
+    return out
+
+
+def _preference(
+    X: np.ndarray,
+    n: int,
+    combo: tuple[int | None, ...],
+    views: Sequence[View],
+    last_position: Sequence[float] | None,
+) -> float:
+    """Distance to the track's last position, else minus the total block area."""
+    if last_position is not None:
+        return float(np.linalg.norm(X - np.asarray(last_position, dtype=np.float64)))
+    return -float(
+        sum(
+            v.blocks[k].width * v.blocks[k].height
+            for v, k in zip(views, combo, strict=True)
+            if k is not None
+        )
+    )
+
+
+def _disjoint(
+    cands: list[tuple[np.ndarray, float, int, tuple[int | None, ...]]],
+) -> list[tuple[np.ndarray, float, int, tuple[int | None, ...]]]:
+    """Points that share no block: most views first, then the lower reprojection error."""
+    out: list[tuple[np.ndarray, float, int, tuple[int | None, ...]]] = []
+    taken: set[tuple[int, int]] = set()
+    for c in sorted(cands, key=lambda c: (-c[2], c[1])):
+        used = {(j, k) for j, k in enumerate(c[3]) if k is not None}
+        if used & taken:
+            continue
+        taken |= used
+        out.append(c)
+    return out
+
+
+def _assign(
+    cands: list[tuple[np.ndarray, float, int, tuple[int | None, ...]]],
+    predictions: Sequence[tuple[np.ndarray, float]],
+) -> list[tuple[np.ndarray, float, int, tuple[int | None, ...]] | None]:
+    """Global nearest neighbour over the group's consistent points: for each identity (its
+    predicted point and gate radius) one point or None, no two sharing a block, within the
+    gate and the height gate; the most identities served, then the most views, then the
+    least total distance. Choosing points and identities together keeps the ghosts of two
+    robots (a ray of one meeting a ray of the other) out where the true pair is nearer the
+    predictions."""
+    per: list[list[tuple[float, set[tuple[int, int]], int]]] = []
+    for pred, gate in predictions:
+        near = []
+        for k, (X, _err, _n, combo) in enumerate(cands):
+            d = float(np.linalg.norm(X - pred))
+            if d <= gate and abs(float(X[2] - pred[2])) <= HEIGHT_GATE_M:
+                blocks = {(j, b) for j, b in enumerate(combo) if b is not None}
+                near.append((d, blocks, k))
+        near.sort(key=lambda e: e[0])
+        per.append(near[:ASSIGN_CANDIDATES])
+    best: tuple[tuple[float, float, float], list[int | None]] = (
+        (0.0, 0.0, 0.0),
+        [None] * len(predictions),
+    )
+
+    def search(
+        j: int, taken: set[tuple[int, int]], picks: list[int | None], score: list[float]
+    ) -> None:
+        nonlocal best
+        if j == len(per):
+            key = (-score[0], -score[1], score[2])
+            if key < best[0]:
+                best = (key, list(picks))
+            return
+        search(j + 1, taken, [*picks, None], score)
+        for d, blocks, k in per[j]:
+            if blocks & taken:
+                continue
+            n = cands[k][2]
+            search(j + 1, taken | blocks, [*picks, k], [score[0] + 1, score[1] + n, score[2] + d])
+
+    search(0, set(), [], [0.0, 0.0, 0.0])
+    return [None if k is None else cands[k] for k in best[1]]
+
+
+def _chosen(g: ViewGroup, views: Sequence[View], combo: tuple[int | None, ...]) -> ViewGroup:
+    """`g` with the combination's block first in its views and every other view emptied."""
+    chosen = {v.node_id: k for v, k in zip(views, combo, strict=True)}
+    out: list[View] = []
+    for v in g.views:
+        k = chosen.get(v.node_id)
+        if k is None:
+            out.append(_with_blocks(v, ()))
+        else:
+            out.append(_with_blocks(v, (v.blocks[k], *v.blocks[:k], *v.blocks[k + 1 :])))
     return _with_views(g, tuple(out))
 
 
@@ -227,6 +550,22 @@ def _elsewhere(last_position: Sequence[float] | None, xyz: np.ndarray) -> bool:
         return False
     d = float(np.linalg.norm(np.asarray(last_position, dtype=np.float64) - xyz))
     return d > ELSEWHERE_M
+
+
+def _track_height(track: object | None, index: int) -> float | None:
+    """The median height of the track's recent measurements, or None: no track, or its
+    newest measurement more than DELETE_AFTER key frames before `index` (the robot may have
+    been lost; its height is then not trusted)."""
+    window = getattr(track, "window", None)
+    if not window or index - max(w[1] for w in window) > DELETE_AFTER:
+        return None
+    return float(np.median([w[2][2] for w in window]))
+
+
+def _off_height(height: float | None, xyz: np.ndarray) -> bool:
+    """A ground robot's helmet keeps its height: a point HEIGHT_GATE_M above or below the
+    track's is not the robot (a two-view ghost of the helmet and another blob)."""
+    return height is not None and abs(float(xyz[2]) - height) > HEIGHT_GATE_M
 
 
 def _last_position(track: object | None) -> Sequence[float] | None:

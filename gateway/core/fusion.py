@@ -5,7 +5,9 @@ whose node id is a calibrated camera (camera ids are node ids), the centre of ea
 largest block of the group's signature as the pixel, and fuses them with the configured
 method (gateway.geometry.triangulation: ``ls`` eq. 12-14, ``rls`` eq. 15-18, ``ta``, ``taa``,
 ``robust``). Each pose also goes through the robot's constant-velocity Kalman tracker
-(gateway.geometry.tracking); the event keeps the raw and the tracked position.
+(gateway.geometry.tracking); the event keeps the raw and the tracked position. With
+``robust``, gateway.core.association picks each view's block and tells robots of one colour
+apart: `on_group_poses` gives one pose per robot seen in the group (robot ids there).
 
 Motion compensation (``robust`` by default; `motion_compensation` forces it on or off): the
 views of a group were not sampled at one instant (each node's estimated sampling instant
@@ -241,9 +243,20 @@ class Fusion:
         return first if first is not None else second
 
     def on_group(self, g: ViewGroup) -> PoseEstimated | None:
-        """The pose of one closed group, or None (counted) when it cannot be fused."""
+        """The first pose of `on_group_poses` (with one robot per colour, its only one)."""
+        poses = self.on_group_poses(g)
+        return poses[0] if poses else None
+
+    def on_group_poses(self, g: ViewGroup) -> list[PoseEstimated]:
+        """The poses of one closed group, one per robot of its colour seen in it (robust:
+        association.py tells robots of one colour apart); none (counted) when it cannot
+        be fused."""
         self.stats.groups += 1
-        g = self._blocks.select(g, self.cameras, self._trackers.get(g.signature))
+        parts = self._blocks.split(g, self.cameras, self._trackers)
+        poses = [self._fuse(robot, part) for robot, part in parts]
+        return [p for p in poses if p is not None]
+
+    def _fuse(self, robot: int, g: ViewGroup) -> PoseEstimated | None:
         obs: list[ViewObservation] = []
         corners: list[ViewObservation] = []
         seen: set[int] = set()
@@ -289,13 +302,13 @@ class Fusion:
         if pose is None or not np.all(np.isfinite(pose.position)):
             self.stats.degenerate += 1
             return None
-        track = self._trackers.get(g.signature)
+        track = self._trackers.get(robot)
         if track is None:
-            track = self._trackers[g.signature] = _Track(self.replay_window, self.accel_std)
+            track = self._trackers[robot] = _Track(self.replay_window, self.accel_std)
             while len(self._trackers) > self.max_robots:
                 self._trackers.popitem(last=False)
         else:
-            self._trackers.move_to_end(g.signature)
+            self._trackers.move_to_end(robot)
         cov = pose.covariance if np.all(np.isfinite(pose.covariance)) else np.eye(3)
         state, late = track.update(g.t, g.index, pose.position, cov)
         if late:
@@ -306,7 +319,7 @@ class Fusion:
             self.stats.tracker_resets += 1
         self.stats.poses += 1
         return PoseEstimated(
-            robot=g.signature,
+            robot=robot,
             index=g.index,
             t=g.t,
             position=_triple(pose.position),

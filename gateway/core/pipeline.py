@@ -179,9 +179,7 @@ class Pipeline:
         for g in groups:
             out.append(GroupClosed(g))
             if self.fusion is not None:
-                pose = self.fusion.on_group(g)
-                if pose is not None:
-                    out.append(pose)
+                out.extend(self.fusion.on_group_poses(g))
         return out
 
     def _expected(self, now: float) -> frozenset[int]:

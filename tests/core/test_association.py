@@ -112,3 +112,74 @@ def test_a_static_point_far_from_the_track_gives_no_pose_near_it_stays() -> None
     g = dataclasses.replace(_group(only_object), index=STATIC_SPAN + 3)
     dropped = sel.select(g, cams, track=HELMET)  # the robot is tracked elsewhere
     assert all(v.blocks == () for v in dropped.views)
+
+
+def _two_helmets(i: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Two robots of one colour crossing the room in opposite directions at 0.2 m/s."""
+    return (1.0 + 0.1 * i, 1.6, 0.75), (2.6 - 0.1 * i, 2.9, 0.75)
+
+
+def _fused_points(g: ViewGroup, cams: dict[int, CameraModel]) -> np.ndarray:
+    from gateway.core.association import _triangulate
+
+    used = [v for v in g.views if v.blocks]
+    res = _triangulate(
+        [cams[v.node_id] for v in used],
+        [(float(v.blocks[0].x), float(v.blocks[0].y)) for v in used],
+    )
+    assert res is not None
+    return res[0]
+
+
+def test_two_robots_of_one_colour_keep_one_robot_id_each() -> None:
+    from gateway.core.association import CONFIRM_HITS, BlockSelector, robot_id
+
+    cams = _cams()
+    sel = BlockSelector()
+    labels: dict[int, list[int]] = {}
+    for i in range(16):
+        a, b = _two_helmets(i)
+        views = []
+        for n, c in cams.items():
+            blocks = (_block(c, a, 20), _block(c, b, 18))
+            views.append(_view(n, blocks if (i + n) % 2 else blocks[::-1]))  # order varies
+        g = dataclasses.replace(_group(views), index=i, t=0.5 * i)
+        parts = sel.split(g, cams)
+        for robot, part in parts:
+            x = _fused_points(part, cams)
+            which = 0 if np.linalg.norm(x - a) < np.linalg.norm(x - b) else 1
+            assert min(np.linalg.norm(x - a), np.linalg.norm(x - b)) < 0.01
+            labels.setdefault(robot, []).append(which)
+        if i >= CONFIRM_HITS + 1:
+            assert len(parts) == 2  # both robots, once the second is confirmed
+    assert set(labels) == {1, robot_id(1, 1)}
+    assert robot_id(1, 1) == 1 + (1 << 16)
+    for seq in labels.values():  # each robot id always the same helmet
+        assert len(set(seq)) == 1
+    assert labels[1] != labels[robot_id(1, 1)]
+
+
+def test_one_robot_per_colour_splits_into_itself() -> None:
+    from gateway.core.association import BlockSelector
+
+    cams = _cams()
+    sel = BlockSelector()
+    for i in range(5):
+        helmet = (1.2 + 0.05 * i, 2.0, 0.75)
+        g = dataclasses.replace(
+            _group([_view(n, (_block(c, helmet, 20),)) for n, c in cams.items()]), index=i
+        )
+        parts = sel.split(g, cams)
+        assert len(parts) == 1 and parts[0][0] == 1 and parts[0][1] is g
+
+
+def test_a_static_object_seen_beside_the_robot_is_no_second_robot() -> None:
+    from gateway.core.association import BlockSelector
+
+    cams = _cams()
+    sel = BlockSelector()
+    for i in range(3 * 20):
+        helmet = (1.2 + 0.02 * i, 2.0, 0.75)
+        views = [_view(n, (_block(c, DECOY, 24), _block(c, helmet, 20))) for n, c in cams.items()]
+        parts = sel.split(dataclasses.replace(_group(views), index=i, t=0.5 * i), cams)
+        assert [r for r, _ in parts] in ([1], [])
