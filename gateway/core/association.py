@@ -266,8 +266,20 @@ class BlockSelector:
         simple = not tentative and all(s == 0 for s in ids)
         if simple and len([p for p in points if p[2] >= BIRTH_VIEWS]) <= 1:
             picked = self.select(g, cameras, tracks.get(sig))
-            if points:
+            if len(points) == 1:
                 self._see(sig, points[0][0], g)
+            elif points:
+                used = [v for v in picked.views if v.blocks and v.node_id in cameras]
+                res = (
+                    _triangulate(
+                        [cameras[v.node_id] for v in used],
+                        [(float(v.blocks[0].x), float(v.blocks[0].y)) for v in used],
+                    )
+                    if len(used) >= 2
+                    else None
+                )
+                if res is not None:
+                    self._see(sig, res[0], g)
             return [(sig, picked)]
         self._remember(sig, g.index, [c[0] for c in cands])
         known = [*sorted(ids.values(), key=lambda i: i.slot), *tentative]

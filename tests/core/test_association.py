@@ -183,3 +183,43 @@ def test_a_static_object_seen_beside_the_robot_is_no_second_robot() -> None:
         views = [_view(n, (_block(c, DECOY, 24), _block(c, helmet, 20))) for n, c in cams.items()]
         parts = sel.split(dataclasses.replace(_group(views), index=i, t=0.5 * i), cams)
         assert [r for r, _ in parts] in ([1], [])
+
+
+class _Window:
+    """A fusion track as the selector reads it: time-sorted (t, index, position, cov)."""
+
+    def __init__(self, z: float, last_index: int) -> None:
+        self.window = [
+            (0.5 * k, k, (2.0, 2.0, z), np.eye(3)) for k in range(last_index - 3, last_index + 1)
+        ]
+
+
+def test_a_point_off_the_robots_height_gives_no_pose() -> None:
+    from gateway.core.association import BlockSelector
+
+    cams = {n: c for n, c in _cams().items() if n in (1, 3)}
+    sel = BlockSelector()
+    high = (2.0, 2.0, 1.3)  # e.g. the helmet's ray in one view meeting another blob's
+    g = _group([_view(n, (_block(c, high, 20),)) for n, c in cams.items()])
+    dropped = sel.select(g, cams, track=_Window(0.75, g.index - 1))
+    assert all(v.blocks == () for v in dropped.views)
+    assert sel.select(g, cams, track=_Window(1.28, g.index - 1)) is g  # at its height: kept
+    # a track not updated for long is not trusted for its height
+    assert sel.select(g, cams, track=_Window(0.75, g.index - 40)) is g
+
+
+def test_blocks_of_a_known_static_object_are_dropped_away_from_the_robot() -> None:
+    from gateway.core.association import STATIC_SPAN, BlockSelector
+
+    cams = _cams()
+    sel = BlockSelector()
+    for i in range(STATIC_SPAN + 2):  # the object alone, seen by every view, with the robot there
+        g = dataclasses.replace(
+            _group([_view(n, (_block(c, DECOY, 24),)) for n, c in cams.items()]), index=i
+        )
+        sel.select(g, cams, track=DECOY)
+    views = [_view(n, (_block(c, HELMET, 20),)) for n, c in cams.items() if n in (1, 4)]
+    views += [_view(n, (_block(c, DECOY, 24),)) for n, c in cams.items() if n in (2, 3)]
+    g = dataclasses.replace(_group(views), index=STATIC_SPAN + 3)
+    out = sel.select(g, cams, track=HELMET)
+    assert [v.node_id for v in out.views if v.blocks] == [1, 4]
