@@ -269,13 +269,13 @@ class BlockSelector:
             if len(points) == 1:
                 self._see(sig, points[0][0], g)
             elif points:
-                used = [v for v in picked.views if v.blocks and v.node_id in cameras]
+                seen = [v for v in picked.views if v.blocks and v.node_id in cameras]
                 res = (
                     _triangulate(
-                        [cameras[v.node_id] for v in used],
-                        [(float(v.blocks[0].x), float(v.blocks[0].y)) for v in used],
+                        [cameras[v.node_id] for v in seen],
+                        [(float(v.blocks[0].x), float(v.blocks[0].y)) for v in seen],
                     )
-                    if len(used) >= 2
+                    if len(seen) >= 2
                     else None
                 )
                 if res is not None:
