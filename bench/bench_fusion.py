@@ -49,7 +49,7 @@ matters more.
 
 --hard runs the hard rooms instead (docs/emulator.md, "Hard rooms"): paper-room1-hard and
 paper-room2-hard with their one robot on the paper's cross, and paper-room1-hard with two
-robots on crosses, of two colours and of one colour. Per case: the paper chain (paper cameras,
+robots on crosses and (a control) on squares, of two colours and of one colour. Per case: the paper chain (paper cameras,
 coarse sync; ls, rls, ta, taa) and ours (refined cameras, robust, fine sync), each with mean /
 p90 / max error, the share of instants with a pose (final poses over robots x key-frame
 instants of the run), the largest error among poses of three or more views, and the run's
@@ -350,6 +350,10 @@ HARD_CASES = [
     Case("paper-room2-hard", "cross", 1),
     Case("paper-room1-hard", "cross", 2),
     Case("paper-room1-hard", "cross", 2, sets=("same_signature=true",)),
+    # a control for identities: squares half a lap apart never bring the robots together,
+    # where the crosses bring them to the centre at one instant (see BENCHMARKS.md)
+    Case("paper-room1-hard", "square", 2),
+    Case("paper-room1-hard", "square", 2, sets=("same_signature=true",)),
 ]
 
 
