@@ -223,3 +223,29 @@ def test_blocks_of_a_known_static_object_are_dropped_away_from_the_robot() -> No
     g = dataclasses.replace(_group(views), index=STATIC_SPAN + 3)
     out = sel.select(g, cams, track=HELMET)
     assert [v.node_id for v in out.views if v.blocks] == [1, 4]
+
+
+def test_fusion_gives_one_pose_per_robot_of_one_colour() -> None:
+    from gateway.core.association import robot_id
+    from gateway.core.fusion import Fusion
+
+    cams = _cams()
+    fusion = Fusion(cams, "robust")
+    paper = Fusion(cams, "rls")  # the paper's methods: the largest block, one robot
+    last: list = []
+    for i in range(12):
+        a, b = _two_helmets(i)
+        views = [
+            dataclasses.replace(
+                _view(n, (_block(c, a, 20), _block(c, b, 18))), index=i, t_est=0.5 * i
+            )
+            for n, c in cams.items()
+        ]
+        g = dataclasses.replace(_group(views), index=i, t=0.5 * i)
+        last = fusion.on_group_poses(g)
+        assert len(paper.on_group_poses(g)) == 1
+    assert sorted(p.robot for p in last) == [1, robot_id(1, 1)]
+    a, b = _two_helmets(11)
+    found = sorted(last, key=lambda p: p.position[0])  # b is left of a at i = 11
+    assert np.linalg.norm(np.array(found[0].position) - b) < 0.01
+    assert np.linalg.norm(np.array(found[1].position) - a) < 0.01
