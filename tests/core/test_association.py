@@ -112,3 +112,140 @@ def test_a_static_point_far_from_the_track_gives_no_pose_near_it_stays() -> None
     g = dataclasses.replace(_group(only_object), index=STATIC_SPAN + 3)
     dropped = sel.select(g, cams, track=HELMET)  # the robot is tracked elsewhere
     assert all(v.blocks == () for v in dropped.views)
+
+
+def _two_helmets(i: int) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Two robots of one colour crossing the room in opposite directions at 0.2 m/s."""
+    return (1.0 + 0.1 * i, 1.6, 0.75), (2.6 - 0.1 * i, 2.9, 0.75)
+
+
+def _fused_points(g: ViewGroup, cams: dict[int, CameraModel]) -> np.ndarray:
+    from gateway.core.association import _triangulate
+
+    used = [v for v in g.views if v.blocks]
+    res = _triangulate(
+        [cams[v.node_id] for v in used],
+        [(float(v.blocks[0].x), float(v.blocks[0].y)) for v in used],
+    )
+    assert res is not None
+    return res[0]
+
+
+def test_two_robots_of_one_colour_keep_one_robot_id_each() -> None:
+    from gateway.core.association import CONFIRM_HITS, BlockSelector, robot_id
+
+    cams = _cams()
+    sel = BlockSelector()
+    labels: dict[int, list[int]] = {}
+    for i in range(16):
+        a, b = _two_helmets(i)
+        views = []
+        for n, c in cams.items():
+            blocks = (_block(c, a, 20), _block(c, b, 18))
+            views.append(_view(n, blocks if (i + n) % 2 else blocks[::-1]))  # order varies
+        g = dataclasses.replace(_group(views), index=i, t=0.5 * i)
+        parts = sel.split(g, cams)
+        for robot, part in parts:
+            x = _fused_points(part, cams)
+            which = 0 if np.linalg.norm(x - a) < np.linalg.norm(x - b) else 1
+            assert min(np.linalg.norm(x - a), np.linalg.norm(x - b)) < 0.01
+            labels.setdefault(robot, []).append(which)
+        if i >= CONFIRM_HITS + 1:
+            assert len(parts) == 2  # both robots, once the second is confirmed
+    assert set(labels) == {1, robot_id(1, 1)}
+    assert robot_id(1, 1) == 1 + (1 << 16)
+    for seq in labels.values():  # each robot id always the same helmet
+        assert len(set(seq)) == 1
+    assert labels[1] != labels[robot_id(1, 1)]
+
+
+def test_one_robot_per_colour_splits_into_itself() -> None:
+    from gateway.core.association import BlockSelector
+
+    cams = _cams()
+    sel = BlockSelector()
+    for i in range(5):
+        helmet = (1.2 + 0.05 * i, 2.0, 0.75)
+        g = dataclasses.replace(
+            _group([_view(n, (_block(c, helmet, 20),)) for n, c in cams.items()]), index=i
+        )
+        parts = sel.split(g, cams)
+        assert len(parts) == 1 and parts[0][0] == 1 and parts[0][1] is g
+
+
+def test_a_static_object_seen_beside_the_robot_is_no_second_robot() -> None:
+    from gateway.core.association import BlockSelector
+
+    cams = _cams()
+    sel = BlockSelector()
+    for i in range(3 * 20):
+        helmet = (1.2 + 0.02 * i, 2.0, 0.75)
+        views = [_view(n, (_block(c, DECOY, 24), _block(c, helmet, 20))) for n, c in cams.items()]
+        parts = sel.split(dataclasses.replace(_group(views), index=i, t=0.5 * i), cams)
+        assert [r for r, _ in parts] in ([1], [])
+
+
+class _Window:
+    """A fusion track as the selector reads it: time-sorted (t, index, position, cov)."""
+
+    def __init__(self, z: float, last_index: int) -> None:
+        self.window = [
+            (0.5 * k, k, (2.0, 2.0, z), np.eye(3)) for k in range(last_index - 3, last_index + 1)
+        ]
+
+
+def test_a_point_off_the_robots_height_gives_no_pose() -> None:
+    from gateway.core.association import BlockSelector
+
+    cams = {n: c for n, c in _cams().items() if n in (1, 3)}
+    sel = BlockSelector()
+    high = (2.0, 2.0, 1.3)  # e.g. the helmet's ray in one view meeting another blob's
+    g = _group([_view(n, (_block(c, high, 20),)) for n, c in cams.items()])
+    dropped = sel.select(g, cams, track=_Window(0.75, g.index - 1))
+    assert all(v.blocks == () for v in dropped.views)
+    assert sel.select(g, cams, track=_Window(1.28, g.index - 1)) is g  # at its height: kept
+    # a track not updated for long is not trusted for its height
+    assert sel.select(g, cams, track=_Window(0.75, g.index - 40)) is g
+
+
+def test_blocks_of_a_known_static_object_are_dropped_away_from_the_robot() -> None:
+    from gateway.core.association import STATIC_SPAN, BlockSelector
+
+    cams = _cams()
+    sel = BlockSelector()
+    for i in range(STATIC_SPAN + 2):  # the object alone, seen by every view, with the robot there
+        g = dataclasses.replace(
+            _group([_view(n, (_block(c, DECOY, 24),)) for n, c in cams.items()]), index=i
+        )
+        sel.select(g, cams, track=DECOY)
+    views = [_view(n, (_block(c, HELMET, 20),)) for n, c in cams.items() if n in (1, 4)]
+    views += [_view(n, (_block(c, DECOY, 24),)) for n, c in cams.items() if n in (2, 3)]
+    g = dataclasses.replace(_group(views), index=STATIC_SPAN + 3)
+    out = sel.select(g, cams, track=HELMET)
+    assert [v.node_id for v in out.views if v.blocks] == [1, 4]
+
+
+def test_fusion_gives_one_pose_per_robot_of_one_colour() -> None:
+    from gateway.core.association import robot_id
+    from gateway.core.fusion import Fusion
+
+    cams = _cams()
+    fusion = Fusion(cams, "robust")
+    paper = Fusion(cams, "rls")  # the paper's methods: the largest block, one robot
+    last: list = []
+    for i in range(12):
+        a, b = _two_helmets(i)
+        views = [
+            dataclasses.replace(
+                _view(n, (_block(c, a, 20), _block(c, b, 18))), index=i, t_est=0.5 * i
+            )
+            for n, c in cams.items()
+        ]
+        g = dataclasses.replace(_group(views), index=i, t=0.5 * i)
+        last = fusion.on_group_poses(g)
+        assert len(paper.on_group_poses(g)) == 1
+    assert sorted(p.robot for p in last) == [1, robot_id(1, 1)]
+    a, b = _two_helmets(11)
+    found = sorted(last, key=lambda p: p.position[0])  # b is left of a at i = 11
+    assert np.linalg.norm(np.array(found[0].position) - b) < 0.01
+    assert np.linalg.norm(np.array(found[1].position) - a) < 0.01
