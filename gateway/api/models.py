@@ -76,6 +76,7 @@ class Pose(Record):
                 "accepted": True,
                 "latency_s": 2.32,
                 "revision": 0,
+                "covariance": [[4e-6, 1e-7, 0.0], [1e-7, 5e-6, 2e-7], [0.0, 2e-7, 9e-6]],
             }
         },
     )
@@ -97,6 +98,11 @@ class Pose(Record):
     )
     revision: int | None = Field(
         None, description="0; higher when late views revised the pose of this index"
+    )
+    covariance: list[list[float]] | None = Field(
+        None,
+        description="3 x 3 covariance of `position` (m^2), first-order in pixel noise "
+        "(docs/cameras.md); null where it is not finite",
     )
     run: int | None = Field(
         None, description="the gateway run (one start) that produced it; null outside the store"

@@ -7,6 +7,7 @@ Times are gateway seconds (the gateway's epoch; in replay the capture's time bas
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from protocol.messages import Block, NodeStatus, RangingReport, VisionReport
@@ -126,7 +127,15 @@ class PoseEstimated:
             "accepted": self.accepted,
             "latency_s": round(self.closed_at - self.t, 6),
             "revision": self.revision,
+            "covariance": _matrix(self.covariance),
         }
+
+
+def _matrix(m: tuple[Vec3, Vec3, Vec3]) -> list[list[float]] | None:
+    """A 3 x 3 covariance for JSON (m^2, to 1e-12 m^2), or None where it is not finite."""
+    if not all(math.isfinite(c) for row in m for c in row):
+        return None
+    return [[round(c, 12) for c in row] for row in m]
 
 
 @dataclass(frozen=True, slots=True)

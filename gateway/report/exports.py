@@ -2,7 +2,8 @@
 API's `?format=csv` / `Accept: text/csv`).
 
 A pose is one row: its JSON record (`PoseEstimated.pose_record`) with each vector split into
-columns (`x, y, z`, `tracked_x` ..., `vx` ...) and `views` as node ids separated by spaces.
+columns (`x, y, z`, `tracked_x` ..., `vx` ..., the covariance row by row as `cov_xx` ...
+`cov_zz`) and `views` as node ids separated by spaces.
 A group is one row per view: the group's fields repeated, then the view's `node, t_claimed,
 t_est, sigma`. Numbers are written with Python's shortest round-trip form, booleans as
 `true`/`false`, a missing value as an empty cell, so `read_csv` gives back exactly the JSON
@@ -28,10 +29,16 @@ __all__ = [
     "to_csv",
 ]
 
-_VEC = {"position": ("x", "y", "z"), "tracked": ("tracked_x", "tracked_y", "tracked_z")}
+_VEC: dict[str, tuple[str, ...]] = {
+    "position": ("x", "y", "z"),
+    "tracked": ("tracked_x", "tracked_y", "tracked_z"),
+}
 _VEC["velocity"] = ("vx", "vy", "vz")
 POSE_FIELDS: tuple[str, ...] = ("robot", "t", "index", "position", "views", "method")
 POSE_FIELDS += ("reproj_rms_px", "tracked", "velocity", "accepted", "latency_s", "revision")
+POSE_FIELDS += ("covariance",)
+# The 3 x 3 covariance, row by row: cov_xx, cov_xy, ..., cov_zz.
+_VEC["covariance"] = tuple(f"cov_{a}{b}" for a in "xyz" for b in "xyz")
 # The store's stamps (gateway/io/store.py): the run and the UTC instant; records that never
 # went through a store (replay) have none, and read back without them.
 STAMPS = ("run", "t_wall")
@@ -81,7 +88,10 @@ def pose_row(p: dict[str, Any]) -> list[str]:
     out: list[str] = []
     for f in POSE_FIELDS:
         v = p.get(f)
-        if f in _VEC:
+        if f == "covariance":
+            flat = [c for row in v for c in row] if v is not None else [None] * 9
+            out += [_cell(c) for c in flat]
+        elif f in _VEC:
             out += [_cell(c) for c in (v if v is not None else (None,) * 3)]
         elif f == "views":
             out.append(" ".join(str(n) for n in v or ()))
@@ -128,6 +138,8 @@ def from_csv(kind: str, text: str) -> list[dict[str, Any]]:
             for f in POSE_FIELDS:
                 if f in _VEC:
                     vals = [_value(c, cells[c]) for c in _VEC[f]]
+                    if f == "covariance" and not all(v is None for v in vals):
+                        vals = [vals[0:3], vals[3:6], vals[6:9]]
                     rec[f] = None if all(v is None for v in vals) else vals
                 elif f == "views":
                     rec[f] = [int(n) for n in cells[f].split()]

@@ -67,7 +67,7 @@ def test_pose_record_has_the_issue_fields_then_the_stream_fields() -> None:
     rec = pose.pose_record()
     assert list(rec) == ["type", "robot", "t", "index", "position", "views", "method",
                          "reproj_rms_px", "tracked",
-                         "velocity", "accepted", "latency_s", "revision"]  # fmt: skip
+                         "velocity", "accepted", "latency_s", "revision", "covariance"]  # fmt: skip
     assert rec["type"] == "pose" and rec["method"] == "robust" and rec["views"] == [2, 4]
     assert rec["t"] == 1.5 and rec["index"] == 3 and rec["robot"] == 1
     # A track's first measurement: at rest, accepted; the group closed when _group says.

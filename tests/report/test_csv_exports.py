@@ -151,6 +151,7 @@ vec = st.lists(finite, min_size=3, max_size=3)
     st.one_of(st.none(), vec),
     st.one_of(st.none(), st.booleans()),
     st.one_of(st.none(), finite),
+    st.one_of(st.none(), st.lists(vec, min_size=3, max_size=3)),
 )
 def test_any_pose_record_round_trips(
     robot: int,
@@ -161,6 +162,7 @@ def test_any_pose_record_round_trips(
     tracked: list[float] | None,
     accepted: bool | None,
     latency: float | None,
+    covariance: list[list[float]] | None,
 ) -> None:
     rec = {
         "type": "pose",
@@ -176,5 +178,6 @@ def test_any_pose_record_round_trips(
         "accepted": accepted,
         "latency_s": latency,
         "revision": 0,
+        "covariance": covariance,
     }
     assert from_csv("pose", to_csv("pose", [rec])) == [rec]
