@@ -35,6 +35,7 @@ from gateway.api.models import (
     CaptureView,
     CoordinatorView,
     Health,
+    Measurements,
     MqttView,
     Node,
     NodeMap,
@@ -176,6 +177,11 @@ class GatewayService:
 
     def nodemap(self) -> NodeMap | None:
         return self._nodemap
+
+    def measurements(self) -> Measurements:
+        return Measurements.model_validate(
+            self._on_loop(lambda: measurements_from_nodes(self.pipeline.registry.nodes))
+        )
 
     def recompute_nodemap(self, method: str) -> NodeMap:
         meas = self._on_loop(lambda: measurements_from_nodes(self.pipeline.registry.nodes))

@@ -23,7 +23,15 @@ from gateway import __version__
 from gateway.api.deps import RuntimeDep, require_token
 from gateway.api.docs import install_docs
 from gateway.api.exports import install_exports
-from gateway.api.models import CamerasDocument, Health, Node, NodeMap, NodeMapRequest, Pose
+from gateway.api.models import (
+    CamerasDocument,
+    Health,
+    Measurements,
+    Node,
+    NodeMap,
+    NodeMapRequest,
+    Pose,
+)
 from gateway.api.runtime import Runtime
 
 STATIC = Path(__file__).resolve().parent / "static"
@@ -89,6 +97,13 @@ def get_nodemap(rt: RuntimeDep) -> NodeMap:
     if nm is None:
         raise HTTPException(404, "no node map yet: no ranging or vision measurements received")
     return nm
+
+
+@calibration.get(
+    "/nodemap/measurements", summary="MEAS.json of the ranging and vision rounds received"
+)
+def get_measurements(rt: RuntimeDep) -> Measurements:
+    return rt.measurements()
 
 
 @calibration.post("/nodemap", summary="Recompute the node map from the kept measurements")

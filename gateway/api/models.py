@@ -39,6 +39,7 @@ __all__ = [
     "Group",
     "GroupView",
     "Health",
+    "Measurements",
     "MqttView",
     "Node",
     "NodeMap",
@@ -371,6 +372,24 @@ class NodeMap(Record):
     method: str
     unit_m: float
     nodes: list[NodeMapEntry]
+
+
+class VisionSeen(Record):
+    """What one node's camera saw of the other nodes' markers (SPEC.md 5.5)."""
+
+    node: int
+    seen: list[list[float]] = Field(description="[range_m, bearing_rad] per marker seen")
+
+
+class Measurements(Record):
+    """MEAS.json (docs/nodemap.md) of what the gateway received: the newest ranging and
+    vision rounds per node. Save it and give it to `calibrate nodes` with the ranges a tape
+    measure gave (XBee S2 radios cannot range)."""
+
+    nodes: list[int]
+    ranges: list[list[float]] = Field(description="[node, neighbour, metres]")
+    vision: list[VisionSeen]
+    compass: dict[str, float] = Field(default_factory=dict, description="node -> heading, rad")
 
 
 class NodeMapRequest(BaseModel):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 from typing import Any, Protocol
 
-from gateway.api.models import CamerasDocument, Health, Node, NodeMap
+from gateway.api.models import CamerasDocument, Health, Measurements, Node, NodeMap
 from gateway.io.store import Store
 
 
@@ -27,6 +27,10 @@ class Runtime(Protocol):
 
     def nodemap(self) -> NodeMap | None:
         """The latest node map (NODEMAP.json form), or None."""
+        ...
+
+    def measurements(self) -> Measurements:
+        """MEAS.json of the ranging and vision rounds received (docs/nodemap.md)."""
         ...
 
     def recompute_nodemap(self, method: str) -> NodeMap:

@@ -200,13 +200,70 @@ def parse_measurements(data: Any) -> Measurements:
     )
 
 
-def load_measurements(path: str | Path) -> Measurements:
-    """Read and check a MEAS.json file; JSON syntax errors are reported with line and column."""
+def merge_documents(docs: list[tuple[str, Any]]) -> tuple[dict[str, Any], list[str]]:
+    """One MEAS.json object from several (name, object) pairs, and a line per source saying
+    what it gave: the gateway's received vision (GET /api/v1/nodemap/measurements) and the
+    ranges a user measured with a tape (XBee S2 radios cannot range), say. Nodes are the
+    union; ranges are all kept (a pair given twice is averaged by parse_measurements);
+    vision, compass and anchors of one node may come from one source only
+    (MeasurementsError naming both otherwise)."""
+    nodes: list[int] = []
+    ranges: list[Any] = []
+    vision: list[Any] = []
+    compass: dict[str, Any] = {}
+    anchors: dict[str, Any] = {}
+    owner: dict[tuple[str, str], str] = {}
+    lines: list[str] = []
+    for name, data in docs:
+        if not isinstance(data, dict):
+            raise MeasurementsError(name, f"expected an object, got {type(data).__name__}")
+        for v in _list(data.get("nodes", []), f"{name}: nodes"):
+            if v not in nodes:
+                nodes.append(v)
+        rs = _list(data.get("ranges", []), f"{name}: ranges")
+        ranges += rs
+        vs = _list(data.get("vision", []), f"{name}: vision")
+        for k, item in enumerate(vs):
+            node = item.get("node") if isinstance(item, dict) else None
+            _claim(owner, ("vision", str(node)), name, f"{name}: vision[{k}]")
+        vision += vs
+        for kind, into in (("compass", compass), ("anchors", anchors)):
+            part = data.get(kind, {})
+            if not isinstance(part, dict):
+                raise MeasurementsError(f"{name}: {kind}", "expected an object")
+            for key, value in part.items():
+                _claim(owner, (kind, str(key)), name, f"{name}: {kind}.{key}")
+                into[key] = value
+        lines.append(
+            f"{name}: {len(rs)} ranges, vision of {len(vs)} nodes"
+            + (f", {len(data.get('compass', {}))} compass headings" if data.get("compass") else "")
+            + (f", {len(data.get('anchors', {}))} anchors" if data.get("anchors") else "")
+        )
+    merged: dict[str, Any] = {"nodes": nodes, "ranges": ranges, "vision": vision}
+    if compass:
+        merged["compass"] = compass
+    if anchors:
+        merged["anchors"] = anchors
+    return merged, lines
+
+
+def _claim(owner: dict[tuple[str, str], str], key: tuple[str, str], name: str, field: str) -> None:
+    first = owner.setdefault(key, name)
+    if first != name:
+        raise MeasurementsError(field, f"{key[0]} of node {key[1]} is also in {first}")
+
+
+def read_document(path: str | Path) -> Any:
+    """The decoded JSON of a MEAS.json file, unchecked; syntax errors with line and column."""
     text = Path(path).read_text(encoding="utf-8")
     try:
-        data = json.loads(text)
+        return json.loads(text)
     except json.JSONDecodeError as exc:
         raise MeasurementsError(
             "$", f"not valid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}"
         ) from None
-    return parse_measurements(data)
+
+
+def load_measurements(path: str | Path) -> Measurements:
+    """Read and check a MEAS.json file; JSON syntax errors are reported with line and column."""
+    return parse_measurements(read_document(path))
