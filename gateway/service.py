@@ -179,9 +179,9 @@ class GatewayService:
         return self._nodemap
 
     def measurements(self) -> Measurements:
-        return Measurements.model_validate(
-            self._on_loop(lambda: measurements_from_nodes(self.pipeline.registry.nodes))
-        )
+        meas = self._on_loop(lambda: measurements_from_nodes(self.pipeline.registry.nodes))
+        meas.pop("compass", None)  # not in the API's model (the firmware sends none)
+        return Measurements.model_validate(meas)
 
     def recompute_nodemap(self, method: str) -> NodeMap:
         meas = self._on_loop(lambda: measurements_from_nodes(self.pipeline.registry.nodes))

@@ -384,12 +384,12 @@ class VisionSeen(Record):
 class Measurements(Record):
     """MEAS.json (docs/nodemap.md) of what the gateway received: the newest ranging and
     vision rounds per node. Save it and give it to `calibrate nodes` with the ranges a tape
-    measure gave (XBee S2 radios cannot range)."""
+    measure gave (XBee S2 radios cannot range). Compass headings, which the camera nodes'
+    firmware does not send, are left out."""
 
     nodes: list[int]
     ranges: list[list[float]] = Field(description="[node, neighbour, metres]")
     vision: list[VisionSeen]
-    compass: dict[str, float] = Field(default_factory=dict, description="node -> heading, rad")
 
 
 class NodeMapRequest(BaseModel):
