@@ -46,6 +46,7 @@ def register_wand(calib_sub: Any) -> None:
     p.add_argument("--free-focal", action="store_true", help="also estimate each focal length")
     p.add_argument("--free-k1", action="store_true", help="also estimate each k1")
     p.add_argument("--sync", choices=("coarse", "fine"), help="sync mode (default: capture's)")
+    p.add_argument("--figure", metavar="ROOM.png", help="draw cameras, wand points and residuals")
     p.set_defaults(func=run)
 
 
@@ -206,4 +207,37 @@ def run(args: argparse.Namespace) -> int:
     for w in result.warnings:
         print(f"  warning: {w}", file=sys.stderr)
     print(f"wrote {len(cals)} cameras to {args.out}")
+    if args.figure:
+        from gateway.report.calibration import write_calibration_figure  # needs matplotlib
+
+        obs = wand_observations(samples, cams, result.points, result.cameras)
+        print(f"drew {write_calibration_figure(Path(args.figure), obs, cals)}")
     return 0
+
+
+def wand_observations(
+    samples: list[WandSample],
+    intrinsics: dict[int, CameraModel],
+    points: Any,
+    cameras: dict[int, CameraModel],
+) -> list[Any]:
+    """Per calibrated camera, the wand points it saw (world, from the adjustment) and its
+    pixels, as the calibration figure draws board points. `points` (N, 3) belongs, in order,
+    to the samples with two or more views of cameras with intrinsics (as calibrate_wand
+    takes them)."""
+    from gateway.calibration.cameras import CameraObservations
+
+    ids = {c for s in samples for c in s.pixels if c in intrinsics}
+    multi = [s for s in samples if sum(c in ids for c in s.pixels) >= 2]
+    if len(multi) != len(points):
+        raise CommandError(f"wand figure: {len(points)} points for {len(multi)} samples")
+    out = []
+    for cid, cam in sorted(cameras.items()):
+        rows = [(points[i], s.pixels[cid]) for i, s in enumerate(multi) if cid in s.pixels]
+        if not rows:
+            continue
+        size = cam.image_size or DEFAULT_IMAGE_SIZE
+        world = np.array([w for w, _ in rows], dtype=float)
+        pixels = np.array([p for _, p in rows], dtype=float)
+        out.append(CameraObservations(cid, size, world, pixels, ("wand",) * len(rows)))
+    return out

@@ -139,3 +139,19 @@ def test_too_few_points_is_one_sentence(tmp_path: Path, capsys: pytest.CaptureFi
         == 2
     )
     assert "at least 3 points" in capsys.readouterr().err
+
+
+def test_wand_figure_draws_each_cameras_wand_points(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cap, pts, obs = _session(tmp_path, 2)
+    intr = tmp_path / "boards.json"
+    assert main(["calibrate", "cameras", str(obs), "--out", str(intr)]) == 0
+    fig = tmp_path / "room.png"
+    argv = ["calibrate", "wand", str(cap), "--points", str(pts), "--intrinsics", str(intr)]
+    capsys.readouterr()
+    assert main([*argv, "--out", str(tmp_path / "wand.json"), "--figure", str(fig)]) == 0
+    printed = capsys.readouterr().out
+    assert f"drew {fig}" in printed
+    data = fig.read_bytes()
+    assert data.startswith(b"\x89PNG\r\n\x1a\n") and len(data) > 20_000
