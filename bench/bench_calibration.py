@@ -194,10 +194,10 @@ def main() -> int:
         ref = statistics.fmean(r[2] for r in rows[(room, "boards")])
         for way in ways:
             r = rows[(room, way)]
-            ce = [x[0] for x in r]
+            centre_errs = [x[0] for x in r]
             pe = statistics.fmean(x[2] for x in r)
             print(
-                f"| {room} | {way} | {statistics.fmean(ce):.1f}, {max(ce):.1f} | "
+                f"| {room} | {way} | {statistics.fmean(centre_errs):.1f}, {max(centre_errs):.1f} | "
                 f"{statistics.fmean(x[1] for x in r):.3f} | {pe:.1f} | {pe / ref:.2f} x |"
             )
     return 0

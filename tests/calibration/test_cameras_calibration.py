@@ -74,12 +74,12 @@ def test_centres_as_good_as_solvepnp_with_0_2_px_noise(seed: int) -> None:
 
 def test_paper_method_is_worse_than_refined_under_noise() -> None:
     rng = np.random.default_rng(5)
-    errs = {"paper": [], "refined": []}
+    errs: dict[str, list[float]] = {"paper": [], "refined": []}
     for cid, cam in ROOM_CAMERAS.items():
         obs = observe(cid, cam, BOARDS, rng, noise_px=0.5)
         for method in errs:
             cal = calibrate_camera(obs, method)  # type: ignore[arg-type]
-            errs[method].append(np.linalg.norm(cal.center - cam.center))
+            errs[method].append(float(np.linalg.norm(cal.center - cam.center)))
     assert np.mean(errs["refined"]) < np.mean(errs["paper"])
 
 

@@ -130,6 +130,7 @@ def test_misdetected_handheld_view_is_left_out() -> None:
 
     world = build(scenario("paper-room1"), 2)
     cam = world.nodes[1].camera
+    assert cam is not None
     noise = np.random.default_rng(4)
     board = Board("A", 9, 6, 0.10, (1.35, 2.0, 0.75), (1.0, 0.0, 0.0), (0.0, 1.0, 0.0))
     upright = Board("B", 9, 6, 0.12, (1.32, 2.25, 1.0), (1.0, 0.0, 0.0), (0.0, 0.0, 1.0), 2)

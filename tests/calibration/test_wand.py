@@ -61,6 +61,7 @@ def test_wand_centres_within_20_mm(tmp_path: Path, seed: int) -> None:
     world = build(scenario("paper-room1"), seed)
     assert sorted(cams) == [n.node_id for n in world.nodes]
     for n in world.nodes:
+        assert n.camera is not None
         err = np.linalg.norm(cams[n.node_id].center - np.array(n.camera.position))
         assert err < 0.020, f"seed {seed} camera {n.node_id}: {1000 * err:.1f} mm"
     doc = json.loads(pts.read_text())

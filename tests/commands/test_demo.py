@@ -41,9 +41,9 @@ def test_demo_produces_poses_close_to_the_emulators_truth(tmp_path: Path) -> Non
     # The live service's capture, replayed, gives the groups and poses the live run stored:
     # the capture keeps the gateway's own time base, so the pipeline sees the same inputs.
     (capture,) = (tmp_path / "captures").glob("*.wcap")
-    groups, out = tmp_path / "groups.jsonl", tmp_path / "poses.jsonl"
+    groups, poses_out = tmp_path / "groups.jsonl", tmp_path / "poses.jsonl"
     replay = [sys.executable, "-m", "gateway", "replay", str(capture), "--groups", str(groups)]
-    replay += ["--cameras", str(tmp_path / "CAMERAS.json"), "--out", str(out)]
+    replay += ["--cameras", str(tmp_path / "CAMERAS.json"), "--out", str(poses_out)]
     done = subprocess.run(replay, capture_output=True, text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     with sqlite3.connect(tmp_path / "demo.sqlite") as db:
@@ -56,7 +56,7 @@ def test_demo_produces_poses_close_to_the_emulators_truth(tmp_path: Path) -> Non
             json.loads(b) for (b,) in db.execute(f"SELECT {unstamped} FROM poses ORDER BY id")
         ]
     assert [json.loads(line) for line in groups.open()] == live_groups
-    assert [json.loads(line) for line in out.open()] == live_poses
+    assert [json.loads(line) for line in poses_out.open()] == live_poses
 
 
 @pytest.mark.parametrize(

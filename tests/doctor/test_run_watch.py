@@ -61,8 +61,8 @@ def test_a_coordinator_that_never_answers_is_named_in_the_log_and_in_health(
         err.seek(0)
         log = err.read()
     sentence = f"the coordinator on {path} has not answered in "
-    assert state["answered"] is False  # type: ignore[index]
-    assert state["warnings"][0].startswith(sentence)  # type: ignore[index]
+    assert state["answered"] is False
+    assert state["warnings"][0].startswith(sentence)
     assert "(nothing arrived at all): run `wmsn-gateway doctor --serial" in log
     warning = [ln for ln in log.splitlines() if sentence in ln]
     assert len(warning) == 1 and " WARNING " in warning[0], log

@@ -106,7 +106,9 @@ def test_every_0x10_sent_gets_exactly_one_0x8b(live: LiveSession) -> None:
     assert sorted(status.elements()) == sorted(tx_ids)
 
 
-def _expected_centre(cam: CameraModel, centre: tuple[float, float, float], radius: float) -> tuple:
+def _expected_centre(
+    cam: CameraModel, centre: tuple[float, float, float], radius: float
+) -> tuple[float, float, float, float]:
     box = cam.sphere_box(centre, radius)
     assert box is not None
     u0, v0 = max(0.0, box[0]), max(0.0, box[1])
@@ -125,6 +127,7 @@ def test_0x90_frames_are_valid_reports_whose_blocks_match_the_truth(live: LiveSe
     for f in live.frames():
         if isinstance(f, X.ReceivePacket):
             m = M.decode(f.data)  # raises on anything invalid
+            assert not isinstance(m, M.UnknownMessage), m
             assert f.src64 == world.nodes[m.node_id - 1].address64
             if isinstance(m, M.DetectionReport):
                 reports.append(m)

@@ -231,4 +231,6 @@ def test_a_pixy2_that_boots_late_is_found_by_the_next_probe(
                 assert list(kf.blocks) == blocks
                 after += 1
     assert before >= 1 and after >= 4, (before, after)
-    assert reports[-1].flags & L.DR_FLAG_PIXY_OK
+    last = reports[-1]
+    assert isinstance(last, DetectionReport)
+    assert last.flags & L.DR_FLAG_PIXY_OK

@@ -24,7 +24,8 @@ def _points_in_view(rng: np.random.Generator, cam: CameraModel, n: int) -> np.nd
         & (pix[:, 1] >= 0)
         & (pix[:, 1] < PIXY_SIZE[1])
     )
-    return X[inside][:n]
+    points: np.ndarray = X[inside][:n]
+    return points
 
 
 @pytest.mark.parametrize("seed", range(10))

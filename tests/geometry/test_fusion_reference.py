@@ -18,15 +18,15 @@ from gateway.calibration.camera_files import load_cameras
 from gateway.cli import main
 from gateway.core.events import PoseEstimated
 from gateway.core.pipeline import Pipeline, PipelineConfig
-from gateway.geometry.camera import CameraArray
-from gateway.geometry.triangulation import METHODS, triangulate_points
+from gateway.geometry.camera import CameraArray, CameraModel
+from gateway.geometry.triangulation import METHODS, Method, triangulate_points
 from gateway.io.capture import read_capture
 from gateway.io.replay import CaptureFeeder
 
 TOL_M = 1e-5  # 0.01 mm
 
 
-def _noisy_views(seed: int, n: int) -> tuple[list, np.ndarray]:
+def _noisy_views(seed: int, n: int) -> tuple[list[CameraModel], np.ndarray]:
     rng = np.random.default_rng(seed)
     cams = room_cameras()
     X = points_in_room(rng, n)
@@ -41,7 +41,7 @@ def _noisy_views(seed: int, n: int) -> tuple[list, np.ndarray]:
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_batched_methods_match_the_reference_within_0_01_mm(method: str) -> None:
+def test_batched_methods_match_the_reference_within_0_01_mm(method: Method) -> None:
     cams, pix = _noisy_views(5, 240)
     new = triangulate_points(pix, cams, method)
     old = ref.triangulate_points(pix, cams, method)
@@ -94,7 +94,7 @@ def capture(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return files
 
 
-def _poses(files: dict[str, Path], cameras: str, method: str) -> list[PoseEstimated]:
+def _poses(files: dict[str, Path], cameras: str, method: Method) -> list[PoseEstimated]:
     config = PipelineConfig.for_mode(
         "fine", generate_beacons=False, cameras=load_cameras(files[cameras]), method=method
     )
@@ -107,7 +107,7 @@ def _poses(files: dict[str, Path], cameras: str, method: str) -> list[PoseEstima
     [("refined", m) for m in METHODS] + [("paper", m) for m in ("ls", "rls", "ta", "taa")],
 )
 def test_replayed_poses_match_the_reference_within_0_01_mm(
-    capture: dict[str, Path], monkeypatch: pytest.MonkeyPatch, cameras: str, method: str
+    capture: dict[str, Path], monkeypatch: pytest.MonkeyPatch, cameras: str, method: Method
 ) -> None:
     new = _poses(capture, cameras, method)
     monkeypatch.setattr(triangulation, "triangulate_points", ref.triangulate_points)

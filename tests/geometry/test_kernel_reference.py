@@ -8,6 +8,7 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import ArrayLike
 
+from gateway.geometry.camera import CameraModel
 from gateway.geometry.tracking import RobotTracker, TrackedState
 
 
@@ -108,7 +109,9 @@ def test_kernel_dlt_by_jacobi_matches_the_svd_dlt() -> None:
     assert worst < 1e-9
 
 
-def _linear_point_reference(cams: list, pixels: list) -> tuple[np.ndarray, float] | None:
+def _linear_point_reference(
+    cams: list[CameraModel], pixels: list[tuple[float, ...]]
+) -> tuple[np.ndarray, float] | None:
     """The former per-camera numpy code of the block selector's DLT and reprojection check."""
     rows = []
     for cam, px in zip(cams, pixels, strict=True):

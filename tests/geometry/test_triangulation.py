@@ -13,6 +13,7 @@ from gateway.geometry.camera import CameraModel
 from gateway.geometry.dlt import triangulate_dlt
 from gateway.geometry.triangulation import (
     METHODS,
+    Method,
     ViewObservation,
     compensate_motion,
     triangulate,
@@ -28,7 +29,7 @@ def _views(X: np.ndarray, cameras: list[CameraModel] = CAMERAS) -> np.ndarray:
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_noise_free_views_give_the_points_to_1e_9(method: str) -> None:
+def test_noise_free_views_give_the_points_to_1e_9(method: Method) -> None:
     X = points_in_room(np.random.default_rng(0), 200)
     res = triangulate_points(_views(X), CAMERAS, method)
     assert np.max(np.abs(res.positions - X)) < 1e-9
@@ -36,7 +37,7 @@ def test_noise_free_views_give_the_points_to_1e_9(method: str) -> None:
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_noise_free_group_with_missing_views(method: str) -> None:
+def test_noise_free_group_with_missing_views(method: Method) -> None:
     X = points_in_room(np.random.default_rng(1), 20)
     pix = _views(X)
     for n, views in enumerate([(1, 2), (2, 4), (1, 3, 4), (1, 2, 3, 4)] * 5):
@@ -62,7 +63,8 @@ def _eq_12_13_by_hand(cams: list[CameraModel], xn: np.ndarray) -> tuple[np.ndarr
 
 def _eq_14_by_hand(cams: list[CameraModel], xn: np.ndarray) -> np.ndarray:
     A_w, B_w = _eq_12_13_by_hand(cams, xn)
-    return np.linalg.inv(A_w.T @ A_w) @ A_w.T @ B_w
+    X: np.ndarray = np.linalg.inv(A_w.T @ A_w) @ A_w.T @ B_w
+    return X
 
 
 def test_ls_equals_a_direct_solve_of_eq_12_to_14() -> None:
@@ -114,7 +116,8 @@ def test_ta_is_the_midpoint_of_the_first_two_rays_and_taa_the_mean_over_pairs() 
         ca, cb = CAMERAS[a], CAMERAS[b]
         da, db = ca.rays(pix[a, n : n + 1])[0], cb.rays(pix[b, n : n + 1])[0]
         (s, u), *_ = np.linalg.lstsq(np.column_stack([da, -db]), cb.center - ca.center)
-        return 0.5 * (ca.center + s * da + cb.center + u * db)
+        mid: np.ndarray = 0.5 * (ca.center + s * da + cb.center + u * db)
+        return mid
 
     ta = triangulate_points(pix, CAMERAS, "ta").positions
     taa = triangulate_points(pix, CAMERAS, "taa").positions
@@ -244,7 +247,7 @@ def test_robust_finds_the_outlier_among_three_views() -> None:
 
 
 @pytest.mark.parametrize("method", METHODS)
-def test_noise_free_views_of_general_projection_matrices_give_the_points(method: str) -> None:
+def test_noise_free_views_of_general_projection_matrices_give_the_points(method: Method) -> None:
     """Cameras as the paper's calibration returns them (M ~ Kn [R | t], not a rigid pose)."""
     rng = np.random.default_rng(21)
     cams = []

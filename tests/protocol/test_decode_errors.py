@@ -18,7 +18,7 @@ from protocol.messages import (
 )
 
 
-def _sealed(lay: L.Layout, tail: bytes = b"", **values: int) -> bytes:
+def _sealed(lay: L.Layout, tail: bytes = b"", /, **values: int) -> bytes:
     """A payload of `lay` with every field 0 (type and version as declared) but `values`."""
     fields = {f.name: 0 for f in lay.fields}
     fields.update(values)

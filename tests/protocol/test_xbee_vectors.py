@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import cast
+
 import pytest
 
 from protocol.xbee import (
@@ -286,7 +288,8 @@ def test_constructors_reject_out_of_range_fields(make: object, message: str) -> 
 
 
 def test_bytearray_fields_are_stored_as_bytes_and_frames_are_hashable() -> None:
-    frame = AtCommandQueue(7, bytearray(b"ID"), bytearray(b"\x12\x34"))
+    # The annotation says bytes; the constructor also takes a bytearray and stores bytes.
+    frame = AtCommandQueue(7, cast(bytes, bytearray(b"ID")), cast(bytes, bytearray(b"\x12\x34")))
     assert type(frame.command) is bytes
     assert type(frame.parameter) is bytes
     assert hash(frame) == hash(AtCommandQueue(7, b"ID", b"\x12\x34"))
