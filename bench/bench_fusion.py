@@ -321,7 +321,7 @@ def ls_weighting(scenario: str, seed: int, noise_px: float = 0.8) -> None:
     w = [float(np.mean(c.depth(X))) / z for c, z in zip(cams, tz, strict=True)]
     errs = {}
     for m in ("ls", "ta", "taa", "robust"):
-        res = triangulate_points(pix, cams, m)  # type: ignore[arg-type]
+        res = triangulate_points(pix, cams, m)
         errs[m] = 1000.0 * float(np.mean(np.linalg.norm(res.positions - X, axis=1)))
     A, B = ls_system(
         [c.M for c in cams], np.stack([c.undistort(pix[v]) for v, c in enumerate(cams)])
@@ -577,8 +577,8 @@ def main() -> int:
         ok_all &= ratio <= 1.0 / 3.0 and rls_ta
         n_ratio += ratio <= 1.0 / 3.0
         n_rls_ta += rls_ta
-        reported = PAPER_RLS_MM.get((case.scenario, case.trajectory))
-        rtxt = f"{reported:.2f}" if reported is not None and case.category == "easy" else ""
+        case_rls = PAPER_RLS_MM.get((case.scenario, case.trajectory))
+        rtxt = f"{case_rls:.2f}" if case_rls is not None and case.category == "easy" else ""
         cp = statistics.fmean(centres[(case.name, "paper")])
         cr = statistics.fmean(centres[(case.name, "refined")])
         print(
@@ -619,12 +619,12 @@ def main() -> int:
         "case                      cat       sync    method     poses   mean  median    p90"
         "   mean@sampling  tracked  paper RLS mean"
     )
-    for case, sync, method, r in rows:
-        easy = case.category == "easy"
-        reported = PAPER_RLS_MM.get((case.scenario, case.trajectory)) if easy else None
-        ptxt = f"{reported:.2f}" if reported is not None and method == "rls" else ""
+    for case, sync, row_method, r in rows:
+        is_easy = case.category == "easy"
+        paper_rls = PAPER_RLS_MM.get((case.scenario, case.trajectory)) if is_easy else None
+        ptxt = f"{paper_rls:.2f}" if paper_rls is not None and row_method == "rls" else ""
         print(
-            f"{case.name:25s} {case.category:9s} {sync:7s} {method:10s} {r['poses']:5.0f} "
+            f"{case.name:25s} {case.category:9s} {sync:7s} {row_method:10s} {r['poses']:5.0f} "
             f"{r['mean']:7.1f} {r['median']:7.1f} {r['p90']:7.1f}  {r['mean_sampling']:10.1f}"
             f"   {r['tracked_mean']:7.1f}  {ptxt}"
         )

@@ -20,6 +20,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Literal
 
 import paho.mqtt.client as mqtt
 from paho.mqtt.enums import CallbackAPIVersion
@@ -34,9 +35,11 @@ from gateway.mqtt import encode_event
 
 BURST = 500
 INFLIGHT = 20
+QoS = Literal[0, 1, 2]
+QOS_MEASURED: tuple[QoS, ...] = (0, 1)
 
 
-def direct(broker: Broker, payloads: list[bytes], qos: int) -> float:
+def direct(broker: Broker, payloads: list[bytes], qos: QoS) -> float:
     client = mqtt.Client(CallbackAPIVersion.VERSION2)
     done = threading.Event()
     count = [0]
@@ -61,7 +64,7 @@ def direct(broker: Broker, payloads: list[bytes], qos: int) -> float:
     return dt
 
 
-def bridged(broker: Broker, poses: list[dict[str, object]], qos: int) -> tuple[float, int]:
+def bridged(broker: Broker, poses: list[dict[str, object]], qos: QoS) -> tuple[float, int]:
     runtime = RecordRuntime()
     settings = MqttSettings(
         enabled=True,
@@ -95,7 +98,7 @@ def main() -> None:
         poses = [pose_record(1, k) for k in range(n)]
         payloads = [encode_event(p) for p in poses]
         print(f"{n} poses of {len(payloads[0])} bytes to mosquitto on 127.0.0.1:{broker.port}")
-        for qos in (0, 1):
+        for qos in QOS_MEASURED:
             t_direct = direct(broker, payloads, qos)
             t_bridge, dropped = bridged(broker, poses, qos)
             print(

@@ -29,6 +29,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import time  # noqa: E402
+from typing import TypedDict  # noqa: E402
 
 import numpy as np  # noqa: E402
 
@@ -83,7 +84,14 @@ def run_setting(
 THESIS_TABLE23 = {3.1: 0.0176, 4.1: 0.0293}
 
 
-def vision_noise(vision_error: tuple[float, float]) -> dict[str, float]:
+class VisionNoise(TypedDict):
+    """The vision-error keyword arguments of generate_grid."""
+
+    vision_range_error: float
+    vision_bearing_error: float
+
+
+def vision_noise(vision_error: tuple[float, float]) -> VisionNoise:
     return {
         "vision_range_error": vision_error[0],
         "vision_bearing_error": float(np.radians(vision_error[1])),

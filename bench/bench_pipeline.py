@@ -184,8 +184,8 @@ def run_child(case: dict[str, Any], fusion: bool, tree: Path | None) -> dict[str
 
 
 def report(case: dict[str, Any], label: str, fused: dict[str, Any], plain: dict[str, Any]) -> float:
-    rate = fused["reports"] / fused["cpu_s"]
-    rate0 = plain["reports"] / plain["cpu_s"]
+    rate: float = fused["reports"] / fused["cpu_s"]
+    rate0: float = plain["reports"] / plain["cpu_s"]
     shares = " ".join(f"{k} {100 * v:.0f}%" for k, v in sorted(fused["shares"].items()))
     print(
         f"{case['name']:>12} {label:8} {fused['reports']:7d} reports {fused['poses']:6d} poses: "

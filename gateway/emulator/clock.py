@@ -31,7 +31,7 @@ class NodeClock:
     warm_ppm: float = 0.0  # rate change once the board has warmed up (ppm)
     warm_tau_us: float = 600e6  # warm-up time constant
 
-    def local_us(self, t_us: int) -> float:
+    def local_us(self, t_us: float) -> float:
         if self.warm_ppm == 0.0 or t_us <= self.boot_us:
             return (t_us - self.boot_us) * (1.0 + self.rate_ppm * 1e-6)
         d = t_us - self.boot_us

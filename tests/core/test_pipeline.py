@@ -12,7 +12,7 @@ from gateway.core.events import NodeJoined, PayloadRejected, SendFrame, StatusRe
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.io.capture import CaptureWriter
 from protocol.messages import NodeStatus, SyncBeacon, decode, encode
-from protocol.xbee import FrameDecoder, ReceivePacket, encode_frame
+from protocol.xbee import FrameDecoder, ReceivePacket, TransmitRequest, encode_frame
 
 from .traffic import make_traffic
 
@@ -33,7 +33,8 @@ def test_new_node_gets_an_immediate_unicast_beacon_live_but_not_in_replay() -> N
     live = Pipeline(PipelineConfig.for_mode("fine"))
     joined, beacon, got = live.feed_received(2.0, frame)
     assert isinstance(joined, NodeJoined) and isinstance(got, StatusReceived)
-    assert isinstance(beacon, SendFrame) and beacon.frame.dest64 == ADDR
+    assert isinstance(beacon, SendFrame) and isinstance(beacon.frame, TransmitRequest)
+    assert beacon.frame.dest64 == ADDR
     b = decode(beacon.frame.data)
     assert isinstance(b, SyncBeacon) and b.node_id == 1 and b.gateway_time_ms == 2000
     replay = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))

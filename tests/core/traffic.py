@@ -190,7 +190,7 @@ def make_traffic(
         ai = 0
         k0 = int(start // 1000) * 1000 + 1000
         for j0 in range(k0, int(end) - 2000, 1000):
-            kfs = []
+            kfs: list[tuple[int, bool] | None] = []
             for k in (j0, j0 + 500):
                 while ai < len(arrivals) and (
                     not n.synced or arrivals[ai][0] <= _read_time(n.sample(k))

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import random
+from collections.abc import Iterable
 
 import pytest
 
@@ -70,6 +71,12 @@ def test_fresnel_reflectance_of_glass_like_floor() -> None:
     assert fresnel_reflectance(math.cos(math.radians(60)), 1.5) == pytest.approx(0.089, abs=0.002)
 
 
+def _xyz(coordinates: Iterable[float]) -> tuple[float, float, float]:
+    """The world point (m) of three coordinates."""
+    x, y, z = coordinates
+    return x, y, z
+
+
 def _camera() -> CameraModel:
     return CameraModel.pixy((0.0, 0.0, 2.3), (2.5, 2.5, 0.75))
 
@@ -83,10 +90,10 @@ def test_partial_occlusion_cuts_the_covered_side_and_moves_the_centroid() -> Non
     box_far = cam.sphere_box(far, 0.13)
     assert box_far is not None
     right = cam.rotation[0]  # the image's u direction in the world
-    mid = tuple(cam.position[k] + 0.5 * (far[k] - cam.position[k]) for k in range(3))
+    mid = _xyz(cam.position[k] + 0.5 * (far[k] - cam.position[k]) for k in range(3))
     near = mid
     for step in range(1, 60):
-        cand = tuple(mid[k] + 0.004 * step * right[k] for k in range(3))
+        cand = _xyz(mid[k] + 0.004 * step * right[k] for k in range(3))
         nb = cam.sphere_box(cand, 0.13)
         assert nb is not None
         ov = (min(nb[2], box_far[2]) - max(nb[0], box_far[0])) / (box_far[2] - box_far[0])

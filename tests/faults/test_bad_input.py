@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 import os
 from collections import deque
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
@@ -80,7 +81,7 @@ def _rep(node: int, seq: int, t0: int, t1: int | None = None, *, beacon_seq: int
     )
 
 
-def _groups(events: list[object]) -> list[GroupClosed]:
+def _groups(events: Sequence[object]) -> list[GroupClosed]:
     return [e for e in events if isinstance(e, GroupClosed)]
 
 

@@ -96,7 +96,7 @@ def _poses_round(gw: Gateway, coordinator: Coordinator, ws: PoseListener, rounds
     """`rounds` pairs of key frames, a second apart, ahead of the gateway's clock; waits until
     the WebSocket has each of their poses; returns the last index."""
     start = (coordinator.gateway_ms() // 1000 + 1) * 1000
-    want = set()
+    want: set[int] = set()
     for i in range(rounds):
         coordinator.send_reports(start + 1000 * i)
         want |= {(start + 1000 * i) // 500, (start + 1000 * i) // 500 + 1}
@@ -120,7 +120,10 @@ def test_a_full_disk_under_database_and_captures_stops_nothing_and_loses_nothing
             filler = fill(disk)
 
             last = _poses_round(gw, coordinator, ws, 4)  # fusion and the WebSocket go on
-            on_mqtt = lambda: {json.loads(m.payload)["index"] for m in mqtt.received()}  # noqa: E731
+
+            def on_mqtt() -> set[int]:
+                return {json.loads(m.payload)["index"] for m in mqtt.received()}
+
             wait_for(lambda: set(range(last - 7, last + 1)) <= on_mqtt(), "the poses on MQTT")
             health = wait_for(
                 lambda: (

@@ -7,7 +7,7 @@ from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.io.capture import CaptureRecord
 from gateway.io.replay import LIVE_TICK_S, CaptureFeeder
 from protocol.xbee import encode_frame
-from tests.core.traffic import make_traffic
+from core.traffic import make_traffic
 
 
 def _records(loss: float) -> list[CaptureRecord]:

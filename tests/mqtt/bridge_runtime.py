@@ -94,6 +94,7 @@ def health_record() -> dict[str, Any]:
             registry=RegistryCounters(),
             timesync=TimesyncStats(),
             clustering=ClusterStats(),
+            fusion=None,
         ),
         store=StoreView.model_validate(
             dict.fromkeys(StoreView.model_fields, 0)

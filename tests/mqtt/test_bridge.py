@@ -58,7 +58,8 @@ def connected(b: BridgeThread, connects: int = 1) -> Callable[[], bool]:
 def drained(b: BridgeThread) -> Callable[[], bool]:
     def done() -> bool:
         s = b.stats()
-        return s["connected"] and s["queued"] == s["state_pending"] == s["inflight"] == 0
+        ok: bool = s["connected"] and s["queued"] == s["state_pending"] == s["inflight"] == 0
+        return ok
 
     return done
 
@@ -90,7 +91,7 @@ def test_events_reach_their_topics_with_the_websocket_payloads(
 
         # A client that arrives later gets the retained records, and no pose.
         late = subscribe("gw1/#")
-        retained = {}
+        retained: dict[str, bytes] = {}
         while len(retained) < 5:
             m = late.next()
             assert m.retain, f"{m.topic} came to a late subscriber without the retain flag"

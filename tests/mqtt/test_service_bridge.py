@@ -27,7 +27,7 @@ from mqtt_broker import Broker, Subscriber, free_port, wait_until
 
 from gateway.config import load_settings
 from gateway.mqtt import MqttBridge
-from gateway.service import GatewayService
+from gateway.service import GatewayService, JsonViews
 from protocol import layout as L
 from protocol.messages import Block, DetectionReport, KeyFrame, SyncBeacon, decode, encode
 from protocol.xbee import FrameDecoder, ReceivePacket, TransmitRequest, encode_frame
@@ -67,7 +67,7 @@ def live_gateway(port: str, **options: Any) -> Iterator[Live]:
     stop = asyncio.Event()
 
     async def main() -> None:
-        await asyncio.gather(service.run(stop), bridge.run(service, stop))
+        await asyncio.gather(service.run(stop), bridge.run(JsonViews(service), stop))
 
     thread = threading.Thread(target=loop.run_until_complete, args=(main(),))
     thread.start()
@@ -159,8 +159,6 @@ def check_nodes_groups_and_health(live: Live, master: int, sub: Subscriber) -> N
             if json.loads(text)["type"] == "group":
                 ws_groups[json.loads(text)["index"]] = text
 
-    seen: dict[str, dict[str, object]] = {}
-    mqtt_groups: dict[int, bytes] = {}
     # The retained node records follow the service's state (every state_interval_s).
     reports = {1: 2, 2: 1}
     seen: dict[str, dict[str, object]] = {}

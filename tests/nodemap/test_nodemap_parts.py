@@ -10,15 +10,18 @@ import pytest
 from gateway.calibration.nodemap import parse_measurements
 from gateway.calibration.nodemap.association import associate_anchored, associate_thesis
 from gateway.calibration.nodemap.idmap import RangeGraph, build_id_map
+from gateway.calibration.nodemap.measurements import Measurements
 from gateway.calibration.nodemap.merge import choose_base, fit_transform, merge_maps
 from gateway.calibration.nodemap.nodemap import build_local_maps, estimate_unit
 from gateway.calibration.nodemap.ours import grow_map, place_by_vision
 from gateway.calibration.nodemap.validation import validate_procrustes
 from gateway.calibration.nodemap.visionmap import rotation, vision_map
-from gateway.emulator.grid_world import generate_grid
+from gateway.emulator.grid_world import GridWorld, generate_grid
 
 
-def _world(seed: int, error: float = 0.10, n: int = 10):
+def _world(
+    seed: int, error: float = 0.10, n: int = 10
+) -> tuple[GridWorld, Measurements, RangeGraph]:
     w = generate_grid(seed, n=n, placement_error=error)
     meas = parse_measurements(w.measurements())
     graph = RangeGraph.from_measurements(meas)
@@ -59,7 +62,8 @@ def _associations(seed: int, k: int) -> tuple[list[np.ndarray], list[np.ndarray]
     truth = np.argmin(
         np.linalg.norm((p[k] + vis @ rotation(h[k]).T)[:, None] - p[None], axis=2), axis=1
     )
-    thesis, anchored = [], []
+    thesis: list[np.ndarray] = []
+    anchored: list[np.ndarray] = []
     for mirror in (1.0, -1.0):
         xy = (idm.xy * np.array([1.0, mirror])) @ rotation(1.0).T + 5.0
         for out, f in ((thesis, associate_thesis), (anchored, associate_anchored)):
@@ -136,7 +140,11 @@ def test_thesis_merge_takes_only_maps_of_nodes_already_in_the_global_map() -> No
     assert base is not None
     merged = merge_maps(maps, good, base, scale=False, reflection=True)
     assert len(merged.order) >= 5
-    held = set(maps[base].ids.tolist())
+    base_map = maps[base]
+    assert base_map is not None
+    held = set(base_map.ids.tolist())
     for k in merged.order[1:]:
         assert k in held
-        held |= set(maps[k].ids.tolist())
+        local = maps[k]
+        assert local is not None
+        held |= set(local.ids.tolist())

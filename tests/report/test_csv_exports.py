@@ -16,6 +16,7 @@ from hypothesis import strategies as st
 from report_rooms import Room
 
 from gateway.api.app import create_app
+from gateway.api.models import CamerasDocument, Health, Node, NodeMap
 from gateway.cli import main
 from gateway.io.store import Store
 from gateway.report.exports import from_csv, to_csv
@@ -65,19 +66,19 @@ class StoreRuntime:
     def __init__(self, store: Store) -> None:
         self.store = store
 
-    def health(self) -> dict[str, Any]:
-        return {"status": "ok", "version": "test", "uptime_s": 0.0}
+    def health(self) -> Health:
+        raise NotImplementedError("a store-only runtime has no live gateway to report on")
 
-    def nodes(self) -> list[dict[str, Any]]:
+    def nodes(self) -> list[Node]:
         return []
 
-    def nodemap(self) -> dict[str, Any] | None:
+    def nodemap(self) -> NodeMap | None:
         return None
 
-    def recompute_nodemap(self, method: str) -> dict[str, Any]:
+    def recompute_nodemap(self, method: str) -> NodeMap:
         raise ValueError("no measurements")
 
-    def cameras(self) -> dict[str, Any] | None:
+    def cameras(self) -> CamerasDocument | None:
         return None
 
     def subscribe(self) -> asyncio.Queue[dict[str, Any]]:

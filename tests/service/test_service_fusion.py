@@ -7,6 +7,7 @@ import json
 import sqlite3
 import time
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -69,7 +70,7 @@ def test_poses_reach_the_websocket_rest_and_sqlite(tmp_path: Path) -> None:
             k0 = (now_ms // 1000 + 1) * 1000
             running.send(_report(1, 2, k0 + 3))
             running.send(_report(2, 1, k0 + 11))
-            poses = []
+            poses: list[dict[str, Any]] = []
             end = time.monotonic() + 8
             while time.monotonic() < end and len(poses) < 2:
                 with contextlib.suppress(TimeoutError):

@@ -14,6 +14,7 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -80,8 +81,9 @@ def _report(node: int, seq: int, t_ms: int, x: int) -> ReceivePacket:
     return ReceivePacket(NODES[node], 0x1000 + node, 0x01, encode(report))
 
 
-def _groups_from(events: list[dict[str, object]], index: int) -> list[dict[str, object]]:
-    return [e for e in events if e["type"] == "group" and int(e["index"]) >= index]  # type: ignore[call-overload]
+def _groups_from(events: list[dict[str, Any]], index: int) -> list[dict[str, Any]]:
+    """The group events (decoded JSON) from key-frame `index` on."""
+    return [e for e in events if e["type"] == "group" and int(e["index"]) >= index]
 
 
 def test_service_sends_beacons_groups_reports_and_serves_them(running: Running) -> None:
@@ -101,7 +103,7 @@ def test_service_sends_beacons_groups_reports_and_serves_them(running: Running) 
         k0 = (now_ms // 1000 + 1) * 1000
         running.send(_report(1, 2, k0 + 3, 100))
         running.send(_report(2, 1, k0 + 11, 140))
-        events = []
+        events: list[dict[str, Any]] = []
         end = time.monotonic() + 8
         while time.monotonic() < end and len(_groups_from(events, k0 // 500)) < 2:
             with contextlib.suppress(TimeoutError):
