@@ -84,7 +84,12 @@ def bridged(broker: Broker, poses: list[dict[str, object]], qos: QoS) -> tuple[f
         p0 = bridge.stats()["published"]
         t0 = time.perf_counter()
         for i in range(0, len(poses), BURST):
-            bridge.call(lambda i=i: [runtime.publish(p) for p in poses[i : i + BURST]])
+
+            def publish_burst(start: int = i) -> None:
+                for p in poses[start : start + BURST]:
+                    runtime.publish(p)
+
+            bridge.call(publish_burst)
         wait_until(lambda: bridge.stats()["published"] - p0 >= len(poses), "all", timeout=120)
         dt = time.perf_counter() - t0
         return dt, int(bridge.stats()["dropped_oldest"])

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from core.traffic import make_traffic
+
 from gateway.core.events import GroupClosed
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.io.capture import CaptureRecord
 from gateway.io.replay import LIVE_TICK_S, CaptureFeeder
 from protocol.xbee import encode_frame
-from core.traffic import make_traffic
 
 
 def _records(loss: float) -> list[CaptureRecord]:

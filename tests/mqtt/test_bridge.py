@@ -91,7 +91,7 @@ def test_events_reach_their_topics_with_the_websocket_payloads(
 
         # A client that arrives later gets the retained records, and no pose.
         late = subscribe("gw1/#")
-        retained: dict[str, bytes] = {}
+        retained: dict[str, bytes | bytearray] = {}
         while len(retained) < 5:
             m = late.next()
             assert m.retain, f"{m.topic} came to a late subscriber without the retain flag"
@@ -230,7 +230,11 @@ def test_a_frozen_broker_makes_the_bridge_drop_the_oldest_and_count_them(
         try:
             for k in range(5):  # one by one, each in flight before the next comes
                 b.call(rt.publish, pose_record(1, k))
-                wait_until(lambda k=k: b.stats()["inflight"] == k + 1, f"pose {k} in flight")
+
+                def in_flight(n: int = k + 1) -> bool:
+                    return bool(b.stats()["inflight"] == n)
+
+                wait_until(in_flight, f"pose {k} in flight")
             for k in range(5, 40):
                 b.call(rt.publish, pose_record(1, k))
             wait_until(lambda: b.stats()["dropped_oldest"] == 25, "25 dropped")
@@ -372,7 +376,7 @@ def test_credentials_from_the_environment_and_a_refusal_that_is_retried(
         broker.stop()
 
 
-def _strict_json(payload: bytes) -> Any:
+def _strict_json(payload: bytes | bytearray) -> Any:
     """json.loads that refuses NaN, Infinity and -Infinity, as JavaScript's JSON.parse does."""
 
     def refuse(token: str) -> Any:
@@ -384,7 +388,7 @@ def _strict_json(payload: bytes) -> Any:
 def test_non_finite_numbers_reach_the_broker_as_null_like_rest(
     broker: Broker, subscribe: Callable[..., Subscriber]
 ) -> None:
-    from gateway.api.app import Node
+    from gateway.api.models import Node
 
     rt = RecordRuntime()
     node = {**node_record(1, 3), "offset_ms": float("nan"), "rate_ppm": float("-inf")}

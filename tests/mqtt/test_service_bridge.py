@@ -162,7 +162,7 @@ def check_nodes_groups_and_health(live: Live, master: int, sub: Subscriber) -> N
     # The retained node records follow the service's state (every state_interval_s).
     reports = {1: 2, 2: 1}
     seen: dict[str, dict[str, object]] = {}
-    mqtt_groups: dict[int, bytes] = {}
+    mqtt_groups: dict[int, bytes | bytearray] = {}
 
     def complete() -> bool:
         nodes_done = all(
@@ -221,7 +221,7 @@ def test_poses_of_the_emulated_room_reach_the_broker_as_the_websocket_sends_them
                     if event["type"] == "pose":
                         ws_poses[event["robot"], event["index"]] = text
             # (A key frame's pose may come again when a late view revises its group.)
-            mqtt_poses: dict[tuple[int, int], list[bytes]] = {}
+            mqtt_poses: dict[tuple[int, int], list[bytes | bytearray]] = {}
             while not ws_poses.keys() <= mqtt_poses.keys():
                 msg = sub.next(timeout=15)
                 pose = json.loads(msg.payload)
