@@ -20,7 +20,7 @@ def subscribe(broker: Broker) -> Iterator[Callable[..., Subscriber]]:
     made: list[Subscriber] = []
 
     def make(topic: str = "#", **kw: object) -> Subscriber:
-        s = Subscriber(broker, topic, **kw)
+        s = Subscriber(broker, topic, **kw)  # type: ignore[arg-type]
         made.append(s)
         return s
 
