@@ -16,7 +16,7 @@ from hypothesis import strategies as st
 from report_rooms import Room
 
 from gateway.api.app import create_app
-from gateway.api.models import CamerasDocument, Health, Node, NodeMap
+from gateway.api.models import CamerasDocument, Health, Measurements, Node, NodeMap
 from gateway.cli import main
 from gateway.io.store import Store
 from gateway.report.exports import from_csv, to_csv
@@ -74,6 +74,9 @@ class StoreRuntime:
 
     def nodemap(self) -> NodeMap | None:
         return None
+
+    def measurements(self) -> Measurements:
+        return Measurements(nodes=[], ranges=[], vision=[])  # nothing received, like nodes()
 
     def recompute_nodemap(self, method: str) -> NodeMap:
         raise ValueError("no measurements")
