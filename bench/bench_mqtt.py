@@ -20,6 +20,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Literal
 
 import paho.mqtt.client as mqtt
 from paho.mqtt.enums import CallbackAPIVersion
@@ -34,9 +35,11 @@ from gateway.mqtt import encode_event
 
 BURST = 500
 INFLIGHT = 20
+QoS = Literal[0, 1, 2]
+QOS_MEASURED: tuple[QoS, ...] = (0, 1)
 
 
-def direct(broker: Broker, payloads: list[bytes], qos: int) -> float:
+def direct(broker: Broker, payloads: list[bytes], qos: QoS) -> float:
     client = mqtt.Client(CallbackAPIVersion.VERSION2)
     done = threading.Event()
     count = [0]
@@ -61,7 +64,7 @@ def direct(broker: Broker, payloads: list[bytes], qos: int) -> float:
     return dt
 
 
-def bridged(broker: Broker, poses: list[dict[str, object]], qos: int) -> tuple[float, int]:
+def bridged(broker: Broker, poses: list[dict[str, object]], qos: QoS) -> tuple[float, int]:
     runtime = RecordRuntime()
     settings = MqttSettings(
         enabled=True,
@@ -81,7 +84,12 @@ def bridged(broker: Broker, poses: list[dict[str, object]], qos: int) -> tuple[f
         p0 = bridge.stats()["published"]
         t0 = time.perf_counter()
         for i in range(0, len(poses), BURST):
-            bridge.call(lambda i=i: [runtime.publish(p) for p in poses[i : i + BURST]])
+
+            def publish_burst(start: int = i) -> None:
+                for p in poses[start : start + BURST]:
+                    runtime.publish(p)
+
+            bridge.call(publish_burst)
         wait_until(lambda: bridge.stats()["published"] - p0 >= len(poses), "all", timeout=120)
         dt = time.perf_counter() - t0
         return dt, int(bridge.stats()["dropped_oldest"])
@@ -95,7 +103,7 @@ def main() -> None:
         poses = [pose_record(1, k) for k in range(n)]
         payloads = [encode_event(p) for p in poses]
         print(f"{n} poses of {len(payloads[0])} bytes to mosquitto on 127.0.0.1:{broker.port}")
-        for qos in (0, 1):
+        for qos in QOS_MEASURED:
             t_direct = direct(broker, payloads, qos)
             t_bridge, dropped = bridged(broker, poses, qos)
             print(
