@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 
 from gateway.core.association import select_blocks
-from gateway.core.events import View, ViewGroup
+from gateway.core.events import PoseEstimated, View, ViewGroup
 from gateway.geometry.camera import CameraModel
 from protocol.messages import Block
 
@@ -232,7 +232,7 @@ def test_fusion_gives_one_pose_per_robot_of_one_colour() -> None:
     cams = _cams()
     fusion = Fusion(cams, "robust")
     paper = Fusion(cams, "rls")  # the paper's methods: the largest block, one robot
-    last: list = []
+    last: list[PoseEstimated] = []
     for i in range(12):
         a, b = _two_helmets(i)
         views = [
