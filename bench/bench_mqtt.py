@@ -31,7 +31,7 @@ from bridge_runtime import BridgeThread, RecordRuntime, pose_record
 from mqtt_broker import Broker, wait_until
 
 from gateway.config import MqttSettings
-from gateway.mqtt import encode_event
+from gateway.io.json_records import encode_event
 
 BURST = 500
 INFLIGHT = 20

@@ -34,9 +34,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import json
 import logging
-import math
 import re
 from collections import deque
 from collections.abc import Callable
@@ -46,6 +44,7 @@ import paho.mqtt.client as mqtt
 from paho.mqtt.enums import CallbackAPIVersion, MQTTErrorCode
 
 from gateway.config import MqttSettings
+from gateway.io.json_records import encode_event
 
 log = logging.getLogger("wmsn.mqtt")
 
@@ -66,27 +65,6 @@ class BridgeRuntime(Protocol):
     def subscribe(self) -> asyncio.Queue[dict[str, Any]]: ...
 
     def unsubscribe(self, queue: asyncio.Queue[dict[str, Any]]) -> None: ...
-
-
-def encode_event(event: Any) -> bytes:
-    """JSON as Starlette's WebSocket.send_json writes it (compact, UTF-8), except that a NaN or
-    infinite number becomes null, as the REST API (pydantic) sends it: `NaN` and `Infinity` are
-    not JSON, and strict parsers (JavaScript's JSON.parse, Node-RED) reject the whole message.
-    Raises ValueError on anything else JSON cannot carry (never emits NaN or Infinity)."""
-    return json.dumps(
-        _finite(event), separators=(",", ":"), ensure_ascii=False, allow_nan=False
-    ).encode("utf-8")
-
-
-def _finite(value: Any) -> Any:
-    """`value` with every non-finite float replaced by None (dicts, lists and tuples walked)."""
-    if isinstance(value, float):
-        return value if math.isfinite(value) else None
-    if isinstance(value, dict):
-        return {k: _finite(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_finite(v) for v in value]
-    return value
 
 
 class MqttBridge:

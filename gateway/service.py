@@ -157,7 +157,9 @@ class GatewayService:
             pipeline=copy.copy(self.pipeline.stats),
             fusion=copy.copy(fusion.stats) if fusion is not None else None,
             method=self.settings.method if fusion is not None else None,
-            service=ServiceCounters(**self.counters),
+            service=ServiceCounters(
+                **{**self.counters, "websocket_clients": len(self._subscribers)}
+            ),
             counters=StageCounters.model_validate(self.pipeline.counters()),
             store=StoreView.model_validate(self.store.stats()),
             capture=CaptureView.model_validate(self.capture.stats()) if self.capture else None,

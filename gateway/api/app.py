@@ -33,6 +33,7 @@ from gateway.api.models import (
     Pose,
 )
 from gateway.api.runtime import Runtime
+from gateway.io.json_records import encode_event
 
 STATIC = Path(__file__).resolve().parent / "static"
 
@@ -156,15 +157,17 @@ def create_app(runtime: Runtime, token: str | None = None) -> FastAPI:
         queue = runtime.subscribe()
 
         async def pump() -> None:
-            while True:
-                await ws.send_json(await queue.get())
+            while True:  # no NaN or Infinity: the encoding MQTT uses (gateway/io/json_records.py)
+                await ws.send_text(encode_event(await queue.get()).decode("utf-8"))
 
         async def until_closed() -> None:
             # Clients send nothing we use, but reading is how a close is noticed while no
             # event is flowing; without it the handler would sit in queue.get() forever and
-            # hold up the server's shutdown.
+            # hold up the server's shutdown. Any message, text or binary, is read and ignored.
             while True:
-                await ws.receive_text()
+                message = await ws.receive()
+                if message["type"] == "websocket.disconnect":
+                    return
 
         tasks = [asyncio.ensure_future(pump()), asyncio.ensure_future(until_closed())]
         try:

@@ -288,6 +288,7 @@ class ServiceCounters(Record):
     events_dropped_slow_clients: int = Field(
         description="events not queued for a WebSocket client that did not keep up"
     )
+    websocket_clients: int = Field(description="WebSocket clients subscribed now")
 
 
 @dataclass(slots=True)

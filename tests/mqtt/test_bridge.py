@@ -2,7 +2,7 @@
 broker restarts, a frozen broker, a missing broker and bad events.
 
 Payload bytes are compared with the WebSocket's encoding (Starlette's send_json is
-json.dumps with separators=(",", ":") and ensure_ascii=False, which gateway.mqtt.encode_event
+json.dumps with separators=(",", ":") and ensure_ascii=False, which gateway.io.json_records.encode_event
 reproduces; test_payloads_are_the_websocket_encoding checks that claim on a real WebSocket).
 """
 
@@ -22,7 +22,7 @@ from bridge_runtime import BridgeThread, RecordRuntime, node_record, pose_record
 from mqtt_broker import MOSQUITTO, Broker, Subscriber, free_port, wait_until
 
 from gateway.config import MqttSettings
-from gateway.mqtt import encode_event
+from gateway.io.json_records import encode_event
 
 HERE = Path(__file__).resolve().parent
 pytestmark = pytest.mark.skipif(
