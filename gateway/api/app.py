@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, WebSocket
+from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 from starlette.websockets import WebSocketDisconnect
@@ -38,6 +39,15 @@ from gateway.io.json_records import encode_event
 STATIC = Path(__file__).resolve().parent / "static"
 
 
+# Path and query numbers the store can hold: anything else is a 422 naming the parameter, not
+# a 500 from SQLite (an id beyond int64) or a silent answer (since=nan).
+RobotId = Annotated[
+    int,
+    PathParam(ge=1, le=2**31 - 1, description="robot id (the helmet's signature; docs/cameras.md)"),
+]
+NodeId = Annotated[int, PathParam(ge=1, le=254, description="node id")]
+Seconds = Annotated[float | None, Query(allow_inf_nan=False)]
+
 # --- routers -------------------------------------------------------------------------------
 robots = APIRouter(prefix="/robots", tags=["robots"])
 
@@ -53,7 +63,7 @@ def list_robots(rt: RuntimeDep) -> list[Pose]:
 
 
 @robots.get("/{robot}", summary="Latest pose of one robot")
-def get_robot(robot: int, rt: RuntimeDep) -> Pose:
+def get_robot(robot: RobotId, rt: RuntimeDep) -> Pose:
     pose = rt.store.latest_pose(robot)
     if pose is None:
         raise HTTPException(404, f"no pose of robot {robot} yet")
@@ -62,10 +72,10 @@ def get_robot(robot: int, rt: RuntimeDep) -> Pose:
 
 @robots.get("/{robot}/poses", summary="Pose history of one robot")
 def robot_poses(
-    robot: int,
+    robot: RobotId,
     rt: RuntimeDep,
-    since: Annotated[float | None, Query(description="from this gateway time (s)")] = None,
-    until: Annotated[float | None, Query(description="up to this gateway time (s)")] = None,
+    since: Annotated[Seconds, Query(description="from this gateway time (s)")] = None,
+    until: Annotated[Seconds, Query(description="up to this gateway time (s)")] = None,
     limit: Annotated[int, Query(ge=1, le=100_000)] = 1000,
 ) -> list[Pose]:
     if since is not None and until is not None and until < since:
@@ -82,7 +92,7 @@ def list_nodes(rt: RuntimeDep) -> list[Node]:
 
 
 @nodes.get("/{node}", summary="One node")
-def get_node(node: int, rt: RuntimeDep) -> Node:
+def get_node(node: NodeId, rt: RuntimeDep) -> Node:
     for n in rt.nodes():
         if n.node == node:
             return n
