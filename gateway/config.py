@@ -64,7 +64,11 @@ class SyncSettings(BaseModel):
 class HttpSettings(BaseModel):
     host: str = Field(default="127.0.0.1", description="address the REST/WebSocket server binds")
     port: int = Field(default=8080, description="TCP port of the REST/WebSocket server")
-    token: str | None = Field(default=None, description="bearer token required by the API when set")
+    token: str | None = Field(
+        default=None,
+        min_length=1,  # an empty token would let any WebSocket client in: refused, not "off"
+        description="bearer token required by the API when set (not empty: leave it unset)",
+    )
 
 
 class MqttSettings(BaseModel):

@@ -5,6 +5,7 @@
 from __future__ import annotations
 
 from collections.abc import Iterator
+from pathlib import Path
 
 import httpx
 import pytest
@@ -43,3 +44,18 @@ def test_out_of_range_numbers_are_422_naming_the_parameter(
 def test_numbers_in_range_still_answer(gateway: Gateway) -> None:
     assert httpx.get(gateway.base + "/robots/1/poses?since=1.5&until=2", timeout=5.0).json() == []
     assert gateway.status("/robots/2147483647") == 404  # in range, no pose yet
+
+
+def test_an_empty_token_is_refused_at_start(tmp_path: Path) -> None:
+    # An empty token compared equal to a missing ?token=, so the WebSocket was open to all.
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "WMSN_HTTP__TOKEN": ""}
+    cmd = [sys.executable, "-m", "gateway", "run", "--serial", "/dev/null"]
+    cmd += ["--db", str(tmp_path / "gw.sqlite3")]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=60)
+    assert done.returncode == 2, done.stderr
+    (line,) = done.stderr.strip().splitlines()
+    assert "http.token" in line and "at least 1 character" in line
