@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import copy
+import ipaddress
 import json
 import logging
 import time
@@ -405,6 +406,9 @@ class GatewayService:
             s.sync.period_s,
             cams,
         )
+        exposed = exposure_warning(s.http.host, s.http.token) if serve_http else None
+        if exposed:
+            log.warning("%s", exposed)
 
     def _http_server(self) -> Any:
         import uvicorn
@@ -469,3 +473,20 @@ def _running_loop() -> asyncio.AbstractEventLoop | None:
         return asyncio.get_running_loop()
     except RuntimeError:
         return None
+
+
+def exposure_warning(host: str, token: str | None) -> str | None:
+    """One sentence when the API is served beyond this machine without a token: anyone who can
+    reach the address reads the poses and recomputes the node map. None otherwise."""
+    if token is not None:
+        return None
+    try:
+        loopback = ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        loopback = host == "localhost"
+    if loopback:
+        return None
+    return (
+        f"the API listens on {host} without a token: anyone who can reach it reads the poses "
+        "and can recompute the node map; set http.token (WMSN_HTTP__TOKEN) or bind 127.0.0.1"
+    )

@@ -51,3 +51,13 @@ def test_ready_watchdog_and_stopping_reach_the_notify_socket(tmp_path: Path) -> 
     assert proc.returncode == 0, err
     assert got.index("READY=1") < got.index("WATCHDOG=1")
     assert got[-1] == "STOPPING=1"
+
+
+def test_an_api_open_beyond_this_machine_without_a_token_is_warned_about() -> None:
+    from gateway.service import exposure_warning
+
+    for host in ("0.0.0.0", "192.0.2.7", "::", "gateway.local"):
+        warning = exposure_warning(host, None)
+        assert warning is not None and host in warning and "http.token" in warning
+    for host, token in (("127.0.0.1", None), ("::1", None), ("localhost", None), ("0.0.0.0", "s")):
+        assert exposure_warning(host, token) is None
