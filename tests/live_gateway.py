@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import socket
 import threading
 import time
@@ -15,9 +16,25 @@ from typing import Any
 import httpx
 
 from gateway.config import load_settings
+from gateway.geometry.camera import CameraModel
 from gateway.service import GatewayService
 
 WAIT_S = 30.0  # a bound on waits for things that take a second or two; never a timed assertion
+
+
+def write_camera_models(path: Path, cameras: dict[int, CameraModel]) -> Path:
+    """CAMERAS.json (docs/cameras.md) of `cameras`, 320 x 200 images, as K, kc, R and t."""
+    doc = {
+        "format": "wmsn-cameras",
+        "version": 1,
+        "cameras": [
+            {"id": k, "image_size": [320, 200], "K": c.K.tolist(), "kc": list(c.kc),
+             "R": c.R.tolist(), "t": c.t.tolist()}
+            for k, c in cameras.items()
+        ],
+    }  # fmt: skip
+    path.write_text(json.dumps(doc))
+    return path
 
 
 def free_port() -> int:

@@ -9,7 +9,6 @@ and stops (or `kill -9`s) the process; results are read over real HTTP and WebSo
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import signal
 import subprocess
@@ -20,7 +19,7 @@ from typing import Any
 
 import httpx
 import numpy as np
-from live_gateway import free_port, wait_for
+from live_gateway import free_port, wait_for, write_camera_models
 
 from gateway.geometry.camera import CameraModel
 from protocol import layout as L
@@ -37,17 +36,7 @@ CAMERAS = {
 
 
 def write_cameras(path: Path) -> Path:
-    doc = {
-        "format": "wmsn-cameras",
-        "version": 1,
-        "cameras": [
-            {"id": k, "image_size": [320, 200], "K": c.K.tolist(), "kc": list(c.kc),
-             "R": c.R.tolist(), "t": c.t.tolist()}
-            for k, c in CAMERAS.items()
-        ],
-    }  # fmt: skip
-    path.write_text(json.dumps(doc))
-    return path
+    return write_camera_models(path, CAMERAS)
 
 
 def report(node: int, seq: int, t_ms: int, beacon_seq: int = 1) -> ReceivePacket:

@@ -12,6 +12,7 @@ from typing import Any
 import httpx
 import numpy as np
 import websockets.sync.client
+from live_gateway import write_camera_models
 from test_service_pty import NODES, start_service
 
 from gateway.geometry.camera import CameraModel
@@ -31,20 +32,6 @@ KC = (-0.2, 0.05, 0.0, 0.0, 0.0)
 CAMERAS = {1: _camera((0.15, 0.15, 2.3), KC), 2: _camera((3.45, 0.15, 2.3), KC)}
 
 
-def _cameras_json(path: Path) -> Path:
-    doc = {
-        "format": "wmsn-cameras",
-        "version": 1,
-        "cameras": [
-            {"id": k, "image_size": [320, 200], "K": c.K.tolist(), "kc": list(c.kc),
-             "R": c.R.tolist(), "t": c.t.tolist()}
-            for k, c in CAMERAS.items()
-        ],
-    }  # fmt: skip
-    path.write_text(json.dumps(doc))
-    return path
-
-
 def _report(node: int, seq: int, t_ms: int) -> ReceivePacket:
     u, v = CAMERAS[node].project(ROBOT[None])[0]
     blocks = (Block(1, round(u), round(v), 16, 16),)
@@ -57,7 +44,7 @@ def _report(node: int, seq: int, t_ms: int) -> ReceivePacket:
 
 def test_poses_reach_the_websocket_rest_and_sqlite(tmp_path: Path) -> None:
     db = tmp_path / "gw.sqlite3"
-    cams = _cameras_json(tmp_path / "cameras.json")
+    cams = write_camera_models(tmp_path / "cameras.json", CAMERAS)
     with start_service(tmp_path, cameras=cams, method="rls") as running:
         running.send(_report(1, 1, 0))
         beacons = [
