@@ -12,7 +12,7 @@ Steps:
 1. Pixels -> undistorted normalized coordinates with each camera's distortion.
 2. Still segments: runs of samples where every camera's pixel stays within `still_px` of
    the run's first sample for at least `still_s`; the last len(points) runs are the marks,
-   in order (the walk comes first). Their mean coordinates are the marks' observations.
+   in order (the walk comes first); a run's samples but its first and last are the mark's.
 3. Relative poses: the essential matrix of the camera pair with the most common samples
    (normalised 8-point algorithm with RANSAC, the decomposition with the most points in
    front), points triangulated; every further camera is chained to the registered camera it
@@ -21,14 +21,25 @@ Steps:
 4. Bundle adjustment: scipy.optimize.least_squares over every camera's pose (the first's
    fixed; focal length and k1 optionally free) and every sample's 3D point, pixel residuals,
    a sparse Jacobian (jac_sparsity) and a soft-L1 loss (scale 1.5 px).
-5. The world frame: the marks' triangulated positions are mapped onto POINTS.json by a
-   similarity (Umeyama: scale, rotation, translation), which fixes the scale and the frame.
+5. A first world frame: the marks triangulated from their median pixels are mapped onto
+   POINTS.json by a similarity (Umeyama: scale, rotation, translation).
+6. The world-frame adjustment, the same bundle adjustment with every camera's pose free and
+   the marks fixed at their POINTS.json positions: each view of a mark during its hold is a
+   residual of that known point (a hold seen by one camera at a time counts too), the walk's
+   samples keep their own points. Scale and frame then come from every pixel of the holds
+   weighted as the walk's pixels are (maximum likelihood under the same pixel noise), not
+   from four triangulated points weighted alike whatever their views' geometry.
+
+`cut_sphere_pixel` gives the helmet's pixel from a box the image border cut on one side
+(the caller's choice: `calibrate wand` uses it for every such box).
 
 Guarantees: a camera that shares fewer than 8 samples with the registered cameras is refused
-with a sentence naming it; the report gives each camera's reprojection RMS, the marks'
-residuals (mm) after the similarity and the part of the room each camera pair saw (the
-bounding box of their common points). Not handled: more than one moving signature at once
-(the caller picks the signature), a wand moved during a hold.
+with a sentence naming it; the report gives each camera's reprojection RMS (walk and marks),
+the marks' distances (mm) from POINTS.json when triangulated with the calibrated cameras,
+and the part of the room each camera pair saw (the bounding box of their common points).
+Not handled: more than one moving signature at once (the caller picks the signature), a
+wand moved during a hold; POINTS.json is taken as exact (an error in a measured mark goes
+into the poses).
 """
 
 from __future__ import annotations
@@ -175,6 +186,69 @@ def umeyama(src: FloatArray, dst: FloatArray) -> tuple[float, FloatArray, FloatA
     return s, R, md - s * R @ ms
 
 
+# -- blobs cut by the image border ---------------------------------------------------------------
+
+SILHOUETTE_SAMPLES = 96
+
+
+def _sphere_box(camera: CameraModel, q: FloatArray) -> FloatArray:
+    """(u_min, v_min, u_max, v_max) pixels of the image of a sphere whose centre lies along
+    normalized direction (q[0], q[1], 1) and which subtends the half-angle atan(q[2]): the
+    distorted image of its silhouette cone."""
+    d = np.array([q[0], q[1], 1.0])
+    d /= np.linalg.norm(d)
+    e1 = np.cross(d, [0.0, 1.0, 0.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(d, e1)
+    a = math.atan(abs(float(q[2])))
+    phi = np.linspace(0.0, 2.0 * math.pi, SILHOUETTE_SAMPLES, endpoint=False)
+    rim = math.cos(a) * d + math.sin(a) * (np.outer(np.cos(phi), e1) + np.outer(np.sin(phi), e2))
+    px = camera.normalized_to_pixels(rim[:, :2] / rim[:, 2:3])
+    return np.array([px[:, 0].min(), px[:, 1].min(), px[:, 0].max(), px[:, 1].max()])
+
+
+def cut_sphere_pixel(
+    camera: CameraModel, box: tuple[float, float, float, float], cut: tuple[bool, bool, bool, bool]
+) -> tuple[float, float]:
+    """The pixel (u, v) of a sphere's centre from its image box (u_min, v_min, u_max, v_max)
+    when the image border cut one side of it (cut: left, top, right, bottom; exactly one
+    true). The three uncut edges fix the sphere's direction and angular size: the box of its
+    silhouette cone through the camera's lens distortion is fitted to them (Gauss-Newton), and
+    the centre's direction is projected. A border box's centre re-centred by half the other
+    axis' extent, as if the image were a circle, is off by a few tenths of a pixel outwards
+    at the borders of a lens with barrel distortion; this is not."""
+    b = np.asarray(box, dtype=np.float64)
+    keep = np.array([not c for c in cut])
+    if int(keep.sum()) != 3:
+        raise ValueError("cut_sphere_pixel needs exactly one cut side")
+    # start: the box re-centred as a circle of the uncut axis' extent
+    w, h = b[2] - b[0], b[3] - b[1]
+    u, v = (b[0] + b[2]) / 2, (b[1] + b[3]) / 2
+    if cut[0]:
+        u = b[2] - h / 2
+    elif cut[2]:
+        u = b[0] + h / 2
+    elif cut[1]:
+        v = b[3] - w / 2
+    else:
+        v = b[1] + w / 2
+    x0 = camera.undistort(np.array([[u, v]])).reshape(2)
+    q = np.array([x0[0], x0[1], max(w, h) / (camera.fc[0] + camera.fc[1])])
+    for _ in range(8):
+        r = (_sphere_box(camera, q) - b)[keep]
+        Jm = np.empty((3, 3))
+        for j in range(3):
+            dq = np.zeros(3)
+            dq[j] = 1e-6
+            Jm[:, j] = ((_sphere_box(camera, q + dq) - _sphere_box(camera, q - dq))[keep]) / 2e-6
+        step = np.linalg.lstsq(Jm, -r, rcond=None)[0]
+        q = q + step
+        if float(np.max(np.abs(step[:2]))) * camera.fc[0] < 1e-4:
+            break
+    out = camera.normalized_to_pixels(q[None, :2]).reshape(2)
+    return float(out[0]), float(out[1])
+
+
 # -- still segments ------------------------------------------------------------------------------
 
 
@@ -235,7 +309,8 @@ def _project(
     X: FloatArray,
 ) -> FloatArray:
     """Pixels (M, 2) of points X (M, 3) in cameras cam_idx (M,) with poses (C, 3) rotvecs and
-    (C, 3) t, focal scale (C,) and k1 (C,) over the base intrinsics."""
+    (C, 3) t, focal scale (C,) and k1 (C,) over the base intrinsics (skew alpha_c included,
+    as CameraModel.project)."""
     R = Rotation.from_rotvec(rv).as_matrix()[cam_idx]
     Xc = np.einsum("mij,mj->mi", R, X) + t[cam_idx]
     x = Xc[:, 0] / Xc[:, 2]
@@ -249,7 +324,122 @@ def _project(
     p1, p2 = kc[:, 2], kc[:, 3]
     xd = x * radial + 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
     yd = y * radial + p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-    return np.stack([fc[:, 0] * xd + cc[:, 0], fc[:, 1] * yd + cc[:, 1]], axis=1)
+    alpha = np.array([b.alpha_c for b in base])[cam_idx]
+    return np.stack([fc[:, 0] * (xd + alpha * yd) + cc[:, 0], fc[:, 1] * yd + cc[:, 1]], axis=1)
+
+
+def _models(
+    base: list[CameraModel],
+    rv: FloatArray,
+    t: FloatArray,
+    f_scale: FloatArray,
+    k1: FloatArray,
+) -> list[CameraModel]:
+    """CameraModels of poses (C, 3) rotvecs and (C, 3) t with focal scale and k1 (C,)."""
+    return [
+        CameraModel(
+            (b.fc[0] * float(f_scale[k]), b.fc[1] * float(f_scale[k])),
+            b.cc,
+            b.alpha_c,
+            (float(k1[k]), *b.kc[1:]),
+            Rotation.from_rotvec(rv[k]).as_matrix(),
+            t[k],
+            b.image_size,
+        )
+        for k, b in enumerate(base)
+    ]
+
+
+def _triangulate_marks(
+    holds: list[list[int]],
+    samples: Sequence[WandSample],
+    col: Mapping[int, int],
+    models: list[CameraModel],
+) -> FloatArray:
+    """(K, 3): each hold's point, triangulated from every camera's median pixel over it."""
+    out = []
+    for hold in holds:
+        Ps, xs = [], []
+        for cid, k in col.items():
+            px_k = [samples[i].pixels[cid] for i in hold if cid in samples[i].pixels]
+            if px_k:
+                Ps.append(models[k].Rt)
+                xs.append(models[k].undistort(np.median(np.array(px_k), axis=0)).reshape(2))
+        out.append(triangulate_views(Ps, xs))
+    return np.array(out)
+
+
+def _bundle_adjust(
+    base: list[CameraModel],
+    start: tuple[FloatArray, FloatArray, FloatArray, FloatArray],
+    free: list[int],
+    cam_idx: NDArray[np.intp],
+    point_idx: NDArray[np.intp],
+    px: FloatArray,
+    points: FloatArray,
+    fixed: FloatArray,
+    *,
+    free_focal: bool,
+    free_k1: bool,
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """Pixel-reprojection bundle adjustment (soft-L1 at LOSS_SCALE_PX, sparse Jacobian).
+
+    start: poses (C, 3) rotvecs, (C, 3) t, focal scale (C,), k1 (C,); cameras `free` are
+    adjusted (with focal scale and k1 when asked), the others kept. Observation m: camera
+    cam_idx[m] sees point point_idx[m] at pixel px[m]; points [0, N) are `points` (N, 3),
+    adjusted, points [N, N + K) are `fixed` (K, 3), kept. Returns the adjusted rotvecs, t,
+    focal scales, k1, points (N, 3) and the pixel residuals (M, 2)."""
+    rv0, t0, fs0, k10 = (np.array(v, dtype=np.float64) for v in start)
+    N = len(points)
+    n_cam = 6 + int(free_focal) + int(free_k1)
+    all_pts = np.vstack([points, fixed]) if len(fixed) else np.array(points)
+
+    def unpack(p: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        rv, tt, fs, k1 = rv0.copy(), t0.copy(), fs0.copy(), k10.copy()
+        q = p[: len(free) * n_cam].reshape(len(free), n_cam)
+        rv[free], tt[free] = q[:, 0:3], q[:, 3:6]
+        j = 6
+        if free_focal:
+            fs[free] = q[:, j]
+            j += 1
+        if free_k1:
+            k1[free] = q[:, j]
+        pts = all_pts.copy()
+        pts[:N] = p[len(free) * n_cam :].reshape(N, 3)
+        return rv, tt, fs, k1, pts
+
+    cols = [rv0[free], t0[free]]
+    if free_focal:
+        cols.append(fs0[free, None])
+    if free_k1:
+        cols.append(k10[free, None])
+    p0 = np.concatenate([np.hstack(cols).reshape(-1), np.asarray(points).reshape(-1)])
+
+    def residuals(p: FloatArray) -> FloatArray:
+        rv, tt, fs, k1, pts = unpack(p)
+        return (_project(rv, tt, fs, k1, base, cam_idx, pts[point_idx]) - px).reshape(-1)
+
+    M = len(px)
+    J = scipy.sparse.lil_matrix((2 * M, len(p0)), dtype=int)
+    pos = {k: i for i, k in enumerate(free)}
+    off = len(free) * n_cam
+    for m in range(M):
+        k, i = int(cam_idx[m]), int(point_idx[m])
+        if k in pos:
+            J[2 * m : 2 * m + 2, pos[k] * n_cam : (pos[k] + 1) * n_cam] = 1
+        if i < N:
+            J[2 * m : 2 * m + 2, off + 3 * i : off + 3 * i + 3] = 1
+    sol = scipy.optimize.least_squares(
+        residuals,
+        p0,
+        jac_sparsity=J,
+        loss="soft_l1",
+        f_scale=LOSS_SCALE_PX,
+        x_scale="jac",
+        method="trf",
+    )
+    rv, tt, fs, k1, pts = unpack(sol.x)
+    return rv, tt, fs, k1, pts[:N], sol.fun.reshape(-1, 2)
 
 
 def calibrate_wand(
@@ -273,7 +463,8 @@ def calibrate_wand(
         raise CalibrationError("the helmet was seen by fewer than two cameras with intrinsics")
     col = {c: k for k, c in enumerate(ids)}
     base = [intrinsics[c] for c in ids]
-    multi = [s for s in samples if sum(c in col for c in s.pixels) >= 2]
+    multi_idx = [i for i, s in enumerate(samples) if sum(c in col for c in s.pixels) >= 2]
+    multi = [samples[i] for i in multi_idx]
     N, C = len(multi), len(ids)
     # observations: (sample, camera, pixel, normalized)
     obs_s, obs_c, obs_px = [], [], []
@@ -354,64 +545,21 @@ def calibrate_wand(
             table[i : i + 1, cs[0]],
             table[i : i + 1, cs[1]],
         )[0]
-    # 4. bundle adjustment: camera a's pose fixed
-    free = [k for k in range(C) if k != a]
-    n_cam = 6 + int(free_focal) + int(free_k1)
-
-    def unpack(p: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-        rv = np.zeros((C, 3))
-        tt = np.zeros((C, 3))
-        fs = np.ones(C)
-        k1 = np.array([bm.kc[0] for bm in base])
-        q = p[: len(free) * n_cam].reshape(len(free), n_cam)
-        rv[free], tt[free] = q[:, 0:3], q[:, 3:6]
-        j = 6
-        if free_focal:
-            fs[free] = q[:, j]
-            j += 1
-        if free_k1:
-            k1[free] = q[:, j]
-        rv[a] = Rotation.from_matrix(Rs[a]).as_rotvec()
-        tt[a] = ts[a]
-        pts = p[len(free) * n_cam :].reshape(N, 3)
-        return rv, tt, fs, k1, pts
-
-    p0 = []
-    for k in free:
-        row = [*Rotation.from_matrix(Rs[k]).as_rotvec(), *ts[k]]
-        if free_focal:
-            row.append(1.0)
-        if free_k1:
-            row.append(base[k].kc[0])
-        p0 += row
-    p0a = np.concatenate([np.array(p0), X.reshape(-1)])
-
-    def residuals(p: FloatArray) -> FloatArray:
-        rv, tt, fs, k1, pts = unpack(p)
-        return (_project(rv, tt, fs, k1, base, c_idx, pts[s_idx]) - px).reshape(-1)
-
-    M = len(px)
-    J = scipy.sparse.lil_matrix((2 * M, len(p0a)), dtype=int)
-    pos = {k: i for i, k in enumerate(free)}
-    for m in range(M):
-        k = int(c_idx[m])
-        if k in pos:
-            J[2 * m : 2 * m + 2, pos[k] * n_cam : (pos[k] + 1) * n_cam] = 1
-        J[
-            2 * m : 2 * m + 2,
-            len(free) * n_cam + 3 * s_idx[m] : len(free) * n_cam + 3 * s_idx[m] + 3,
-        ] = 1
-    sol = scipy.optimize.least_squares(
-        residuals,
-        p0a,
-        jac_sparsity=J,
-        loss="soft_l1",
-        f_scale=LOSS_SCALE_PX,
-        x_scale="jac",
-        method="trf",
+    # 4. bundle adjustment in the chain's frame: camera a's pose fixed
+    rv0 = np.array([Rotation.from_matrix(Rs[k]).as_rotvec() for k in range(C)])
+    t0 = np.array([ts[k] for k in range(C)])
+    rv, tt, fs, k1, pts, res = _bundle_adjust(
+        base,
+        (rv0, t0, np.ones(C), np.array([bm.kc[0] for bm in base])),
+        [k for k in range(C) if k != a],
+        c_idx,
+        s_idx,
+        px,
+        X,
+        np.empty((0, 3)),
+        free_focal=free_focal,
+        free_k1=free_k1,
     )
-    rv, tt, fs, k1, pts = unpack(sol.x)
-    res = sol.fun.reshape(-1, 2)
     # 5. world frame from the marks: still runs over every sample (one view is enough there)
     runs = still_segments(samples, still_px, still_s)
     runs = [q for q in runs if len({c for i in q for c in samples[i].pixels if c in col}) >= 2]
@@ -421,49 +569,61 @@ def calibrate_wand(
             f"{still_px} px for {still_s} s), but POINTS.json has {len(marks)} points"
         )
     runs = runs[-len(marks) :]
-    rec_list = []
-    for run in runs:
-        Ps, xs = [], []
-        for cid, k in col.items():
-            inner = (
-                run[1:-1] if len(run) >= 5 else run
-            )  # the ends may catch the wand arriving or leaving
-            px_k = [samples[i].pixels[cid] for i in inner if cid in samples[i].pixels]
-            if not px_k:
-                continue
-            cam_k = CameraModel(
-                (base[k].fc[0] * fs[k], base[k].fc[1] * fs[k]),
-                base[k].cc,
-                base[k].alpha_c,
-                (float(k1[k]), *base[k].kc[1:]),
-                Rotation.from_rotvec(rv[k]).as_matrix(),
-                tt[k],
-            )
-            Ps.append(cam_k.Rt)
-            xs.append(cam_k.undistort(np.median(np.array(px_k), axis=0)).reshape(2))
-        rec_list.append(triangulate_views(Ps, xs))
-    rec = np.array(rec_list)
+    # the ends of a run may catch the wand arriving or leaving
+    holds = [run[1:-1] if len(run) >= 5 else run for run in runs]
+    rec = _triangulate_marks(holds, samples, col, _models(base, rv, tt, fs, k1))
     sw, Rw, Tw = umeyama(rec, marks)
+    # 6. the world-frame adjustment: every pose free, the marks fixed at POINTS.json
+    hold_of = {i: m for m, hold in enumerate(holds) for i in hold}
+    walk = [j for j, i in enumerate(multi_idx) if i not in hold_of]
+    walk_col = {i: j for j, i in enumerate(walk)}
+    w_c, w_p, w_px = [], [], []
+    for m in range(len(c_idx)):
+        j = walk_col.get(int(s_idx[m]))
+        if j is not None:
+            w_c.append(int(c_idx[m]))
+            w_p.append(j)
+            w_px.append(px[m])
+    for i, m in hold_of.items():
+        for cid, pix in samples[i].pixels.items():
+            if cid in col:
+                w_c.append(col[cid])
+                w_p.append(len(walk) + m)
+                w_px.append(pix)
+    Rw_rv = [Rotation.from_matrix(Rotation.from_rotvec(rv[k]).as_matrix() @ Rw.T) for k in range(C)]
+    rv1 = np.array([r.as_rotvec() for r in Rw_rv])
+    t1 = np.array([sw * tt[k] - Rw_rv[k].as_matrix() @ Tw for k in range(C)])
+    wc_idx = np.array(w_c, dtype=np.intp)
+    rv, tt, fs, k1, walk_pts, res = _bundle_adjust(
+        base,
+        (rv1, t1, fs, k1),
+        list(range(C)),
+        wc_idx,
+        np.array(w_p, dtype=np.intp),
+        np.array(w_px, dtype=np.float64).reshape(-1, 2),
+        (sw * pts @ Rw.T + Tw)[walk],
+        marks,
+        free_focal=free_focal,
+        free_k1=free_k1,
+    )
+    models = _models(base, rv, tt, fs, k1)
     cams: dict[int, CameraModel] = {}
     rms: dict[int, float] = {}
     counts: dict[int, int] = {}
     for k, cid in enumerate(ids):
-        Rk = Rotation.from_rotvec(rv[k]).as_matrix()
-        R_new = Rk @ Rw.T
-        t_new = sw * tt[k] - R_new @ Tw
-        bm = base[k]
-        kc = (float(k1[k]), *bm.kc[1:])
-        fc = (bm.fc[0] * float(fs[k]), bm.fc[1] * float(fs[k]))
-        cams[cid] = CameraModel(fc, bm.cc, bm.alpha_c, kc, R_new, t_new, bm.image_size)
-        sel = c_idx == k
+        cams[cid] = models[k]
+        sel = wc_idx == k
         rms[cid] = (
             float(np.sqrt(np.mean(np.sum(res[sel] ** 2, axis=1)))) if sel.any() else float("nan")
         )
         counts[cid] = int(sel.sum())
-    world_pts = sw * pts @ Rw.T + Tw
-    mark_res = [
-        float(1000 * np.linalg.norm(sw * Rw @ rec[i] + Tw - marks[i])) for i in range(len(marks))
-    ]
+    world_pts = np.empty((N, 3))
+    world_pts[walk] = walk_pts
+    for j, i in enumerate(multi_idx):
+        if i in hold_of:
+            world_pts[j] = marks[hold_of[i]]
+    rec = _triangulate_marks(holds, samples, col, models)
+    mark_res = [float(1000 * np.linalg.norm(rec[i] - marks[i])) for i in range(len(marks))]
     coverage: dict[tuple[int, int], tuple[FloatArray, FloatArray, int]] = {}
     for i in range(C):
         for j in range(i + 1, C):

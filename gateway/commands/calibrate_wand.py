@@ -22,12 +22,13 @@ import numpy as np
 
 from gateway.calibration.camera_files import CameraFileError, load_cameras, write_cameras
 from gateway.calibration.cameras import CalibrationError, CameraCalibration
-from gateway.calibration.wand import WandSample, calibrate_wand
+from gateway.calibration.wand import WandSample, calibrate_wand, cut_sphere_pixel
 from gateway.commands import CommandError
 from gateway.core.events import GroupClosed, ViewGroup
-from gateway.core.fusion import DEFAULT_IMAGE_SIZE, block_pixel
+from gateway.core.fusion import DEFAULT_IMAGE_SIZE, EDGE_TOLERANCE_PX, block_pixel
 from gateway.geometry.camera import CameraModel
 from gateway.io.capture import CaptureError, read_capture
+from protocol.messages import Block
 
 PIXY_HFOV_DEG = 60.0
 
@@ -109,7 +110,10 @@ def samples_of(
             continue
         for v in g.views:
             if v.blocks and v.node_id in cameras:
-                u, w, cut = block_pixel(v, cameras[v.node_id].image_size, True)
+                cam = cameras[v.node_id]
+                u, w, cut = block_pixel(v, cam.image_size, False)
+                if cut == 1:
+                    u, w = cut_sphere_pixel(cam, *_box_and_cut(v.blocks[0], cam.image_size))
                 if cut < 2:
                     pixel[(v.node_id, g.index)] = (u, w, v.t_est)
     out = []
@@ -131,6 +135,18 @@ def samples_of(
         if pix:
             out.append(WandSample(g.t, pix))
     return out
+
+
+def _box_and_cut(
+    block: Block, image_size: tuple[int, int] | None
+) -> tuple[tuple[float, float, float, float], tuple[bool, bool, bool, bool]]:
+    """A block's box (u_min, v_min, u_max, v_max) and which of its sides (left, top, right,
+    bottom) touch the image border (within fusion's EDGE_TOLERANCE_PX, as block_pixel)."""
+    W, H = image_size or DEFAULT_IMAGE_SIZE
+    u0, u1 = block.x - block.width / 2, block.x + block.width / 2
+    v0, v1 = block.y - block.height / 2, block.y + block.height / 2
+    tol = EDGE_TOLERANCE_PX
+    return (u0, v0, u1, v1), (u0 <= tol, v0 <= tol, u1 >= W - 1 - tol, v1 >= H - 1 - tol)
 
 
 def nominal_pixy() -> CameraModel:
