@@ -13,7 +13,7 @@ For each room (paper-room1, paper-room2) and seed (1-5), with the same emulated 
   the anchor.
 
 Figures: camera centre error (mm) and orientation error (degrees) against the true cameras,
-the RMS over a room's cameras; and the mean pose error (mm) of a 40 s replay (one robot on a
+the RMS over a room's cameras, and the worst single camera's centre error; and the mean pose error (mm) of a 40 s replay (one robot on a
 circle, robust fusion) with each set of cameras, against the truth (bench_fusion's Truth).
 
     python bench/bench_calibration.py [--seeds 1-5] [--rooms paper-room1,paper-room2] [--no-images]
@@ -71,15 +71,22 @@ def solvepnp_cameras(obs: Path, truth_cams: list[CameraModel]) -> dict[int, Came
     return out
 
 
-def errors(cams: dict[int, CameraModel], truth_cams: list[CameraModel]) -> tuple[float, float]:
-    """RMS centre error (mm), RMS orientation error (degrees) over the cameras."""
+def errors(
+    cams: dict[int, CameraModel], truth_cams: list[CameraModel]
+) -> tuple[float, float, float]:
+    """RMS centre error (mm), RMS orientation error (degrees) over the cameras, and the
+    largest single camera's centre error (mm)."""
     dc, da = [], []
     for cid, cam in cams.items():
         tc = truth_cams[cid - 1]
         dc.append(1000 * float(np.linalg.norm(cam.center - tc.center)))
         Rd = cam.R @ tc.R.T
         da.append(float(np.degrees(np.arccos(np.clip((np.trace(Rd) - 1) / 2, -1, 1)))))
-    return float(np.sqrt(np.mean(np.square(dc)))), float(np.sqrt(np.mean(np.square(da))))
+    return (
+        float(np.sqrt(np.mean(np.square(dc)))),
+        float(np.sqrt(np.mean(np.square(da)))),
+        max(dc),
+    )
 
 
 def main() -> int:
@@ -93,7 +100,7 @@ def main() -> int:
     a, _, b = args.seeds.partition("-")
     seeds = list(range(int(a), int(b or a) + 1))
     ways = ["solvePnP", "boards", "wand"] + ([] if args.no_images else ["images", "wand/img"])
-    rows: dict[tuple[str, str], list[tuple[float, float, float]]] = {}
+    rows: dict[tuple[str, str], list[tuple[float, float, float, float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         for room in args.rooms.split(","):
@@ -176,20 +183,21 @@ def main() -> int:
                     sets["wand/img"] = load_cameras(s / "wandimg.json")
                 truth = Truth(s / "r.truth")
                 for way in ways:
-                    ce, oe = errors(sets[way], truth_cams)
+                    ce, oe, worst = errors(sets[way], truth_cams)
                     poses, _ = replay(s / "r.wcap", "coarse", sets[way], "robust")
                     pe = evaluate(poses, truth)["mean"]
-                    rows.setdefault((room, way), []).append((ce, oe, pe))
+                    rows.setdefault((room, way), []).append((ce, oe, pe, worst))
                     print(
-                        f"{room} seed {seed} {way:9s} centre {ce:6.1f} mm  orientation "
-                        f"{oe:.3f} deg  replay pose {pe:6.1f} mm",
+                        f"{room} seed {seed} {way:9s} centre {ce:6.1f} mm (worst camera "
+                        f"{worst:5.1f})  orientation {oe:.3f} deg  replay pose {pe:6.1f} mm",
                         flush=True,
                     )
     print()
     print(
-        "| room | calibration | centre error mm (mean, max over seeds) | orientation deg | replay pose error mm | vs boards |"
+        "| room | calibration | centre error mm (mean, max over seeds) | worst camera mm "
+        "(max over seeds) | orientation deg | replay pose error mm | vs boards |"
     )
-    print("|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|")
     for room in args.rooms.split(","):
         ref = statistics.fmean(r[2] for r in rows[(room, "boards")])
         for way in ways:
@@ -198,7 +206,8 @@ def main() -> int:
             pe = statistics.fmean(x[2] for x in r)
             print(
                 f"| {room} | {way} | {statistics.fmean(centre_errs):.1f}, {max(centre_errs):.1f} | "
-                f"{statistics.fmean(x[1] for x in r):.3f} | {pe:.1f} | {pe / ref:.2f} x |"
+                f"{max(x[3] for x in r):.1f} | {statistics.fmean(x[1] for x in r):.3f} | "
+                f"{pe:.1f} | {pe / ref:.2f} x |"
             )
     return 0
 

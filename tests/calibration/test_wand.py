@@ -10,16 +10,23 @@ import numpy as np
 import pytest
 
 from gateway.calibration.camera_files import load_cameras
-from gateway.calibration.wand import WandSample, relative_pose, still_segments, umeyama
+from gateway.calibration.wand import (
+    WandSample,
+    cut_sphere_pixel,
+    relative_pose,
+    still_segments,
+    umeyama,
+)
 from gateway.cli import main
 from gateway.emulator.scenarios import build, scenario
+from gateway.geometry.camera import CameraModel
 
 cv2 = pytest.importorskip("cv2")
 
 
-def _session(d: Path, seed: int) -> tuple[Path, Path, Path]:
+def _session(d: Path, seed: int, room: str = "paper-room1") -> tuple[Path, Path, Path]:
     cap, pts, obs = d / f"w{seed}.wcap", d / f"p{seed}.json", d / f"o{seed}.json"
-    argv = ["emulate", "--scenario", "paper-room1", "--seed", str(seed), "--session", "wand"]
+    argv = ["emulate", "--scenario", room, "--seed", str(seed), "--session", "wand"]
     argv += ["--fast", "--capture", str(cap), "--points", str(pts), "--calibration-obs", str(obs)]
     assert main(argv) == 0
     return cap, pts, obs
@@ -47,31 +54,32 @@ def _replay_error_mm(capture: Path, truth: Path, cameras: dict[int, object]) -> 
     return float(np.mean(errs))
 
 
+@pytest.mark.parametrize("room", ["paper-room1", "paper-room2"])
 @pytest.mark.parametrize("seed", [1, 2, 3, 4, 5])
-def test_wand_centres_within_20_mm(tmp_path: Path, seed: int) -> None:
+def test_wand_centres_within_20_mm(tmp_path: Path, seed: int, room: str) -> None:
     """Must hold: centres within 20 mm, and a replay's poses within 1.3 x the error of the
     board-calibrated cameras (the same 40 s capture, one robot on the circle)."""
-    cap, pts, obs = _session(tmp_path, seed)
+    cap, pts, obs = _session(tmp_path, seed, room)
     intr = tmp_path / "boards.json"
     assert main(["calibrate", "cameras", str(obs), "--out", str(intr)]) == 0
     out = tmp_path / "wand.json"
     argv = ["calibrate", "wand", str(cap), "--points", str(pts), "--intrinsics", str(intr)]
     assert main([*argv, "--out", str(out)]) == 0
     cams = load_cameras(out)
-    world = build(scenario("paper-room1"), seed)
+    world = build(scenario(room), seed)
     assert sorted(cams) == [n.node_id for n in world.nodes]
     for n in world.nodes:
         assert n.camera is not None
         err = np.linalg.norm(cams[n.node_id].center - np.array(n.camera.position))
-        assert err < 0.020, f"seed {seed} camera {n.node_id}: {1000 * err:.1f} mm"
+        assert err < 0.020, f"{room} seed {seed} camera {n.node_id}: {1000 * err:.1f} mm"
     doc = json.loads(pts.read_text())
     assert len(doc["points"]) == 4
     rcap, rtruth = tmp_path / "r.wcap", tmp_path / "r.truth"
-    argv = ["emulate", "--scenario", "paper-room1", "--seed", str(seed), "--fast"]
+    argv = ["emulate", "--scenario", room, "--seed", str(seed), "--fast"]
     assert main([*argv, "--duration", "40", "--capture", str(rcap), "--truth", str(rtruth)]) == 0
     wand_err = _replay_error_mm(rcap, rtruth, cams)  # type: ignore[arg-type]
     board_err = _replay_error_mm(rcap, rtruth, load_cameras(intr))  # type: ignore[arg-type]
-    assert wand_err <= 1.3 * board_err, f"seed {seed}: {wand_err:.1f} vs {board_err:.1f} mm"
+    assert wand_err <= 1.3 * board_err, f"{room} seed {seed}: {wand_err:.1f} vs {board_err:.1f} mm"
 
 
 def test_relative_pose_agrees_with_opencv() -> None:
@@ -95,6 +103,38 @@ def test_relative_pose_agrees_with_opencv() -> None:
     assert float(t @ tcv.reshape(3)) > 0.999
     assert float(t @ t_true) / np.linalg.norm(t_true) > 0.999
     assert inl.sum() >= 55
+
+
+def test_cut_sphere_pixel_against_the_emulators_camera() -> None:
+    """A helmet's box cut by one image border: the pixel of its centre from the three uncut
+    edges, against the emulator's own projection code (independent of gateway.geometry)."""
+    world = build(scenario("paper-room2"), 1)
+    rng = np.random.default_rng(5)
+    errs, naive = [], []
+    for n in world.nodes:
+        ec = n.camera
+        assert ec is not None
+        R = np.array(ec.rotation)
+        cam = CameraModel((ec.fx, ec.fy), (ec.cx, ec.cy), ec.alpha, ec.kc, R, -R @ ec.position)
+        for _ in range(300):
+            p = (rng.uniform(0.2, 3.1), rng.uniform(0.2, 4.3), rng.uniform(0.6, 1.6))
+            b = ec.sphere_box(p, 0.13)
+            if b is None:
+                continue
+            cut = (b[0] < 0, b[1] < 0, b[2] > 319, b[3] > 199)
+            box = (max(b[0], 0), max(b[1], 0), min(b[2], 319), min(b[3], 199))
+            if sum(cut) != 1 or min(box[2] - box[0], box[3] - box[1]) < 3:
+                continue
+            truth = cam.project(np.array([p]))[0]
+            errs.append(np.hypot(*(np.array(cut_sphere_pixel(cam, box, cut)) - truth)))
+            w, h = box[2] - box[0], box[3] - box[1]  # re-centred as a circle, fusion's way
+            u = box[2] - h / 2 if cut[0] else box[0] + h / 2 if cut[2] else (box[0] + box[2]) / 2
+            v = box[3] - w / 2 if cut[1] else box[1] + w / 2 if cut[3] else (box[1] + box[3]) / 2
+            naive.append(np.hypot(u - truth[0], v - truth[1]))
+    assert len(errs) > 100
+    rms = float(np.sqrt(np.mean(np.square(errs))))
+    assert rms < 0.06 and max(errs) < 0.3, (rms, max(errs))
+    assert rms < 0.25 * float(np.sqrt(np.mean(np.square(naive))))
 
 
 def test_umeyama_recovers_similarity() -> None:
