@@ -590,9 +590,11 @@ def calibrate_wand(
                 w_c.append(col[cid])
                 w_p.append(len(walk) + m)
                 w_px.append(pix)
-    Rw_rv = [Rotation.from_matrix(Rotation.from_rotvec(rv[k]).as_matrix() @ Rw.T) for k in range(C)]
-    rv1 = np.array([r.as_rotvec() for r in Rw_rv])
-    t1 = np.array([sw * tt[k] - Rw_rv[k].as_matrix() @ Tw for k in range(C)])
+    R_world = [
+        Rotation.from_matrix(Rotation.from_rotvec(rv[k]).as_matrix() @ Rw.T) for k in range(C)
+    ]
+    rv1 = np.array([r.as_rotvec() for r in R_world])
+    t1 = np.array([sw * tt[k] - R_world[k].as_matrix() @ Tw for k in range(C)])
     wc_idx = np.array(w_c, dtype=np.intp)
     rv, tt, fs, k1, walk_pts, res = _bundle_adjust(
         base,
