@@ -17,9 +17,13 @@ replayed with fusion and without cameras (no fusion), and the ratios are printed
 - reports/s over CPU seconds, and that as a multiple of the coordinator link's 127.5
   DetectionReport frames per second (115200 baud, 90.3 bytes a frame on the wire);
 - fused / unfused speed (1.0 = fusion is free);
-- CPU shares of the stages: decode (API frame decoder), fusion (`Fusion.on_group`, which is
-  triangulation and tracking), store (SQLite adds and flushes), output (records and JSON
-  lines), and pipeline (the rest: payload parsing, time sync, registry, clustering).
+- CPU shares of the stages (exclusive: a stage called inside another counts for itself;
+  main-thread CPU): decode (API frame decoder and message decoding), timesync (estimates,
+  reports' pairs, beacons), clustering, association (`BlockSelector.split`), fusion (the
+  rest of `Fusion.on_group_poses` and `observe`: triangulation and tracking), store (SQLite
+  adds and flushes on the main thread), store writer (the store's writer thread: process
+  CPU less the main thread's), output (records and JSON lines), and pipeline (the rest:
+  payload routing, registry, the report path, timers, the capture feeder).
 
 `--baseline-tree DIR` runs the same measurement a second time with DIR (a checkout of an
 earlier commit, e.g. `git worktree add /tmp/base main`) first on PYTHONPATH, in the same
@@ -32,6 +36,7 @@ command, and prints new / baseline speed-ups.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import resource
@@ -71,39 +76,71 @@ def make_capture(d: Path, name: str, minutes: float, seed: int, sets: list[str])
 
 
 class _Clock:
-    """CPU seconds per stage, by wrapping the stage's functions."""
+    """CPU seconds per stage, by wrapping the stage's functions.
+
+    Exclusive: a stage's function called inside another stage's (association inside fusion,
+    say) counts for its own stage and not for the outer one. Main-thread CPU time
+    (`time.thread_time`), so the store's writer thread, which runs beside the pipeline, is
+    not charged to whatever stage happens to be running; it is its own share
+    ("store writer": process CPU less the main thread's)."""
 
     def __init__(self) -> None:
         self.spent: dict[str, float] = {}
-        self.depth = 0
+        # (stage, [start, CPU of the inner stages]) of the stages running, innermost last
+        self.stack: list[tuple[str, list[float]]] = []
 
     def wrap(self, owner: Any, name: str, stage: str) -> None:
-        fn = getattr(owner, name)
+        fn = getattr(owner, name, None)
+        if fn is None:  # a function an older tree (a --baseline-tree) does not have
+            return
         self.spent.setdefault(stage, 0.0)
-        clock = time.process_time
+        clock, stack = time.thread_time, self.stack
 
         def timed(*args: Any, **kwargs: Any) -> Any:
-            if self.depth:  # nested: counted by the outer stage
+            if stack and stack[-1][0] == stage:  # recursion within one stage
                 return fn(*args, **kwargs)
-            self.depth += 1
-            t0 = clock()
+            frame = [clock(), 0.0]
+            stack.append((stage, frame))
             try:
                 return fn(*args, **kwargs)
             finally:
-                self.spent[stage] += clock() - t0
-                self.depth -= 1
+                stack.pop()
+                took = clock() - frame[0]
+                self.spent[stage] += took - frame[1]
+                if stack:
+                    stack[-1][1][1] += took
 
         setattr(owner, name, timed)
+
+
+# (module, class or None, function, stage): the stages whose CPU shares are printed; the
+# rest of the main thread's CPU is "pipeline" (payload routing, registry, the pipeline's
+# report path and timers, the capture feeder).
+STAGES = [
+    ("protocol.xbee", "FrameDecoder", "feed", "decode"),
+    ("gateway.core.pipeline", None, "decode", "decode"),
+    ("gateway.core.timesync", "TimeSync", "estimate", "timesync"),
+    ("gateway.core.timesync", "TimeSync", "observe_report", "timesync"),
+    ("gateway.core.timesync", "TimeSync", "on_beacon_sent", "timesync"),
+    ("gateway.core.timesync", "TimeSync", "on_transmit_status", "timesync"),
+    ("gateway.core.clustering", "Clusterer", "add", "clustering"),
+    ("gateway.core.clustering", "Clusterer", "advance", "clustering"),
+    ("gateway.core.clustering", "Clusterer", "is_duplicate", "clustering"),
+    ("gateway.core.fusion", "Fusion", "on_group_poses", "fusion"),
+    ("gateway.core.fusion", "Fusion", "observe", "fusion"),
+    ("gateway.core.association", "BlockSelector", "split", "association"),
+    ("gateway.io.store", "Store", "add_pose", "store"),
+    ("gateway.io.store", "Store", "add_group", "store"),
+    ("gateway.io.store", "Store", "flush", "store"),
+]
 
 
 def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any]:
     from gateway.calibration.camera_files import load_cameras
     from gateway.core.events import GroupClosed
-    from gateway.core.fusion import Fusion
     from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
     from gateway.io.capture import read_capture
     from gateway.io.store import Store
-    from protocol.xbee import FrameDecoder
 
     try:
         from gateway.io.capture import CaptureFeeder  # type: ignore[attr-defined]
@@ -113,10 +150,9 @@ def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any
     records = read_capture(capture).records
     cams = load_cameras(cameras) if cameras is not None else None
     clock = _Clock()
-    clock.wrap(FrameDecoder, "feed", "decode")
-    clock.wrap(Fusion, "on_group", "fusion")
-    for name in ("add_pose", "add_group", "flush"):
-        clock.wrap(Store, name, "store")
+    for module, cls, name, stage in STAGES:
+        owner = importlib.import_module(module)
+        clock.wrap(getattr(owner, cls) if cls else owner, name, stage)
     clock.spent["output"] = 0.0
     store = Store(out_dir / "bench.sqlite")
     out = (out_dir / "out.jsonl").open("w")
@@ -124,10 +160,10 @@ def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any
     feeder = CaptureFeeder(pipeline, 2)
     groups = poses = 0
     next_flush = None
-    t_start = time.process_time()
+    t_start, t_main = time.process_time(), time.thread_time()
     for rec in records:
         events = feeder.feed(rec)
-        t0 = time.process_time()
+        t0 = time.thread_time()
         rows = []
         for ev in events:
             if isinstance(ev, GroupClosed):
@@ -137,7 +173,7 @@ def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any
                 rows.append(("p", pose_record()))
         for _, row in rows:
             out.write(json.dumps(row, separators=(",", ":")) + "\n")
-        clock.spent["output"] += time.process_time() - t0
+        clock.spent["output"] += time.thread_time() - t0
         for kind, row in rows:
             if kind == "g":
                 store.add_group(row)
@@ -155,11 +191,12 @@ def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any
             store.add_pose(pose_record())
             poses += 1
     store.flush()
-    cpu = time.process_time() - t_start
+    cpu, cpu_main = time.process_time() - t_start, time.thread_time() - t_main
     store.close()
     out.close()
     spent = clock.spent
-    spent["pipeline"] = cpu - sum(spent.values())
+    spent["pipeline"] = cpu_main - sum(spent.values())
+    spent["store writer"] = cpu - cpu_main
     return {
         "records": len(records),
         "reports": pipeline.stats.reports,

@@ -27,6 +27,7 @@ Adding a message type (four files besides tests and the generated header):
 
 from __future__ import annotations
 
+import binascii
 from collections.abc import Callable
 from dataclasses import dataclass
 from dataclasses import fields as _fields
@@ -76,26 +77,12 @@ class FieldError(ValueError):
         self.field = field
 
 
-# --- CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, xorout 0, check 0x29B1
-def _crc_table() -> tuple[int, ...]:
-    table = []
-    for byte in range(256):
-        crc = byte << 8
-        for _ in range(8):
-            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else (crc << 1)
-        table.append(crc & 0xFFFF)
-    return tuple(table)
-
-
-_CRC_TABLE: Final = _crc_table()
-
-
+# --- CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, xorout 0, check 0x29B1.
+# binascii.crc_hqx is that CRC (the XMODEM polynomial, unreflected) from a given start
+# value, in C: a report's CRC costs well under a microsecond instead of a Python loop.
 def crc16(data: bytes, crc: int = 0xFFFF) -> int:
     """CRC-16/CCITT-FALSE of `data` (crc16(b"123456789") == 0x29B1)."""
-    table = _CRC_TABLE
-    for b in data:
-        crc = ((crc << 8) & 0xFF00) ^ table[(crc >> 8) ^ b]
-    return crc
+    return binascii.crc_hqx(data, crc)
 
 
 def _seal(body: bytes) -> bytes:
@@ -274,6 +261,11 @@ _DR_OFFSETS: Final = L.DETECTION_HEADER.offsets()
 _BLOCK: Final = _Named(L.BLOCK)
 _BLOCKS_OFF: Final = L.DETECTION_BLOCKS_OFFSET
 _EMPTY_BLOCK: Final = bytes(L.BLOCK_SIZE)
+_EMPTY_SLOTS: Final = bytes(L.BLOCK_SIZE * L.BLOCKS_PER_KEYFRAME)
+# A block's struct unpacked by position, once per block on the hot decode path: the order is
+# checked here against the layout's names, so it is still by name.
+assert _BLOCK.names == ("signature", "packed_hi", "packed_lo"), _BLOCK.names
+_BLOCK_UNPACK: Final = _BLOCK.struct.unpack_from
 _BIT_SHIFTS: Final = {
     f.name: 48 - sum(g.bits for g in L.BLOCK_BITS[: i + 1]) for i, f in enumerate(L.BLOCK_BITS)
 }
@@ -295,8 +287,7 @@ def _pack_block(b: Block) -> bytes:
 
 
 def _unpack_block(buf: bytes, off: int) -> Block:
-    fields = _BLOCK.unpack(buf, off)
-    sig, hi, lo = fields["signature"], fields["packed_hi"], fields["packed_lo"]
+    sig, hi, lo = _BLOCK_UNPACK(buf, off)
     if sig == 0:
         raise DecodeError(
             "block signature is 0 in a used block slot", field="signature", offset=off
@@ -369,15 +360,17 @@ def _decode_detection(p: bytes) -> DetectionReport:
                 offset=_DR_OFFSETS["counts"],
             )
         base = _BLOCKS_OFF + k * L.BLOCKS_PER_KEYFRAME * L.BLOCK_SIZE
-        blocks = tuple(_unpack_block(p, base + i * L.BLOCK_SIZE) for i in range(n))
-        for i in range(n, L.BLOCKS_PER_KEYFRAME):
-            off = base + i * L.BLOCK_SIZE
-            if p[off : off + L.BLOCK_SIZE] != _EMPTY_BLOCK:
-                raise DecodeError(
-                    f"unused block slot {i} of key frame {k} is not zero",
-                    field="blocks",
-                    offset=off,
-                )
+        blocks = tuple([_unpack_block(p, base + i * L.BLOCK_SIZE) for i in range(n)])
+        unused = p[base + n * L.BLOCK_SIZE : base + L.BLOCKS_PER_KEYFRAME * L.BLOCK_SIZE]
+        if unused != _EMPTY_SLOTS[n * L.BLOCK_SIZE :]:  # some unused slot is not zero: which
+            for i in range(n, L.BLOCKS_PER_KEYFRAME):
+                off = base + i * L.BLOCK_SIZE
+                if p[off : off + L.BLOCK_SIZE] != _EMPTY_BLOCK:
+                    raise DecodeError(
+                        f"unused block slot {i} of key frame {k} is not zero",
+                        field="blocks",
+                        offset=off,
+                    )
         frames.append(_build(KeyFrame, _KF_WIRE[k], t, blocks, d))
     return _build(
         DetectionReport,

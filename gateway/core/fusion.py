@@ -45,6 +45,7 @@ what the radio delivers: a group with fewer than two calibrated views, a degener
 from __future__ import annotations
 
 import bisect
+import contextlib
 import math
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -60,7 +61,9 @@ from gateway.geometry.triangulation import (
     MOTION_COMPENSATED,
     Method,
     ViewObservation,
+    camera_array,
     check_method,
+    linear_point,
     triangulate,
 )
 
@@ -222,6 +225,8 @@ class Fusion:
         self._recent = OrderedDict()
         self._trackers: OrderedDict[int, _Track] = OrderedDict()
         self._blocks = BlockSelector(method == "robust")  # which block is the robot: association.py
+        if self.cameras:
+            _load_kernels(next(iter(self.cameras.values())), method)
 
     def observe(self, views: Sequence[View]) -> None:
         """Remember the views' key frames, for motion compensation of later groups."""
@@ -344,6 +349,24 @@ class Fusion:
 
     def sizes(self) -> dict[str, int]:
         return {"tracks": len(self._recent), "robots": len(self._trackers)}
+
+
+def _load_kernels(camera: CameraModel, method: Method) -> None:
+    """Run each compiled kernel the fusion uses once, on a made-up view pair of `camera`
+    (the values do not matter, only the argument types): numba loads a kernel from its disk
+    cache, or compiles it, at its first call, about 0.25 s of CPU for the first one in a
+    process. Done here, at construction, rather than in the first group's fusion."""
+    cams = camera_array((camera, camera))
+    width, height = camera.image_size or DEFAULT_IMAGE_SIZE
+    centre = (width / 2.0, height / 2.0)
+    linear_point(cams, [centre, (centre[0] + 1.0, centre[1])])
+    view = ViewObservation(camera_id=0, pixel=centre, t=0.0, neighbour=(centre, 0.5))
+    other = ViewObservation(camera_id=1, pixel=(centre[0] + 1.0, centre[1]), t=0.0)
+    with contextlib.suppress(Exception):  # a degenerate made-up pair may give no point
+        triangulate([view, other], {0: camera, 1: camera}, method, motion_compensation=True)
+    tracker = RobotTracker()
+    tracker.update(0.0, (0.0, 0.0, 0.0), np.eye(3))
+    tracker.update(0.5, (0.0, 0.0, 0.0), np.eye(3))
 
 
 def _triple(a: object) -> tuple[float, float, float]:

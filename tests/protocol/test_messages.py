@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import random
 
 import pytest
 from hypothesis import given
@@ -49,6 +50,25 @@ def _report(**kw: object) -> DetectionReport:
 def test_crc16_check_value() -> None:
     # CRC-16/CCITT-FALSE check value from the CRC catalogue.
     assert crc16(b"123456789") == 0x29B1
+
+
+def _crc16_bitwise(data: bytes, crc: int = 0xFFFF) -> int:
+    """The CRC's definition, bit by bit (poly 0x1021, MSB first), as the oracle."""
+    for byte in data:
+        crc ^= byte << 8
+        for _ in range(8):
+            crc = ((crc << 1) ^ 0x1021) if crc & 0x8000 else crc << 1
+            crc &= 0xFFFF
+    return crc
+
+
+def test_crc16_matches_the_bitwise_definition() -> None:
+    rng = random.Random(7)
+    for n in (0, 1, 2, 5, 70, 255):
+        data = bytes(rng.randrange(256) for _ in range(n))
+        start = rng.randrange(1 << 16)
+        assert crc16(data) == _crc16_bitwise(data)
+        assert crc16(data, start) == _crc16_bitwise(data, start)
 
 
 def test_detection_report_is_72_bytes_with_exact_layout() -> None:
