@@ -25,7 +25,9 @@ followed by a PoseEstimated event when the group can be fused (gateway.core.fusi
 
 from __future__ import annotations
 
+import functools
 import itertools
+import math
 from collections.abc import Iterable, Mapping
 from dataclasses import asdict, dataclass, field
 
@@ -52,6 +54,7 @@ from gateway.geometry.camera import CameraModel
 from gateway.geometry.triangulation import Method
 from protocol import layout as L
 from protocol.messages import (
+    Block,
     DecodeError,
     DetectionReport,
     NodeStatus,
@@ -123,6 +126,7 @@ class PipelineStats:
     nodes_expired: int = 0  # nodes silent for node_expiry_s, forgotten
 
 
+@functools.lru_cache(maxsize=1 << 16)  # every u16 signature at most: asked once per block
 def valid_signature(sig: int) -> bool:
     """A signature a PIXY can send: 1..7, or a colour code of 2..5 octal digits 1..7 with no
     digit repeated next to itself (two adjacent blobs of one colour are one blob). 0, 0x7FFF
@@ -139,6 +143,7 @@ def valid_signature(sig: int) -> bool:
 
 class Pipeline:
     __slots__ = (
+        "_active",
         "_first_report",
         "_next_expiry",
         "_round_answers",
@@ -161,6 +166,9 @@ class Pipeline:
         self.stats = PipelineStats()
         self._first_report: float | None = None
         self._next_expiry = 0.0
+        # (time, registry.active at that time, the oldest last report among those nodes), or
+        # None when a report or a forgotten node may have changed it (see _expected)
+        self._active: tuple[float, frozenset[int], float] | None = None
         c = self.config
         self.fusion: Fusion | None = (
             Fusion(
@@ -187,7 +195,18 @@ class Pipeline:
         window = self.config.active_within_s
         if self._first_report is None or now - self._first_report < window:
             return frozenset()
-        return self.registry.active(now, window)
+        # registry.active, kept from the last call while no report came and time went on
+        # without its oldest node falling out of the window (a node out of it stays out
+        # until it reports again); that is once per report and per node that falls silent,
+        # not once per timer tick.
+        cached = self._active
+        if cached is not None and now >= cached[0] and now - cached[2] <= window:
+            return cached[1]
+        active = self.registry.active(now, window)
+        times = [self.registry.nodes[n].last_report_time for n in active]
+        oldest = min((x for x in times if x is not None), default=-math.inf)
+        self._active = (now, active, oldest)
+        return active
 
     # --- input -----------------------------------------------------------------------------
     def feed_received(self, rx_time: float, frame: Frame) -> list[Event]:
@@ -282,6 +301,7 @@ class Pipeline:
     def _expire(self, now: float) -> None:
         for node_id in self.registry.silent(now, self.config.node_expiry_s):
             self.registry.forget(node_id)
+            self._active = None
             self.timesync.forget(node_id)
             self.stats.nodes_expired += 1
 
@@ -387,6 +407,7 @@ class Pipeline:
             return []  # neither a view nor a timing point for the clock model
         node.last_report_synced = synced
         node.last_report_time = t
+        self._active = None
         self.timesync.observe_report(r, t)
         if not synced:
             self.stats.unsynced_reports += 1
@@ -398,35 +419,32 @@ class Pipeline:
             return []
         views: list[View] = []
         covered: set[int] = set()
+        node_id, seq, flags = r.node_id, r.seq, r.flags
+        estimate = self.timesync.estimate
         for k, kf in enumerate(r.key_frames):
-            if not r.flags & (L.DR_FLAG_KF0_VALID << k):
+            if not flags & (L.DR_FLAG_KF0_VALID << k):
                 continue
             claimed = unwrap_u32(kf.time_ms, now_ms)
             index = claimed // period
             pair = (index // L.KEYFRAMES_PER_REPORT) * L.KEYFRAMES_PER_REPORT
             covered.update(range(pair, pair + L.KEYFRAMES_PER_REPORT))
-            interp = bool(r.flags & (L.DR_FLAG_KF0_INTERP << k))
-            est = self.timesync.estimate(r.node_id, kf.time_ms, now_ms, interpolated=interp)
-            by_sig: dict[int, list[int]] = {}
-            for i, b in enumerate(kf.blocks):
+            interp = bool(flags & (L.DR_FLAG_KF0_INTERP << k))
+            est = estimate(node_id, kf.time_ms, now_ms, interpolated=interp)
+            blocks = kf.blocks
+            by_sig: dict[int, list[Block]] = {}
+            for b in blocks:
                 if valid_signature(b.signature):
-                    by_sig.setdefault(b.signature, []).append(i)
+                    by_sig.setdefault(b.signature, []).append(b)
                 else:
                     self.stats.blocks_bad_signature += 1
-            for sig, idx in by_sig.items():
+            if not by_sig:
+                continue
+            t_claimed = claimed / 1000.0
+            t_est = round(est.t_est_ms / 1000.0, 6)
+            sigma = round(est.sigma_ms / 1000.0, 6)
+            for sig, bs in by_sig.items():
                 views.append(
-                    View(
-                        node_id=r.node_id,
-                        signature=sig,
-                        index=index,
-                        seq=r.seq,
-                        t_claimed=claimed / 1000.0,
-                        t_est=round(est.t_est_ms / 1000.0, 6),
-                        sigma=round(est.sigma_ms / 1000.0, 6),
-                        interpolated=interp,
-                        blocks=tuple(kf.blocks[i] for i in idx),
-                        rx_time=t,
-                    )
+                    View(node_id, sig, index, seq, t_claimed, t_est, sigma, interp, tuple(bs), t)
                 )
         if self.fusion is not None:
             self.fusion.observe(views)

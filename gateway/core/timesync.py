@@ -243,6 +243,9 @@ def _line(pts: list[tuple[int, float, int]], prior_ppm: float) -> ClockFit:
     return ClockFit(lm, gm, slope, n, max(jitter, 0.3), sxx, 0)
 
 
+_ByLocal = tuple[tuple[int, int, int | None], list[tuple[float, "BeaconRecord", int]], list[int]]
+
+
 @dataclass(slots=True)
 class _NodeSync:
     """Gateway-side sync state of one node (mutable, private to TimeSync)."""
@@ -256,6 +259,12 @@ class _NodeSync:
     last_skew: int = 0
     synced_flag: bool = False
     slot_ms: int = L.SB_SLOT_DERIVE
+    mappings_changed: int = 0  # counts changes of `mappings`, for the cache below
+    # ((beacon records' version, mappings_changed, newest pair's local time), the mappings'
+    # (unwrapped local time, beacon record, skew) sorted by local time, and for each but the
+    # first the previous mapping's clock at its receipt): what `_mapping_for` works from,
+    # kept between reports while none of what it is made of changes
+    by_local: _ByLocal | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -281,6 +290,7 @@ class TimeSync:
 
     __slots__ = (
         "_beacons",
+        "_beacons_changed",
         "_broadcast_radio",
         "_by_frame_id",
         "_frame_id",
@@ -296,6 +306,7 @@ class TimeSync:
     def __init__(self, config: TimesyncConfig | None = None) -> None:
         self.config = config or TimesyncConfig()
         self._beacons: OrderedDict[tuple[int, int], BeaconRecord] = OrderedDict()
+        self._beacons_changed = 0  # counts changes of `_beacons` (see _NodeSync.by_local)
         self._by_frame_id: dict[int, tuple[int, int]] = {}
         self._nodes: dict[int, _NodeSync] = {}
         self._frame_id = 0
@@ -503,6 +514,7 @@ class TimeSync:
         key = (beacon.node_id, beacon.beacon_seq)
         self._beacons.pop(key, None)
         self._beacons[key] = rec
+        self._beacons_changed += 1
         while len(self._beacons) > self.config.beacons_kept:
             old_key, old = self._beacons.popitem(last=False)
             if self._by_frame_id.get(old.frame_id) == old_key:
@@ -526,6 +538,7 @@ class TimeSync:
         delivered = status.delivery_status == 0
         new = replace(rec, rtt_ms=rtt, retries=status.retries, delivered=delivered)
         self._beacons[key] = new
+        self._beacons_changed += 1
         if delivered and status.retries == 0:
             radio = self._radio_ms(rec, rtt)
             if radio >= 0 and rec.node_id == L.SB_NODE_BROADCAST:
@@ -551,6 +564,7 @@ class TimeSync:
         ns = self._node(report.node_id)
         if report.flags & L.DR_FLAG_FIRST and report.seq == 0:
             ns.mappings.clear()
+            ns.mappings_changed += 1
             ns.uplink.clear()
         ns.last_skew = report.skew_ppm
         ns.synced_flag = bool(report.flags & L.DR_FLAG_SYNCED)
@@ -566,6 +580,7 @@ class TimeSync:
             return
         if key not in ns.mappings:
             ns.mappings[key] = (report.beacon_local_ms, report.skew_ppm)
+            ns.mappings_changed += 1
             while len(ns.mappings) > L.SKEW_PAIRS:
                 ns.mappings.popitem(last=False)
             if rec is None:
@@ -628,23 +643,41 @@ class TimeSync:
         already reached the claimed time at this beacon's receipt (the frame was read
         before the beacon arrived); otherwise to this one.
         """
+        maps, clocks = self._by_local(ns, node_id)
+        if not maps:
+            return None
+        for i in range(len(maps) - 1, 0, -1):
+            if clocks[i - 1] < claimed:
+                return maps[i][1], maps[i][0], maps[i][2]
+        return maps[0][1], maps[0][0], maps[0][2]
+
+    def _by_local(
+        self, ns: _NodeSync, node_id: int
+    ) -> tuple[list[tuple[float, BeaconRecord, int]], list[int]]:
+        """The node's mappings with a known beacon, (unwrapped local time, record, skew)
+        sorted by local time, and for each consecutive two the older mapping's clock (ms) at
+        the newer one's receipt; cached while the beacon records, the mappings and the
+        newest pair (which unwraps local times) stay as they are."""
+        pairs = ns.model.pairs
+        key = (self._beacons_changed, ns.mappings_changed, pairs[-1][0] if pairs else None)
+        cached = ns.by_local
+        if cached is not None and cached[0] == key:
+            return cached[1], cached[2]
         maps: list[tuple[float, BeaconRecord, int]] = []
         for seq, (local, skew) in ns.mappings.items():
             rec = self._beacon_for(node_id, seq)
             if rec is not None:
                 maps.append((ns.model.unwrap_local(local), rec, skew))
-        if not maps:
-            return None
         maps.sort(key=lambda m: m[0])
-        for i in range(len(maps) - 1, 0, -1):
+        clocks: list[int] = []
+        for i in range(1, len(maps)):
             l_new = maps[i][0]
             l_old, rec_old, skew_old = maps[i - 1]
             d = int(l_new - l_old)
             fine = rec_old.flags & L.SB_FLAG_FINE
-            t_old = rec_old.node_g_ms + d + (int(d * skew_old / 1_000_000) if fine else 0)
-            if t_old < claimed:
-                return maps[i][1], l_new, maps[i][2]
-        return maps[0][1], maps[0][0], maps[0][2]
+            clocks.append(rec_old.node_g_ms + d + (int(d * skew_old / 1_000_000) if fine else 0))
+        ns.by_local = (key, maps, clocks)
+        return maps, clocks
 
     def estimate(
         self, node_id: int, claimed_ms: int, now_ms: int, *, interpolated: bool = False
