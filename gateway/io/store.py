@@ -41,8 +41,10 @@ from __future__ import annotations
 import atexit
 import contextlib
 import errno
+import itertools
 import json
 import logging
+import operator
 import os
 import queue
 import sqlite3
@@ -347,8 +349,10 @@ class Store:
 
     def _commit(self, conn: sqlite3.Connection, batch: list[_Row]) -> bool:
         try:
-            for sql, args in batch:
-                conn.execute(sql, args)
+            # consecutive rows of one statement (poses, groups) go in one executemany: the
+            # same rows in the same order, without a statement round per row
+            for sql, rows in itertools.groupby(batch, key=operator.itemgetter(0)):
+                conn.executemany(sql, [args for _, args in rows])
             conn.commit()
         except sqlite3.Error as exc:
             with contextlib.suppress(sqlite3.Error):
