@@ -335,7 +335,7 @@ class Fusion:
             index=g.index,
             t=g.t,
             position=_triple(pose.position),
-            covariance=tuple(_triple(row) for row in pose.covariance),  # type: ignore[arg-type]
+            covariance=tuple(map(_triple, pose.covariance)),  # type: ignore[arg-type]
             views=pose.views_used,
             method=pose.method,
             reproj_rms_px=float(pose.reproj_rms_px),
@@ -370,13 +370,14 @@ def _load_kernels(camera: CameraModel, method: Method) -> None:
 
 
 def _triple(a: object) -> tuple[float, float, float]:
-    if isinstance(a, np.ndarray) and a.shape == (3,):
-        x, y, z = (float(c) for c in a.tolist())  # the fusion's case, without a conversion
+    if isinstance(a, np.ndarray) and a.shape == (3,) and a.dtype == np.float64:
+        x, y, z = a.tolist()  # the fusion's case: Python floats already, no conversion
     else:
         x, y, z = (float(c) for c in np.asarray(a, dtype=np.float64).reshape(3))
     return x, y, z
 
 
 def _finite(a: np.ndarray) -> bool:
-    """Whether every entry of a small float array is finite (one sum, no temporaries)."""
-    return math.isfinite(float(a.sum()))
+    """Whether every entry of a small float array is finite (plain floats: for a few
+    entries that is quicker than any numpy reduction)."""
+    return all(map(math.isfinite, a.ravel().tolist()))

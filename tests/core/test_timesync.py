@@ -10,7 +10,7 @@ from gateway.core.events import GroupClosed
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.core.timesync import ClockModel, TimeSync, TimesyncConfig, unwrap_u32
 from protocol import layout as L
-from protocol.messages import SyncBeacon, decode
+from protocol.messages import DetectionReport, KeyFrame, SyncBeacon, decode
 from protocol.xbee import TransmitStatus
 
 from .traffic import feed, make_traffic
@@ -148,3 +148,51 @@ def test_fine_gateway_corrects_coarse_nodes_that_coarse_gateway_leaves_off() -> 
     fine = _errors(False, "fine", warmup_s=10.0)
     assert statistics.mean(coarse) > 5.0  # latency and drift left in the claims
     assert statistics.mean(fine) <= 1.0
+
+
+@pytest.mark.parametrize("loss", [0.0, 0.3])
+def test_cached_mappings_give_what_a_fresh_computation_gives(
+    monkeypatch: pytest.MonkeyPatch, loss: float
+) -> None:
+    # The mappings sorted by local time are kept per node between reports (_by_local); every
+    # estimate of a minute of traffic must pick what a computation from scratch picks.
+    original = TimeSync._mapping_for
+    calls = hits = 0
+
+    def checked(self: TimeSync, ns, node_id: int, claimed: int):  # type: ignore[no-untyped-def]
+        nonlocal calls, hits
+        before = ns.by_local
+        got = original(self, ns, node_id, claimed)
+        hits += before is not None and ns.by_local is before
+        kept, ns.by_local = ns.by_local, None
+        assert got == original(self, ns, node_id, claimed)
+        ns.by_local = kept
+        calls += 1
+        return got
+
+    monkeypatch.setattr(TimeSync, "_mapping_for", checked)
+    tr = make_traffic(fine=True, duration_s=60.0, n_nodes=4, loss=loss, dup=loss, reorder_ms=50)
+    p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
+    assert any(isinstance(e, GroupClosed) for e in feed(p, tr))
+    assert calls > 100 and 0 < hits < calls  # both cached and recomputed mappings were used
+
+
+def test_a_restarted_node_drops_its_cached_mappings() -> None:
+    # A first report (FIRST, seq 0) clears the node's mappings; one that names no beacon yet
+    # adds none back, so the next estimate has no mapping to use, whatever was cached.
+    tr = make_traffic(fine=True, duration_s=20.0, n_nodes=2)
+    p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
+    feed(p, tr)
+    ts, node = p.timesync, 1
+    now_ms = int(max(t for t, _, _ in tr.items) * 1000.0)
+    assert ts.estimate(node, now_ms - 700, now_ms).known_beacon  # cached from here on
+    first = DetectionReport(
+        node_id=node,
+        seq=0,
+        beacon_seq=0,
+        beacon_local_ms=0,
+        flags=L.DR_FLAG_FIRST,
+        key_frames=(KeyFrame(now_ms - 700), KeyFrame(now_ms - 200)),
+    )
+    ts.observe_report(first, now_ms / 1000.0)
+    assert not ts.estimate(node, now_ms - 700, now_ms).known_beacon
