@@ -231,14 +231,20 @@ class ClockModel:
 
 
 def _line(pts: list[tuple[int, float, int]], prior_ppm: float) -> ClockFit:
+    # sums over lists rather than generators (the same additions in the same order, so the
+    # same floats), the centred local times computed once: leave-one-out refits call this
+    # about n + 1 times per new pair
     n = len(pts)
-    lm = sum(p[0] for p in pts) / n
-    gm = sum(p[1] for p in pts) / n
-    sxx = sum((p[0] - lm) ** 2 for p in pts)
+    ls = [p[0] for p in pts]
+    gs = [p[1] for p in pts]
+    lm = sum(ls) / n
+    gm = sum(gs) / n
+    dl = [x - lm for x in ls]
+    sxx = sum([d**2 for d in dl])
     if n < 2 or sxx <= 0:
         return ClockFit(lm, gm, 1.0 + prior_ppm * 1e-6, n, 0.5, 0.0, 0)
-    slope = sum((p[0] - lm) * (p[1] - gm) for p in pts) / sxx
-    ss = sum((p[1] - gm - slope * (p[0] - lm)) ** 2 for p in pts)
+    slope = sum([d * (g - gm) for d, g in zip(dl, gs, strict=True)]) / sxx
+    ss = sum([(g - gm - slope * d) ** 2 for d, g in zip(dl, gs, strict=True)])
     jitter = math.sqrt(ss / (n - 2)) if n > 2 else 0.5
     return ClockFit(lm, gm, slope, n, max(jitter, 0.3), sxx, 0)
 
