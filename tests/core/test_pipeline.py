@@ -14,7 +14,7 @@ from gateway.io.capture import CaptureWriter
 from protocol.messages import NodeStatus, SyncBeacon, decode, encode
 from protocol.xbee import FrameDecoder, ReceivePacket, TransmitRequest, encode_frame
 
-from .traffic import make_traffic
+from .traffic import feed, make_traffic
 
 ADDR = 0x0013A20040000001
 
@@ -87,3 +87,32 @@ def test_replay_reports_damage_and_replays_the_intact_records(
 
 def test_replay_of_a_missing_file_is_a_user_error(tmp_path: Path) -> None:
     assert main(["replay", str(tmp_path / "nope.wcap")]) == 2
+
+
+def test_kept_active_node_set_is_what_the_registry_says(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The nodes a group waits for are kept between timer ticks (Pipeline._active); on lossy
+    # traffic, where nodes fall out of the window and come back, every call must give what
+    # the registry gives for that instant.
+    original = Pipeline._expected
+    calls = hits = 0
+    dropped = False
+    last: frozenset[int] = frozenset()
+
+    def checked(self: Pipeline, now: float) -> frozenset[int]:
+        nonlocal calls, hits, dropped, last
+        before = self._active
+        got = original(self, now)
+        window = self.config.active_within_s
+        settled = self._first_report is not None and now - self._first_report >= window
+        assert got == (self.registry.active(now, window) if settled else frozenset())
+        hits += before is not None and self._active is before
+        dropped |= bool(last - got)
+        last = got
+        calls += 1
+        return got
+
+    monkeypatch.setattr(Pipeline, "_expected", checked)
+    tr = make_traffic(n_nodes=4, duration_s=60.0, loss=0.4, seed=3)
+    p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
+    feed(p, tr)
+    assert calls > 100 and 0 < hits < calls and dropped
