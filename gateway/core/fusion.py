@@ -355,18 +355,20 @@ def _load_kernels(camera: CameraModel, method: Method) -> None:
     """Run each compiled kernel the fusion uses once, on a made-up view pair of `camera`
     (the values do not matter, only the argument types): numba loads a kernel from its disk
     cache, or compiles it, at its first call, about 0.25 s of CPU for the first one in a
-    process. Done here, at construction, rather than in the first group's fusion."""
-    cams = camera_array((camera, camera))
-    width, height = camera.image_size or DEFAULT_IMAGE_SIZE
-    centre = (width / 2.0, height / 2.0)
-    linear_point(cams, [centre, (centre[0] + 1.0, centre[1])])
-    view = ViewObservation(camera_id=0, pixel=centre, t=0.0, neighbour=(centre, 0.5))
-    other = ViewObservation(camera_id=1, pixel=(centre[0] + 1.0, centre[1]), t=0.0)
-    with contextlib.suppress(Exception):  # a degenerate made-up pair may give no point
+    process. Done here, at construction, rather than in the first group's fusion. Nothing
+    here may stop the construction: a made-up pair that fails is left to the real groups,
+    whose failures are counted (FusionStats)."""
+    with contextlib.suppress(Exception):
+        cams = camera_array((camera, camera))
+        width, height = camera.image_size or DEFAULT_IMAGE_SIZE
+        centre = (width / 2.0, height / 2.0)
+        linear_point(cams, [centre, (centre[0] + 1.0, centre[1])])
+        view = ViewObservation(camera_id=0, pixel=centre, t=0.0, neighbour=(centre, 0.5))
+        other = ViewObservation(camera_id=1, pixel=(centre[0] + 1.0, centre[1]), t=0.0)
         triangulate([view, other], {0: camera, 1: camera}, method, motion_compensation=True)
-    tracker = RobotTracker()
-    tracker.update(0.0, (0.0, 0.0, 0.0), np.eye(3))
-    tracker.update(0.5, (0.0, 0.0, 0.0), np.eye(3))
+        tracker = RobotTracker()
+        tracker.update(0.0, (0.0, 0.0, 0.0), np.eye(3))
+        tracker.update(0.5, (0.0, 0.0, 0.0), np.eye(3))
 
 
 def _triple(a: object) -> tuple[float, float, float]:
