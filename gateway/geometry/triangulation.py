@@ -475,6 +475,8 @@ def triangulate(
         position=position,
         covariance=res.covariance[0],
         reproj_rms_px=float(res.reproj_rms_px[0]),
-        views_used=tuple(v.camera_id for v, u in zip(views, res.views_used[0], strict=True) if u),
+        views_used=tuple(
+            v.camera_id for v, u in zip(views, res.views_used[0].tolist(), strict=True) if u
+        ),
         method=method,
     )
