@@ -23,6 +23,8 @@ from gateway.core.timesync import SyncMode
 from gateway.emulator.scenarios import SCENARIOS
 from gateway.geometry.triangulation import DEFAULT_METHOD, Method
 
+LOG_LEVELS = ("DEBUG", "INFO", "WARNING", "ERROR", "CRITICAL")  # Python's logging levels
+
 
 class SerialSettings(BaseModel):
     port: str | None = Field(
@@ -155,7 +157,9 @@ class Settings(BaseSettings):
     )
     retention: RetentionSettings = Field(default_factory=RetentionSettings)
     capture_dir: Path | None = Field(default=None, description="write a capture of the port here")
-    log_level: str = Field(default="INFO", description="logging level")
+    log_level: str = Field(
+        default="INFO", description="logging level: " + ", ".join(LOG_LEVELS) + " (any case)"
+    )
 
     @field_validator("scenario")
     @classmethod
@@ -163,6 +167,13 @@ class Settings(BaseSettings):
         if v not in SCENARIOS:
             raise ValueError(f"unknown scenario {v!r}; known: {', '.join(sorted(SCENARIOS))}")
         return v
+
+    @field_validator("log_level")
+    @classmethod
+    def _check_log_level(cls, v: str) -> str:
+        if v.upper() not in LOG_LEVELS:
+            raise ValueError(f"unknown log level {v!r}; valid: {', '.join(LOG_LEVELS)}")
+        return v.upper()
 
     @classmethod
     def settings_customise_sources(

@@ -87,8 +87,14 @@ CAMERA_NAMES = {L.PIXY_NONE: "none", L.PIXY_CMUCAM5: "Pixy (CMUcam5)", L.PIXY_PI
 class GatewayService:
     """The running gateway; implements gateway.api.runtime.Runtime."""
 
-    def __init__(self, settings: Settings, port: str | None = None) -> None:
+    def __init__(
+        self,
+        settings: Settings,
+        port: str | None = None,
+        port_check: Callable[[], str | None] | None = None,
+    ) -> None:
         self.settings = settings
+        self.port_check = port_check  # asked before every reopen of the port (io/serial.py)
         chosen = port or settings.serial.port
         if chosen is None:
             raise ValueError("no serial port: pass one or set serial.port")
@@ -344,6 +350,7 @@ class GatewayService:
             s.serial.reconnect_s,
             self.on_chunk,
             self.now_ns,
+            reopen_check=self.port_check,
         )
         self.link.start()
         self._handle(self.pipeline.start(self.now()))

@@ -9,4 +9,9 @@ COMMAND_MODULES += ("doctor",)
 
 
 class CommandError(Exception):
-    """A problem the user can fix; printed as one sentence, exit code 2."""
+    """A problem the user can fix; printed as one sentence, exit code `code` (2; pass 1 for a
+    failure that is not the input's, such as the emulator child dying)."""
+
+    def __init__(self, message: str, code: int = 2) -> None:
+        super().__init__(message)
+        self.code = code

@@ -144,6 +144,7 @@ def run(args: argparse.Namespace) -> int:
             emu.path,
             on_started=_progress,
             duration=args.duration or None,
+            port_check=emu.problem,
         )
     finally:
         emu.close()

@@ -54,22 +54,13 @@ def register(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace, out: TextIO = sys.stdout) -> int:
-    from pydantic import ValidationError
-
-    from gateway.config import load_settings
+    from gateway.commands.common import load_user_settings
     from gateway.core.commissioning import CODE_OF_BAUD, Wanted, diagnose
     from gateway.io.doctor import list_serial_ports
 
-    try:
-        settings = load_settings(
-            args.config, **{"serial.baud": args.baud, "serial.api_mode": args.api_mode}
-        )
-    except FileNotFoundError as exc:
-        raise CommandError(str(exc)) from None
-    except ValidationError as exc:
-        first = exc.errors()[0]
-        where = ".".join(map(str, first["loc"]))
-        raise CommandError(f"bad setting {where}: {first['msg']}") from None
+    settings = load_user_settings(
+        args.config, {"serial.baud": args.baud, "serial.api_mode": args.api_mode}
+    )
     want = Wanted(settings.serial.baud, settings.serial.api_mode)
     if want.baud not in CODE_OF_BAUD:
         raise CommandError(f"--baud {want.baud} is not a rate an XBee runs (9600 ... 230400)")

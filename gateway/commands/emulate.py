@@ -135,6 +135,9 @@ def run(args: argparse.Namespace) -> int:
         world = build(params, args.seed)
     except (ValueError, KeyError, TypeError) as exc:
         raise CommandError(str(exc).strip("'\"")) from None
+    _check_node_ids(world, args.scenario, overrides)
+    if args.duration is not None and args.duration <= 0:
+        raise CommandError(f"--duration must be positive (simulated seconds), got {args.duration}")
     if args.fast and radio:
         raise CommandError("xbee.* settings are for the pty (without --fast)")
     if args.fast and args.duration is None and args.session is None:
@@ -227,6 +230,21 @@ def run(args: argparse.Namespace) -> int:
         except FirmwareError as exc:
             raise CommandError(f"firmware node failed: {exc}") from None
     return 0
+
+
+def _check_node_ids(world: World, name: str, overrides: dict[str, Any]) -> None:
+    """Every node id must fit the wire format (SPEC.md: 1..254, one byte with 0 for "none"
+    and 255 for "every node"); a bigger grid is a CommandError saying the limit."""
+    from protocol import layout as L
+
+    lo, hi = next(f for f in L.DETECTION_HEADER.fields if f.name == "node_id").range
+    ids = [n.node_id for n in world.nodes]
+    if ids and (max(ids) > hi or min(ids) < lo):
+        given = " ".join(f"{k}={v}" for k, v in overrides.items()) or "its defaults"
+        raise CommandError(
+            f"scenario {name} with {given} has {len(ids)} nodes (ids up to {max(ids)}), but node "
+            f"ids are {lo}..{hi} (SPEC.md): at most {hi - lo + 1} nodes"
+        )
 
 
 def _parent_watch(args: argparse.Namespace) -> threading.Event | None:

@@ -1,4 +1,9 @@
-"""`wmsn-gateway run`: the gateway beside a real XBee coordinator (or the emulator)."""
+"""`wmsn-gateway run`: the gateway beside a real XBee coordinator (or the emulator).
+
+With `--serial emulator` the emulator is a child process on a pty (gateway/emulator/process.py);
+when it dies the gateway stops with one sentence and exit code 1 (it is not restarted, and its
+recycled /dev/pts/N is never reopened).
+"""
 
 from __future__ import annotations
 
@@ -41,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     except SerialPortError as exc:
         raise CommandError(str(exc)) from None
     try:
-        serve(settings, port)
+        serve(settings, port, port_check=emulator.problem if emulator is not None else None)
     finally:
         if emulator is not None:
             emulator.close()

@@ -41,6 +41,7 @@ import json
 import logging
 import os
 import struct
+import tempfile
 import time
 import zlib
 from collections.abc import Callable, Iterator
@@ -59,6 +60,7 @@ __all__ = [
     "CaptureRecord",
     "CaptureWriter",
     "Direction",
+    "capture_folder_problem",
     "read_capture",
 ]
 
@@ -124,7 +126,8 @@ class CaptureWriter:
     "capture paused: disk full") and counts what it could not keep (`dropped`), and the first
     write after RESUME_S tries again, so it resumes by itself once space returns. A capture
     opened on a full disk starts paused. A folder that is missing or read-only still raises
-    OSError at open: that is a setting to fix, not a fault to ride out.
+    OSError at open: that is a setting to fix, not a fault to ride out
+    (`capture_folder_problem` says so in one sentence before the gateway starts).
     """
 
     RESUME_S = 1.0
@@ -223,6 +226,33 @@ class CaptureWriter:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def capture_folder_problem(folder: str | os.PathLike[str]) -> str | None:
+    """Why captures cannot be written into `folder`, as one sentence naming it, or None.
+
+    The folder is created (with its parents) when missing. What is checked is what a setting
+    can get wrong: a path that is a file, a folder that cannot be created, one the gateway
+    may not create files in (read-only disk, permissions). A full disk is not a problem here:
+    the writer starts paused and resumes once there is space (CaptureWriter)."""
+    path = Path(folder)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        return f"capture folder {path} is not a folder"
+    except OSError as exc:
+        where = f" ({exc.filename})" if exc.filename and str(exc.filename) != str(path) else ""
+        return f"capture folder {path} cannot be created{where}: {exc.strerror}"
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".wmsn-probe-", dir=path)
+    except OSError as exc:
+        if exc.errno in (errno.ENOSPC, errno.EDQUOT):
+            return None
+        reason = "it is on a read-only disk" if exc.errno == errno.EROFS else exc.strerror
+        return f"capture folder {path} cannot be written: {reason}"
+    os.close(fd)
+    os.unlink(probe)
+    return None
 
 
 # --- reading -------------------------------------------------------------------------------

@@ -9,7 +9,9 @@
   chunk with its receive time to a callback; writes from any thread under a lock; the port
   opened exclusively (a second gateway on the same port fails instead of stealing bytes); and
   when the port goes away (USB unplugged, ttyUSB0 re-enumerated) it is closed and reopened
-  every `reconnect_s` until it is back. `stats()` is its state for health.
+  every `reconnect_s` until it is back, each time only after `reopen_check()` (when given)
+  said the path is still the one to open (a pty's /dev/pts/N is recycled once its owner is
+  gone). `stats()` is its state for health.
 
 Not here: what the bytes mean (protocol.xbee) and what happens to them (gateway.service).
 """
@@ -99,8 +101,10 @@ class SerialLink:
         reconnect_s: float,
         on_chunk: Callable[[int, bytes], None],
         clock: Callable[[], int],
+        reopen_check: Callable[[], str | None] | None = None,
     ) -> None:
         self.port, self.baud, self.rtscts, self.reconnect_s = port, baud, rtscts, reconnect_s
+        self._reopen_check = reopen_check  # None: the path may be reopened; else why not
         self._on_chunk = on_chunk
         self._clock = clock
         self._serial: serial.Serial | None = None
@@ -143,6 +147,12 @@ class SerialLink:
             if ser is None:
                 if self._stop.wait(self.reconnect_s):
                     return
+                refused = self._reopen_check() if self._reopen_check is not None else None
+                if refused is not None:
+                    if self.last_error != refused:
+                        log.error("not reopening %s: %s", self.port, refused)
+                    self.last_error = refused
+                    continue
                 try:
                     self._open()
                     self.reconnects += 1
