@@ -24,6 +24,7 @@ from gateway.core.events import Event, GroupClosed, PoseEstimated
 from gateway.core.pipeline import group_record
 from gateway.geometry.triangulation import METHODS
 from gateway.io.capture import CaptureError, read_capture
+from gateway.io.replay import timing_problem
 from gateway.pipeline_config import SYNC_MODES, replay_feeder
 from gateway.report.analysis import check_truth_file, truth_summary
 from gateway.report.exports import record_writer
@@ -165,6 +166,7 @@ def run(args: argparse.Namespace) -> int:
             emit(feeder.feed(rec))
             progress.update(i + 1, n_groups)
         emit(pipeline.finish())
+        timing = timing_problem(capture, pipeline.counters())
     finally:
         progress.close()
         for f in (groups_out, poses_out):
@@ -180,6 +182,8 @@ def run(args: argparse.Namespace) -> int:
         f"{cs.late} late, {st.payload_errors} bad payloads, "
         f"{rx.stats.checksum_errors + tx.stats.checksum_errors} frame checksum errors"
     )
+    if timing is not None:
+        print(f"wmsn-gateway replay: {args.file}: {timing}", file=sys.stderr)
     fu = pipeline.fusion
     if fu is not None:
         fs = fu.stats

@@ -25,7 +25,10 @@ must pass its CRC-32, so a false resync needs a 1 in 4 billion accident.
 
 Also read as input: a raw byte dump (`cat /dev/ttyUSB0 > dump.bin`, no times; times are
 synthesised from a nominal baud rate, 10 bits per byte) and an XCTU console log (CSV lines
-`date time,index,SENT|RECV,HEX`).
+`date time,index,SENT|RECV,HEX`). "auto" tells them apart by their bytes, and a file that is
+none of them (JSON, text: no capture header, no XCTU line, no XBee API frame whose checksum
+checks) is a CaptureError, not a one-record raw dump. A capture whose magic is damaged but
+whose header checks with the magic restored is read, with that damage reported at byte 0.
 
 Not covered: files larger than memory (the reader loads the file at once; captures are a few
 MB per hour).
@@ -265,11 +268,15 @@ def read_capture(
     format: CaptureFormat | Literal["auto"] = "auto",
 ) -> Capture:
     """Read a capture, a raw dump or an XCTU log; `baud` sets synthetic times of a raw dump.
-    "auto" takes the first reader of CAPTURE_READERS that recognises the bytes."""
+    "auto" takes the first reader of CAPTURE_READERS that recognises the bytes; a file none
+    recognises (JSON, text, an empty file: no capture header, XCTU line or XBee API frame)
+    is a CaptureError saying so, and so is a capture whose damaged magic cannot be trusted."""
     blob = Path(path).read_bytes()
     for reader in CAPTURE_READERS:
         if reader.format == format or (format == "auto" and reader.recognises(blob)):
             return reader.read(blob, baud)
+    if format == "auto":
+        raise CaptureError(_not_a_capture(blob))
     raise ValueError(
         f"unknown capture format {format!r}; expected auto or one of "
         + ", ".join(r.format for r in CAPTURE_READERS)
@@ -497,9 +504,70 @@ class CaptureReader:
     read: Callable[[bytes, int], Capture]
 
 
-# The capture readers' registry, in the order "auto" tries them; raw takes anything.
+_SNIFF_BYTES = 1 << 16  # how much of a file the recognisers look at
+
+
+def _near_magic(blob: bytes) -> bool:
+    """The capture magic, or a damaged one: at least 5 of its 8 bytes in place."""
+    return sum(a == b for a, b in zip(blob[: len(MAGIC)], MAGIC, strict=False)) >= 5
+
+
+def _holds_api_frames(blob: bytes) -> bool:
+    """Whether the first _SNIFF_BYTES hold an XBee API frame of a known type whose checksum
+    checks, escaped (AP=2) or not (AP=1): what makes bytes a raw dump of a coordinator's
+    port rather than any file (a JSON or text file has none)."""
+    from protocol.xbee import FrameDecoder
+    from protocol.xbee.frames import UnknownFrame
+
+    head = blob[:_SNIFF_BYTES]
+    return any(
+        not isinstance(f, UnknownFrame) for mode in (2, 1) for f in FrameDecoder(mode).feed(head)
+    )
+
+
+def _read_wcap_or_damaged(blob: bytes) -> Capture:
+    """A capture; one whose magic is damaged is read when the rest of its header checks with
+    the magic restored (the damage is reported at byte 0), else it is a CaptureError."""
+    if blob.startswith(MAGIC):
+        return _read_wcap(blob)
+    seen = blob[: len(MAGIC)].hex(" ")
+    try:
+        cap = _read_wcap(MAGIC + blob[len(MAGIC) :])
+    except CaptureError as exc:
+        raise CaptureError(
+            f"it starts like a capture but its magic is damaged ({seen}, expected "
+            f"{MAGIC.hex(' ')}) and its header does not check with the magic restored ({exc})"
+        ) from None
+    damage = CaptureDamage(
+        0, 0, f"the magic is damaged ({seen}); the header checks with the magic restored"
+    )
+    cap.damages.insert(0, damage)
+    cap.damage = damage
+    return cap
+
+
+def _not_a_capture(blob: bytes) -> str:
+    if not blob:
+        return "not a capture: the file is empty"
+    kind = "text" if _is_text(blob[:_SNIFF_BYTES]) else "binary"
+    return (
+        f"not a capture: this {kind} file of {len(blob)} bytes has no capture header, no XCTU "
+        f"log line and no XBee API frame in its first {min(len(blob), _SNIFF_BYTES)} bytes"
+    )
+
+
+def _is_text(blob: bytes) -> bool:
+    try:
+        blob.decode("utf-8")
+    except UnicodeDecodeError:
+        return False
+    return True
+
+
+# The capture readers' registry, in the order "auto" tries them; raw takes any bytes that
+# hold an XBee API frame (with format="raw" it takes any bytes at all).
 CAPTURE_READERS: tuple[CaptureReader, ...] = (
-    CaptureReader("wcap", lambda blob: blob.startswith(MAGIC), lambda blob, _: _read_wcap(blob)),
+    CaptureReader("wcap", _near_magic, lambda blob, _: _read_wcap_or_damaged(blob)),
     CaptureReader("xctu", _looks_like_xctu, lambda blob, _: _read_xctu(blob)),
-    CaptureReader("raw", lambda _: True, _read_raw),
+    CaptureReader("raw", _holds_api_frames, _read_raw),
 )

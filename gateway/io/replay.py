@@ -9,21 +9,29 @@ records); a capture without them (the emulator's, a raw dump) gets the live serv
 instead: a tick every LIVE_TICK_S of record time, and one before each record, so groups close
 at the instants a live gateway would close them, not only when the next record arrives. It
 reads no clock and no file: the same records give the same events, byte for byte.
+
+`timing_problem(capture, counters)` says, after a replay, when the capture's times cannot be
+the ones the live gateway saw: most key frames claimed instants beyond the clustering window
+ahead of their receive times. A raw dump (`cat /dev/ttyUSB0 > dump.bin`) has no times at all
+and gets them from its byte count at the nominal baud, so an hour of traffic "arrives" in a
+few seconds and its groups are not the live run's (OUT_OF_WINDOW_SHARE says how many is
+most). It does not correct the times: nothing in such a file says what they were.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 
 from gateway.core.events import Event
 from gateway.core.pipeline import Pipeline
-from gateway.io.capture import CaptureRecord
+from gateway.io.capture import Capture, CaptureRecord
 from protocol.xbee import FrameDecoder
 
-__all__ = ["LIVE_TICK_S", "CaptureFeeder"]
+__all__ = ["LIVE_TICK_S", "OUT_OF_WINDOW_SHARE", "CaptureFeeder", "timing_problem"]
 
 LIVE_TICK_S = 0.1  # the live service's timer period (gateway/service.py)
 _TICK_NS = round(LIVE_TICK_S * 1e9)
+OUT_OF_WINDOW_SHARE = 0.1  # of the key frames: more were dropped as out of window, say why
 
 
 class CaptureFeeder:
@@ -67,3 +75,27 @@ class CaptureFeeder:
         for rec in records:
             events += self.feed(rec)
         return events + self.pipeline.finish()
+
+
+def timing_problem(capture: Capture, counters: Mapping[str, Mapping[str, int]]) -> str | None:
+    """One sentence when more than OUT_OF_WINDOW_SHARE of the key frames of a replayed
+    capture fell outside the clustering window (`counters`: `Pipeline.counters()`), saying
+    why for a raw dump; None otherwise."""
+    clustering = counters.get("clustering", {})
+    dropped, seen = clustering.get("out_of_window", 0), clustering.get("key_frames", 0)
+    if seen == 0 or dropped <= OUT_OF_WINDOW_SHARE * seen:
+        return None
+    span = capture.records[-1].mono_ns / 1e9 if capture.records else 0.0
+    what = f"{dropped} of {seen} key frames claimed instants too far ahead of their receive times"
+    if capture.format == "raw":
+        baud = capture.meta.get("baud")
+        return (
+            f"{what} and were dropped: a raw dump has no receive times (they are made up from "
+            f"its byte count at {baud} baud, {span:.2f} s for the whole file), so its groups "
+            "are not the live gateway's; record a capture with times (`wmsn-gateway record` "
+            "or `run --capture-dir`)"
+        )
+    return (
+        f"{what} and were dropped: the capture's times ({span:.2f} s in all) do not follow "
+        "the nodes' clocks, so its groups are not the ones a live gateway would form"
+    )
