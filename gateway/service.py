@@ -14,7 +14,10 @@ walks the registry or the clock models while the loop changes them.
 
 Gateway time is seconds since the service started (time.monotonic), so it never jumps.
 Under systemd (Type=notify, gateway/io/systemd.py) the service reports READY=1 once the port
-and the HTTP server are up, and pings WATCHDOG=1 while the reader thread is alive.
+and the HTTP server are up, and pings WATCHDOG=1 while the reader thread is alive and the data
+path makes progress (gateway/io/liveness.py: the loop ticks and the chunks read get through
+the pipeline); health says "degraded", with a reason, when the port is closed or has given no
+frame for 3 sync periods.
 """
 
 from __future__ import annotations
@@ -64,6 +67,7 @@ from gateway.core.events import (
 from gateway.core.pipeline import Pipeline, group_record
 from gateway.io.capture import CaptureWriter
 from gateway.io.doctor import RunMonitor
+from gateway.io.liveness import SILENCE_PERIODS, Liveness
 from gateway.io.process import process_stats
 from gateway.io.replay import LIVE_TICK_S
 from gateway.io.serial import SerialLink, SerialLinkStats
@@ -123,6 +127,7 @@ class GatewayService:
         self.counters = {name: 0 for name in ServiceCounters.model_fields}
         self.link: SerialLink | None = None
         self.monitor = RunMonitor(self.port, settings.serial.baud, settings.serial.api_mode)
+        self.liveness = Liveness(SILENCE_PERIODS * settings.sync.period_s)  # io/liveness.py
         self._queried_reconnects = 0
         self.mqtt: MqttBridge | None = MqttBridge(settings.mqtt) if settings.mqtt.enabled else None
         self._handlers: dict[type[Any], Callable[[Any], None]] = {}
@@ -152,8 +157,10 @@ class GatewayService:
         serial = link.stats() if link is not None else None
         fusion = self.pipeline.fusion
         connected = serial is not None and serial.connected
+        reason = self.liveness.silence(self.now(), connected)
         return Health(
-            status="ok" if connected else "degraded",
+            status="ok" if reason is None else "degraded",
+            reason=reason,
             version=__version__,
             uptime_s=round(self.now(), 3),
             process=process_stats(),
@@ -240,6 +247,7 @@ class GatewayService:
         """Reader thread -> loop."""
         loop = self._loop
         if loop is not None:
+            self.liveness.handed()
             loop.call_soon_threadsafe(self._process_chunk, rx_ns, data)
 
     def _process_chunk(self, rx_ns: int, data: bytes) -> None:
@@ -247,9 +255,11 @@ class GatewayService:
         if self.capture is not None:
             self.capture.write("rx", data, mono_ns=rx_ns)
         rx_time = rx_ns / 1e9
-        for frame in self.decoder.feed(data):
+        frames = self.decoder.feed(data)
+        for frame in frames:
             self.monitor.frame(rx_time, frame)
             self._handle(self.pipeline.feed_received(rx_time, frame))
+        self.liveness.processed(rx_time, len(frames))
 
     def _tick(self) -> None:
         link = self.link
@@ -257,6 +267,7 @@ class GatewayService:
             self._queried_reconnects = link.reconnects  # the port is back: ask again
             self._handle(self.pipeline.start(self.now()))
         t_ns = self.now_ns()
+        self.liveness.ticked(t_ns / 1e9)
         if self.capture is not None:
             self.capture.write("tick", b"", mono_ns=t_ns)  # replay ticks where we did
         self._handle(self.pipeline.tick(t_ns / 1e9))
@@ -379,7 +390,7 @@ class GatewayService:
                 if self.now() >= next_flush:
                     self.store.flush()
                     next_flush = self.now() + FLUSH_S
-                    if self.link.alive():
+                    if self.link.alive() and self.liveness.progressing():
                         sd_notify("WATCHDOG=1")
         finally:
             sd_notify("STOPPING=1")

@@ -340,7 +340,11 @@ class CaptureView(Record):
 class Health(Record):
     """Liveness, the serial link, and the counters of every stage."""
 
-    status: Literal["ok", "degraded"] = Field(description="degraded: the serial port is down")
+    status: Literal["ok", "degraded"] = Field(
+        description="degraded: the serial port is closed, or open with no frame for more than "
+        "3 sync periods (gateway/io/liveness.py); `reason` says which"
+    )
+    reason: str | None = Field(default=None, description='why "degraded"; null when "ok"')
     version: str
     uptime_s: float
     process: ProcessStats
