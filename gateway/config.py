@@ -33,7 +33,9 @@ class SerialSettings(BaseModel):
         "socket://host:port, or 'emulator' to start the built-in emulator on a pty; no "
         "default: `run` without one lists the ports",
     )
-    baud: int = Field(default=115200, description="UART baud rate of the coordinator (XBee BD)")
+    baud: int = Field(
+        default=115200, gt=0, description="UART baud rate of the coordinator (XBee BD)"
+    )
     api_mode: Literal[1, 2] = Field(default=2, description="XBee AP setting of the coordinator")
     rtscts: bool = Field(default=False, description="hardware flow control")
     latency_timer_ms: float = Field(
@@ -65,7 +67,9 @@ class SyncSettings(BaseModel):
 
 class HttpSettings(BaseModel):
     host: str = Field(default="127.0.0.1", description="address the REST/WebSocket server binds")
-    port: int = Field(default=8080, description="TCP port of the REST/WebSocket server")
+    port: int = Field(
+        default=8080, ge=1, le=65535, description="TCP port of the REST/WebSocket server"
+    )
     token: str | None = Field(
         default=None,
         min_length=1,  # an empty token would let any WebSocket client in: refused, not "off"

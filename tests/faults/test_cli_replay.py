@@ -9,6 +9,7 @@ in a child process.
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -16,6 +17,7 @@ from pathlib import Path
 import pytest
 
 from gateway.io.capture import CaptureWriter, read_capture
+from gateway.pipeline_config import for_capture
 
 
 def _gateway(*args: str | Path) -> subprocess.CompletedProcess[str]:
@@ -124,3 +126,22 @@ def test_replay_takes_the_usb_latency_timer_from_the_capture(
         if a["index"] == b["index"] and a["t"] != b["t"]
     ]
     assert shifts, "the capture's latency_timer_ms changed no group time"
+
+
+def test_record_keeps_what_replay_needs_in_the_capture(tmp_path: Path) -> None:
+    """`record` on a real pty: the capture's metadata holds the API mode and the USB latency
+    timer given, which replay reads back (gateway/pipeline_config.py for_capture)."""
+    master, slave = os.openpty()
+    try:
+        out = tmp_path / "rec.wcap"
+        args: list[str | Path] = ["record", "--serial", os.ttyname(slave), "--out", out]
+        args += ["--duration", "0.5"]
+        done = _gateway(*args, "--api-mode", "1", "--latency-timer-ms", "16")
+        assert done.returncode == 0, done.stderr
+    finally:
+        os.close(master)
+        os.close(slave)
+    meta = read_capture(out).meta
+    assert meta["api_mode"] == 1 and meta["latency_timer_ms"] == 16.0 and meta["baud"] == 115200
+    setup = for_capture(meta)
+    assert setup.api_mode == 1 and setup.config.timesync.usb_latency_timer_ms == 16.0
