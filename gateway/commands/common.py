@@ -134,6 +134,25 @@ def load_user_settings(config: Path | None, overrides: dict[str, Any]) -> Settin
         raise CommandError(_setting_error(exc, overrides, path)) from None
 
 
+# the flag of each setting add_gateway_options sets (doctor's --baud and --api-mode too)
+_FLAGS = {
+    "serial.port": "--serial",
+    "serial.baud": "--baud",
+    "serial.api_mode": "--api-mode",
+    "sync.mode": "--sync",
+    "sync.broadcast": "--beacons",
+    "cameras": "--cameras",
+    "method": "--method",
+    "database": "--db",
+    "capture_dir": "--capture-dir",
+    "http.host": "--host",
+    "http.port": "--port",
+    "log_level": "--log-level",
+    "mqtt.host": "--mqtt",
+    "mqtt.port": "--mqtt",
+}
+
+
 def _toml_reason(exc: tomllib.TOMLDecodeError) -> str:
     """tomllib's reason with its place: "Invalid value at line 2, column 1"."""
     return re.sub(r"\s*\(at (line \d+, column \d+|end of document)\)$", r" at \1", str(exc))
@@ -148,7 +167,8 @@ def _setting_error(exc: ValidationError, overrides: dict[str, Any], path: Path |
     key = ".".join(loc)
     env = "WMSN_" + "__".join(loc).upper()
     if overrides.get(key) is not None:
-        source = "the command line"
+        flag = _FLAGS.get(key)
+        source = f"the flag {flag}" if flag else "the command line"
     elif any(name.upper() == env for name in os.environ):
         source = f"the environment variable {env}"
     elif path is not None:

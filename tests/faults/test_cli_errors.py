@@ -150,6 +150,8 @@ def test_an_output_file_in_a_missing_folder_is_one_sentence_naming_it(tmp_path: 
     ("flag", "value", "setting"),
     [("--port", "99999", "http.port"), ("--baud", "-5", "serial.baud")],
 )
-def test_a_number_out_of_range_names_the_setting(flag: str, value: str, setting: str) -> None:
+def test_a_number_out_of_range_names_the_setting_and_flag(
+    flag: str, value: str, setting: str
+) -> None:
     done = _gateway("run", "--serial", "/dev/null", flag, value)
-    _one_sentence(done, f"bad setting {setting} from the command line")
+    _one_sentence(done, f"bad setting {setting} from the flag {flag}")
