@@ -14,7 +14,7 @@ import hmac
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, Query, WebSocket
+from fastapi import APIRouter, Depends, FastAPI, HTTPException, WebSocket
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
@@ -31,58 +31,17 @@ from gateway.api.models import (
     Node,
     NodeMap,
     NodeMapRequest,
-    Pose,
 )
+from gateway.api.robots import router as robots
 from gateway.api.runtime import Runtime
 from gateway.io.json_records import encode_event
 
 STATIC = Path(__file__).resolve().parent / "static"
 
 
-# Path and query numbers the store can hold: anything else is a 422 naming the parameter, not
-# a 500 from SQLite (an id beyond int64) or a silent answer (since=nan).
-RobotId = Annotated[
-    int,
-    PathParam(ge=1, le=2**31 - 1, description="robot id (the helmet's signature; docs/cameras.md)"),
-]
 NodeId = Annotated[int, PathParam(ge=1, le=254, description="node id")]
-Seconds = Annotated[float | None, Query(allow_inf_nan=False)]
 
 # --- routers -------------------------------------------------------------------------------
-robots = APIRouter(prefix="/robots", tags=["robots"])
-
-
-@robots.get("", summary="Latest pose of every robot")
-def list_robots(rt: RuntimeDep) -> list[Pose]:
-    out = []
-    for robot in rt.store.robots():
-        pose = rt.store.latest_pose(robot)
-        if pose is not None:
-            out.append(Pose.model_validate(pose))
-    return out
-
-
-@robots.get("/{robot}", summary="Latest pose of one robot")
-def get_robot(robot: RobotId, rt: RuntimeDep) -> Pose:
-    pose = rt.store.latest_pose(robot)
-    if pose is None:
-        raise HTTPException(404, f"no pose of robot {robot} yet")
-    return Pose.model_validate(pose)
-
-
-@robots.get("/{robot}/poses", summary="Pose history of one robot")
-def robot_poses(
-    robot: RobotId,
-    rt: RuntimeDep,
-    since: Annotated[Seconds, Query(description="from this gateway time (s)")] = None,
-    until: Annotated[Seconds, Query(description="up to this gateway time (s)")] = None,
-    limit: Annotated[int, Query(ge=1, le=100_000)] = 1000,
-) -> list[Pose]:
-    if since is not None and until is not None and until < since:
-        raise HTTPException(422, f"until ({until}) is before since ({since})")
-    return [Pose.model_validate(p) for p in rt.store.poses(robot, since, until, limit)]
-
-
 nodes = APIRouter(prefix="/nodes", tags=["nodes"])
 
 

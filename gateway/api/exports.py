@@ -5,8 +5,10 @@ default) and a thin layer that, for a GET of `/api/v1/robots`, `/api/v1/robots/{
 `/api/v1/robots/{r}/poses` or `/api/v1/groups` asking for CSV, turns the route's JSON answer
 into CSV with `gateway.report.exports` (the same columns as `replay --format csv`). The
 routes themselves, their checks and the token are untouched: an error answer (401, 404,
-422) stays JSON. What it does not do: CSV for other routes (nodes, health, the node map are
-not tables of records).
+422) stays JSON, a page's `Link` header stays. The layer is plain ASGI: a request that does not
+ask for CSV passes straight through (no buffering, no extra task). Group pages are bounded
+like pose pages (`limit` at most MAX_LIMIT). What it does not do: CSV for other routes (nodes,
+health, the node map are not tables of records).
 """
 
 from __future__ import annotations
@@ -16,11 +18,12 @@ import re
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, FastAPI, Query, Request
-from starlette.middleware.base import BaseHTTPMiddleware, RequestResponseEndpoint
 from starlette.responses import Response
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from gateway.api.deps import require_token
 from gateway.api.models import Group
+from gateway.api.robots import MAX_LIMIT
 from gateway.report.exports import to_csv
 
 _CSV_PATHS = (
@@ -41,18 +44,39 @@ def wants_csv(request: Request) -> bool:
     return not json_at or types.index("text/csv") < min(json_at)
 
 
-class CsvExport(BaseHTTPMiddleware):
-    async def dispatch(self, request: Request, call_next: RequestResponseEndpoint) -> Response:
-        kind = next((k for rx, k in _CSV_PATHS if rx.match(request.url.path)), None)
-        if request.method != "GET" or kind is None or not wants_csv(request):
-            return await call_next(request)
-        response = await call_next(request)
-        if response.status_code != 200:
-            return response
-        body = b"".join([chunk async for chunk in response.body_iterator])  # type: ignore[attr-defined]
+class CsvExport:
+    """ASGI middleware: the JSON answer of a record route, as CSV when the request asks."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        kind = None
+        if scope["type"] == "http" and scope["method"] == "GET":
+            kind = next((k for rx, k in _CSV_PATHS if rx.match(scope["path"])), None)
+        if kind is None or not wants_csv(Request(scope)):
+            await self.app(scope, receive, send)
+            return
+        start: Message = {}
+        chunks: list[bytes] = []
+
+        async def keep(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                start.update(message)
+            elif message["type"] == "http.response.body":
+                chunks.append(message.get("body", b""))
+
+        await self.app(scope, receive, keep)
+        body = b"".join(chunks)
+        if start.get("status") != 200:
+            await send(start)
+            await send({"type": "http.response.body", "body": body})
+            return
         data: Any = json.loads(body)
         records = data if isinstance(data, list) else [data]
-        return Response(to_csv(kind, records), media_type="text/csv; charset=utf-8")
+        headers = {k.decode(): v.decode() for k, v in start.get("headers", []) if k == b"link"}
+        csv = Response(to_csv(kind, records), media_type="text/csv; charset=utf-8", headers=headers)
+        await csv(scope, receive, send)
 
 
 def _groups_router() -> APIRouter:
@@ -63,7 +87,7 @@ def _groups_router() -> APIRouter:
         request: Request,
         robot: Annotated[int | None, Query(description="only this signature")] = None,
         since: Annotated[float | None, Query(description="from this gateway time (s)")] = None,
-        limit: Annotated[int, Query(ge=1, le=100_000)] = 1000,
+        limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = MAX_LIMIT,
     ) -> list[Group]:
         groups: list[dict[str, Any]] = request.app.state.runtime.store.groups(robot, since, limit)
         return [Group.model_validate(g) for g in groups]

@@ -148,7 +148,9 @@ def run(args: argparse.Namespace) -> int:
     finally:
         emu.close()
     offset = service.t0 - emu.started_monotonic
-    poses = [p for r in service.store.robots() for p in service.store.poses(r, limit=10**9)]
+    poses = [
+        p for r in service.store.robots() for p in service.store.poses(r, limit=10**9, order="asc")
+    ]
     _summary(service, poses, read_truth(truth_path), truth_path, offset)
     return 0
 

@@ -19,10 +19,26 @@ rows are refused and counted (`dropped_queue_full`); accepted ones are kept. `st
 of it for the health view. A `kill -9` loses what was not yet committed: at most COMMIT_S of
 rows while the disk is healthy.
 
-Reads use one connection per thread. A read first waits (at most READ_WAIT_S) for the writer
-to commit what was accepted before it, so a caller reads its own writes while the writer is
-healthy; while writes are failing it answers at once from what is on disk. `latest_pose` and
-`robots` answer from memory, so they stay current through a disk outage.
+Reads never wait for the writer. The file is in WAL mode and every reading thread has its own
+query-only connection, so a commit (or another process's write lock) never holds a reader up.
+Rows accepted and not yet committed are kept in memory beside the queue, with the id the
+store gave them at `add_*` (ids are assigned here, not by SQLite: run * 2^32 + a count, so ids
+of different runs never collide and grow with time), and every read merges them
+with what is on disk (one id is one row: a row committed while the read runs counts once).
+So a read sees every pose and group accepted before it started, at once, through a disk
+outage too; the bound on "promptly" is zero, not COMMIT_S. `latest_pose` and `robots` answer
+from memory (the newest pose of every robot of the current run, kept by `add_pose`): their cost
+does not depend on the history's length. The price of the in-memory rows: a read filters the
+pending rows of its robot one by one, cheap while the writer keeps up (COMMIT_S of rows),
+linear in the backlog during a long outage.
+
+History order and cursors. `pose_page` answers newest first (or oldest first) by the key
+(t_wall, id): UTC wall time, then the store's id among equal times (revisions of one pose). A
+`Cursor` is that key of one pose; `before`/`after` take the poses strictly before/after it,
+and a page says the cursor of its last pose when more follow, so walking the pages returns
+every pose once. Within one run t_wall = start + t, so this is also t's order. Rows of a file
+written before runs were recorded have no t_wall: they are reached with `run=0` and have no
+cursor.
 
 Retention: every PRUNE_S the writer deletes poses and groups older than `max_age_days`, then
 the oldest ones until the rows use at most `max_size_mb` (gateway.config.RetentionSettings;
@@ -33,7 +49,7 @@ A database whose folder is missing, read-only or not SQLite raises `StoreError` 
 sentence naming the path (the CLI exits 2 with it).
 
 Not covered: several gateways writing one file (each would start its own runs; rows stay apart
-but "latest" is per process).
+but "latest" and the rows not yet committed are per process).
 """
 
 from __future__ import annotations
@@ -41,22 +57,24 @@ from __future__ import annotations
 import atexit
 import contextlib
 import errno
-import itertools
 import json
 import logging
-import operator
+import math
 import os
 import queue
 import sqlite3
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterable
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from gateway import __version__
 from gateway.config import RetentionSettings
+from gateway.io.json_records import encode_event
 
 log = logging.getLogger("wmsn.store")
 
@@ -100,16 +118,119 @@ CREATE TABLE IF NOT EXISTS documents (
 """
 # After the columns exist (a file written before runs were recorded gets them, its rows run 0).
 INDEXES = """
-CREATE INDEX IF NOT EXISTS poses_run_robot_t ON poses (run, robot, t);
+CREATE INDEX IF NOT EXISTS poses_run_robot_wall ON poses (run, robot, t_wall);
 CREATE INDEX IF NOT EXISTS poses_robot_wall ON poses (robot, t_wall);
 CREATE INDEX IF NOT EXISTS poses_wall ON poses (t_wall);
+CREATE INDEX IF NOT EXISTS groups_run_wall ON groups (run, t_wall);
 CREATE INDEX IF NOT EXISTS groups_wall ON groups (t_wall);
 DROP INDEX IF EXISTS poses_robot_t;
+DROP INDEX IF EXISTS poses_run_robot_t;
 DROP TABLE IF EXISTS nodes;
 """
 TABLES = ("poses", "groups", "documents", "runs")
+_INSERT = {
+    "poses": "INSERT INTO poses (id, run, robot, t, t_wall, body) VALUES (?, ?, ?, ?, ?, ?)",
+    "groups": "INSERT INTO groups (id, run, robot, t, t_wall, body) VALUES (?, ?, ?, ?, ?, ?)",
+    "documents": "INSERT INTO documents (name, updated, body) VALUES (?, ?, ?) "
+    "ON CONFLICT (name) DO UPDATE SET updated = excluded.updated, body = excluded.body",
+}
+RUN_ID_SHIFT = 32  # a row's id is run * 2^32 + its count in the run
 
-_Row = tuple[str, tuple[Any, ...]]  # SQL, parameters
+# A pose or group row: id, run, robot, t, t_wall, body (JSON text).
+_Record = tuple[int, int, int, float, float, str]
+_Row = tuple[str, tuple[Any, ...]]  # table, its row (a _Record, or name, updated, body)
+Order = Literal["desc", "asc"]
+
+
+@dataclass(frozen=True, order=True)
+class Cursor:
+    """The history key of one row: UTC wall time (s), then the store's id. Written as
+    "T_ID" (`str`), e.g. "1800000009.5_7730941132801"; `parse` reads that back."""
+
+    t_wall: float
+    id: int
+
+    def __str__(self) -> str:
+        return f"{self.t_wall!r}_{self.id}"
+
+    @classmethod
+    def parse(cls, text: str) -> Cursor:
+        """ValueError (one sentence) for anything `str` does not write."""
+        wall, sep, ident = text.partition("_")
+        try:
+            cursor = cls(float(wall), int(ident))
+        except ValueError:
+            cursor = None
+        if not sep or cursor is None or not math.isfinite(cursor.t_wall) or cursor.id < 1:
+            raise ValueError(f"{text!r} is not a cursor: a page's T_ID (wall time, id)")
+        return cursor
+
+
+@dataclass(frozen=True)
+class Page:
+    """One page of history: `bodies`, each one record's JSON text, in the asked order;
+    `next`, the cursor of the last one when more rows match, else None."""
+
+    bodies: list[str]
+    next: Cursor | None
+
+    def records(self) -> list[dict[str, Any]]:
+        return [json.loads(b) for b in self.bodies]
+
+
+@dataclass(frozen=True)
+class _Query:
+    """What one history read asks for (`Store.pose_page`, `Store.groups`)."""
+
+    table: str
+    robot: int | None
+    run: int | None
+    since: float | None
+    until: float | None
+    since_wall: float | None
+    until_wall: float | None
+    before: Cursor | None
+    after: Cursor | None
+    order: Order
+    limit: int
+
+    def where(self) -> tuple[str, list[Any]]:
+        conds: list[str] = []
+        args: list[Any] = []
+        for cond, value in (
+            ("robot = ?", self.robot),
+            ("run = ?", self.run),
+            ("t >= ?", self.since),
+            ("t <= ?", self.until),
+            ("t_wall >= ?", self.since_wall),
+            ("t_wall <= ?", self.until_wall),
+        ):
+            if value is not None:
+                conds.append(cond)
+                args.append(value)
+        for cond, cursor in (
+            ("(t_wall, id) < (?, ?)", self.before),
+            ("(t_wall, id) > (?, ?)", self.after),
+        ):
+            if cursor is not None:
+                conds.append(cond)
+                args += [cursor.t_wall, cursor.id]
+        return " AND ".join(conds) or "1", args
+
+    def matches(self, rec: _Record) -> bool:
+        """The same test as `where`, on a row not yet committed."""
+        ident, run, robot, t, wall, _ = rec
+        key = Cursor(wall, ident)
+        return not (
+            (self.robot is not None and robot != self.robot)
+            or (self.run is not None and run != self.run)
+            or (self.since is not None and t < self.since)
+            or (self.until is not None and t > self.until)
+            or (self.since_wall is not None and wall < self.since_wall)
+            or (self.until_wall is not None and wall > self.until_wall)
+            or (self.before is not None and not key < self.before)
+            or (self.after is not None and not key > self.after)
+        )
 
 
 class StoreError(OSError):
@@ -142,6 +263,9 @@ class Store:
         self._queue: queue.Queue[_Row | None] = queue.Queue(maxsize=queue_max)
         self._flush_now = threading.Event()
         self._latest: dict[int, dict[str, Any]] = {}
+        # accepted, not yet committed: per table, per robot, in id order; documents by name
+        self._pending: dict[str, dict[int, deque[_Record]]] = {"poses": {}, "groups": {}}
+        self._pending_documents: dict[str, tuple[str, float, str]] = {}
         self._accepted = 0
         self._committed = 0
         self._failing_since: float | None = None
@@ -158,6 +282,7 @@ class Store:
         self.started_wall = self._wall()
         self.started_utc = datetime.fromtimestamp(self.started_wall, UTC).isoformat()
         writer, self.run = self._open()
+        self._next_id = (self.run << RUN_ID_SHIFT) + 1
         self._closed = False
         self._thread = threading.Thread(
             target=self._write_loop, args=(writer,), name="store-writer", daemon=True
@@ -203,62 +328,65 @@ class Store:
         return conn, int(cur.lastrowid or 0)
 
     def _conn(self) -> sqlite3.Connection:
+        """This thread's read connection (WAL: it never waits for the writer's commits)."""
         conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
         if conn is None:
             conn = sqlite3.connect(self.path, timeout=5.0)
+            conn.execute("PRAGMA query_only = ON")
             self._local.conn = conn
         return conn
 
     # --- writes ---------------------------------------------------------------------------
     def add_pose(self, pose: dict[str, Any]) -> bool:
         """Stamp `pose` with run and t_wall and queue it; False when the queue is full."""
-        robot, t = int(pose["robot"]), float(pose["t"])
-        self._stamp(pose, t)
-        with self._lock:
-            old = self._latest.get(robot)
-            if old is None or t >= float(old["t"]):
-                self._latest[robot] = pose
-        return self._put(
-            "INSERT INTO poses (run, robot, t, t_wall, body) VALUES (?, ?, ?, ?, ?)",
-            (self.run, robot, t, pose["t_wall"], json.dumps(pose, sort_keys=True)),
-        )
+        return self._add_record("poses", pose)
 
     def add_group(self, group: dict[str, Any]) -> bool:
         """Stamp `group` with run and t_wall and queue it; False when the queue is full."""
-        robot, t = int(group["robot"]), float(group["t"])
-        self._stamp(group, t)
-        return self._put(
-            "INSERT INTO groups (run, robot, t, t_wall, body) VALUES (?, ?, ?, ?, ?)",
-            (self.run, robot, t, group["t_wall"], json.dumps(group, sort_keys=True)),
-        )
+        return self._add_record("groups", group)
 
     def put_document(self, name: str, body: dict[str, Any], updated: float) -> bool:
         """A named JSON document (the node map, the camera set), replaced as a whole."""
-        return self._put(
-            "INSERT INTO documents (name, updated, body) VALUES (?, ?, ?) "
-            "ON CONFLICT (name) DO UPDATE SET updated = excluded.updated, body = excluded.body",
-            (name, updated, json.dumps(body, sort_keys=True)),
-        )
+        row = (name, updated, json.dumps(body, sort_keys=True))
+        with self._lock:
+            if not self._put(("documents", row)):
+                return False
+            self._pending_documents[name] = row
+        return True
 
-    def _stamp(self, record: dict[str, Any], t: float) -> None:
+    def _add_record(self, table: str, record: dict[str, Any]) -> bool:
+        """Stamp `record` in place (run, t_wall), queue it under the next id and keep it with
+        the pending rows; for a pose, the robot's latest too. The stored JSON has no NaN or
+        Infinity (null instead: the WebSocket's and REST's encoding), so reads pass it on."""
+        robot, t = int(record["robot"]), float(record["t"])
         record["run"] = self.run
-        record["t_wall"] = round(self.started_wall + t, 6)
+        record["t_wall"] = wall = round(self.started_wall + t, 6)
+        body = encode_event(record).decode("utf-8")
+        with self._lock:
+            rec: _Record = (self._next_id, self.run, robot, t, wall, body)
+            if not self._put((table, rec)):
+                return False
+            self._next_id += 1
+            self._pending[table].setdefault(robot, deque()).append(rec)
+            if table == "poses":
+                old = self._latest.get(robot)
+                if old is None or t >= float(old["t"]):
+                    self._latest[robot] = record
+        return True
 
-    def _put(self, sql: str, args: tuple[Any, ...]) -> bool:
+    def _put(self, row: _Row) -> bool:
+        """Queue `row` (the caller holds the lock); False, counted, when the queue is full."""
         if self._closed:
             raise ValueError(f"store {self.path} is closed")
         try:
-            self._queue.put_nowait((sql, args))
+            self._queue.put_nowait(row)
         except queue.Full:
-            with self._lock:
-                self.counters["dropped_queue_full"] += 1
-                first = self.counters["dropped_queue_full"] == 1
-            if first:
+            self.counters["dropped_queue_full"] += 1
+            if self.counters["dropped_queue_full"] == 1:
                 log.error("store %s: write queue full, new rows are dropped", self.path)
             return False
-        with self._lock:
-            self._accepted += 1
-            self.counters["accepted"] += 1
+        self._accepted += 1
+        self.counters["accepted"] += 1
         return True
 
     def flush(self, wait: float = 0.0) -> bool:
@@ -348,11 +476,13 @@ class Store:
         return True
 
     def _commit(self, conn: sqlite3.Connection, batch: list[_Row]) -> bool:
+        # one executemany per table (rows keep their order within it; ids are already given)
+        by_table: dict[str, list[tuple[Any, ...]]] = {}
+        for table, row in batch:
+            by_table.setdefault(table, []).append(row)
         try:
-            # consecutive rows of one statement (poses, groups) go in one executemany: the
-            # same rows in the same order, without a statement round per row
-            for sql, rows in itertools.groupby(batch, key=operator.itemgetter(0)):
-                conn.executemany(sql, [args for _, args in rows])
+            for table, rows in by_table.items():
+                conn.executemany(_INSERT[table], rows)
             conn.commit()
         except sqlite3.Error as exc:
             with contextlib.suppress(sqlite3.Error):
@@ -373,11 +503,29 @@ class Store:
                     time.monotonic() - self._failing_since,
                 )
             self._failing_since = None
+            self._release_pending(by_table)
             self._committed += len(batch)
             self.counters["written"] += len(batch)
             self.counters["commits"] += 1
             self._committed_cv.notify_all()
         return True
+
+    def _release_pending(self, committed: dict[str, list[tuple[Any, ...]]]) -> None:
+        """Forget the in-memory copies of rows now on disk (the caller holds the lock)."""
+        for table in ("poses", "groups"):
+            if table not in committed:
+                continue
+            last = committed[table][-1][0]  # ids grow in queue order
+            per_robot = self._pending[table]
+            for robot in {row[2] for row in committed[table]}:
+                rows = per_robot[robot]
+                while rows and rows[0][0] <= last:
+                    rows.popleft()
+                if not rows:
+                    del per_robot[robot]
+        for name, updated, body in committed.get("documents", ()):
+            if self._pending_documents.get(name) == (name, updated, body):
+                del self._pending_documents[name]
 
     def _prune(self, conn: sqlite3.Connection) -> None:
         """Retention (module docstring); a failure is counted and left for the next round."""
@@ -441,15 +589,10 @@ class Store:
 
     # --- reads ----------------------------------------------------------------------------
     def _read(self, sql: str, args: Iterable[Any] = ()) -> list[Any]:
-        with self._lock:
-            target = self._accepted
-        if target > self._committed:
-            self._flush_now.set()
-            self._wait_committed(target, READ_WAIT_S)
         return self._conn().execute(sql, tuple(args)).fetchall()
 
     def robots(self) -> list[int]:
-        """Robots with a pose in the current run."""
+        """Robots with a pose in the current run (from memory: no scan of the history)."""
         with self._lock:
             return sorted(self._latest)
 
@@ -459,39 +602,39 @@ class Store:
             pose = self._latest.get(robot)
             return dict(pose) if pose is not None else None
 
-    def poses(
+    def pose_page(
         self,
         robot: int,
         since: float | None = None,
         until: float | None = None,
-        limit: int = 1000,
+        limit: int = 100,
         *,
         run: int | None = None,
         since_wall: float | None = None,
         until_wall: float | None = None,
-    ) -> list[dict[str, Any]]:
-        """Poses of `robot`, oldest first, at most `limit`.
+        before: Cursor | None = None,
+        after: Cursor | None = None,
+        order: Order = "desc",
+    ) -> Page:
+        """Poses of `robot`, at most `limit`, newest first (`order="asc"`: oldest first) by
+        (t_wall, id); `before`/`after` keep those strictly before/after a cursor.
 
-        since/until: gateway time (s) of one run, `run` or else the current run, ordered by t.
+        since/until: gateway time (s) of one run, `run` or else the current run.
         since_wall/until_wall: UTC seconds since 1970; alone (no run, no since/until) they
-        search every run, ordered by t_wall. No bound at all: the current run."""
-        sql = "SELECT body FROM poses WHERE robot = ?"
-        args: list[Any] = [robot]
+        search every run. No bound at all: the current run."""
         one_run = run is not None or since is not None or until is not None
         one_run = one_run or (since_wall is None and until_wall is None)
-        for cond, value in (
-            ("run = ?", (self.run if run is None else run) if one_run else None),
-            ("t >= ?", since),
-            ("t <= ?", until),
-            ("t_wall >= ?", since_wall),
-            ("t_wall <= ?", until_wall),
-        ):
-            if value is not None:
-                sql += f" AND {cond}"
-                args.append(value)
-        sql += " ORDER BY t, id LIMIT ?" if one_run else " ORDER BY t_wall, id LIMIT ?"
-        args.append(limit)
-        return [json.loads(r[0]) for r in self._read(sql, args)]
+        if one_run:
+            run = self.run if run is None else run
+            since_wall, until_wall = self._walls_of(run, since, until, since_wall, until_wall)
+        q = _Query(
+            "poses", robot, run, since, until, since_wall, until_wall, before, after, order, limit
+        )
+        return self._page(q)
+
+    def poses(self, robot: int, *args: Any, **kwargs: Any) -> list[dict[str, Any]]:
+        """`pose_page`'s poses as records."""
+        return self.pose_page(robot, *args, **kwargs).records()
 
     def groups(
         self,
@@ -503,15 +646,70 @@ class Store:
     ) -> list[dict[str, Any]]:
         """Closed groups of one run (`run`, else the current one) in time order, of one robot
         (signature) or all, from `since` (gateway s)."""
-        sql = "SELECT body FROM groups WHERE run = ?"
-        args: list[Any] = [self.run if run is None else run]
-        if robot is not None:
-            sql, args = sql + " AND robot = ?", [*args, robot]
+        run = self.run if run is None else run
+        since_wall, _ = self._walls_of(run, since, None, None, None)
+        q = _Query("groups", robot, run, since, None, since_wall, None, None, None, "asc", limit)
+        return self._page(q).records()
+
+    def _walls_of(
+        self,
+        run: int,
+        since: float | None,
+        until: float | None,
+        since_wall: float | None,
+        until_wall: float | None,
+    ) -> tuple[float | None, float | None]:
+        """Wall-clock bounds implied by gateway-time bounds in `run` (t_wall = start + t,
+        rounded the same way, so none excludes a row the t bound keeps), so the (run, robot,
+        t_wall) index serves both; the tighter of those and the ones given."""
+        start = self.started_wall if run == self.run else self._run_start(run)
+        if start is None:
+            return since_wall, until_wall
         if since is not None:
-            sql, args = sql + " AND t >= ?", [*args, since]
-        return [
-            json.loads(r[0]) for r in self._read(sql + " ORDER BY t, id LIMIT ?", [*args, limit])
-        ]
+            implied = round(start + since, 6)
+            since_wall = implied if since_wall is None else max(since_wall, implied)
+        if until is not None:
+            implied = round(start + until, 6)
+            until_wall = implied if until_wall is None else min(until_wall, implied)
+        return since_wall, until_wall
+
+    def _run_start(self, run: int) -> float | None:
+        rows = self._read("SELECT started_wall FROM runs WHERE id = ?", (run,))
+        return float(rows[0][0]) if rows else None
+
+    def _page(self, q: _Query) -> Page:
+        """Rows on disk and rows still pending that match `q`, merged by (t_wall, id)."""
+        with self._lock:  # before the disk read: a row committed meanwhile is then in both
+            pending = [r for r in self._pending_rows(q.table, q.robot) if q.matches(r)]
+        where, args = q.where()
+        desc = q.order == "desc"
+        way = "DESC" if desc else "ASC"
+        rows = self._read(
+            f"SELECT t_wall, id, body FROM {q.table} WHERE {where} "
+            f"ORDER BY t_wall {way}, id {way} LIMIT ?",
+            [*args, q.limit + 1],
+        )
+        merged = {ident: (wall, ident, body) for wall, ident, body in rows}
+        merged.update({r[0]: (r[4], r[0], r[5]) for r in pending})
+        ordered = sorted(
+            merged.values(),
+            key=lambda r: (-math.inf if r[0] is None else r[0], r[1]),
+            reverse=desc,
+        )
+        page = ordered[: q.limit]
+        last = page[-1] if page else None
+        more = len(ordered) > q.limit and last is not None and last[0] is not None
+        return Page(
+            [_json_text(body) for _, _, body in page],
+            Cursor(last[0], last[1]) if more and last is not None else None,
+        )
+
+    def _pending_rows(self, table: str, robot: int | None) -> Iterable[_Record]:
+        """Rows of `table` not yet committed, of one robot or all (the caller holds the lock)."""
+        per_robot = self._pending[table]
+        if robot is not None:
+            return per_robot.get(robot, ())
+        return (r for rows in per_robot.values() for r in rows)
 
     def runs(self) -> list[dict[str, Any]]:
         """Every run recorded in the file, oldest first: id, start (UTC, ISO 8601), version."""
@@ -519,18 +717,33 @@ class Store:
         return [{"run": r[0], "started_utc": r[1], "version": r[2]} for r in rows]
 
     def document(self, name: str) -> dict[str, Any] | None:
+        """The document last put under `name` (committed or not), None if never."""
+        with self._lock:
+            pending = self._pending_documents.get(name)
+        if pending is not None:
+            return dict(json.loads(pending[2]))
         rows = self._read("SELECT body FROM documents WHERE name = ?", (name,))
         return json.loads(rows[0][0]) if rows else None
 
     def count(self, table: str, *, run: int | None = None) -> int:
-        """Rows of `table` (poses, groups, documents, runs); poses and groups of one `run`."""
+        """Rows of `table` (poses, groups, documents, runs) committed, after asking the writer to
+        commit what was accepted (waits up to READ_WAIT_S); poses and groups of one `run`."""
         if table not in TABLES:
             raise ValueError(f"no table {table!r}")
+        self.flush(wait=READ_WAIT_S)
         if run is None:
             return int(self._read(f"SELECT COUNT(*) FROM {table}")[0][0])
         if table not in ("poses", "groups"):
             raise ValueError(f"table {table!r} has no runs")
         return int(self._read(f"SELECT COUNT(*) FROM {table} WHERE run = ?", (run,))[0][0])
+
+
+def _json_text(body: str) -> str:
+    """A stored body as JSON: rows written before bodies were stored without NaN get it
+    replaced by null now (the check is a substring test, the rewrite rare)."""
+    if "NaN" in body or "Infinity" in body:
+        return encode_event(json.loads(body)).decode("utf-8")
+    return body
 
 
 def _used_bytes(conn: sqlite3.Connection) -> int:

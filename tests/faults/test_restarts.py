@@ -53,6 +53,6 @@ def test_after_kill_9_the_previous_runs_pose_is_never_current(
         assert second["t_wall"] > first["t_wall"]
         history = gw.get("/robots/1/poses")
         assert history and {p["run"] for p in history} == {second["run"]}
-        assert [p["index"] for p in history][-2:] == [k1 // 500, k1 // 500 + 1]
+        assert [p["index"] for p in history][:2] == [k1 // 500 + 1, k1 // 500]  # newest first
     finally:
         gw.stop()

@@ -25,8 +25,9 @@ def test_poses_are_queryable_by_robot_and_time(tmp_path: Path) -> None:
     assert store.robots() == [1, 2]
     latest = store.latest_pose(1)
     assert latest == {**_pose(1, 4.5, 9.0), "run": store.run, "t_wall": latest and latest["t_wall"]}
-    assert [p["t"] for p in store.poses(1, since=1.0, until=2.0)] == [1.0, 1.5, 2.0]
-    assert len(store.poses(1, limit=3)) == 3
+    assert [p["t"] for p in store.poses(1, since=1.0, until=2.0)] == [2.0, 1.5, 1.0]
+    assert [p["t"] for p in store.poses(1, since=1.0, until=2.0, order="asc")] == [1.0, 1.5, 2.0]
+    assert [p["t"] for p in store.poses(1, limit=3)] == [4.5, 4.0, 3.5]
     assert store.latest_pose(3) is None
     assert store.stats()["written"] == 11 and store.stats()["queued"] == 0
     store.close()
@@ -45,7 +46,7 @@ def test_every_row_carries_its_run_and_wall_time(tmp_path: Path) -> None:
     with sqlite3.connect(tmp_path / "g.sqlite3") as conn:
         rows = conn.execute("SELECT run, t_wall, body FROM groups").fetchall()
         runs = conn.execute("SELECT id, started_utc FROM runs").fetchall()
-    assert rows == [(store.run, 1_800_000_002.5, json.dumps(group, sort_keys=True))]
+    assert rows == [(store.run, 1_800_000_002.5, json.dumps(group, separators=(",", ":")))]
     assert runs == [(store.run, "2027-01-15T08:00:00+00:00")]
 
 
@@ -65,9 +66,9 @@ def test_a_new_run_has_no_latest_pose_and_history_stays_apart(tmp_path: Path) ->
     second.add_pose(_pose(1, 0.5, 100.0))  # t of the new run is below the old run's last t
     latest = second.latest_pose(1)
     assert latest is not None and latest["position"][0] == 100.0 and latest["run"] == second.run
-    assert [p["t"] for p in second.poses(1, run=first.run, since=9.0)] == [9.0, 9.5]
+    assert [p["t"] for p in second.poses(1, run=first.run, since=9.0)] == [9.5, 9.0]
     # wall-clock bounds reach across runs, in wall-clock order
-    across = second.poses(1, since_wall=1_800_000_009.0, until_wall=1_800_000_061.0)
+    across = second.poses(1, since_wall=1_800_000_009.0, until_wall=1_800_000_061.0, order="asc")
     assert [(p["run"], p["t"]) for p in across] == [
         (first.run, 9.0),
         (first.run, 9.5),

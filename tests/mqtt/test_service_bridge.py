@@ -228,11 +228,13 @@ def test_poses_of_the_emulated_room_reach_the_broker_as_the_websocket_sends_them
                 assert msg.topic == f"room/one/robots/{pose['robot']}/pose"
                 mqtt_poses.setdefault((pose["robot"], pose["index"]), []).append(msg.payload)
 
-            # REST reads what the service has committed (every 0.5 s): wait for it.
+            # REST reads what the service has stored (one page of up to 1000, newest first).
             def stored_poses() -> dict[tuple[int, int], list[object]]:
                 out: dict[tuple[int, int], list[object]] = {}
                 for robot in {r for r, _ in mqtt_poses}:
-                    for p in httpx.get(f"{live.base}/api/v1/robots/{robot}/poses").json():
+                    for p in httpx.get(
+                        f"{live.base}/api/v1/robots/{robot}/poses?limit=1000"
+                    ).json():
                         out.setdefault((p["robot"], p["index"]), []).append(p)
                 return out
 

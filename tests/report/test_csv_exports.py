@@ -107,10 +107,10 @@ AUTH = {"Authorization": "Bearer tok"}
 
 def test_api_csv_equals_the_json_answers(client: TestClient, records: dict[str, Any]) -> None:
     for path, kind in (
-        ("/api/v1/robots/1/poses?limit=100000", "pose"),
+        ("/api/v1/robots/1/poses?limit=1000", "pose"),
         ("/api/v1/robots", "pose"),
         ("/api/v1/robots/1", "pose"),
-        ("/api/v1/groups?limit=100000", "group"),
+        ("/api/v1/groups?limit=1000", "group"),
         ("/api/v1/groups?robot=1&since=30", "group"),
     ):
         as_json = client.get(path, headers=AUTH)
@@ -123,9 +123,9 @@ def test_api_csv_equals_the_json_answers(client: TestClient, records: dict[str, 
         for r in (by_query, by_accept):
             assert r.status_code == 200 and r.headers["content-type"].startswith("text/csv")
             assert from_csv(kind, r.text) == want, path
-    every = client.get("/api/v1/groups?limit=100000&format=csv", headers=AUTH)
+    every = client.get("/api/v1/groups?limit=1000&format=csv", headers=AUTH)
     by_time = sorted(records["groups"], key=lambda g: g["t"])  # the store's order (stable)
-    assert from_csv("group", every.text) == by_time
+    assert from_csv("group", every.text) == by_time[:1000]
     since = [g for g in by_time if g["robot"] == 1 and g["t"] >= 30]
     assert client.get("/api/v1/groups?robot=1&since=30", headers=AUTH).json() == since[:1000]
     # JSON stays the default when a client takes both.

@@ -375,8 +375,9 @@ async function start() {
   });
   // Each robot's last minute from the history, so a page opened late shows the trail at once.
   for (const r of (await getJSON("/api/v1/robots")) || []) {
+    // newest first (the API's order): the freshest 400, replayed oldest first
     const past = await getJSON(`/api/v1/robots/${r.robot}/poses?since=${r.t - 60}&limit=400`);
-    for (const p of past && past.length ? past : [r]) onPose(p);
+    for (const p of past && past.length ? past.reverse() : [r]) onPose(p);
   }
   lastCount = poseCount;  // history is not "live" rate
   connect();
