@@ -15,15 +15,19 @@ Bounds: `since`/`until` are gateway time (s) of the current run; `since_wall`/`u
 seconds since 1970 (the poses' `t_wall`), which alone search every run. Every parameter is
 checked before the store is asked: a bad one is a 422 whose `detail[].loc` names it. Pose
 bodies go out as the store keeps them (the same JSON as the WebSocket's), not re-validated per
-request: that is what keeps a page cheap for the process that also runs the pipeline.
+request, and the latest poses are answered on the event loop (microseconds, no thread hop):
+that is what keeps the API cheap for the process that also runs the pipeline. History reads
+run on at most HISTORY_READERS threads.
 
 What it does not do: counts or totals (a count would be a scan), other robots in one call.
 """
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Annotated, Any, Literal, NoReturn
 
+import anyio
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
@@ -37,6 +41,11 @@ __all__ = ["DEFAULT_LIMIT", "MAX_LIMIT", "router"]
 
 DEFAULT_LIMIT = 100  # poses per page unless `limit` says
 MAX_LIMIT = 1000  # the largest page: about 300 KB of JSON
+HISTORY_READERS = 4  # threads reading history at once; more requests wait on the event loop
+
+# At most HISTORY_READERS threads (not the 40 of the default thread pool) take the interpreter
+# lock from the event loop, which also runs the pipeline and the WebSocket.
+_READERS = anyio.CapacityLimiter(HISTORY_READERS)
 
 # Path and query numbers the store can hold: anything else is a 422 naming the parameter, not
 # a 500 from SQLite (an id beyond int64) or a silent answer (since=nan).
@@ -57,7 +66,7 @@ router = APIRouter(prefix="/robots", tags=["robots"])
 
 
 @router.get("", summary="Latest pose of every robot")
-def list_robots(rt: RuntimeDep) -> list[Pose]:
+async def list_robots(rt: RuntimeDep) -> list[Pose]:
     out = []
     for robot in rt.store.robots():
         pose = rt.store.latest_pose(robot)
@@ -67,7 +76,7 @@ def list_robots(rt: RuntimeDep) -> list[Pose]:
 
 
 @router.get("/{robot}", summary="Latest pose of one robot")
-def get_robot(robot: RobotId, rt: RuntimeDep) -> Pose:
+async def get_robot(robot: RobotId, rt: RuntimeDep) -> Pose:
     pose = rt.store.latest_pose(robot)
     if pose is None:
         raise HTTPException(404, f"no pose of robot {robot} yet")
@@ -86,7 +95,7 @@ def get_robot(robot: RobotId, rt: RuntimeDep) -> Pose:
         }
     },
 )
-def robot_poses(
+async def robot_poses(
     robot: RobotId,
     rt: RuntimeDep,
     request: Request,
@@ -107,7 +116,8 @@ def robot_poses(
 ) -> Response:
     _ordered("until", until, "since", since)
     _ordered("until_wall", until_wall, "since_wall", since_wall)
-    page = rt.store.pose_page(
+    read = partial(
+        rt.store.pose_page,
         robot,
         since,
         until,
@@ -118,6 +128,7 @@ def robot_poses(
         after=_cursor("after", after),
         order=order,
     )
+    page = await anyio.to_thread.run_sync(read, limiter=_READERS)
     headers = {}
     if page.next is not None:
         key = "before" if order == "desc" else "after"
