@@ -51,6 +51,7 @@ from gateway.io.store import Store
 SMALL, LARGE = 10_000, 1_000_000
 CLIENTS = (1, 10, 50)
 ENDPOINTS = ("/robots", "/robots/{sig}", "/robots/{sig}/poses")
+LARGEST_PAGE = "/robots/{sig}/poses?since_wall=0&limit=1000"  # 1000 poses of the history
 
 
 def free_port() -> int:
@@ -308,47 +309,53 @@ def main() -> None:
         ws = PoseDelays(gw.base)
         try:
             rss0 = gw.rss_mb()
+            quiet = max(2 * seconds, 12.0)  # idle windows and the 50-client levels
             t0 = time.time()
-            time.sleep(max(seconds, 8.0))
+            time.sleep(quiet)
             idle = ws.window(t0, time.time())
-            print(f"\n2. REST under closed-loop clients (ms; requests; errors) [{gw.robot=}]")
-            loaded: list[tuple[float, float]] = []
+            print(f"\n2. REST under closed-loop clients (ms; requests; errors), robot {gw.robot}")
+            loaded: dict[str, list[tuple[float, float]]] = {}
             rss_peak = rss0
-            for ep in ENDPOINTS:
+            for ep in (*ENDPOINTS, LARGEST_PAGE):
                 url = gw.base + ep.format(sig=gw.robot)
                 for n in CLIENTS:
                     t1 = time.time()
-                    proc, pipe = start_load(url, n, max(seconds, 8.0) if n == 50 else seconds)
+                    proc, pipe = start_load(url, n, quiet if n == 50 else seconds)
                     while not pipe.poll(0.5):
                         rss_peak = max(rss_peak, gw.rss_mb())
                     lat, errors = pipe.recv()
                     proc.join()
-                    if ep == "/robots/{sig}/poses" and n == 50:
-                        loaded = ws.window(t1 + 1.0, time.time())  # after the clients connected
+                    if "poses" in ep and n == 50:
+                        loaded[ep] = ws.window(t1 + 1.0, time.time())  # all connected by then
                     print(
-                        f"   {ep:22s} {n:3d} clients  p50 {pct(lat, 0.5) * 1e3:8.2f}  "
+                        f"   {ep:48s} {n:3d} clients  p50 {pct(lat, 0.5) * 1e3:8.2f}  "
                         f"p99 {pct(lat, 0.99) * 1e3:8.2f}  {len(lat):6d}  {len(errors)}",
                         flush=True,
                     )
-            time.sleep(5.0)
+            t2 = time.time()
+            time.sleep(quiet)
+            idle += ws.window(t2, time.time())
             rss_after = gw.rss_mb()
             print(
                 "\n3. WebSocket pose delay (s): receive - t_wall | receive - (t_wall + latency_s)"
             )
-            for name, win in (("idle", idle), ("50 clients on /poses", loaded)):
+            windows = {"idle (before and after)": idle}
+            windows |= {f"50 clients on {ep}": w for ep, w in loaded.items()}
+            for name, win in windows.items():
                 d, e = [x[0] for x in win], [x[1] for x in win]
                 print(
-                    f"   {name:22s} n={len(win):3d}  p50 {pct(d, 0.5):.3f}  p99 {pct(d, 0.99):.3f}"
+                    f"   {name:60s} n={len(win):3d}  p50 {pct(d, 0.5):.3f}  p99 {pct(d, 0.99):.3f}"
                     f"  |  p50 {pct(e, 0.5) * 1e3:.1f} ms  p99 {pct(e, 0.99) * 1e3:.1f} ms"
                 )
-            di = pct([x[0] for x in idle], 0.5)
-            dl = pct([x[0] for x in loaded], 0.5)
-            ai = pct([x[1] for x in idle], 0.5)
-            al = pct([x[1] for x in loaded], 0.5)
-            print(f"   ratio load/idle p50: delay {dl / di:.2f}  after-the-pose part {al / ai:.2f}")
+            di, ai = pct([x[0] for x in idle], 0.5), pct([x[1] for x in idle], 0.5)
+            for ep, win in loaded.items():
+                dl, al = pct([x[0] for x in win], 0.5), pct([x[1] for x in win], 0.5)
+                print(
+                    f"   ratio load/idle p50, {ep}: delay {dl / di:.2f}, after the pose {al / ai:.2f}"
+                )
             print(
                 f"\n4. gateway RSS: {rss0:.0f} MB before, {rss_peak:.0f} MB peak under load, "
-                f"{rss_after:.0f} MB 5 s after"
+                f"{rss_after:.0f} MB {quiet:g} s after"
             )
         finally:
             ws.close()
