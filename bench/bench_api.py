@@ -30,6 +30,7 @@ import argparse
 import asyncio
 import json
 import multiprocessing as mp
+import shutil
 import socket
 import sqlite3
 import statistics
@@ -277,6 +278,7 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=None, help="seconds per load level")
     ap.add_argument("--small", type=int, default=SMALL, help="history rows, small file")
     ap.add_argument("--large", type=int, default=LARGE, help="history rows, large file")
+    ap.add_argument("--keep", action="store_true", help="keep the work folder (databases, logs)")
     args = ap.parse_args()
     seconds = args.seconds or (4.0 if args.quick else 10.0)
     work = Path(tempfile.mkdtemp(prefix="bench-api-"))
@@ -362,6 +364,8 @@ def main() -> None:
             gw.stop()
     finally:
         emu.close()
+        if not args.keep:
+            shutil.rmtree(work, ignore_errors=True)  # the 1M-row file is about 0.5 GB
 
 
 if __name__ == "__main__":

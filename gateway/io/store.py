@@ -36,9 +36,9 @@ History order and cursors. `pose_page` answers newest first (or oldest first) by
 (t_wall, id): UTC wall time, then the store's id among equal times (revisions of one pose). A
 `Cursor` is that key of one pose; `before`/`after` take the poses strictly before/after it,
 and a page says the cursor of its last pose when more follow, so walking the pages returns
-every pose once. Within one run t_wall = start + t, so this is also t's order. Rows of a file
-written before runs were recorded have no t_wall: they are reached with `run=0` and have no
-cursor.
+every pose once. Within one run t_wall = start + t, so this is also t's order (to the
+microsecond t_wall is rounded to). Rows of a file written before runs were recorded have no
+t_wall: they are reached with `run=0` and have no cursor.
 
 Retention: every PRUNE_S the writer deletes poses and groups older than `max_age_days`, then
 the oldest ones until the rows use at most `max_size_mb` (gateway.config.RetentionSettings;
