@@ -69,6 +69,19 @@ class HttpSettings(BaseModel):
         min_length=1,  # an empty token would let any WebSocket client in: refused, not "off"
         description="bearer token required by the API when set (not empty: leave it unset)",
     )
+    max_body_bytes: int = Field(
+        default=64 * 1024,
+        ge=1024,
+        description="largest request body accepted (413 above it, unread); the only body is "
+        "POST /api/v1/nodemap's, under 100 bytes",
+    )
+    allowed_hosts: list[str] | None = Field(
+        default=None,
+        description="host names a request's Host (and a browser's Origin) may name; any IP "
+        "address is accepted as Host. Unset: this host setting, localhost, 127.0.0.1, ::1 "
+        "and, when bound beyond loopback, the machine's host name (and NAME.local); "
+        '["*"] turns the check off (gateway/api/guards.py)',
+    )
 
 
 class MqttSettings(BaseModel):

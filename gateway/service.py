@@ -414,8 +414,15 @@ class GatewayService:
         import uvicorn
 
         from gateway.api.app import create_app
+        from gateway.api.guards import allowed_host_names
 
-        app = create_app(self, token=self.settings.http.token)
+        http = self.settings.http
+        app = create_app(
+            self,
+            token=http.token,
+            max_body_bytes=http.max_body_bytes,
+            allowed_hosts=allowed_host_names(http.host, http.allowed_hosts),
+        )
         config = uvicorn.Config(
             app,
             host=self.settings.http.host,

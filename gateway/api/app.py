@@ -2,8 +2,10 @@
 
 One router per resource; the running gateway reaches them through the `Runtime`
 dependency (gateway/api/runtime.py), so tests can run the app over any runtime.
-When a token is configured every /api route requires `Authorization: Bearer <token>`
-(the WebSocket takes `?token=`).
+When a token is configured every /api route and /metrics require `Authorization: Bearer
+<token>` (the WebSocket takes `?token=`). The outermost layer, `HttpGuard` (gateway/api/
+guards.py), checks Host, Origin, the token and the body size before any route or body parsing
+runs; error answers are declared in the OpenAPI schema (`ErrorDetail`, `ValidationErrors`).
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+from collections.abc import Collection
 from pathlib import Path
 from typing import Annotated
 
@@ -24,6 +27,14 @@ from gateway import __version__
 from gateway.api.deps import RuntimeDep, require_token
 from gateway.api.docs import install_docs
 from gateway.api.exports import install_exports
+from gateway.api.guards import (
+    ANY_HOST,
+    MAX_BODY_BYTES,
+    HttpGuard,
+    declare_errors,
+    error_response,
+)
+from gateway.api.metrics import router as metrics_router
 from gateway.api.models import (
     CamerasDocument,
     Health,
@@ -62,7 +73,11 @@ def list_robots(rt: RuntimeDep) -> list[Pose]:
     return out
 
 
-@robots.get("/{robot}", summary="Latest pose of one robot")
+@robots.get(
+    "/{robot}",
+    summary="Latest pose of one robot",
+    responses={404: error_response("no pose of this robot in the current run")},
+)
 def get_robot(robot: RobotId, rt: RuntimeDep) -> Pose:
     pose = rt.store.latest_pose(robot)
     if pose is None:
@@ -91,7 +106,7 @@ def list_nodes(rt: RuntimeDep) -> list[Node]:
     return rt.nodes()
 
 
-@nodes.get("/{node}", summary="One node")
+@nodes.get("/{node}", summary="One node", responses={404: error_response("node not known")})
 def get_node(node: NodeId, rt: RuntimeDep) -> Node:
     for n in rt.nodes():
         if n.node == node:
@@ -102,7 +117,11 @@ def get_node(node: NodeId, rt: RuntimeDep) -> Node:
 calibration = APIRouter(tags=["calibration"])
 
 
-@calibration.get("/nodemap", summary="The node map: where every node stands and faces")
+@calibration.get(
+    "/nodemap",
+    summary="The node map: where every node stands and faces",
+    responses={404: error_response("no node map yet")},
+)
 def get_nodemap(rt: RuntimeDep) -> NodeMap:
     nm = rt.nodemap()
     if nm is None:
@@ -117,7 +136,11 @@ def get_measurements(rt: RuntimeDep) -> Measurements:
     return rt.measurements()
 
 
-@calibration.post("/nodemap", summary="Recompute the node map from the kept measurements")
+@calibration.post(
+    "/nodemap",
+    summary="Recompute the node map from the kept measurements",
+    responses={409: error_response("too few measurements for a node map")},
+)
 def post_nodemap(body: NodeMapRequest, rt: RuntimeDep) -> NodeMap:
     try:
         return rt.recompute_nodemap(body.method)
@@ -125,7 +148,11 @@ def post_nodemap(body: NodeMapRequest, rt: RuntimeDep) -> NodeMap:
         raise HTTPException(409, str(exc)) from None
 
 
-@calibration.get("/cameras", summary="The calibrated cameras in use")
+@calibration.get(
+    "/cameras",
+    summary="The calibrated cameras in use",
+    responses={404: error_response("started without --cameras")},
+)
 def get_cameras(rt: RuntimeDep) -> CamerasDocument:
     cams = rt.cameras()
     if cams is None:
@@ -142,7 +169,16 @@ def get_health(rt: RuntimeDep) -> Health:
 
 
 # --- app --------------------------------------------------------------------------------
-def create_app(runtime: Runtime, token: str | None = None) -> FastAPI:
+def create_app(
+    runtime: Runtime,
+    token: str | None = None,
+    *,
+    max_body_bytes: int = MAX_BODY_BYTES,
+    allowed_hosts: Collection[str] = (ANY_HOST,),
+) -> FastAPI:
+    """The app over `runtime`. `allowed_hosts`: the host names Host and Origin may name
+    (gateway/api/guards.py `allowed_host_names`; the service passes http.allowed_hosts),
+    "*" (the default here, for tests over other transports) accepts any."""
     app = FastAPI(
         title="wmsn-gateway",
         version=__version__,
@@ -199,4 +235,10 @@ def create_app(runtime: Runtime, token: str | None = None) -> FastAPI:
     app.mount("/static", StaticFiles(directory=STATIC), name="static")
     install_docs(app)  # /docs and /redoc from vendored files
     install_exports(app)  # /api/v1/groups, CSV answers
+    app.include_router(metrics_router)  # /metrics, Prometheus text
+    declare_errors(app)  # 400/401/403/413/422 in the OpenAPI schema, 422 answers typed
+    # added last, so outermost: nothing reads a body before these checks
+    app.add_middleware(
+        HttpGuard, token=token, max_body_bytes=max_body_bytes, allowed_hosts=allowed_hosts
+    )
     return app

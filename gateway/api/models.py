@@ -36,6 +36,7 @@ __all__ = [
     "CameraEntry",
     "CamerasDocument",
     "CoordinatorView",
+    "ErrorDetail",
     "Group",
     "GroupView",
     "Health",
@@ -48,6 +49,8 @@ __all__ = [
     "NodeStatusView",
     "Pose",
     "ServiceCounters",
+    "ValidationErrors",
+    "ValidationIssue",
 ]
 
 
@@ -435,3 +438,22 @@ def _round(value: float | None) -> float | None:
     if value is None or value != value:
         return None
     return round(value, 3)
+
+
+class ErrorDetail(Record):
+    """Every error answer but a failed parameter check (400, 401, 403, 404, 409, 413)."""
+
+    detail: str = Field(description="one sentence: what was wrong and where")
+
+
+class ValidationIssue(Record):
+    loc: list[str | int] = Field(description='where: ["path" | "query" | "body", name, ...]')
+    msg: str = Field(description="what is wrong with it")
+    type: str = Field(description="pydantic's error type, e.g. less_than_equal")
+
+
+class ValidationErrors(Record):
+    """A 422: each parameter or body field that failed its check, or one sentence for a check
+    across parameters (`until` before `since`)."""
+
+    detail: list[ValidationIssue] | str
