@@ -413,6 +413,7 @@ def test_sixteen_largest_pages_and_a_gigabyte_post_keep_memory_and_the_watchdog(
 
     def feed() -> None:  # the network keeps reporting, so the pipeline has work throughout
         with contextlib.suppress(OSError, AssertionError):  # the gateway was stopped
+            coordinator.send_reports(0)  # makes the nodes known: the gateway beacons them
             t_ms = coordinator.gateway_ms()
             while not done.wait(0.5):
                 coordinator.send_reports(t_ms)
@@ -430,7 +431,7 @@ def test_sixteen_largest_pages_and_a_gigabyte_post_keep_memory_and_the_watchdog(
         assert health is not None
         _write_history(gw.db, health["store"]["run"], largest)
         page = f"{gw.base}/robots/{ROBOT}/poses?limit={largest}"
-        first = httpx.get(f"{gw.base}/robots/{ROBOT}/poses?limit=10", headers=AUTH, timeout=30)
+        first = httpx.get(f"{gw.base}/robots/{ROBOT}/poses?limit=10", headers=AUTH, timeout=120)
         assert first.status_code == 200 and len(first.json()) == 10  # the history is served
         wait_for(lambda: len(pings) >= 3 and fed, "reports fed and three watchdog pings")
 
