@@ -306,12 +306,12 @@ def test_metrics_are_prometheus_text_behind_the_token(gateway: Gateway) -> None:
 
     url = gateway.base[: -len("/api/v1")] + "/metrics"
     assert httpx.get(url, timeout=5).status_code == 401
+    before = gateway.get("/health")
     r = httpx.get(url, headers=AUTH, timeout=5)
-    assert r.status_code == 200
+    health = gateway.get("/health")
+    assert r.status_code == 200 and before is not None and health is not None
     assert r.headers["content-type"] == "text/plain; version=0.0.4; charset=utf-8"
     families = {f.name: f for f in text_string_to_metric_families(r.text)}
-    health = gateway.get("/health")
-    assert health is not None
 
     def sample(name: str) -> float:
         (s,) = families[name].samples
@@ -332,8 +332,12 @@ def test_metrics_are_prometheus_text_behind_the_token(gateway: Gateway) -> None:
     }
     for name, kind in kinds.items():
         assert families[name].type == kind, name
-    assert sample("wmsn_serial_connected") == 1.0 and sample("wmsn_degraded") == 0.0
+    assert sample("wmsn_serial_connected") == 1.0
+    if before["status"] == health["status"]:  # not changing while scraped
+        assert sample("wmsn_degraded") == float(health["status"] == "degraded")
+    assert before["decoder"]["frames"] <= sample("wmsn_decoder_frames")
     assert sample("wmsn_decoder_frames") <= health["decoder"]["frames"]
+    assert before["uptime_s"] <= sample("wmsn_uptime_s")
     assert sample("wmsn_uptime_s") <= health["uptime_s"]
     assert sample("wmsn_store_queue_max") == health["store"]["queue_max"]
     (info,) = families["wmsn_info"].samples
