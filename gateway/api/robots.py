@@ -34,6 +34,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 
 from gateway.api.deps import RuntimeDep
+from gateway.api.guards import error_response
 from gateway.api.models import Pose
 from gateway.io.store import Cursor
 
@@ -75,7 +76,11 @@ async def list_robots(rt: RuntimeDep) -> list[Pose]:
     return out
 
 
-@router.get("/{robot}", summary="Latest pose of one robot")
+@router.get(
+    "/{robot}",
+    summary="Latest pose of one robot",
+    responses={404: error_response("no pose of this robot in the current run")},
+)
 async def get_robot(robot: RobotId, rt: RuntimeDep) -> Pose:
     pose = rt.store.latest_pose(robot)
     if pose is None:
