@@ -38,21 +38,34 @@ is consistent the group comes back unchanged. A static object seen consistently 
 view can win before it is known static (the first `STATIC_SPAN` key frames).
 
 Identities (`BlockSelector.split`): several robots may wear one colour. Each signature has
-identities, each a robot: its last point, a velocity over the floor (no vertical motion), and
-a slot. The robot id of slot k is ``signature + (k << 16)`` (`robot_id`): the colour's first
-robot keeps the signature as its id, as with one robot per colour, and ``robot & 0xFFFF`` is
-always the signature. An identity keeps its slot while it lives; the gateway cannot know which
-physical robot of a colour an identity is, only that its poses are one robot's.
+identities, each a robot: a constant-velocity Kalman filter over the floor (position and
+velocity, white acceleration noise `ACCEL_SIGMA_MPS2`, so the uncertainty of its prediction
+grows with the time since its last point), the helmet's height (the median of its recent
+points' z), and a slot. The robot id of slot k is ``signature + (k << 16)`` (`robot_id`): the
+colour's first robot keeps the signature as its id, as with one robot per colour, and
+``robot & 0xFFFF`` is always the signature. An identity keeps its slot while it lives; the
+gateway cannot know which physical robot of a colour an identity is, only that its poses are
+one robot's.
 
 - While a colour has at most its first identity and the group shows at most one point of
   three or more views, the group is `select`ed as above and given to slot 0: rooms with one
   robot per colour are unchanged.
 - Otherwise the group's consistent points (no static ones) are assigned to the identities by
-  global nearest neighbour (`_assign`): points and identities are chosen together, no two
-  points sharing a block, each within its identity's gate (noise `GATE_M` plus what a full
-  turn at its speed and a speed-up at `ACCEL_MPS2` can move it since its last point, at most
-  `MAX_SPEED_MPS`) and height gate; the most identities served, then the most views, then the
-  least total distance.
+  global nearest neighbour on the predictions (`_assign`): points and identities are chosen
+  together, no two points sharing a block, each within its identity's gates (squared
+  Mahalanobis distance over the floor at most `GATE_CHI2`, no farther than `MAX_SPEED_MPS`
+  allows, and the height gate); the most identities served, then the most views, then the
+  least total cost (the points' negative log-likelihood under the predictions, so an identity
+  unseen for long, whose gate is wide, does not take a point that another predicts well).
+- Coasting: where two confirmed identities cannot be told apart by their points (swapping
+  the two points costs less than `AMBIGUOUS_CHI2` more than the assignment, or one point lies
+  in both gates and the other identity has none: the robots are one blob), both keep their
+  predictions instead of taking the points into their filters, for at most `MAX_COAST` key
+  frames; their poses are still given (the points are where the robots are). A merged point
+  between two robots would otherwise pull both tracks together and bend their velocities,
+  and the nearest position decides who leaves in which direction; with the predictions kept,
+  the motion before the meeting does (tests: a crossing at 30 degrees that position alone
+  swaps).
 - Birth: a point left over (sharing no block with the assigned ones) of `BIRTH_VIEWS` or more
   views at the colour's height starts a tentative identity. Two views alone never start one:
   the ray of one robot in one view and of the other in another view meet at a ghost.
@@ -62,10 +75,13 @@ physical robot of a colour an identity is, only that its poses are one robot's.
 - Deletion: an identity without a point for `DELETE_AFTER` key frames ends (a tentative one
   also at `STATIC_SPAN` key frames after birth); its slot is free again.
 
-What it cannot do: where two robots of one colour meet (closer than the gates), which one
-leaves in which direction is decided by the constant-velocity prediction only; paths that
-meet head-on or symmetrically (both arriving at one point at one instant and leaving at right
-angles) are a coin toss, and the two identities may swap robots there.
+What it cannot do: tell apart two robots of one colour whose motion is symmetric where they
+meet. Two robots that arrive at one point at one instant from opposite directions and leave
+it at right angles to their arrival, in opposite directions (the emulated crosses half a lap
+apart do this at the centre on every return), leave two points that are equally far from,
+and equally likely under, both predictions, whatever the motion model: which identity takes
+which is then a coin toss, and the two may swap robots there. Nothing in the blocks (one
+colour, one size at one place) breaks the tie.
 
 The fusion uses it for ``robust`` only; the paper's methods take the largest block, as the
 paper does. Pure computation: no I/O, deterministic.
@@ -75,6 +91,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -102,10 +119,16 @@ CONFIRM_HITS = 3  # key frames with the identity's point before it gives poses
 CONFIRM_MOVED_M = 2 * STATIC_RADIUS_M  # ... and it has moved that far from where it was born
 DELETE_AFTER = 10  # key frames without its point (5 s at the paper's 500 ms): gone
 GATE_M = 0.15  # position noise and a group's own motion
+POINT_SIGMA_M = 0.05  # a point's noise over the floor in the hard rooms (occlusion, 2 views)
+BIRTH_SPEED_SIGMA_MPS = 0.5  # a new identity's speed is unknown: about a robot's
+ACCEL_SIGMA_MPS2 = 0.5  # white acceleration, m/s^2: the fusion tracker's
+GATE_CHI2 = 13.8  # squared Mahalanobis distance over the floor: chi^2, 2 dof, 0.999
+AMBIGUOUS_CHI2 = 4.0  # a swap of two identities costing less than this is not told apart
+HEIGHT_POINTS = 9  # an identity's height: the median of its last points' z
+MAX_COAST = 6  # key frames an identity coasts through ambiguous points before it trusts one
 HEIGHT_GATE_M = 0.15  # a ground robot's helmet keeps its height: the same noise, no motion
 ASSIGN_CANDIDATES = 12  # nearest points per identity searched by the assignment
 MAX_SPEED_MPS = 3.0  # the tracker's bound (gateway.geometry.tracking)
-ACCEL_MPS2 = 1.5  # 3 sigma of the tracker's acceleration noise (gateway.core.fusion: 0.5)
 
 
 @dataclass(slots=True)
@@ -114,6 +137,7 @@ class _Point:
     first: int
     last: int
     hits: int
+    at: tuple[float, float, float]  # xyz as floats, for cheap distances
 
     def static(self) -> bool:
         span = self.last - self.first + 1
@@ -122,43 +146,98 @@ class _Point:
 
 @dataclass(slots=True)
 class _Identity:
-    """One robot of a colour: where its point was last seen, and how it moved."""
+    """One robot of a colour: a constant-velocity Kalman filter over the floor (state x, y,
+    vx, vy in m and m/s; covariance 4 x 4) and the helmet's height (its last point's z)."""
 
     slot: int
-    xyz: np.ndarray
-    velocity: np.ndarray
-    t: float
-    index: int
+    xyz: np.ndarray  # last point (3,), m
+    t: float  # the filter's time, s
+    index: int  # key frame of the last point
     born_xyz: np.ndarray
     hits: int = 1
     confirmed: bool = False
     born: int = -1
+    coasted: int = 0  # key frames in a row its point was ambiguous (module note)
+    heights: list[float] = dataclasses.field(default_factory=list)  # recent points' z, m
+    state: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
+    cov: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((4, 4)))
 
     def __post_init__(self) -> None:
         if self.born < 0:
             self.born = self.index
+        if not self.heights:
+            self.heights = [float(self.xyz[2])]
+        if not self.cov.any():
+            self.state = np.array([self.xyz[0], self.xyz[1], 0.0, 0.0])
+            self.cov = np.diag([POINT_SIGMA_M**2] * 2 + [BIRTH_SPEED_SIGMA_MPS**2] * 2)
+
+    @property
+    def velocity(self) -> np.ndarray:
+        """Over the floor (3,), m/s; no vertical motion."""
+        return np.array([self.state[2], self.state[3], 0.0])
+
+    def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(state (4,), covariance (4, 4)) at t: constant velocity, white acceleration noise
+        of ACCEL_SIGMA_MPS2 (the covariance grows with the time since the last point; at
+        most 1 s is extrapolated in position, the covariance keeps growing)."""
+        dt = t - self.t
+        step = float(np.clip(dt, -1.0, 1.0))
+        x = self.state.copy()
+        x[:2] += step * x[2:]
+        a = abs(dt)
+        F = np.eye(4)
+        F[0, 2] = F[1, 3] = step
+        q = ACCEL_SIGMA_MPS2**2
+        Q = np.zeros((4, 4))
+        Q[0, 0] = Q[1, 1] = q * a**4 / 4.0
+        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = q * a**3 / 2.0
+        Q[2, 2] = Q[3, 3] = q * a**2
+        return x, F @ self.cov @ F.T + Q
+
+    @property
+    def height(self) -> float:
+        """The helmet's height, m: the median of its last HEIGHT_POINTS points' z (one ghost
+        at another height does not move it)."""
+        return float(np.median(self.heights))
 
     def predict(self, t: float) -> np.ndarray:
-        """Where the robot is at t: constant velocity over the floor (at most 1 s ahead)."""
-        return self.xyz + self.velocity * float(np.clip(t - self.t, -1.0, 1.0))
+        """Where the robot is at t (3,), m."""
+        x, _ = self.predicted(t)
+        return np.array([x[0], x[1], self.height])
 
-    def gate(self, t: float) -> float:
-        """How far from `predict(t)` the robot can be: the noise, a full turn at its speed
-        (up to twice the distance it covers) and a speed-up at ACCEL_MPS2, at most what
-        MAX_SPEED_MPS allows."""
-        dt = abs(t - self.t)
-        speed = float(np.hypot(self.velocity[0], self.velocity[1]))
-        turn = (2.0 * speed + 0.5 * ACCEL_MPS2 * dt) * dt
-        return GATE_M + min(turn, MAX_SPEED_MPS * dt)
+    def gate(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """(predicted point (3,), inverse innovation covariance over the floor (2, 2),
+        largest distance in m that MAX_SPEED_MPS allows since the last point)."""
+        x, P = self.predicted(t)
+        S = P[:2, :2] + np.eye(2) * POINT_SIGMA_M**2
+        return (
+            np.array([x[0], x[1], self.height]),
+            np.linalg.inv(S),
+            GATE_M + MAX_SPEED_MPS * abs(t - self.t),
+        )
+
+    def coast(self, t: float) -> None:
+        """No point this key frame that the filter may trust: predicted only."""
+        if t > self.t:
+            self.state, self.cov = self.predicted(t)
+            self.t = t
 
     def update(self, xyz: np.ndarray, t: float, index: int, views: int = BIRTH_VIEWS) -> None:
-        """Seen at xyz from `views` views; only points of BIRTH_VIEWS or more count towards
-        confirmation (two rays nearly always meet somewhere: a ghost of two robots)."""
-        dt = t - self.t
-        if 0.0 < dt <= 2.0:
-            self.velocity = 0.5 * self.velocity + 0.5 * (xyz - self.xyz) / dt
-            self.velocity[2] = 0.0
-        self.xyz, self.t, self.index = xyz.copy(), t, max(self.index, index)
+        """Seen at xyz from `views` views (a Kalman update of the floor position); only
+        points of BIRTH_VIEWS or more count towards confirmation (two rays nearly always
+        meet somewhere: a ghost of two robots)."""
+        if t > self.t:
+            x, P = self.predicted(t)
+        else:  # a late or repeated instant: the position, not the motion
+            x, P = self.state, self.cov
+        S = P[:2, :2] + np.eye(2) * POINT_SIGMA_M**2
+        K = P[:, :2] @ np.linalg.inv(S)
+        x = x + K @ (xyz[:2] - x[:2])
+        P = P - K @ P[:2, :]
+        self.state, self.cov = x, 0.5 * (P + P.T)
+        self.xyz, self.t, self.index = xyz.copy(), max(self.t, t), max(self.index, index)
+        self.coasted = 0
+        self.heights = [*self.heights[-(HEIGHT_POINTS - 1) :], float(xyz[2])]
         self.hits += views >= BIRTH_VIEWS
         moved = float(np.linalg.norm(xyz - self.born_xyz)) > CONFIRM_MOVED_M
         self.confirmed = self.confirmed or (self.hits >= CONFIRM_HITS and moved)
@@ -284,24 +363,31 @@ class BlockSelector:
             return [(sig, picked)]
         self._remember(sig, g.index, [c[0] for c in cands])
         known = [*sorted(ids.values(), key=lambda i: i.slot), *tentative]
-        chosen = _assign(cands, [(i.predict(g.t), i.gate(g.t)) for i in known])
+        gates = [i.gate(g.t) for i in known]
+        chosen = _assign(cands, gates)
         used = {
             (j, k) for c in chosen if c is not None for j, k in enumerate(c[3]) if k is not None
         }
         rest = _disjoint(
             [c for c in cands if not used & {(j, k) for j, k in enumerate(c[3]) if k is not None}]
         )
-        heights = [i.xyz[2] for i in ids.values()]
+        heights = [i.height for i in ids.values()]
         for X, _err, n, _combo in rest:  # seen by no identity: perhaps one more robot
             same_height = not heights or abs(X[2] - float(np.median(heights))) <= HEIGHT_GATE_M
             if n >= BIRTH_VIEWS and same_height and len(ids) + len(tentative) < MAX_SLOTS:
-                tentative.append(_Identity(-1, X.copy(), np.zeros(3), g.t, g.index, X.copy()))
+                tentative.append(_Identity(-1, X.copy(), g.t, g.index, X.copy()))
+        unsure = _ambiguous(known, chosen, gates)
         out: list[tuple[int, ViewGroup]] = []
-        for ident, c in zip(known, chosen, strict=True):
+        for k, (ident, c) in enumerate(zip(known, chosen, strict=True)):
             if c is None:
                 continue
             X, _err, n, combo = c
-            ident.update(X, g.t, g.index, n)
+            if k in unsure and ident.coasted < MAX_COAST:
+                ident.coast(g.t)
+                ident.coasted += 1
+                ident.index = max(ident.index, g.index)
+            else:
+                ident.update(X, g.t, g.index, n)
             if ident.slot < 0 and ident.confirmed:
                 ident.slot = min(s for s in range(MAX_SLOTS) if s not in ids)
                 ids[ident.slot] = ident
@@ -316,40 +402,41 @@ class BlockSelector:
         ids = self.identities.setdefault(sig, {})
         ident = ids.get(0)
         if ident is None:
-            ids[0] = _Identity(0, xyz.copy(), np.zeros(3), g.t, g.index, xyz.copy(), 1, True)
+            ids[0] = _Identity(0, xyz.copy(), g.t, g.index, xyz.copy(), 1, True)
         else:
             ident.update(xyz, g.t, g.index)
 
     def _is_static(self, signature: int, xyz: np.ndarray) -> bool:
-        return any(
-            p.static() and float(np.linalg.norm(p.xyz - xyz)) <= STATIC_RADIUS_M
-            for p in self.points.get(signature, ())
-        )
+        pts = self.points.get(signature)
+        if not pts:
+            return False
+        q = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
+        return any(p.static() and math.dist(p.at, q) <= STATIC_RADIUS_M for p in pts)
 
     def _remember(self, signature: int, index: int, found: list[np.ndarray]) -> None:
         pts = self.points.setdefault(signature, [])
         touched: set[int] = set()
         for xyz in found:
-            near = [
-                k
-                for k, p in enumerate(pts)
-                if float(np.linalg.norm(p.xyz - xyz)) <= STATIC_RADIUS_M
-            ]
-            if near:
-                k = near[0]
+            q = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
+            k = next((k for k, p in enumerate(pts) if math.dist(p.at, q) <= STATIC_RADIUS_M), -1)
+            if k >= 0:
                 if k in touched:
                     continue
                 p = pts[k]
                 p.xyz = p.xyz + (xyz - p.xyz) / (p.hits + 1)
+                p.at = (float(p.xyz[0]), float(p.xyz[1]), float(p.xyz[2]))
                 p.first, p.last = min(p.first, index), max(p.last, index)
                 p.hits += 1
                 touched.add(k)
             else:
-                pts.append(_Point(xyz.copy(), index, index, 1))
+                pts.append(_Point(xyz.copy(), index, index, 1, q))
                 touched.add(len(pts) - 1)
-        keep = [p for p in pts if index - p.last <= FORGET_AFTER]
-        keep.sort(key=lambda p: (-p.hits, p.first))
-        self.points[signature] = keep[:MAX_POINTS]
+        if len(pts) > MAX_POINTS or any(index - p.last > FORGET_AFTER for p in pts):
+            keep = [p for p in pts if index - p.last <= FORGET_AFTER]
+            keep.sort(key=lambda p: (-p.hits, p.first))
+            self.points[signature] = keep[:MAX_POINTS]
+        else:
+            pts.sort(key=lambda p: (-p.hits, p.first))
 
 
 def _triangulate(
@@ -476,29 +563,51 @@ def _disjoint(
     return out
 
 
-def _assign(
-    cands: list[tuple[np.ndarray, float, int, tuple[int | None, ...]]],
-    predictions: Sequence[tuple[np.ndarray, float]],
-) -> list[tuple[np.ndarray, float, int, tuple[int | None, ...]] | None]:
+Candidate = tuple[np.ndarray, float, int, tuple[int | None, ...]]
+Gate = tuple[np.ndarray, np.ndarray, float]
+
+
+def _distance2(X: np.ndarray, gate: Gate) -> float:
+    """Squared Mahalanobis distance over the floor of point X (3,) from an identity's
+    prediction (`_Identity.gate`), or inf outside its gates (GATE_CHI2, the distance
+    MAX_SPEED_MPS allows, HEIGHT_GATE_M)."""
+    pred, Sinv, reach = gate
+    dx, dy, dz = float(X[0] - pred[0]), float(X[1] - pred[1]), float(X[2] - pred[2])
+    if abs(dz) > HEIGHT_GATE_M or dx * dx + dy * dy > reach * reach:
+        return math.inf
+    d2 = Sinv[0, 0] * dx * dx + 2.0 * Sinv[0, 1] * dx * dy + Sinv[1, 1] * dy * dy
+    return float(d2) if d2 <= GATE_CHI2 else math.inf
+
+
+def _cost(X: np.ndarray, gate: Gate) -> float:
+    """Twice the negative log-likelihood of point X (3,) under an identity's prediction
+    (`_distance2` plus log det 2 pi S): an identity unseen for long has a wide gate but
+    does not take a point from one that predicts it well. inf outside the gates."""
+    d2 = _distance2(X, gate)
+    return d2 - float(np.log(np.linalg.det(gate[1]))) + 2.0 * math.log(2.0 * math.pi)
+
+
+def _assign(cands: list[Candidate], gates: Sequence[Gate]) -> list[Candidate | None]:
     """Global nearest neighbour over the group's consistent points: for each identity (its
-    predicted point and gate radius) one point or None, no two sharing a block, within the
-    gate and the height gate; the most identities served, then the most views, then the
-    least total distance. Choosing points and identities together keeps the ghosts of two
-    robots (a ray of one meeting a ray of the other) out where the true pair is nearer the
-    predictions."""
+    `_Identity.gate`) one point or None, no two sharing a block, within the gates; the most
+    identities served, then the least total `_cost` (the points' likelihood under the
+    predictions: two tracks that pass close keep the points their motion predicts, not the
+    nearest ones), then the most views. Choosing points and identities together keeps the
+    ghosts of two robots (a ray of one meeting a ray of the other) out where the true pair
+    is nearer the predictions."""
     per: list[list[tuple[float, set[tuple[int, int]], int]]] = []
-    for pred, gate in predictions:
+    for gate in gates:
         near = []
-        for k, (X, _err, _n, combo) in enumerate(cands):
-            d = float(np.linalg.norm(X - pred))
-            if d <= gate and abs(float(X[2] - pred[2])) <= HEIGHT_GATE_M:
-                blocks = {(j, b) for j, b in enumerate(combo) if b is not None}
-                near.append((d, blocks, k))
+        for k, c in enumerate(cands):
+            d2 = _cost(c[0], gate)
+            if d2 < math.inf:
+                blocks = {(j, b) for j, b in enumerate(c[3]) if b is not None}
+                near.append((d2, blocks, k))
         near.sort(key=lambda e: e[0])
         per.append(near[:ASSIGN_CANDIDATES])
     best: tuple[tuple[float, float, float], list[int | None]] = (
         (0.0, 0.0, 0.0),
-        [None] * len(predictions),
+        [None] * len(gates),
     )
 
     def search(
@@ -519,6 +628,29 @@ def _assign(
 
     search(0, set(), [], [0.0, 0.0, 0.0])
     return [None if k is None else cands[k] for k in best[1]]
+
+
+def _ambiguous(
+    known: Sequence[_Identity], chosen: Sequence[Candidate | None], gates: Sequence[Gate]
+) -> set[int]:
+    """Indices of confirmed identities whose assigned point does not tell them from another
+    confirmed one (module note, "Identities"): the two points' swap costs less than
+    AMBIGUOUS_CHI2 more than the assignment, or the other identity, with no point of its
+    own, has this point in its gate (the two robots seen as one blob)."""
+    out: set[int] = set()
+    live = [k for k, i in enumerate(known) if i.slot >= 0]
+    for a, b in itertools.combinations(live, 2):
+        ca, cb = chosen[a], chosen[b]
+        if ca is not None and cb is not None:
+            kept = _cost(ca[0], gates[a]) + _cost(cb[0], gates[b])
+            swapped = _cost(cb[0], gates[a]) + _cost(ca[0], gates[b])
+            if swapped - kept < AMBIGUOUS_CHI2:
+                out |= {a, b}
+        else:
+            one, other = (ca, b) if ca is not None else (cb, a)
+            if one is not None and _distance2(one[0], gates[other]) < math.inf:
+                out |= {a, b}
+    return out
 
 
 def _chosen(g: ViewGroup, views: Sequence[View], combo: tuple[int | None, ...]) -> ViewGroup:

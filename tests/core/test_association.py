@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -249,3 +251,67 @@ def test_fusion_gives_one_pose_per_robot_of_one_colour() -> None:
     found = sorted(last, key=lambda p: p.position[0])  # b is left of a at i = 11
     assert np.linalg.norm(np.array(found[0].position) - b) < 0.01
     assert np.linalg.norm(np.array(found[1].position) - a) < 0.01
+
+
+def _meeting(
+    paths: tuple[Callable[[int], tuple[float, float, float]], ...], frames: int, blob_m: float = 0.2
+) -> dict[int, list[int]]:
+    """Labels of two robots of one colour on `paths` (the helmets' points by key-frame
+    index), seen by every camera; closer than `blob_m` they are one blob (at their
+    midpoint). Returns, per robot id, which helmet (0 or 1) each of its poses was."""
+    from gateway.core.association import BlockSelector
+
+    cams = _cams()
+    sel = BlockSelector()
+    labels: dict[int, list[int]] = {}
+    for i in range(frames):
+        a, b = (np.array(p(i)) for p in paths)
+        one = float(np.linalg.norm(a - b)) < blob_m
+        pts = [tuple((a + b) / 2)] if one else [tuple(a), tuple(b)]
+        views = [_view(n, tuple(_block(c, p, 20) for p in pts)) for n, c in cams.items()]
+        g = dataclasses.replace(_group(views), index=i, t=0.5 * i)
+        for robot, part in sel.split(g, cams):
+            x = _fused_points(part, cams)
+            if not one:
+                labels.setdefault(robot, []).append(
+                    int(np.linalg.norm(x - b) < np.linalg.norm(x - a))
+                )
+    return labels
+
+
+def test_robots_of_one_colour_keep_their_ids_through_a_right_angle_crossing() -> None:
+    # both at (1.8, 2.25) at key frame 10, one along X, one along Y, 0.2 m/s, one blob there
+    labels = _meeting(
+        (lambda i: (0.8 + 0.1 * i, 2.25, 0.75), lambda i: (1.8, 1.25 + 0.1 * i, 0.75)), 22
+    )
+    assert len(labels) == 2
+    for seq in labels.values():
+        assert len(seq) > 10 and len(set(seq)) == 1, seq
+
+
+def test_robots_of_one_colour_keep_their_ids_through_a_head_on_pass() -> None:
+    # opposite directions along one line, meeting at key frame 10
+    labels = _meeting(
+        (lambda i: (0.8 + 0.1 * i, 2.25, 0.75), lambda i: (2.8 - 0.1 * i, 2.25, 0.75)), 22
+    )
+    assert len(labels) == 2
+    for seq in labels.values():
+        assert len(seq) > 10 and len(set(seq)) == 1, seq
+
+
+def test_robots_of_one_colour_keep_their_ids_through_a_shallow_crossing() -> None:
+    # paths 30 degrees apart, crossing at key frame 10, one blob while within 0.2 m: the
+    # points after it are near both tracks' last positions, and only the motion tells which
+    # is which (position-only nearest neighbour swaps the two here)
+    c, s = math.cos(math.radians(15.0)), math.sin(math.radians(15.0))
+    labels = _meeting(
+        (
+            lambda i: (0.8 + 0.1 * c * i, 2.25 - 0.1 * s * (i - 10), 0.75),
+            lambda i: (0.8 + 0.1 * c * i, 2.25 + 0.1 * s * (i - 10), 0.75),
+        ),
+        24,
+    )
+    assert len(labels) == 2
+    for seq in labels.values():  # the same helmet before and after (one pose may slip)
+        assert len(seq) > 10 and seq[:5] == [seq[0]] * 5 and seq[-5:] == [seq[0]] * 5, seq
+        assert sum(x != seq[0] for x in seq) <= 1, seq
