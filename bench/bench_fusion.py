@@ -393,6 +393,69 @@ def label_map(
     return best[1]
 
 
+MEETING_M = 0.3  # two helmets of 0.13 m radius this close are one blob or touching
+
+
+def meetings(truth: Truth) -> list[tuple[float, float]]:
+    """(start, end) s of the spans in which two of the truth's robots are within MEETING_M of
+    each other (on the truth file's 10 ms steps)."""
+    robots = sorted(truth.truth.times)
+    if len(robots) < 2:
+        return []
+    ts = truth.truth.times[robots[0]]
+    out: list[tuple[float, float]] = []
+    for t in ts:
+        pos = [truth.at(r, t) for r in robots]
+        close = any(
+            float(np.linalg.norm(a - b)) < MEETING_M for a, b in itertools.combinations(pos, 2)
+        )
+        if close and out and t - out[-1][1] < 0.05:
+            out[-1] = (out[-1][0], t)
+        elif close:
+            out.append((t, t))
+    return out
+
+
+def identity_between_meetings(
+    final: list[PoseEstimated], truth: Truth, origin: np.ndarray
+) -> tuple[float, int, int]:
+    """One colour: (share of poses right with each label mapped anew, one-to-one, in every
+    span between two meetings of the robots (`meetings`; poses during a meeting go with the
+    span after it), switches of a label's robot across a meeting, switches elsewhere). A
+    switch: two consecutive poses of one label whose nearest robots (within 150 mm) differ.
+    Two robots of one colour that meet at one point are not told apart by anything the
+    cameras see; this separates the identities lost there from those lost elsewhere."""
+    spans = meetings(truth)
+    ends = [e for _, e in spans]
+
+    def span_of(t: float) -> int:
+        return sum(e < t for e in ends)
+
+    by_span: dict[int, list[PoseEstimated]] = {}
+    for p in final:
+        by_span.setdefault(span_of(p.t), []).append(p)
+    right = total = 0
+    for poses in by_span.values():
+        r = hard_errors(poses, truth, 1, 1.0, origin, True)
+        right += round(r["right"] * r["poses"]) if r["poses"] else 0
+        total += int(r["poses"])
+    at_meeting = elsewhere = 0
+    last: dict[int, tuple[float, int]] = {}
+    for p in sorted(final, key=lambda p: p.t):
+        pos = np.array(p.position) + origin
+        d = {r: float(np.linalg.norm(pos - truth.at(r, p.t))) for r in truth.truth.times}
+        r = min(d, key=lambda k: d[k])
+        if d[r] > 0.15:
+            continue
+        prev = last.get(p.robot)
+        if prev is not None and prev[1] != r:
+            met = any(s <= p.t and e >= prev[0] for s, e in spans)
+            at_meeting += met
+            elsewhere += not met
+        last[p.robot] = (p.t, r)
+    return (right / total if total else float("nan"), at_meeting, elsewhere)
+
+
 def hard_errors(
     poses: list[PoseEstimated],
     truth: Truth,
@@ -433,6 +496,15 @@ def hard_errors(
     }
 
 
+def identity_line(poses: list[PoseEstimated], truth: Truth, origin: np.ndarray) -> str:
+    share, met, elsewhere = identity_between_meetings(final_poses(poses), truth, origin)
+    n = len(meetings(truth))
+    return (
+        f"right with labels mapped anew between the robots' {n} meetings (< {MEETING_M} m) "
+        f"{share:.1%}; label switches at a meeting {met}, elsewhere {elsewhere}"
+    )
+
+
 def hard_main(duration: float, seed: int, extra: tuple[str, ...] = (), only: str = "") -> int:
     from gateway.emulator.scenarios import parse_override
     from gateway.emulator.scenarios import scenario as make_scenario
@@ -440,6 +512,7 @@ def hard_main(duration: float, seed: int, extra: tuple[str, ...] = (), only: str
 
     t0 = time.perf_counter()
     out: list[tuple[Case, dict[str, dict[str, float]], dict[str, object]]] = []
+    notes: dict[str, str] = {}
     with tempfile.TemporaryDirectory() as d:
         for case in HARD_CASES:
             if only not in case.name:
@@ -460,6 +533,8 @@ def hard_main(duration: float, seed: int, extra: tuple[str, ...] = (), only: str
             cams = load_cameras(calibrate(obs, "refined"))
             poses, _ = replay(cap, "fine", cams, "robust", None)
             res["ours"] = hard_errors(poses, truth, case.robots, duration, np.zeros(3), one_colour)
+            if one_colour:
+                notes[case.name] = identity_line(poses, truth, np.zeros(3))
             over = dict(parse_override(kv) for kv in case.sets)
             params = make_scenario(
                 case.scenario, trajectory=case.trajectory, robots=case.robots, **over
@@ -484,6 +559,8 @@ def hard_main(duration: float, seed: int, extra: tuple[str, ...] = (), only: str
             f"{res['ours']['p90'] / res['ours']['mean']:.2f}; ours' mean against the nearest "
             f"robot, whichever it is: {res['ours']['mean_nearest']:.1f}"
         )
+        if case.name in notes:
+            print(f"{'':29s} ours: {notes[case.name]}")
     print()
     print("coarse-sync figures of each case (gateway.emulator.stats, same seed and duration)")
     for case, _, st in out:
