@@ -281,9 +281,7 @@ class Fusion:
             seen.add(v.node_id)
             u, w, cut = block_pixel(v, self.cameras[v.node_id].image_size, self.edges)
             nb = self._neighbour(v, g.t) if self.compensate else None
-            b = v.blocks[0]
-            shift = math.hypot(u - b.x, w - b.y)
-            ob = ViewObservation(v.node_id, (u, w), v.t_est, nb, v.sigma, shift)
+            ob = ViewObservation(v.node_id, (u, w), v.t_est, nb)
             if self.edges and cut == 2:
                 corners.append(ob)
                 continue

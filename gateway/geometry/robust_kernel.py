@@ -173,7 +173,6 @@ def _cost(
     co: FloatArray,
     pixels: FloatArray,
     n: int,
-    vw: FloatArray,
     used: NDArray[np.bool_],
     loss: int,
     inv_f2: float,
@@ -185,8 +184,7 @@ def _cost(
 ) -> float:
     """Robust cost at X of point n's used views; writes the IRLS normal equations H (3, 3),
     g (3,) and the residuals r (V, 2), Jacobians J (V, 2, 3), depths (V,) (unused views:
-    0, 0, +inf). vw (V, N): each view's residual weight (pixel_sigma over the view's
-    noise; r and J are written unweighted). A non-finite coordinate of X is taken as 0."""
+    0, 0, +inf). A non-finite coordinate of X is taken as 0."""
     Xs = np.empty(3)
     for k in range(3):
         Xs[k] = X[k] if math.isfinite(X[k]) else 0.0
@@ -203,8 +201,7 @@ def _cost(
         depth[v] = project_view(Xs, A, b, fc, cc, alpha, co, v, pix, J[v])
         r[v, 0] = pix[0] - pixels[v, n, 0]
         r[v, 1] = pix[1] - pixels[v, n, 1]
-        sc2 = vw[v, n] * vw[v, n]
-        s = (r[v, 0] * r[v, 0] + r[v, 1] * r[v, 1]) * inv_f2 * sc2
+        s = (r[v, 0] * r[v, 0] + r[v, 1] * r[v, 1]) * inv_f2
         if loss == 0:
             root = math.sqrt(1.0 + s)
             rho, w = 2.0 * (root - 1.0), 1.0 / root
@@ -217,7 +214,6 @@ def _cost(
         else:
             rho, w = s, 1.0
         c += rho
-        w *= sc2
         for i in range(2):
             for a_ in range(3):
                 wj = w * J[v, i, a_]
@@ -238,7 +234,6 @@ def refine_point(
     co: FloatArray,
     pixels: FloatArray,
     n: int,
-    vw: FloatArray,
     used: NDArray[np.bool_],
     loss: int,
     f_scale_px: float,
@@ -249,7 +244,7 @@ def refine_point(
     depth: FloatArray,
 ) -> FloatArray:
     """Levenberg-Marquardt (module note) of point n from X0 (3,) over its used views (V,) of
-    pixels (V, N, 2) with residual weights vw (V, N); returns X (3,) and leaves r, J, depth as `_cost` writes them at X."""
+    pixels (V, N, 2); returns X (3,) and leaves r, J, depth as `_cost` writes them at X."""
     V = used.shape[0]
     X = X0.copy()
     ok = math.isfinite(X[0]) and math.isfinite(X[1]) and math.isfinite(X[2])
@@ -259,7 +254,7 @@ def refine_point(
     Hn, gn = np.empty((3, 3)), np.empty(3)
     rn, Jn, dn = np.empty((V, 2)), np.empty((V, 2, 3)), np.empty(V)
     Hd, step, Xn = np.empty((3, 3)), np.empty(3), np.empty(3)
-    c = _cost(X, A, b, fc, cc, alpha, co, pixels, n, vw, used, loss, inv_f2, H, g, r, J, depth)
+    c = _cost(X, A, b, fc, cc, alpha, co, pixels, n, used, loss, inv_f2, H, g, r, J, depth)
     for _ in range(iterations):
         if not ok:
             break
@@ -275,9 +270,7 @@ def refine_point(
             break
         for k in range(3):
             Xn[k] = X[k] + step[k]
-        cn = _cost(
-            Xn, A, b, fc, cc, alpha, co, pixels, n, vw, used, loss, inv_f2, Hn, gn, rn, Jn, dn
-        )
+        cn = _cost(Xn, A, b, fc, cc, alpha, co, pixels, n, used, loss, inv_f2, Hn, gn, rn, Jn, dn)
         if cn <= c:
             X[:] = Xn
             c = cn
@@ -370,7 +363,6 @@ def robust_points(
     alpha: FloatArray,
     co: FloatArray,
     pixels: FloatArray,
-    vw: FloatArray,
     loss: int,
     f_scale_px: float,
     outlier_px: float,
@@ -380,9 +372,7 @@ def robust_points(
     xtol: float,
 ) -> tuple[FloatArray, NDArray[np.bool_], FloatArray, FloatArray]:
     """``robust`` for N points of V views (module note). pixels (V, N, 2), NaN where a view
-    did not see a point; vw (V, N) each view's residual weight (pixel_sigma over its noise,
-    1 for all views: unweighted); a point seen in fewer than two views gives nan. Returns
-    positions (N, 3),
+    did not see a point; a point seen in fewer than two views gives nan. Returns positions (N, 3),
     views used (N, V), reprojection rms (N,) px (nan where no position) and covariance
     (N, 3, 3) m^2."""
     V, N = pixels.shape[0], pixels.shape[1]
@@ -431,7 +421,7 @@ def robust_points(
                     cand[views[comb[i]]] = True
                 X0 = _dlt(Mn, xn, cand)
                 X = refine_point(
-                    X0, A, b, fc, cc, alpha, co, pixels, n, vw, cand, loss, f_scale_px,
+                    X0, A, b, fc, cc, alpha, co, pixels, n, cand, loss, f_scale_px,
                     iterations, xtol, r, J, depth,
                 )  # fmt: skip
                 rms = np.inf
@@ -478,11 +468,10 @@ def robust_points(
             if best_used[v]:
                 k += 1
                 ss += best_r[v, 0] * best_r[v, 0] + best_r[v, 1] * best_r[v, 1]
-                sc2 = vw[v, n] * vw[v, n]
                 for i in range(2):
                     for a_ in range(3):
                         for b_ in range(3):
-                            H[a_, b_] += sc2 * best_J[v, i, a_] * best_J[v, i, b_]
+                            H[a_, b_] += best_J[v, i, a_] * best_J[v, i, b_]
         if math.isfinite(best_X[0] + best_X[1] + best_X[2]):
             rms_out[n] = math.sqrt(ss / k)
         cov_out[n] = pixel_sigma**2 * covariance_inverse(H)
@@ -534,10 +523,9 @@ def refine_points(
     V, N = pixels.shape[0], pixels.shape[1]
     out = np.empty((N, 3))
     r, J, depth = np.empty((V, 2)), np.empty((V, 2, 3)), np.empty(V)
-    vw = np.ones((V, N))
     for n in range(N):
         out[n] = refine_point(
-            X0[n], A, b, fc, cc, alpha, co, pixels, n, vw, used[n], loss, f_scale_px,
+            X0[n], A, b, fc, cc, alpha, co, pixels, n, used[n], loss, f_scale_px,
             iterations, xtol, r, J, depth,
         )  # fmt: skip
     return out

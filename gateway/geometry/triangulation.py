@@ -77,17 +77,12 @@ class ViewObservation:
 
     pixel: (u, v) in pixels at the estimated sampling instant t (seconds, gateway time).
     neighbour: the same node's adjacent key frame, ((u, v), t), for motion compensation.
-    t_sigma: the standard uncertainty of t (s); edge_shift_px: how far the border correction
-    moved the pixel (a box cut by the image border, re-centred from its other extent). Both
-    go into the view's noise in ``robust`` (`view_noise_px`); 0: none.
     """
 
     camera_id: int
     pixel: ArrayLike  # stored as a (u, v) tuple of floats
     t: float
     neighbour: tuple[ArrayLike, float] | None = None  # stored as ((u, v), t)
-    t_sigma: float = 0.0
-    edge_shift_px: float = 0.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "pixel", _pair(self.pixel))
@@ -95,26 +90,6 @@ class ViewObservation:
             npix, nt = self.neighbour
             object.__setattr__(self, "neighbour", (_pair(npix), float(nt)))
         object.__setattr__(self, "t", float(self.t))
-
-
-QUANTISATION_PX2 = 1.0 / 12.0  # the PIXY's integer block centre: uniform rounding, px^2
-
-
-def view_noise_px(obs: ViewObservation, pixel_sigma: float) -> float:
-    """A view's pixel noise (standard deviation, px) for ``robust``'s weights: the centroid
-    noise pixel_sigma, the PIXY's integer centre (rounding to whole block pixels, variance
-    1/12 px^2, unbiased), the timing uncertainty times the image speed (from the neighbour
-    key frame: a view whose instant is uncertain while the image moves is off by that much),
-    and half the border correction's shift (the part of the box it reconstructed)."""
-    var = pixel_sigma * pixel_sigma + QUANTISATION_PX2 + (0.5 * obs.edge_shift_px) ** 2
-    if obs.neighbour is not None and obs.t_sigma > 0.0:
-        (nu, nv), nt = _pair(obs.neighbour[0]), float(obs.neighbour[1])
-        dt = abs(obs.t - nt)
-        if dt > 0.0:
-            u, v = _pair(obs.pixel)
-            speed = math.hypot(u - nu, v - nv) / dt
-            var += (speed * obs.t_sigma) ** 2
-    return math.sqrt(var)
 
 
 def _pair(a: ArrayLike) -> tuple[float, float]:
@@ -386,16 +361,12 @@ def triangulate_points(
     outlier_px: float = 6.0,
     max_outliers: int = 1,
     pixel_sigma: float = 1.0,
-    view_sigma_px: ArrayLike | None = None,
 ) -> TriangulationResult:
     """Triangulate N points seen in V views.
 
     pixels: (V, N, 2) pixels, NaN where a view did not see a point; cameras: V models (or
     their CameraArray, which a caller fusing many groups of the same cameras keeps). Points seen in fewer than two views give nan. No motion compensation here: move the
     pixels first with `compensate_motion` when the views were not sampled at one instant.
-    view_sigma_px (V, N) or (V,): ``robust`` only, each view's pixel noise (standard
-    deviation, px); its residuals weigh (pixel_sigma / view_sigma_px)^2 in the fit and the
-    covariance. None: every view pixel_sigma (unweighted).
     """
     pix = np.asarray(pixels, dtype=np.float64)
     if pix.ndim != 3 or pix.shape[2] != 2 or pix.shape[0] != len(cameras):
@@ -404,16 +375,9 @@ def triangulate_points(
     V, N = pix.shape[0], pix.shape[1]
     cams = _array(cameras)
     if method == "robust":
-        if view_sigma_px is None:
-            scale = np.ones((V, N))
-        else:
-            sig = np.broadcast_to(
-                np.asarray(view_sigma_px, dtype=np.float64).reshape(V, -1), (V, N)
-            )
-            scale = np.ascontiguousarray(pixel_sigma / np.maximum(sig, 1e-6))
         X, used, rms, cov = robust_kernel.robust_points(
             cams.A, cams.b, cams.Mn, cams.fc, cams.cc, cams.alpha, cams.coefficients,
-            np.ascontiguousarray(pix), scale, robust_kernel.LOSS_CODES[loss], float(f_scale_px),
+            np.ascontiguousarray(pix), robust_kernel.LOSS_CODES[loss], float(f_scale_px),
             float(outlier_px), int(max_outliers), float(pixel_sigma), 20, REFINE_XTOL_M,
         )  # fmt: skip
         return TriangulationResult(positions=X, reproj_rms_px=rms, views_used=used, covariance=cov)
@@ -465,14 +429,12 @@ def triangulate(
     outlier_px: float = 6.0,
     max_outliers: int = 1,
     pixel_sigma: float = 1.0,
-    weighted: bool = True,
 ) -> PoseEstimate | None:
     """Fuse one group of views into a PoseEstimate, or None with fewer than two usable views.
 
     Views of cameras missing from `cameras` are ignored; a camera seen twice keeps its first
     view. t_group (seconds) defaults to the mean of the views' t. motion_compensation
-    defaults to True for ``robust`` and False for the paper's methods. weighted: ``robust``
-    weighs each view by its noise (`view_noise_px`); False: all alike.
+    defaults to True for ``robust`` and False for the paper's methods.
     """
     views: list[ViewObservation] = []
     seen: set[int] = set()
@@ -496,9 +458,6 @@ def triangulate(
         pix = robust_kernel.compensate_views(
             pix, np.array(ts), npix, nt, np.full(len(views), t_ref), 1.0
         )
-    noise = {}
-    if weighted and method == "robust":
-        noise["view_sigma_px"] = [view_noise_px(v, pixel_sigma) for v in views]
     res = triangulate_points(
         pix[:, None, :],
         cams,
@@ -508,7 +467,6 @@ def triangulate(
         outlier_px=outlier_px,
         max_outliers=max_outliers,
         pixel_sigma=pixel_sigma,
-        **noise,
     )
     position = res.positions[0]
     if not math.isfinite(position[0] + position[1] + position[2]):
