@@ -131,6 +131,10 @@ ASSIGN_CANDIDATES = 12  # nearest points per identity searched by the assignment
 MAX_SPEED_MPS = 3.0  # the tracker's bound (gateway.geometry.tracking)
 
 
+# an identity's prediction: (x, y, z) m, variance per floor axis m^2, reach m (`_Identity.gate`)
+Gate = tuple[tuple[float, float, float], float, float]
+
+
 @dataclass(slots=True)
 class _Point:
     xyz: np.ndarray
@@ -146,8 +150,11 @@ class _Point:
 
 @dataclass(slots=True)
 class _Identity:
-    """One robot of a colour: a constant-velocity Kalman filter over the floor (state x, y,
-    vx, vy in m and m/s; covariance 4 x 4) and the helmet's height (its last point's z)."""
+    """One robot of a colour: a constant-velocity Kalman filter over the floor and the
+    helmet's height (the median of its recent points' z). The filter's state is position and
+    velocity along x and y; with an isotropic start, process and point noise the two axes
+    share one 2 x 2 covariance of (position, velocity), kept as floats (pp m^2, pv m^2/s,
+    vv m^2/s^2): the same filter as the 4 x 4 one, at a fraction of its cost."""
 
     slot: int
     xyz: np.ndarray  # last point (3,), m
@@ -159,62 +166,54 @@ class _Identity:
     born: int = -1
     coasted: int = 0  # key frames in a row its point was ambiguous (module note)
     heights: list[float] = dataclasses.field(default_factory=list)  # recent points' z, m
-    state: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(4))
-    cov: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((4, 4)))
+    state: tuple[float, float, float, float] = (math.nan, 0.0, 0.0, 0.0)  # x, y, vx, vy
+    cov: tuple[float, float, float] = (POINT_SIGMA_M**2, 0.0, BIRTH_SPEED_SIGMA_MPS**2)
 
     def __post_init__(self) -> None:
         if self.born < 0:
             self.born = self.index
         if not self.heights:
             self.heights = [float(self.xyz[2])]
-        if not self.cov.any():
-            self.state = np.array([self.xyz[0], self.xyz[1], 0.0, 0.0])
-            self.cov = np.diag([POINT_SIGMA_M**2] * 2 + [BIRTH_SPEED_SIGMA_MPS**2] * 2)
+        if math.isnan(self.state[0]):
+            self.state = (float(self.xyz[0]), float(self.xyz[1]), 0.0, 0.0)
 
     @property
     def velocity(self) -> np.ndarray:
         """Over the floor (3,), m/s; no vertical motion."""
         return np.array([self.state[2], self.state[3], 0.0])
 
-    def predicted(self, t: float) -> tuple[np.ndarray, np.ndarray]:
-        """(state (4,), covariance (4, 4)) at t: constant velocity, white acceleration noise
-        of ACCEL_SIGMA_MPS2 (the covariance grows with the time since the last point; at
-        most 1 s is extrapolated in position, the covariance keeps growing)."""
-        dt = t - self.t
-        step = float(np.clip(dt, -1.0, 1.0))
-        x = self.state.copy()
-        x[:2] += step * x[2:]
-        a = abs(dt)
-        F = np.eye(4)
-        F[0, 2] = F[1, 3] = step
-        q = ACCEL_SIGMA_MPS2**2
-        Q = np.zeros((4, 4))
-        Q[0, 0] = Q[1, 1] = q * a**4 / 4.0
-        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = q * a**3 / 2.0
-        Q[2, 2] = Q[3, 3] = q * a**2
-        return x, F @ self.cov @ F.T + Q
-
     @property
     def height(self) -> float:
         """The helmet's height, m: the median of its last HEIGHT_POINTS points' z (one ghost
         at another height does not move it)."""
-        return float(np.median(self.heights))
+        return float(np.median(self.heights)) if len(self.heights) > 1 else self.heights[0]
+
+    def predicted(
+        self, t: float
+    ) -> tuple[tuple[float, float, float, float], tuple[float, float, float]]:
+        """(state, covariance) at t: constant velocity, white acceleration noise of
+        ACCEL_SIGMA_MPS2 (the covariance grows with the time since the last point; at most
+        1 s is extrapolated in position, the covariance keeps growing)."""
+        dt = t - self.t
+        step = min(max(dt, -1.0), 1.0)
+        x, y, vx, vy = self.state
+        pp, pv, vv = self.cov
+        a, q = abs(dt), ACCEL_SIGMA_MPS2**2
+        pp2 = pp + 2.0 * step * pv + step * step * vv + q * a**4 / 4.0
+        pv2 = pv + step * vv + q * a**3 / 2.0
+        vv2 = vv + q * a * a
+        return (x + step * vx, y + step * vy, vx, vy), (pp2, pv2, vv2)
 
     def predict(self, t: float) -> np.ndarray:
         """Where the robot is at t (3,), m."""
-        x, _ = self.predicted(t)
-        return np.array([x[0], x[1], self.height])
+        (x, y, _, _), _ = self.predicted(t)
+        return np.array([x, y, self.height])
 
-    def gate(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """(predicted point (3,), inverse innovation covariance over the floor (2, 2),
-        largest distance in m that MAX_SPEED_MPS allows since the last point)."""
-        x, P = self.predicted(t)
-        S = P[:2, :2] + np.eye(2) * POINT_SIGMA_M**2
-        return (
-            np.array([x[0], x[1], self.height]),
-            np.linalg.inv(S),
-            GATE_M + MAX_SPEED_MPS * abs(t - self.t),
-        )
+    def gate(self, t: float) -> Gate:
+        """(predicted point (x, y, z) m, innovation variance per floor axis m^2, largest
+        distance in m that MAX_SPEED_MPS allows since the last point)."""
+        (x, y, _, _), (pp, _, _) = self.predicted(t)
+        return (x, y, self.height), pp + POINT_SIGMA_M**2, GATE_M + MAX_SPEED_MPS * abs(t - self.t)
 
     def coast(self, t: float) -> None:
         """No point this key frame that the filter may trust: predicted only."""
@@ -227,19 +226,19 @@ class _Identity:
         points of BIRTH_VIEWS or more count towards confirmation (two rays nearly always
         meet somewhere: a ghost of two robots)."""
         if t > self.t:
-            x, P = self.predicted(t)
+            (x, y, vx, vy), (pp, pv, vv) = self.predicted(t)
         else:  # a late or repeated instant: the position, not the motion
-            x, P = self.state, self.cov
-        S = P[:2, :2] + np.eye(2) * POINT_SIGMA_M**2
-        K = P[:, :2] @ np.linalg.inv(S)
-        x = x + K @ (xyz[:2] - x[:2])
-        P = P - K @ P[:2, :]
-        self.state, self.cov = x, 0.5 * (P + P.T)
+            (x, y, vx, vy), (pp, pv, vv) = self.state, self.cov
+        S = pp + POINT_SIGMA_M**2
+        kp, kv = pp / S, pv / S
+        ex, ey = float(xyz[0]) - x, float(xyz[1]) - y
+        self.state = (x + kp * ex, y + kp * ey, vx + kv * ex, vy + kv * ey)
+        self.cov = (pp - kp * pp, pv - kp * pv, vv - kv * pv)
         self.xyz, self.t, self.index = xyz.copy(), max(self.t, t), max(self.index, index)
         self.coasted = 0
         self.heights = [*self.heights[-(HEIGHT_POINTS - 1) :], float(xyz[2])]
         self.hits += views >= BIRTH_VIEWS
-        moved = float(np.linalg.norm(xyz - self.born_xyz)) > CONFIRM_MOVED_M
+        moved = math.dist(xyz, self.born_xyz) > CONFIRM_MOVED_M
         self.confirmed = self.confirmed or (self.hits >= CONFIRM_HITS and moved)
 
 
@@ -252,12 +251,13 @@ def robot_id(signature: int, slot: int) -> int:
 class BlockSelector:
     """`select_blocks` with the memory of static points (module note); one per fusion."""
 
-    __slots__ = ("enabled", "identities", "max_reproj_px", "points", "tentative")
+    __slots__ = ("enabled", "identities", "max_reproj_px", "points", "static_at", "tentative")
 
     def __init__(self, enabled: bool = True, max_reproj_px: float = MAX_REPROJ_PX) -> None:
         self.enabled = enabled  # off: every group comes back as it is (the paper's methods)
         self.max_reproj_px = max_reproj_px
         self.points: dict[int, list[_Point]] = {}
+        self.static_at: dict[int, list[tuple[float, float, float]]] = {}  # the static ones' at
         self.identities: dict[int, dict[int, _Identity]] = {}  # signature -> slot -> identity
         self.tentative: dict[int, list[_Identity]] = {}  # signature -> not yet confirmed
 
@@ -407,11 +407,11 @@ class BlockSelector:
             ident.update(xyz, g.t, g.index)
 
     def _is_static(self, signature: int, xyz: np.ndarray) -> bool:
-        pts = self.points.get(signature)
-        if not pts:
+        static = self.static_at.get(signature)
+        if not static:
             return False
         q = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
-        return any(p.static() and math.dist(p.at, q) <= STATIC_RADIUS_M for p in pts)
+        return any(math.dist(a, q) <= STATIC_RADIUS_M for a in static)
 
     def _remember(self, signature: int, index: int, found: list[np.ndarray]) -> None:
         pts = self.points.setdefault(signature, [])
@@ -434,9 +434,10 @@ class BlockSelector:
         if len(pts) > MAX_POINTS or any(index - p.last > FORGET_AFTER for p in pts):
             keep = [p for p in pts if index - p.last <= FORGET_AFTER]
             keep.sort(key=lambda p: (-p.hits, p.first))
-            self.points[signature] = keep[:MAX_POINTS]
+            self.points[signature] = pts = keep[:MAX_POINTS]
         else:
             pts.sort(key=lambda p: (-p.hits, p.first))
+        self.static_at[signature] = [p.at for p in pts if p.static()]
 
 
 def _triangulate(
@@ -564,27 +565,26 @@ def _disjoint(
 
 
 Candidate = tuple[np.ndarray, float, int, tuple[int | None, ...]]
-Gate = tuple[np.ndarray, np.ndarray, float]
 
 
 def _distance2(X: np.ndarray, gate: Gate) -> float:
     """Squared Mahalanobis distance over the floor of point X (3,) from an identity's
     prediction (`_Identity.gate`), or inf outside its gates (GATE_CHI2, the distance
     MAX_SPEED_MPS allows, HEIGHT_GATE_M)."""
-    pred, Sinv, reach = gate
-    dx, dy, dz = float(X[0] - pred[0]), float(X[1] - pred[1]), float(X[2] - pred[2])
-    if abs(dz) > HEIGHT_GATE_M or dx * dx + dy * dy > reach * reach:
+    (px, py, pz), S, reach = gate
+    dx, dy, dz = float(X[0]) - px, float(X[1]) - py, float(X[2]) - pz
+    r2 = dx * dx + dy * dy
+    if abs(dz) > HEIGHT_GATE_M or r2 > reach * reach:
         return math.inf
-    d2 = Sinv[0, 0] * dx * dx + 2.0 * Sinv[0, 1] * dx * dy + Sinv[1, 1] * dy * dy
-    return float(d2) if d2 <= GATE_CHI2 else math.inf
+    d2 = r2 / S
+    return d2 if d2 <= GATE_CHI2 else math.inf
 
 
 def _cost(X: np.ndarray, gate: Gate) -> float:
     """Twice the negative log-likelihood of point X (3,) under an identity's prediction
     (`_distance2` plus log det 2 pi S): an identity unseen for long has a wide gate but
     does not take a point from one that predicts it well. inf outside the gates."""
-    d2 = _distance2(X, gate)
-    return d2 - float(np.log(np.linalg.det(gate[1]))) + 2.0 * math.log(2.0 * math.pi)
+    return _distance2(X, gate) + 2.0 * math.log(2.0 * math.pi * gate[1])
 
 
 def _assign(cands: list[Candidate], gates: Sequence[Gate]) -> list[Candidate | None]:
