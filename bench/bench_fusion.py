@@ -60,6 +60,10 @@ a label stands for the robot of its signature; with one colour the gateway canno
 physical robot a track is, so each label is mapped to one robot for the whole run, one-to-one,
 the mapping that makes the most poses right (`label_map`): a track that swaps robots is wrong
 after the swap, and its errors are measured against the robot it was mapped to.
+With one colour it also prints the same share with the labels mapped anew in each span between
+two meetings of the robots (closer than MEETING_M), and how many label switches fell at a
+meeting and elsewhere: robots of one colour that meet at one point are not told apart by
+anything the cameras see, and this separates the identities lost there from the others.
 
 --paper-origin board gives the paper's chain the board points from the first board's first
 corner instead of the room's floor corner: m34 = 1 of eq. 5-11 then fixes another scale for
@@ -436,14 +440,14 @@ def identity_between_meetings(
         by_span.setdefault(span_of(p.t), []).append(p)
     right = total = 0
     for poses in by_span.values():
-        r = hard_errors(poses, truth, 1, 1.0, origin, True)
-        right += round(r["right"] * r["poses"]) if r["poses"] else 0
-        total += int(r["poses"])
+        res = hard_errors(poses, truth, 1, 1.0, origin, True)
+        right += round(res["right"] * res["poses"]) if res["poses"] else 0
+        total += int(res["poses"])
     at_meeting = elsewhere = 0
     last: dict[int, tuple[float, int]] = {}
     for p in sorted(final, key=lambda p: p.t):
         pos = np.array(p.position) + origin
-        d = {r: float(np.linalg.norm(pos - truth.at(r, p.t))) for r in truth.truth.times}
+        d = {k: float(np.linalg.norm(pos - truth.at(k, p.t))) for k in truth.truth.times}
         r = min(d, key=lambda k: d[k])
         if d[r] > 0.15:
             continue
