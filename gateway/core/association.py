@@ -178,11 +178,6 @@ class _Identity:
             self.state = (float(self.xyz[0]), float(self.xyz[1]), 0.0, 0.0)
 
     @property
-    def velocity(self) -> np.ndarray:
-        """Over the floor (3,), m/s; no vertical motion."""
-        return np.array([self.state[2], self.state[3], 0.0])
-
-    @property
     def height(self) -> float:
         """The helmet's height, m: the median of its last HEIGHT_POINTS points' z (one ghost
         at another height does not move it)."""
@@ -203,11 +198,6 @@ class _Identity:
         pv2 = pv + step * vv + q * a**3 / 2.0
         vv2 = vv + q * a * a
         return (x + step * vx, y + step * vy, vx, vy), (pp2, pv2, vv2)
-
-    def predict(self, t: float) -> np.ndarray:
-        """Where the robot is at t (3,), m."""
-        (x, y, _, _), _ = self.predicted(t)
-        return np.array([x, y, self.height])
 
     def gate(self, t: float) -> Gate:
         """(predicted point (x, y, z) m, innovation variance per floor axis m^2, largest
