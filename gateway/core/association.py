@@ -92,6 +92,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import statistics
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -181,7 +182,7 @@ class _Identity:
     def height(self) -> float:
         """The helmet's height, m: the median of its last HEIGHT_POINTS points' z (one ghost
         at another height does not move it)."""
-        return float(np.median(self.heights)) if len(self.heights) > 1 else self.heights[0]
+        return statistics.median(self.heights) if len(self.heights) > 1 else self.heights[0]
 
     def predicted(
         self, t: float
@@ -363,7 +364,7 @@ class BlockSelector:
         )
         heights = [i.height for i in ids.values()]
         for X, _err, n, _combo in rest:  # seen by no identity: perhaps one more robot
-            same_height = not heights or abs(X[2] - float(np.median(heights))) <= HEIGHT_GATE_M
+            same_height = not heights or abs(X[2] - statistics.median(heights)) <= HEIGHT_GATE_M
             if n >= BIRTH_VIEWS and same_height and len(ids) + len(tentative) < MAX_SLOTS:
                 tentative.append(_Identity(-1, X.copy(), g.t, g.index, X.copy()))
         unsure = _ambiguous(known, chosen, gates)
@@ -678,7 +679,7 @@ def _track_height(track: object | None, index: int) -> float | None:
     window = getattr(track, "window", None)
     if not window or index - max(w[1] for w in window) > DELETE_AFTER:
         return None
-    return float(np.median([w[2][2] for w in window]))
+    return statistics.median([float(w[2][2]) for w in window])
 
 
 def _off_height(height: float | None, xyz: np.ndarray) -> bool:
