@@ -12,6 +12,11 @@ The API's views (`health()`, `nodes()`, the node map) are typed records (gateway
 models.py) built on the loop from the state it owns, whichever thread asks: a reader never
 walks the registry or the clock models while the loop changes them.
 
+The node map is recomputed by itself when the nodes' measurements justify it (the rule of
+gateway/calibration/nodemap/live.py, checked at most once a second) and on request; either
+way the computation runs on one worker thread, never on the loop, from a MEAS.json snapshot
+taken on the loop, and its result is kept, stored and published on the loop.
+
 Gateway time is seconds since the service started (time.monotonic), so it never jumps.
 Under systemd (Type=notify, gateway/io/systemd.py) the service reports READY=1 once the port
 and the HTTP server are up, and pings WATCHDOG=1 while the reader thread is alive and the data
@@ -23,15 +28,17 @@ frame for 3 sync periods.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
 import copy
+import datetime
 import ipaddress
 import json
 import logging
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 from gateway import __version__
 from gateway.api.models import (
@@ -39,16 +46,20 @@ from gateway.api.models import (
     CaptureView,
     CoordinatorView,
     Health,
+    MeasuredCounts,
     Measurements,
     MqttView,
     Node,
     NodeMap,
+    NodeMapStatus,
     ServiceCounters,
     StageCounters,
     StoreView,
 )
 from gateway.calibration.camera_files import load_cameras
+from gateway.calibration.nodemap import DEFAULT_METHOD as DEFAULT_NODEMAP_METHOD
 from gateway.calibration.nodemap import calibrate_nodes
+from gateway.calibration.nodemap.live import MeasuredSet, RecomputeRule
 from gateway.calibration.nodemap.received import measurements_from_nodes
 from gateway.config import Settings
 from gateway.core.events import (
@@ -82,6 +93,7 @@ log = logging.getLogger("wmsn.service")
 
 TICK_S = LIVE_TICK_S  # replay imitates this timer (gateway/io/replay.py)
 FLUSH_S = 0.5
+NODEMAP_CHECK_S = 1.0  # how often the node-map rule is evaluated while measurements arrive
 T = TypeVar("T")
 E = TypeVar("E")
 
@@ -124,6 +136,7 @@ class GatewayService:
         self._loop: asyncio.AbstractEventLoop | None = None
         stored = self.store.document("nodemap")
         self._nodemap: NodeMap | None = NodeMap.model_validate(stored) if stored else None
+        self._nodemap_live = _LiveNodeMap()
         self.counters = {name: 0 for name in ServiceCounters.model_fields}
         self.link: SerialLink | None = None
         self.monitor = RunMonitor(self.port, settings.serial.baud, settings.serial.api_mode)
@@ -139,7 +152,7 @@ class GatewayService:
         self._on(CameraChanged, self._camera_changed)
         self._on(CoordinatorChecked, self._coordinator_checked)
         self._on(PayloadRejected, self._payload_rejected)
-        self._on(MeasurementReceived, _ignore)  # kept by the registry; the map is on request
+        self._on(MeasurementReceived, self._measurement_received)  # the registry keeps it
         self._on(BeaconSent, _ignore)  # timesync keeps it; nothing to fan out
 
     def now_ns(self) -> int:
@@ -178,6 +191,7 @@ class GatewayService:
             store=StoreView.model_validate(self.store.stats()),
             capture=CaptureView.model_validate(self.capture.stats()) if self.capture else None,
             sync_mode=self.settings.sync.mode,
+            nodemap=self._nodemap_status(),
         )
 
     def nodes(self) -> list[Node]:
@@ -199,17 +213,142 @@ class GatewayService:
         meas.pop("compass", None)  # not in the API's model (the firmware sends none)
         return Measurements.model_validate(meas)
 
+    def nodemap_status(self) -> NodeMapStatus:
+        return self._on_loop(self._nodemap_status)
+
     def recompute_nodemap(self, method: str) -> NodeMap:
-        meas = self._on_loop(lambda: measurements_from_nodes(self.pipeline.registry.nodes))
-        if len(meas["nodes"]) < 3 or not meas["ranges"]:
-            raise ValueError("not enough ranging measurements for a node map (need 3 nodes)")
-        result = NodeMap.model_validate(calibrate_nodes(meas, method=method).to_json())
+        """Compute the node map now (on the worker thread, after one that is running) and
+        wait for it; ValueError when the measurements are too few or calibration refuses."""
+
+        def start() -> concurrent.futures.Future[NodeMap]:
+            meas = measurements_from_nodes(self.pipeline.registry.nodes)
+            measured = MeasuredSet.of(meas)
+            if not self._nodemap_live.rule.mappable(measured):
+                raise ValueError(
+                    "not enough ranging measurements for a node map: ranges from "
+                    f"{measured.ranged_nodes} nodes received, at least 3 needed"
+                )
+            self._nodemap_live.method = method  # the rule recomputes with the method asked
+            return self._start_nodemap(meas, measured, method, "request")
+
+        return self._on_loop(start).result(timeout=300)
+
+    # --- the live node map: rule on the loop, computation on the worker thread ----------
+    def _measurement_received(self, _ev: MeasurementReceived) -> None:
+        self._nodemap_live.dirty = True
+
+    def _maybe_recompute_nodemap(self) -> None:
+        """On the loop, every tick: start a computation when the rule says so (cheap checks
+        first: the MEAS.json snapshot is taken at most once per NODEMAP_CHECK_S)."""
+        live, now = self._nodemap_live, self.now()
+        if not live.dirty or live.running or now < live.next_check:
+            return
+        if live.last_ended is not None and now - live.last_ended < live.rule.min_interval_s:
+            return
+        live.next_check = now + NODEMAP_CHECK_S
+        live.dirty = False
+        meas = measurements_from_nodes(self.pipeline.registry.nodes)
+        measured = MeasuredSet.of(meas)
+        if live.rule.due(measured, live.computed_from, now, live.last_ended, live.running > 0):
+            self._start_nodemap(meas, measured, live.method, "auto")
+
+    def _start_nodemap(
+        self,
+        meas: dict[str, Any],
+        measured: MeasuredSet,
+        method: str,
+        trigger: Literal["auto", "request"],
+    ) -> concurrent.futures.Future[NodeMap]:
+        """On the loop: run calibrate_nodes(meas) on the worker thread; the returned future
+        is done once the result is kept (or has failed)."""
+        live = self._nodemap_live
+        live.running += 1
+        done: concurrent.futures.Future[NodeMap] = concurrent.futures.Future()
+        t_start = self.now()
+
+        def compute() -> NodeMap:
+            return NodeMap.model_validate(calibrate_nodes(meas, method=method).to_json())
+
+        def finished(work: concurrent.futures.Future[NodeMap]) -> None:  # worker thread
+            self._call_soon(self._nodemap_finished, work, done, measured, method, trigger, t_start)
+
+        live.pool.submit(compute).add_done_callback(finished)
+        return done
+
+    def _nodemap_finished(
+        self,
+        work: concurrent.futures.Future[NodeMap],
+        done: concurrent.futures.Future[NodeMap],
+        measured: MeasuredSet,
+        method: str,
+        trigger: Literal["auto", "request"],
+        t_start: float,
+    ) -> None:
+        """On the loop: keep, store and publish a computed map, or note why there is none."""
+        live = self._nodemap_live
+        now = self.now()
+        live.running -= 1
+        live.last_ended = now
+        live.computed_from = measured  # the rule compares with what was last tried
+        exc = work.exception()
+        if exc is not None:
+            live.failures += 1
+            live.last_error = str(exc) or type(exc).__name__
+            if not isinstance(exc, ValueError):
+                log.error("node map computation failed", exc_info=exc)
+            done.set_exception(exc)
+            return
+        result = work.result()
+        live.computations += 1
+        live.last_error = None
+        live.served = _ServedMap(
+            trigger,
+            method,
+            t_start,
+            datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+            now - t_start,
+            _counts(measured),
+        )
         document = result.model_dump(mode="json")
         self._nodemap = result
-        self.store.put_document("nodemap", document, self.now())
-        self.store.flush()
-        self._on_loop(lambda: self._publish({"type": "nodemap", **document}))
-        return result
+        try:
+            self.store.put_document("nodemap", document, now)
+            self.store.flush()
+        finally:
+            self._publish({"type": "nodemap", **document})
+            done.set_result(result)
+
+    def _nodemap_status(self) -> NodeMapStatus:
+        live = self._nodemap_live
+        served = live.served
+        rule = live.rule
+        return NodeMapStatus(
+            received=_counts(MeasuredSet.of(measurements_from_nodes(self.pipeline.registry.nodes))),
+            rule=(
+                f"recomputed by itself when ranges from at least {rule.min_nodes} nodes are "
+                f"held and at least {rule.min_change:.0%} of the measurements changed since "
+                f"the last map, at most once per {rule.min_interval_s:g} s, one at a time"
+            ),
+            computing=live.running > 0,
+            computations=live.computations,
+            failures=live.failures,
+            trigger=served.trigger if served else ("stored" if self._nodemap else None),
+            method=self._nodemap.method if self._nodemap is not None else None,
+            computed_at_s=round(served.at_s, 3) if served else None,
+            computed_utc=served.utc if served else None,
+            duration_s=round(served.duration_s, 3) if served else None,
+            computed_from=served.counts if served else None,
+            last_error=live.last_error,
+        )
+
+    def _call_soon(self, fn: Callable[..., None], *args: Any) -> None:
+        """Run fn(*args) on the loop from another thread (at once when there is no loop)."""
+        loop = self._loop
+        if loop is None or not loop.is_running():
+            fn(*args)
+            return
+        with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: nothing to keep
+            loop.call_soon_threadsafe(fn, *args)
 
     def _on_loop(self, fn: Callable[[], T]) -> T:
         """Run `fn` on the service's loop thread (at once when already there, or when the
@@ -272,6 +411,7 @@ class GatewayService:
             self.capture.write("tick", b"", mono_ns=t_ns)  # replay ticks where we did
         self._handle(self.pipeline.tick(t_ns / 1e9))
         self.monitor.tick(t_ns / 1e9, self.pipeline.coordinator, link.bytes_in if link else 0)
+        self._maybe_recompute_nodemap()
 
     # --- event fan-out: one handler per event type -------------------------------------
     def _on(self, kind: type[E], handler: Callable[[E], None]) -> None:
@@ -403,6 +543,7 @@ class GatewayService:
                 await server_task
             if mqtt_task is not None:
                 await mqtt_task
+            self._nodemap_live.pool.shutdown(wait=False, cancel_futures=True)
 
     def _log_start(self, serve_http: bool) -> None:
         s = self.settings
@@ -491,6 +632,51 @@ class JsonViews:
 
 def _ignore(_ev: object) -> None:
     return None
+
+
+class _ServedMap:
+    """How the map the service serves was computed (this run)."""
+
+    __slots__ = ("at_s", "counts", "duration_s", "method", "trigger", "utc")
+
+    def __init__(
+        self,
+        trigger: Literal["auto", "request"],
+        method: str,
+        at_s: float,
+        utc: str,
+        duration_s: float,
+        counts: MeasuredCounts,
+    ) -> None:
+        self.trigger, self.method, self.at_s, self.utc = trigger, method, at_s, utc
+        self.duration_s, self.counts = duration_s, counts
+
+
+class _LiveNodeMap:
+    """The live node map's state, owned by the loop (the worker thread only computes)."""
+
+    def __init__(self) -> None:
+        self.rule = RecomputeRule()
+        self.pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="nodemap")
+        self.method: str = DEFAULT_NODEMAP_METHOD  # the rule uses the method last asked for
+        self.dirty = False  # measurements arrived since the rule was last evaluated
+        self.next_check = 0.0
+        self.running = 0
+        self.last_ended: float | None = None
+        self.computed_from: MeasuredSet | None = None
+        self.computations = 0
+        self.failures = 0
+        self.last_error: str | None = None
+        self.served: _ServedMap | None = None
+
+
+def _counts(measured: MeasuredSet) -> MeasuredCounts:
+    return MeasuredCounts(
+        nodes=measured.nodes,
+        ranged_nodes=measured.ranged_nodes,
+        ranged_pairs=len(measured.ranges),
+        sightings=measured.total_sightings,
+    )
 
 
 def _running_loop() -> asyncio.AbstractEventLoop | None:

@@ -17,7 +17,7 @@ from collections.abc import Collection
 from pathlib import Path
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, FastAPI, HTTPException, WebSocket
+from fastapi import APIRouter, Body, Depends, FastAPI, HTTPException, WebSocket
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
@@ -42,6 +42,7 @@ from gateway.api.models import (
     Node,
     NodeMap,
     NodeMapRequest,
+    NodeMapStatus,
 )
 from gateway.api.robots import router as robots
 from gateway.api.runtime import Runtime
@@ -80,8 +81,26 @@ calibration = APIRouter(tags=["calibration"])
 def get_nodemap(rt: RuntimeDep) -> NodeMap:
     nm = rt.nodemap()
     if nm is None:
-        raise HTTPException(404, "no node map yet: no ranging or vision measurements received")
+        raise HTTPException(404, _no_nodemap_yet(rt.nodemap_status()))
     return nm
+
+
+def _no_nodemap_yet(status: NodeMapStatus) -> str:
+    """One sentence: why there is no node map, from what the gateway holds."""
+    got = status.received
+    if got.nodes == 0:
+        return "no node map yet: no ranging or vision measurements received"
+    held = (
+        f"no node map yet: received ranges of {got.ranged_pairs} node pairs from "
+        f"{got.ranged_nodes} nodes and {got.sightings} vision sightings ({got.nodes} nodes)"
+    )
+    if status.computing:
+        return f"{held}; the first map is being computed"
+    if status.last_error is not None:
+        return f"{held}; the last computation gave no map: {status.last_error}"
+    if got.ranged_nodes < 3:
+        return f"{held}; a map needs ranges from at least 3 nodes"
+    return f"{held}; the map is computed by itself ({status.rule})"
 
 
 @calibration.get(
@@ -96,9 +115,14 @@ def get_measurements(rt: RuntimeDep) -> Measurements:
     summary="Recompute the node map from the kept measurements",
     responses={409: error_response("too few measurements for a node map")},
 )
-def post_nodemap(body: NodeMapRequest, rt: RuntimeDep) -> NodeMap:
+def post_nodemap(
+    rt: RuntimeDep,
+    body: Annotated[
+        NodeMapRequest | None, Body(description="optional: an empty body takes the defaults")
+    ] = None,
+) -> NodeMap:
     try:
-        return rt.recompute_nodemap(body.method)
+        return rt.recompute_nodemap((body or NodeMapRequest.model_validate({})).method)
     except ValueError as exc:
         raise HTTPException(409, str(exc)) from None
 

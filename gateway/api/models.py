@@ -46,6 +46,7 @@ __all__ = [
     "NodeMap",
     "NodeMapEntry",
     "NodeMapRequest",
+    "NodeMapStatus",
     "NodeStatusView",
     "Pose",
     "ServiceCounters",
@@ -340,6 +341,42 @@ class CaptureView(Record):
     paused: str | None = Field(description="why writing is paused, e.g. disk full; null")
 
 
+class MeasuredCounts(Record):
+    """How many measurements of the node map (docs/nodemap.md, MEAS.json)."""
+
+    nodes: int = Field(description="nodes that sent ranging or vision reports")
+    ranged_nodes: int = Field(description="nodes with at least one range")
+    ranged_pairs: int = Field(description="node pairs with a range")
+    sightings: int = Field(description="vision sightings (other nodes' markers seen)")
+
+
+class NodeMapStatus(Record):
+    """The live node map (docs/nodemap.md, "The live node map"): what the gateway holds, and
+    when, by which method and from what the served map was computed."""
+
+    received: MeasuredCounts = Field(description="the measurements the gateway holds now")
+    rule: str = Field(description="when the gateway recomputes the map by itself")
+    computing: bool = Field(description="a computation is running (off the event loop)")
+    computations: int = Field(description="computations finished this run (auto and requested)")
+    failures: int = Field(description="computations this run that gave no map")
+    trigger: Literal["auto", "request", "stored"] | None = Field(
+        description="what computed the served map: the rule, a POST, or an earlier run (the "
+        "store); null: no map"
+    )
+    method: str | None = Field(description="node-map method of the served map; null: no map")
+    computed_at_s: float | None = Field(
+        description="gateway time (s) when the served map was computed; null: not this run"
+    )
+    computed_utc: str | None = Field(description="the same as UTC (ISO 8601); null: not this run")
+    duration_s: float | None = Field(description="how long that computation took (wall s)")
+    computed_from: MeasuredCounts | None = Field(
+        description="the measurements it was computed from; null: not this run"
+    )
+    last_error: str | None = Field(
+        description="why the newest computation gave no map; null when it gave one"
+    )
+
+
 class Health(Record):
     """Liveness, the serial link, and the counters of every stage."""
 
@@ -363,6 +400,10 @@ class Health(Record):
     store: StoreView
     capture: CaptureView | None = Field(description="null when not recording")
     sync_mode: Literal["coarse", "fine"]
+    nodemap: NodeMapStatus | None = Field(
+        default=None,
+        description="the live node map; null only from a runtime without a live gateway",
+    )
 
 
 class NodeMapEntry(Record):

@@ -10,7 +10,14 @@ from __future__ import annotations
 import asyncio
 from typing import Any, Protocol
 
-from gateway.api.models import CamerasDocument, Health, Measurements, Node, NodeMap
+from gateway.api.models import (
+    CamerasDocument,
+    Health,
+    Measurements,
+    Node,
+    NodeMap,
+    NodeMapStatus,
+)
 from gateway.io.store import Store
 
 
@@ -35,6 +42,10 @@ class Runtime(Protocol):
 
     def recompute_nodemap(self, method: str) -> NodeMap:
         """Recompute the node map from the kept measurements (ValueError: too few)."""
+        ...
+
+    def nodemap_status(self) -> NodeMapStatus:
+        """What the node map is computed from and when (docs/nodemap.md)."""
         ...
 
     def cameras(self) -> CamerasDocument | None:

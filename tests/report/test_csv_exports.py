@@ -16,7 +16,14 @@ from hypothesis import strategies as st
 from report_rooms import Room
 
 from gateway.api.app import create_app
-from gateway.api.models import CamerasDocument, Health, Measurements, Node, NodeMap
+from gateway.api.models import (
+    CamerasDocument,
+    Health,
+    Measurements,
+    Node,
+    NodeMap,
+    NodeMapStatus,
+)
 from gateway.cli import main
 from gateway.io.store import Store
 from gateway.report.exports import from_csv, to_csv
@@ -80,6 +87,9 @@ class StoreRuntime:
 
     def recompute_nodemap(self, method: str) -> NodeMap:
         raise ValueError("no measurements")
+
+    def nodemap_status(self) -> NodeMapStatus:
+        raise NotImplementedError("a store-only runtime computes no node map")
 
     def cameras(self) -> CamerasDocument | None:
         return None
