@@ -39,6 +39,7 @@ def _rotations(step_deg: float) -> FloatArray:
 
 _ROT_1DEG = _rotations(1.0)
 _ROT_5DEG = _rotations(5.0)
+_ROT_5DEG_FLAT = _ROT_5DEG.reshape(-1, 4)  # (R, 4): r00, r01, r10, r11
 
 
 def _unique_assignment(
@@ -153,8 +154,11 @@ def associate_anchored(
     reach = float(np.linalg.norm(vis, axis=1).max()) + 0.5 * unit
     near = np.linalg.norm(centred, axis=1) <= reach
     cand = centred[near]
-    moved = cand[None, :, :] @ _ROT_5DEG.transpose(0, 2, 1)  # (R, M', 2)
-    d2 = ((vis[None, :, None, :] - moved[:, None, :, :]) ** 2).sum(axis=3)
+    # |v - R c|^2 = |v|^2 + |c|^2 - 2 v.(R c), and v.(R c) is linear in R's four entries:
+    # one (R, 4) x (4, K M') product gives every rotation's (K, M') squared distances.
+    prods = (vis[:, None, :, None] * cand[None, :, None, :]).reshape(-1, 4).T  # (4, K M')
+    sq = ((vis**2).sum(axis=1)[:, None] + (cand**2).sum(axis=1)[None, :]).ravel()
+    d2 = (sq - 2.0 * (_ROT_5DEG_FLAT @ prods)).reshape(len(_ROT_5DEG), len(vis), len(cand))
     cost = np.minimum(d2.min(axis=2), (0.5 * unit) ** 2).sum(axis=1)
     r = int(np.argmin(cost))
     start = centred @ _ROT_5DEG[r].T

@@ -53,6 +53,29 @@ class RangeGraph:
         w = self.weights
         return np.asarray(w.indices[w.indptr[k] : w.indptr[k + 1]], dtype=np.int64)
 
+    def among(self, members: IntArray) -> tuple[IntArray, IntArray, FloatArray]:
+        """The ranges measured between members (M,) (distinct node indices), both directions:
+        rows (E,), cols (E,) positions in members, dist (E,) metres.
+
+        Reads only the members' own rows (cost their degree times log M): unlike sparse
+        fancy indexing (`weights[members][:, members]`, which walks all N columns for each
+        call), it does no work in the size of the whole graph, so one call per local map
+        keeps the maps' total linear in N."""
+        w = self.weights
+        members = np.asarray(members, dtype=np.int64)
+        starts = w.indptr[members].astype(np.int64)
+        counts = w.indptr[members + 1].astype(np.int64) - starts
+        total = int(counts.sum())
+        rows = np.repeat(np.arange(len(members), dtype=np.int64), counts)
+        first = np.cumsum(counts) - counts
+        at = np.arange(total, dtype=np.int64) + np.repeat(starts - first, counts)
+        cols, dist = w.indices[at].astype(np.int64), np.asarray(w.data[at], dtype=np.float64)
+        order = np.argsort(members, kind="stable")
+        sorted_members = members[order]
+        loc = np.minimum(np.searchsorted(sorted_members, cols), len(members) - 1)
+        inside = sorted_members[loc] == cols
+        return rows[inside], order[loc[inside]], dist[inside]
+
 
 @dataclass(frozen=True, slots=True)
 class IdMap:
@@ -85,11 +108,11 @@ def local_distances(
     rows = [w.indices[w.indptr[j] : w.indptr[j + 1]] for j in inner]
     hop2 = np.setdiff1d(np.concatenate(rows), inner) if len(rows) else np.zeros(0, np.int64)
     members = np.concatenate([inner, hop2]).astype(np.int64)
-    local = csr_matrix(w[members][:, members])
     m = len(members)
-    coo = local.tocoo()
+    row, col, d = graph.among(members)
+    local = csr_matrix((d, (row, col)), shape=(m, m))
     measured = np.zeros((m, m), dtype=bool)
-    measured[coo.row, coo.col] = True
+    measured[row, col] = True
     dist = shortest_path(local, method="D", directed=False)
     return members, np.asarray(dist, dtype=np.float64), measured
 
@@ -131,16 +154,16 @@ def smacof_refine(
     np.fill_diagonal(v, wts.sum(axis=1))
     ones = np.ones((m, m)) / m
     v_pinv = np.linalg.inv(v + ones) - ones / m
+    # Guttman transform x <- V^+ B(x) x with B(x) = diag(rowsum(q)) - q, q = w d / |x_i - x_j|
+    # (0 where two points coincide and on the diagonal, where w is 0).
+    target = wts * dist
     x = xy.copy()
     for _ in range(iterations):
         diff = x[:, None, :] - x[None, :, :]
-        cur = np.sqrt((diff**2).sum(axis=2))
+        cur = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
         with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(cur > 1e-12, wts * dist / cur, 0.0)
-        bmat = -ratio
-        np.fill_diagonal(bmat, 0.0)
-        np.fill_diagonal(bmat, -bmat.sum(axis=1))
-        x = v_pinv @ (bmat @ x)
+            ratio = np.where(cur > 1e-12, target / cur, 0.0)
+        x = v_pinv @ (ratio.sum(axis=1)[:, None] * x - ratio @ x)
     return np.asarray(x, dtype=np.float64)
 
 

@@ -78,9 +78,9 @@ def prune_by_ranges(
     m = len(ids)
     if m < 2:
         return lm, False
-    w = graph.weights[ids][:, ids].tocoo()
-    upper = w.row < w.col
-    r, c, d = w.row[upper], w.col[upper], w.data[upper]
+    rows, cols, dist = graph.among(ids)
+    upper = rows < cols
+    r, c, d = rows[upper], cols[upper], dist[upper]
     got = np.linalg.norm(lm.xy[r] - lm.xy[c], axis=1)
     bad = np.abs(got - d) > rel_tol * d + abs_tol * unit
     checked = np.bincount(r, minlength=m) + np.bincount(c, minlength=m)
