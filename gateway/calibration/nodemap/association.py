@@ -46,18 +46,22 @@ def _unique_assignment(
     dist: FloatArray, nearest: IntArray, gate: float, self_index: int
 ) -> IntArray:
     """Keep each ID for its closest vision point only; drop pairs beyond gate and the node itself."""
-    out = np.where((dist < gate) & (nearest != self_index), nearest, -1)
+    out = np.where((dist < gate) & (nearest != self_index), nearest, -1).astype(np.int64)
     order = np.argsort(dist)
-    taken: set[int] = set()
-    for v in order:
-        t = int(out[v])
-        if t < 0:
-            continue
-        if t in taken:
-            out[v] = -1
-        else:
-            taken.add(t)
-    return out.astype(np.int64)
+    ranked = out[order]  # targets from the closest vision point on
+    valid = np.flatnonzero(ranked >= 0)
+    _, first = np.unique(ranked[valid], return_index=True)
+    keep = np.zeros(len(out), dtype=bool)
+    keep[order[valid[first]]] = True
+    return np.where(keep, out, -1)
+
+
+def _nearest(points: FloatArray, query: FloatArray) -> tuple[FloatArray, IntArray]:
+    """For each query (K, 2) the distance to and index of its nearest of points (M, 2), by
+    brute force: a local map has a few dozen of each, where building a k-d tree costs more."""
+    d2 = ((query[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)
+    nn = np.argmin(d2, axis=1)
+    return np.sqrt(d2[np.arange(len(query)), nn]), nn.astype(np.int64)
 
 
 def _icp(
@@ -76,8 +80,7 @@ def _icp(
     cur = id_xy
     tree_prev: IntArray | None = None
     for _ in range(iterations):
-        tree = cKDTree(cur)
-        d, nn = tree.query(vis)
+        d, nn = _nearest(cur, vis)
         keep = d < gate
         if keep.sum() < 2:
             break
@@ -163,5 +166,5 @@ def associate_anchored(
     r = int(np.argmin(cost))
     start = centred @ _ROT_5DEG[r].T
     refined = _icp(start, vis, iterations=20, gate=0.6 * unit, fixed=start[self_index].copy())
-    d, nn = cKDTree(refined).query(vis)
-    return _unique_assignment(d, nn.astype(np.int64), 0.45 * unit, self_index)
+    d, nn = _nearest(refined, vis)
+    return _unique_assignment(d, nn, 0.45 * unit, self_index)

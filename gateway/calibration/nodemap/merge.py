@@ -22,6 +22,7 @@ is O(sum of local map sizes * log N), linear in N for a fixed density.
 from __future__ import annotations
 
 import heapq
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,6 +72,20 @@ def fit_transform(
     mu_d = (w[:, None] * dst).sum(axis=0) / wsum
     a = src - mu_s
     b = dst - mu_d
+    if not reflection:
+        # A proper rotation in 2D in closed form (what the SVD below gives, without it): the
+        # angle maximising sum w b.(R a) is atan2(sum w a x b, sum w a . b).
+        wb = w[:, None] * b
+        dot = float((wb * a).sum())
+        cross = float((wb[:, 1] * a[:, 0] - wb[:, 0] * a[:, 1]).sum())
+        theta = math.atan2(cross, dot)
+        c, s_ = math.cos(theta), math.sin(theta)
+        rot = np.array([[c, -s_], [s_, c]])
+        s = 1.0
+        if scale:
+            var = float((w * (a**2).sum(axis=1)).sum())
+            s = math.hypot(dot, cross) / var if var > 0.0 else 1.0
+        return Transform(rot=rot, scale=s, shift=mu_d - s * mu_s @ rot.T)
     cov = (w[:, None] * b).T @ a
     u, sig, vt = np.linalg.svd(cov)
     d = np.ones(2)

@@ -22,16 +22,20 @@
    every vision observation re-associated to the current map (2D, sigma = vision_sigma * rho),
    compass readings when given (sigma = compass_sigma); soft-L1 loss against wrong
    associations by iteratively reweighted Gauss-Newton (Levenberg-Marquardt damping), each
-   step solved by Jacobi-preconditioned conjugate gradients on the sparse normal equations.
+   step solved by conjugate gradients on the sparse normal equations (assembled straight from
+   the residual rows), preconditioned by Jacobi plus a coarse solve on 4 x 4-unit aggregates.
    Three rounds of re-association and adjustment; vision that matched nothing before can
    match a recovered node in the next round.
 6. Anchors (>= 3) move the result into the world frame.
 
-Cost: each local map is O(1) work on neighbourhood-sized matrices and about one node in five
-asks for one; growing is O(N log N) with a heap; recovery and the adjustment use a k-d tree
-and sparse matrices with O(N) unknowns and residuals. The conjugate-gradient solves grow
-faster than N (the long-wave bending the growth leaves needs more iterations on a wider map),
-about N^1.5, and dominate at 10,000 nodes.
+Cost: each local map is O(1) work on neighbourhood-sized matrices (it reads only its members'
+rows of the range graph) and about one node in five asks for one; growing is O(N log N) with
+a heap; recovery and the adjustment use a k-d tree and sparse matrices with O(N) unknowns and
+residuals, the normal equations and the coarse matrix assembled by bincounts over a structure
+sorted once per adjustment. What still grows faster than N is the adjustment's iteration
+count: conjugate-gradient iterations per step (about 55 at 1,000 nodes, 65-70 at 10,000) and
+Gauss-Newton steps (24 and 30: a wider map's soft long-wave modes settle more slowly under
+the reweighting, so the last round runs to its 10-step limit); BENCHMARKS.md "Node map".
 """
 
 from __future__ import annotations
@@ -41,8 +45,8 @@ import math
 
 import numpy as np
 import numpy.typing as npt
-from scipy.sparse import coo_matrix, csr_matrix, diags
-from scipy.sparse.linalg import LinearOperator, cg, splu
+from scipy.sparse import csc_matrix, csr_matrix, diags
+from scipy.sparse.linalg import LinearOperator, SuperLU, cg, splu
 from scipy.spatial import cKDTree
 
 from gateway.calibration.nodemap.association import associate_anchored
@@ -117,8 +121,10 @@ def register_heading(seen: FloatArray, rel: FloatArray, unit: float) -> tuple[fl
         return math.nan, 0
     theta = wrap_angle(ang[mi] - beta[vi])
     bins = np.floor((theta + np.pi) / (2 * np.pi) * 360).astype(np.int64) % 360
-    hist = np.bincount(bins, minlength=360).astype(np.float64)
-    smooth = sum(np.roll(hist, s) for s in range(-3, 4))
+    hist = np.bincount(bins, minlength=360)
+    # 7-bin circular window sum (bins i-3..i+3), by a cumulative sum over the wrapped counts
+    run = np.concatenate([[0], np.cumsum(np.concatenate([hist[-3:], hist, hist[:3]]))])
+    smooth = run[7:] - run[:-7]
     peak = (int(np.argmax(smooth)) + 0.5) / 360 * 2 * np.pi - np.pi
     c, s = math.cos(peak), math.sin(peak)
     pts = np.column_stack([rho * np.cos(beta), rho * np.sin(beta)]) @ np.array([[c, -s], [s, c]]).T
@@ -258,40 +264,119 @@ COARSE_MIN_NODES = 400  # below this many placed nodes, Jacobi alone (the coarse
 CG_RTOL = 1e-5  # relative residual of the LM step's conjugate gradients (an inexact step)
 
 
+class _NormalEquations:
+    """J^T W J and J^T W r of a least-squares problem whose residual rows each touch a few
+    unknowns, assembled straight from the rows (no sparse J, no sparse products).
+
+    The residuals come in blocks of rows with the same number k of unknowns: cols (R, k) of
+    each block. The sparsity of the normal matrix is found once (one sort of the k^2 pairs of
+    every row); each assembly is then a bincount over those pairs, linear in their number.
+    The pairs (p, q) and (q, p) of a row get the same product, so the matrix is symmetric to
+    the last bit."""
+
+    def __init__(self, cols: list[IntArray], nx: int) -> None:
+        keys = np.concatenate([(c[:, :, None] * nx + c[:, None, :]).ravel() for c in cols])
+        unique, self.slot = np.unique(keys, return_inverse=True)
+        row = unique // nx
+        self.indices = (unique % nx).astype(np.int32)
+        self.indptr = np.searchsorted(row, np.arange(nx + 1)).astype(np.int32)
+        self.diagonal = np.searchsorted(unique, np.arange(nx) * (nx + 1))
+        self.cols = np.concatenate([c.ravel() for c in cols])
+        self.nx = nx
+
+    def assemble(
+        self, jac: list[FloatArray], w: list[FloatArray], r: list[FloatArray]
+    ) -> tuple[FloatArray, FloatArray]:
+        """jac: (R, k) derivatives per block, w (R,) weights, r (R,) residuals. Returns the
+        normal matrix's data (in the fixed structure) and the gradient (nx,)."""
+        prods = np.concatenate(
+            [
+                ((j[:, :, None] * j[:, None, :]) * wb[:, None, None]).ravel()
+                for j, wb in zip(jac, w, strict=True)
+            ]
+        )
+        data = np.bincount(self.slot, weights=prods, minlength=len(self.indices))
+        wr = np.concatenate(
+            [(j * (wb * rb)[:, None]).ravel() for j, wb, rb in zip(jac, w, r, strict=True)]
+        )
+        grad = np.bincount(self.cols, weights=wr, minlength=self.nx)
+        return np.asarray(data, dtype=np.float64), np.asarray(grad, dtype=np.float64)
+
+    def matrix(self, data: FloatArray) -> csr_matrix:
+        return csr_matrix((data, self.indices, self.indptr), shape=(self.nx, self.nx))
+
+
+class _CoarseSpace:
+    """The aggregates of the two-level preconditioner (see `_solve_spd`): aggregate (nx,) of
+    every unknown, and the coarse matrix C^T A C of a matrix A with a fixed structure (indices,
+    indptr) assembled by one bincount over A's entries."""
+
+    def __init__(
+        self, aggregate: IntArray, indices: npt.NDArray[np.int32], indptr: npt.NDArray[np.int32]
+    ) -> None:
+        self.aggregate = aggregate
+        self.m = m = int(aggregate.max()) + 1
+        row = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
+        unique, self.slot = np.unique(aggregate[row] * m + aggregate[indices], return_inverse=True)
+        self.indices = unique % m
+        self.indptr = np.searchsorted(unique // m, np.arange(m + 1))
+
+    def factor(self, data: FloatArray) -> SuperLU:
+        """LU of C^T A C for A's entries `data` (symmetric: its CSR arrays read as CSC)."""
+        coarse = np.bincount(self.slot, weights=data, minlength=len(self.indices))
+        return splu(
+            csc_matrix((coarse, self.indices, self.indptr), shape=(self.m, self.m)),
+            permc_spec="MMD_AT_PLUS_A",
+            options={"SymmetricMode": True},
+        )
+
+
 def _solve_spd(
-    a: csr_matrix, b: FloatArray, inv_diag: FloatArray, coarse: csr_matrix | None = None
+    a: csr_matrix,
+    b: FloatArray,
+    inv_diag: FloatArray,
+    coarse: _CoarseSpace | None = None,
+    guess: FloatArray | None = None,
 ) -> FloatArray:
     """Solve a x = b for a sparse symmetric positive definite a: conjugate gradients
-    preconditioned by Jacobi plus, with `coarse` (nx, m) (each unknown's aggregate, see
-    `_aggregates`), an exact solve on the aggregates (two-level additive Schwarz:
-    M^-1 = D^-1 + C (C^T a C)^-1 C^T). Jacobi alone needs a number of iterations that grows
-    with the map's diameter (about n^0.5 for n nodes, so n^1.5 in all); the coarse solve
-    removes the smooth error that Jacobi cannot, and the count stays near constant. A
-    sparse direct solve (SuperLU) of the whole 30,000-unknown system of a 10,000-node map
-    takes 12-50 s (the vision rows make it dense: 66 entries a row)."""
+    preconditioned by Jacobi plus, with `coarse`, an exact solve on the aggregates (two-level
+    additive Schwarz: M^-1 = D^-1 + C (C^T a C)^-1 C^T). Jacobi alone needs a number of
+    iterations that grows with the map's diameter (about n^0.5 for n nodes, so n^1.5 in all);
+    the coarse solve removes the smooth error that Jacobi cannot, and the count stays near
+    constant. A sparse direct solve (SuperLU) of the whole 30,000-unknown system of a
+    10,000-node map takes 12-50 s (the vision rows make it dense: 66 entries a row).
+    `guess` (the previous LM step: in the slow last iterations the steps keep their shape)
+    starts the iteration at its best multiple."""
     if coarse is None:
         precond: LinearOperator | csr_matrix = diags(inv_diag)
     else:
-        lu = splu((coarse.T @ a @ coarse).tocsc())
-        coarse_t = coarse.T.tocsr()
+        lu = coarse.factor(a.data)
+        agg, m = coarse.aggregate, coarse.m
 
         def apply(r: FloatArray) -> FloatArray:
-            out: FloatArray = inv_diag * r + coarse @ lu.solve(coarse_t @ r)
+            out: FloatArray = inv_diag * r + lu.solve(np.bincount(agg, weights=r, minlength=m))[agg]
             return out
 
         precond = LinearOperator(a.shape, matvec=apply, dtype=np.float64)
-    x, _ = cg(a, b, rtol=CG_RTOL, maxiter=20 * len(b), M=precond)
+    x0 = None
+    if guess is not None:
+        # The best multiple of the guess (least A-norm error along it): the start costs one
+        # product, and the tolerance is still relative to b, so the answer is as exact.
+        ag = a @ guess
+        curv = float(guess @ ag)
+        if curv > 0.0:
+            x0 = guess * (float(guess @ b) / curv)
+    x, _ = cg(a, b, x0=x0, rtol=CG_RTOL, maxiter=20 * len(b), M=precond)
     return np.asarray(x, dtype=np.float64)
 
 
-def _aggregates(xy: FloatArray, kinds: IntArray, cell: float) -> csr_matrix:
-    """(nx, m) 0/1 matrix putting each unknown in one aggregate: the square of side `cell`
-    its node lies in, and its kind (0 x, 1 y, 2 heading). xy (nx, 2) the unknown's node."""
+def _aggregates(xy: FloatArray, kinds: IntArray, cell: float) -> IntArray:
+    """(nx,) the aggregate of each unknown: the square of side `cell` its node lies in, and
+    its kind (0 x, 1 y, 2 heading), numbered 0..m-1. xy (nx, 2) the unknown's node."""
     ij = np.floor((xy - xy.min(axis=0)) / cell).astype(np.int64)
     key = (ij[:, 0] * (ij[:, 1].max() + 1) + ij[:, 1]) * 3 + kinds
     _, agg = np.unique(key, return_inverse=True)
-    nx = len(kinds)
-    return csr_matrix((np.ones(nx), (np.arange(nx), agg)), shape=(nx, int(agg.max()) + 1))
+    return np.asarray(agg, dtype=np.int64)
 
 
 def grow_map(
@@ -467,7 +552,7 @@ def adjust(
     ch, cval = hcol[cidx], meas.compass[cidx]
     g = int(col[gauge])
     gauge_heading = not has_c.any() and hcol[gauge] >= 0
-    nr, nv, nc = len(ra), len(vi), len(ch)
+    nc = len(ch)
     gcols = [g, n + g] + ([int(hcol[gauge])] if gauge_heading else [])
     ng = len(gcols)
     gsig = 1e-3 * unit
@@ -475,26 +560,18 @@ def adjust(
     x = np.concatenate([pos[idx, 0], pos[idx, 1], np.nan_to_num(head[hidx])])
     anchor = x[gcols].copy()
 
-    # Sparsity structure, fixed; the values are filled per iteration.
-    rows = np.concatenate(
+    # Residual rows in blocks of the same unknowns (ranges 4, vision x and y 3, compass and
+    # gauge 1): the normal equations' structure, fixed; the values are filled per iteration.
+    normal_eq = _NormalEquations(
         [
-            np.repeat(np.arange(nr), 4),
-            np.repeat(nr + 2 * np.arange(nv), 3),
-            np.repeat(nr + 2 * np.arange(nv) + 1, 3),
-            nr + 2 * nv + np.arange(nc),
-            nr + 2 * nv + nc + np.arange(ng),
-        ]
+            np.column_stack([ra, n + ra, rb, n + rb]),
+            np.column_stack([vj, vi, vh]),
+            np.column_stack([n + vj, n + vi, vh]),
+            ch[:, None],
+            np.array(gcols, dtype=np.int64)[:, None],
+        ],
+        nx,
     )
-    cols = np.concatenate(
-        [
-            np.column_stack([ra, n + ra, rb, n + rb]).ravel(),
-            np.column_stack([vj, vi, vh]).ravel(),
-            np.column_stack([n + vj, n + vi, vh]).ravel(),
-            ch,
-            np.array(gcols, dtype=np.int64),
-        ]
-    )
-    m_total = nr + 2 * nv + nc + ng
 
     def residuals(x: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         px, py, h = x[:n], x[n : 2 * n], x[2 * n :]
@@ -509,13 +586,13 @@ def adjust(
 
     def weights(
         r_range: FloatArray, ex: FloatArray, ey: FloatArray, rest: FloatArray
-    ) -> tuple[FloatArray, float]:
+    ) -> tuple[list[FloatArray], float]:
         # soft-L1: rho(z) = 2 (sqrt(1 + z) - 1), z = (r / f)^2; IRLS weight rho'(z).
         z_r = (r_range / f_scale) ** 2
         z_v = (ex**2 + ey**2) / f_scale**2
         wv = 1.0 / np.sqrt(1.0 + z_v)
         wr = 1.0 / np.sqrt(1.0 + z_r)
-        w = np.concatenate([wr, np.repeat(wv, 2), np.ones(len(rest))])
+        w = [wr, wv, wv, np.ones(nc), np.ones(ng)]
         cost = float(
             2.0 * (np.sqrt(1.0 + z_r) - 1.0).sum()
             + 2.0 * (np.sqrt(1.0 + z_v) - 1.0).sum()
@@ -523,7 +600,8 @@ def adjust(
         )
         return w, cost
 
-    def jacobian(x: FloatArray) -> csr_matrix:
+    def jacobian(x: FloatArray) -> list[FloatArray]:
+        """The derivatives of each block's rows, (R, k) in normal_eq's column order."""
         px, py, h = x[:n], x[n : 2 * n], x[2 * n :]
         dx, dy = px[ra] - px[rb], py[ra] - py[rb]
         dist = np.maximum(np.hypot(dx, dy), 1e-12)
@@ -534,41 +612,42 @@ def adjust(
         # d/dh of -R(h) v = -(-s vx - c vy, c vx - s vy)
         dhx = (s * ov[:, 0] + c * ov[:, 1]) * inv
         dhy = (-c * ov[:, 0] + s * ov[:, 1]) * inv
-        data = np.concatenate(
-            [
-                np.column_stack([ux, uy, -ux, -uy]).ravel(),
-                np.column_stack([inv, -inv, dhx]).ravel(),
-                np.column_stack([inv, -inv, dhy]).ravel(),
-                np.full(nc, 1.0 / compass_sigma),
-                np.full(ng, 1.0 / gsig),
-            ]
-        )
-        return coo_matrix((data, (rows, cols)), shape=(m_total, nx)).tocsr()
+        return [
+            np.column_stack([ux, uy, -ux, -uy]),
+            np.column_stack([inv, -inv, dhx]),
+            np.column_stack([inv, -inv, dhy]),
+            np.full((nc, 1), 1.0 / compass_sigma),
+            np.full((ng, 1), 1.0 / gsig),
+        ]
 
-    def interleave(
+    def blocks(
         r_range: FloatArray, ex: FloatArray, ey: FloatArray, rest: FloatArray
-    ) -> FloatArray:
-        return np.concatenate([r_range, np.column_stack([ex, ey]).ravel(), rest])
+    ) -> list[FloatArray]:
+        return [r_range, ex, ey, rest[:nc], rest[nc:]]
 
     # aggregates of the two-level preconditioner: squares of COARSE_CELL units
     node_xy = np.concatenate([pos[idx], pos[idx], pos[hidx]])
     node_xy = np.where(np.isfinite(node_xy), node_xy, np.nanmean(pos[idx], axis=0))
     kinds = np.repeat(np.arange(3), [n, n, len(hidx)])
-    coarse = _aggregates(node_xy, kinds, COARSE_CELL * unit) if n > COARSE_MIN_NODES else None
+    coarse = (
+        _CoarseSpace(
+            _aggregates(node_xy, kinds, COARSE_CELL * unit), normal_eq.indices, normal_eq.indptr
+        )
+        if n > COARSE_MIN_NODES
+        else None
+    )
 
     parts = residuals(x)
     wts, cost = weights(*parts)
     mu = 1e-6
+    step: FloatArray | None = None
     for _ in range(iterations):
-        jm = jacobian(x)
-        r = interleave(*parts)
-        jw = diags(wts) @ jm
-        normal = (jm.T @ jw).tocsr()
-        grad = jw.T @ r
-        d = np.maximum(normal.diagonal(), 1e-12)
+        normal, grad = normal_eq.assemble(jacobian(x), wts, blocks(*parts))
+        d = np.maximum(normal[normal_eq.diagonal], 1e-12)
         while True:
-            damped = normal + diags(mu * d)
-            step = _solve_spd(damped, -grad, 1.0 / ((1.0 + mu) * d), coarse)
+            damped = normal.copy()
+            damped[normal_eq.diagonal] += mu * d
+            step = _solve_spd(normal_eq.matrix(damped), -grad, 1.0 / ((1.0 + mu) * d), coarse, step)
             x_new = x + step
             parts_new = residuals(x_new)
             wts_new, cost_new = weights(*parts_new)
