@@ -5,8 +5,12 @@ range 1.95 r, vision range 2.1 / 3.1 / 4.1 r, 2 % ranging error, --seeds seeds e
 per method and setting: share of nodes placed with the correct ID, share of maps fully correct,
 share of good nodes, mean map MSE (r^2, after the best rigid alignment to truth) over seeds,
 median heading error, mean run time; and the ratio of ours' run time to the thesis' (same
-process, the thesis method is the baseline). Scale: 1,000 (32 x 32) and 10,000 (100 x 100)
-nodes at the same density, `ours` only (calibration time from parsed measurements).
+process, the thesis method is the baseline). Scale: 100 (10 x 10), 1,000 (40 x 25) and
+10,000 (100 x 100) nodes at the same density, `ours` only (calibration time from parsed
+measurements), and the ratio of the 10,000-node time to the 1,000-node time of the same run
+(issue's must-hold: at most 11 x and at most 20 s, with every node correct).
+
+    python bench/bench_nodemap.py --scale-only --scale 1000,10000 --cpu-time
 
     python bench/bench_nodemap.py --quick            # 3 seeds, 10 % and 25 %, vision 3.1
     python bench/bench_nodemap.py                    # full: 20 seeds, all errors and ranges
@@ -29,6 +33,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 import argparse  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Callable  # noqa: E402
 from typing import TypedDict  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -154,8 +159,8 @@ def main() -> None:
     ap.add_argument(
         "--scale",
         type=lambda v: [int(x) for x in v.split(",")],
-        default=[10, 32, 100],
-        help="grid sides of the scale runs (default 10,32,100: 100, 1,024, 10,000 nodes)",
+        default=[100, 1000, 10000],
+        help="node counts of the scale runs, each one of " + ", ".join(map(str, SCALE_GRIDS)),
     )
     ap.add_argument(
         "--vision-error",
@@ -205,21 +210,44 @@ def main() -> None:
                         f"        time ratio ours/thesis: {res['ours']['time'] / res['thesis']['time']:.2f}"
                     )
     if not args.no_scale:
-        base = None
-        for n in args.scale:
-            w = generate_grid(0, n=n, placement_error=0.10)
-            meas = parse_measurements(w.measurements())
-            clock = time.process_time if args.cpu_time else time.perf_counter
-            t0 = clock()
-            nm = calibrate_nodes(meas, method="ours")
-            dt = clock() - t0
-            s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
-            base = base or dt
-            print(
-                f"scale ours {n * n:6d} nodes: {dt:7.2f} s ({dt / base:6.1f} x the 100-node run), "
-                f"correct {s.share_correct:.4f}, MSE {s.mse_r2:.5f} r^2, heading {s.heading_median_deg:.3f} deg",
-                flush=True,
+        scale(args.scale, time.process_time if args.cpu_time else time.perf_counter)
+
+
+# Node counts of the scale runs and their grids (columns, rows): one density (unit spacing).
+SCALE_GRIDS = {100: (10, 10), 1000: (40, 25), 1024: (32, 32), 4900: (70, 70), 10000: (100, 100)}
+
+
+def scale(counts: list[int], clock: Callable[[], float]) -> None:
+    """`ours` at each node count, seed 0, 10 % placement error; the time of each run as a
+    ratio to the first, and 10,000 against 1,000 nodes when both ran."""
+    times: dict[int, float] = {}
+    for count in counts:
+        if count not in SCALE_GRIDS:
+            raise SystemExit(
+                f"--scale: {count} nodes is none of {', '.join(map(str, SCALE_GRIDS))}"
             )
+        cols, rows = SCALE_GRIDS[count]
+        w = generate_grid(0, n=cols, rows=rows, placement_error=0.10)
+        meas = parse_measurements(w.measurements())
+        t0 = clock()
+        nm = calibrate_nodes(meas, method="ours")
+        dt = clock() - t0
+        times[count] = dt
+        s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
+        first = times[counts[0]]
+        print(
+            f"scale ours {count:6d} nodes ({cols} x {rows}): {dt:7.2f} s "
+            f"({dt / first:6.1f} x the {counts[0]}-node run), correct {s.share_correct:.4f}, "
+            f"MSE {s.mse_r2:.5f} r^2, heading {s.heading_median_deg:.3f} deg",
+            flush=True,
+        )
+    if 1000 in times and 10000 in times:
+        ratio = times[10000] / times[1000]
+        print(
+            f"scale ours 10,000 / 1,000 nodes: {ratio:.2f} x ({times[10000]:.2f} s against "
+            f"{times[1000]:.2f} s; must hold: at most 11 x and at most 20 s)",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

@@ -131,6 +131,7 @@ def generate_grid(
     compass_error: float | None = None,
     anchors: int = 0,
     first_id: int = 1,
+    rows: int | None = None,
 ) -> GridWorld:
     """Place n x n nodes and measure what they would report.
 
@@ -139,16 +140,19 @@ def generate_grid(
     vision_bearing_error and compass_error are radians; field_of_view is the full camera angle
     in radians (2 pi = omnidirectional, the thesis' camera). anchors > 0 reports the true
     positions of that many nodes (the four corners first, then spread over the grid). Node ids
-    run row by row from first_id (the thesis numbers its 100 nodes 1..100).
+    run row by row from first_id (the thesis numbers its 100 nodes 1..100). `rows`, when
+    given, makes the grid n wide and `rows` high (n x n otherwise).
     """
-    if n < 2:
-        raise ValueError(f"n must be at least 2, got {n}")
+    height = n if rows is None else rows
+    if n < 2 or height < 2:
+        raise ValueError(f"the grid must be at least 2 x 2, got {n} x {height}")
+    count = n * height
     rng = np.random.default_rng(seed)
-    gx, gy = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(n, dtype=np.float64))
+    gx, gy = np.meshgrid(np.arange(n, dtype=np.float64), np.arange(height, dtype=np.float64))
     grid = np.column_stack([gx.ravel(), gy.ravel()]) * spacing
     positions = grid + rng.normal(0.0, placement_error * spacing, size=grid.shape)
-    headings = rng.uniform(-math.pi, math.pi, size=n * n)
-    ids = np.arange(first_id, first_id + n * n, dtype=np.int64)
+    headings = rng.uniform(-math.pi, math.pi, size=count)
+    ids = np.arange(first_id, first_id + count, dtype=np.int64)
 
     a, b, d = _pairs_within(positions, radio_range * spacing)
     measured = d * (1.0 + rng.normal(0.0, ranging_error, size=d.shape))
@@ -170,12 +174,12 @@ def generate_grid(
     # The camera reports blobs in no particular order: sort by bearing so order carries no ID.
     order = np.lexsort((seen_bearing, obs))
     obs, seen_range, seen_bearing = obs[order], seen_range[order], seen_bearing[order]
-    bounds = np.searchsorted(obs, np.arange(n * n + 1))
+    bounds = np.searchsorted(obs, np.arange(count + 1))
     vision = {
         int(ids[k]): np.column_stack(
             [seen_range[bounds[k] : bounds[k + 1]], seen_bearing[bounds[k] : bounds[k + 1]]]
         )
-        for k in range(n * n)
+        for k in range(count)
     }
 
     compass: dict[int, float] = {}
@@ -186,8 +190,8 @@ def generate_grid(
 
     anchor_map: dict[int, tuple[float, float]] = {}
     if anchors > 0:
-        corners = [0, n - 1, n * (n - 1), n * n - 1]
-        rest = [int(k) for k in rng.permutation(n * n) if int(k) not in corners]
+        corners = [0, n - 1, n * (height - 1), count - 1]
+        rest = [int(k) for k in rng.permutation(count) if int(k) not in corners]
         for k in (corners + rest)[:anchors]:
             anchor_map[int(ids[k])] = (float(positions[k, 0]), float(positions[k, 1]))
 
