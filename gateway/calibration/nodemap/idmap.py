@@ -109,8 +109,9 @@ def local_distances(
     hop2 = np.setdiff1d(np.concatenate(rows), inner) if len(rows) else np.zeros(0, np.int64)
     members = np.concatenate([inner, hop2]).astype(np.int64)
     m = len(members)
-    row, col, d = graph.among(members)
-    local = csr_matrix((d, (row, col)), shape=(m, m))
+    row, col, d = graph.among(members)  # rows in order: CSR directly
+    indptr = np.searchsorted(row, np.arange(m + 1))
+    local = csr_matrix((d, col, indptr), shape=(m, m))
     measured = np.zeros((m, m), dtype=bool)
     measured[row, col] = True
     dist = shortest_path(local, method="D", directed=False)
@@ -161,8 +162,7 @@ def smacof_refine(
     for _ in range(iterations):
         diff = x[:, None, :] - x[None, :, :]
         cur = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            ratio = np.where(cur > 1e-12, target / cur, 0.0)
+        ratio = np.divide(target, cur, out=np.zeros_like(cur), where=cur > 1e-12)
         x = v_pinv @ (ratio.sum(axis=1)[:, None] * x - ratio @ x)
     return np.asarray(x, dtype=np.float64)
 
