@@ -242,10 +242,19 @@ def scale(counts: list[int], clock: Callable[[], float]) -> None:
             flush=True,
         )
     if 1000 in times and 10000 in times:
-        ratio = times[10000] / times[1000]
+        # The machine is shared: its load drifts over a minute-long run. The 1,000-node run is
+        # repeated after the 10,000-node one and the two are averaged, so a drift hits both.
+        cols, rows = SCALE_GRIDS[1000]
+        meas = parse_measurements(generate_grid(0, n=cols, rows=rows).measurements())
+        t0 = clock()
+        calibrate_nodes(meas, method="ours")
+        again = clock() - t0
+        small = (times[1000] + again) / 2
+        ratio = times[10000] / small
         print(
             f"scale ours 10,000 / 1,000 nodes: {ratio:.2f} x ({times[10000]:.2f} s against "
-            f"{times[1000]:.2f} s; must hold: at most 11 x and at most 20 s)",
+            f"{small:.2f} s, the mean of {times[1000]:.2f} s before and {again:.2f} s after; "
+            "must hold: at most 11 x and at most 20 s)",
             flush=True,
         )
 
