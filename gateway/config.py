@@ -150,6 +150,16 @@ class RetentionSettings(BaseModel):
     )
 
 
+class NodeMapSettings(BaseModel):
+    """The live node map (docs/nodemap.md, "The live node map")."""
+
+    auto: bool = Field(
+        default=True,
+        description="recompute the node map by itself as measurements arrive (false: only on "
+        "POST /api/v1/nodemap)",
+    )
+
+
 class Settings(BaseSettings):
     """All options of `wmsn-gateway run` and `demo`."""
 
@@ -173,6 +183,7 @@ class Settings(BaseSettings):
         default=Path("wmsn-gateway.sqlite3"), description="SQLite file of results"
     )
     retention: RetentionSettings = Field(default_factory=RetentionSettings)
+    nodemap: NodeMapSettings = Field(default_factory=NodeMapSettings)
     capture_dir: Path | None = Field(default=None, description="write a capture of the port here")
     log_level: str = Field(
         default="INFO", description="logging level: " + ", ".join(LOG_LEVELS) + " (any case)"

@@ -241,6 +241,8 @@ class GatewayService:
         """On the loop, every tick: start a computation when the rule says so (cheap checks
         first: the MEAS.json snapshot is taken at most once per NODEMAP_CHECK_S)."""
         live, now = self._nodemap_live, self.now()
+        if not self.settings.nodemap.auto:
+            return
         if not live.dirty or live.running or now < live.next_check:
             return
         if live.last_ended is not None and now - live.last_ended < live.rule.min_interval_s:
@@ -322,13 +324,18 @@ class GatewayService:
         live = self._nodemap_live
         served = live.served
         rule = live.rule
+        auto = (
+            f"recomputed by itself when ranges from at least {rule.min_nodes} nodes are "
+            f"held and a ranged node is missing from the last map or at least "
+            f"{rule.min_change:.0%} of the measurements changed since it, at most once per "
+            f"{rule.min_interval_s:g} s, one at a time"
+        )
         return NodeMapStatus(
             received=_counts(MeasuredSet.of(measurements_from_nodes(self.pipeline.registry.nodes))),
-            rule=(
-                f"recomputed by itself when ranges from at least {rule.min_nodes} nodes are "
-                f"held and at least {rule.min_change:.0%} of the measurements changed since "
-                f"the last map, at most once per {rule.min_interval_s:g} s, one at a time"
-            ),
+            auto=self.settings.nodemap.auto,
+            rule=auto
+            if self.settings.nodemap.auto
+            else "computed only on request (nodemap.auto = false)",
             computing=live.running > 0,
             computations=live.computations,
             failures=live.failures,

@@ -100,6 +100,8 @@ def _no_nodemap_yet(status: NodeMapStatus) -> str:
         return f"{held}; the last computation gave no map: {status.last_error}"
     if got.ranged_nodes < 3:
         return f"{held}; a map needs ranges from at least 3 nodes"
+    if not status.auto:
+        return f"{held}; POST /api/v1/nodemap computes one (nodemap.auto is off)"
     return f"{held}; the map is computed by itself ({status.rule})"
 
 

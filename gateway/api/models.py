@@ -355,6 +355,7 @@ class NodeMapStatus(Record):
     when, by which method and from what the served map was computed."""
 
     received: MeasuredCounts = Field(description="the measurements the gateway holds now")
+    auto: bool = Field(description="the map is recomputed by itself (setting nodemap.auto)")
     rule: str = Field(description="when the gateway recomputes the map by itself")
     computing: bool = Field(description="a computation is running (off the event loop)")
     computations: int = Field(description="computations finished this run (auto and requested)")

@@ -29,7 +29,8 @@ from gateway.emulator.process import EmulatorProcess
 def grid_gateway(tmp_path: Path) -> Iterator[str]:
     emu = EmulatorProcess("thesis-grid", 2, 2, 115200, "fine")
     try:
-        with live_service(emu.path, tmp_path) as (_, base):
+        # no map until the test asks for one (the gateway computes it by itself otherwise)
+        with live_service(emu.path, tmp_path, **{"nodemap.auto": False}) as (_, base):
             yield base
     finally:
         emu.close()

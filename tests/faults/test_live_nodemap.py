@@ -15,6 +15,7 @@ import contextlib
 import json
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -93,7 +94,7 @@ def test_the_map_comes_by_itself_and_the_404_says_what_was_received(
         served = wait_for(lambda: gw.get("/nodemap"), "a node map computed by itself")
         assert sorted(n["id"] for n in served["nodes"]) == [1, 2, 3]
         status = _health_nodemap(gw)
-        assert status["trigger"] == "auto" and status["method"] == "ours"
+        assert status["auto"] and status["trigger"] == "auto" and status["method"] == "ours"
         assert status["computations"] == 1 and status["failures"] == 0
         assert status["computed_at_s"] is not None and status["computed_utc"] is not None
         assert status["computed_from"]["ranged_nodes"] == 3
@@ -143,7 +144,14 @@ def test_thesis_grid_gets_a_node_map_without_being_asked(tmp_path: Path) -> None
         return None
 
     try:
-        served = wait_for(complete_map, "a node map of all 25 nodes, never asked for")
+        # Nodes first report within their 10 s period; a map is computed at most every 10 s.
+        # A bound of 60 s for what takes 11-25 s (a loaded machine), not a timed assertion.
+        deadline = time.monotonic() + 60.0
+        served = complete_map()
+        while served is None and time.monotonic() < deadline:
+            time.sleep(0.5)
+            served = complete_map()
+        assert served is not None, "no node map of all 25 nodes within 60 s, never asked for"
         health = httpx.get(base + "/health", timeout=5).json()["nodemap"]
     finally:
         gw.terminate()

@@ -65,6 +65,21 @@ def test_only_a_tenth_of_the_measurements_changed_recomputes() -> None:
     assert rule.due(MeasuredSet.of(moved), last, 1000.0, 0.0, running=False)
 
 
+def test_a_node_the_last_map_lacks_recomputes_however_small_the_change() -> None:
+    rule = RecomputeRule()
+    meas = _grid(10)
+    newcomer = meas["nodes"][-1]
+    without = {
+        "nodes": meas["nodes"][:-1],
+        "ranges": [r for r in meas["ranges"] if newcomer not in r[:2]],
+        "vision": [v for v in meas["vision"] if v["node"] != newcomer],
+    }
+    last, now = MeasuredSet.of(without), MeasuredSet.of(meas)
+    assert now.changes_since(last) < rule.min_change * last.size  # a corner node: 3 pairs
+    assert rule.due(now, last, 1000.0, 0.0, running=False)
+    assert not rule.due(now, last, 5.0, 0.0, running=False)  # still at most once per 10 s
+
+
 def test_nodes_that_go_away_count_as_changes() -> None:
     meas = _grid()
     last = MeasuredSet.of(meas)

@@ -11,11 +11,11 @@ The rule (`RecomputeRule.due`): a new map is computed when all of these hold
      takes at most one computation per 10 s of CPU whatever the traffic (about 0.2 s for the
      thesis' 100 nodes, about 1 s at the 254 nodes a network can address);
   3. there is something to map: at least 3 nodes with ranges (what `calibrate_nodes` needs);
-  4. the measurements changed by at least `min_change` (10 %) of what the last map was
-     computed from (the first map: as soon as 3 holds). A change is a ranged node pair
-     added or lost, a pair whose range moved by more than 10 % (five times the radios'
-     ranging error: a node that was moved, not noise), or a vision sighting more or fewer at
-     a node.
+  4. a node has ranges that the last map was computed without (the first map: as soon as
+     3 holds), or the measurements changed by at least `min_change` (10 %) of what the last
+     map was computed from. A change is a ranged node pair added or lost, a pair whose range
+     moved by more than 10 % (five times the radios' ranging error: a node that was moved,
+     not noise), or a vision sighting more or fewer at a node.
 Requests (POST /api/v1/nodemap) are not bound by 2 and 4; they wait for a running one.
 
 What it guarantees: the decision is a pure function of the two `MeasuredSet`s, the times and
@@ -59,9 +59,13 @@ class MeasuredSet:
         )
 
     @property
+    def ranged(self) -> frozenset[int]:
+        """The nodes with at least one range."""
+        return frozenset(n for pair in self.ranges for n in pair)
+
+    @property
     def ranged_nodes(self) -> int:
-        """Nodes with at least one range."""
-        return len({n for pair in self.ranges for n in pair})
+        return len(self.ranged)
 
     @property
     def total_sightings(self) -> int:
@@ -110,6 +114,6 @@ class RecomputeRule:
             return False
         if last_ended is not None and t - last_ended < self.min_interval_s:
             return False
-        if last is None:
+        if last is None or not now.ranged <= last.ranged:
             return True
         return now.changes_since(last) >= self.min_change * max(last.size, 1)
