@@ -184,6 +184,12 @@ class Settings(BaseSettings):
     )
     retention: RetentionSettings = Field(default_factory=RetentionSettings)
     nodemap: NodeMapSettings = Field(default_factory=NodeMapSettings)
+    provisional_poses: bool = Field(
+        default=True,
+        description="also send a robot's pose on the WebSocket and MQTT as soon as two views "
+        "agree, then its closed group's pose (docs/timesync.md, 'Provisional poses'); the "
+        "store and REST keep closed groups' poses only",
+    )
     capture_dir: Path | None = Field(default=None, description="write a capture of the port here")
     log_level: str = Field(
         default="INFO", description="logging level: " + ", ".join(LOG_LEVELS) + " (any case)"

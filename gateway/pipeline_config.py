@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, cast, get_args
 
 from gateway.config import Settings
+from gateway.core.clustering import ClusterConfig
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.core.timesync import SyncMode, TimesyncConfig
 from gateway.geometry.camera import CameraModel
@@ -42,8 +43,10 @@ def pipeline_config(
     cameras: Mapping[int, CameraModel] | None,
     method: Method,
     generate_beacons: bool,
+    provisional: bool = False,
 ) -> PipelineConfig:
-    """The pipeline's configuration; every caller states every option."""
+    """The pipeline's configuration; every caller states every option (`provisional`: the
+    live service's provisional poses, off in replay, whose outputs hold closed groups only)."""
     return PipelineConfig(
         timesync=TimesyncConfig(
             mode=sync,
@@ -56,6 +59,7 @@ def pipeline_config(
         generate_beacons=generate_beacons,
         cameras=cameras,
         method=method,
+        cluster=ClusterConfig(provisional=provisional),
     )
 
 
@@ -73,6 +77,7 @@ def from_settings(
         cameras=cameras,
         method=settings.method,
         generate_beacons=True,
+        provisional=settings.provisional_poses,
     )
 
 

@@ -452,9 +452,12 @@ class GatewayService:
         self._publish(rec)
 
     def _pose_estimated(self, ev: PoseEstimated) -> None:
+        """A closed group's pose is stored and published; a provisional one (settings
+        `provisional_poses`) only published: WebSocket and MQTT, never the store or REST."""
         pose = ev.pose_record()
-        self.counters["poses"] += 1
-        self.store.add_pose(pose)
+        if not ev.provisional:
+            self.counters["poses"] += 1
+            self.store.add_pose(pose)
         self._publish(pose)
 
     def _node_changed(self, node: int, t: float) -> None:

@@ -104,6 +104,11 @@ class Pose(Record):
     revision: int | None = Field(
         None, description="0; higher when late views revised the pose of this index"
     )
+    provisional: bool | None = Field(
+        None,
+        description="true: from a group still open (WebSocket and MQTT only; the closed "
+        "group's pose of this robot and index follows); stored poses are never provisional",
+    )
     covariance: list[list[float]] | None = Field(
         None,
         description="3 x 3 covariance of `position` (m^2), first-order in pixel noise "

@@ -20,6 +20,16 @@ Rules.
   `arrival_margin_ms`. A node with no arrival history is waited for up to the watermark
   deadline. Until `set_expected` names a settled node set (the pipeline's start-up), groups
   wait for the watermark.
+- Provisional groups (`provisional`, off by default): while a group is open, each time it
+  holds two views or more and has gained one since its last emission, it is also emitted
+  with reason "provisional" (revision 0, `closed_at` the time of the emission), so a pose can
+  go out as soon as two views agree; the group itself still closes as below, with exactly
+  the views it would have had without them. A group's first provisional waits while an
+  older index of its signature is open with views and has emitted nothing (that index may
+  still give the robot's older pose), so per signature the first emission of each index
+  (provisional, or the closed group) goes out in index order, except when an older index
+  gets its first view, or closes, after a newer one was emitted (counted by the pipeline's
+  consumers, bench/bench_latency.py).
 - Whatever else happens, an index closes when the watermark passes its deadline
   ("watermark"): the end of the report period after the one that carries it, plus the
   allowed delay. The watermark is the latest receive time seen.
@@ -57,6 +67,7 @@ class ClusterConfig:
     seen_within_ms: int = 10_000  # a node that saw a signature this recently can contribute
     arrival_window: int = 16  # reports per node whose arrival offsets give its expected one
     arrival_margin_ms: int = 100  # beyond a node's expected arrival before it is given up
+    provisional: bool = False  # also emit open groups of two views or more ("provisional")
 
 
 @dataclass(slots=True)
@@ -73,6 +84,8 @@ class ClusterStats:
     closed_complete: int = 0  # groups closed when every node that could contribute reported
     closed_schedule: int = 0  # ... when the missing ones could no longer report in time
     closed_watermark: int = 0  # ... at the watermark deadline
+    provisional: int = 0  # open groups emitted as provisional (ClusterConfig.provisional)
+    provisional_held: int = 0  # groups whose first provisional waited for an older index
 
 
 @dataclass(slots=True)
@@ -82,6 +95,8 @@ class _Bucket:
     reported: set[int] = field(default_factory=set)
     views: dict[int, dict[int, View]] = field(default_factory=dict)  # sig -> node -> view
     closed: set[int] = field(default_factory=set)  # signatures whose group has closed
+    sent: dict[int, int] = field(default_factory=dict)  # sig -> views in its last provisional
+    held: set[int] = field(default_factory=set)  # signatures whose provisional waited (order)
 
 
 def make_group(
@@ -342,6 +357,8 @@ class Clusterer:
                 reason = self._ready(bucket, sig, wm)
                 if reason is not None:
                     out.append(self._close_group(bucket, sig, reason, wm))
+        if self.config.provisional:
+            out.extend(self._provisionals(wm))
         horizon = wm - self.config.retention_ms
         stale = [i for i in self._closed if i * self.config.keyframe_period_ms < horizon]
         for i in stale:
@@ -354,6 +371,42 @@ class Clusterer:
             if not per_node:
                 del self._last_view[sig]
         return out
+
+    def _provisionals(self, wm: int) -> list[ViewGroup]:
+        """Open groups of two views or more that gained a view since their last provisional
+        emission. The first provisional of (index, signature) waits while an older index of
+        that signature is open with views and has emitted nothing yet (it may still give the
+        robot's older first pose), so per signature first emissions go out in index order."""
+        out: list[ViewGroup] = []
+        blocked: set[int] = set()  # signatures with an older open group not yet emitted
+        for index in sorted(self._open):
+            bucket = self._open[index]
+            for sig in sorted(bucket.views):
+                views = bucket.views[sig]
+                sent = bucket.sent.get(sig, 0)
+                if len(views) >= 2 and len(views) > sent:
+                    if sent == 0 and sig in blocked:
+                        if sig not in bucket.held:
+                            bucket.held.add(sig)
+                            self.stats.provisional_held += 1
+                    else:
+                        bucket.sent[sig] = len(views)
+                        self.stats.provisional += 1
+                        out.append(self._provisional(index, views, wm))
+                        sent = len(views)
+                if sent == 0:
+                    blocked.add(sig)
+        return out
+
+    def _provisional(self, index: int, views: dict[int, View], wm: int) -> ViewGroup:
+        return make_group(
+            tuple(views.values()),
+            late=False,
+            revision=0,
+            closed_at=wm / 1000.0,
+            reason="provisional",
+            period_ms=self.config.keyframe_period_ms,
+        )
 
     def flush(self) -> list[ViewGroup]:
         """Close every open index (end of a replay)."""

@@ -69,7 +69,7 @@ class ViewGroup:
     late: bool
     revision: int
     closed_at: float
-    reason: str  # "complete", "schedule", "watermark", "late" or "flush" (clustering.py)
+    reason: str  # "complete", "schedule", "watermark", "late", "flush" or "provisional"
 
     @property
     def nodes(self) -> tuple[int, ...]:
@@ -92,7 +92,9 @@ class PoseEstimated:
     instant), `covariance` its first-order covariance (m^2, pixel noise only), `views` the
     node ids of the views used, `tracked`/`velocity` the robot's Kalman track after this
     measurement, `accepted` whether the tracker's gate let it in, `closed_at` the gateway time
-    its group closed (when the pose became available).
+    its group closed (when the pose became available). `provisional`: fused from a group still
+    open (clustering.py, "Provisional groups"); the closed group's pose of the same robot and
+    index follows and replaces it, and the tracker never took it.
     """
 
     robot: int
@@ -109,6 +111,7 @@ class PoseEstimated:
     late: bool
     revision: int
     closed_at: float
+    provisional: bool = False
 
     def pose_record(self) -> dict[str, object]:
         """The JSON-lines record (`replay --out`, REST, WebSocket, MQTT, SQLite): the pose
@@ -127,6 +130,7 @@ class PoseEstimated:
             "accepted": self.accepted,
             "latency_s": round(self.closed_at - self.t, 6),
             "revision": self.revision,
+            "provisional": self.provisional,
             "covariance": _matrix(self.covariance),
         }
 

@@ -46,6 +46,8 @@ from __future__ import annotations
 
 import bisect
 import contextlib
+import copy
+import dataclasses
 import math
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -85,6 +87,7 @@ class FusionStats:
     out_of_order: int = 0  # poses older than their robot's newest, re-filtered
     tracker_rejected: int = 0
     tracker_resets: int = 0
+    provisional_poses: int = 0  # poses of groups still open (provisional_poses), not in `poses`
 
 
 EDGE_TOLERANCE_PX = 1.0  # box centre and size are rounded to whole pixels
@@ -177,6 +180,17 @@ class _Track:
         assert mine is not None
         return mine, late
 
+    def fork(self) -> _Track:
+        """An independent copy (the window's items and states are never mutated, so the
+        lists are copied, not their items)."""
+        other = _Track.__new__(_Track)
+        other.accel_std, other.size = self.accel_std, self.size
+        other.tracker = RobotTracker(accel_std=self.accel_std)
+        other.tracker.restore(self.tracker.snapshot())
+        other._checkpoint = self._checkpoint
+        other.window, other.states = list(self.window), list(self.states)
+        return other
+
 
 class Fusion:
     __slots__ = (
@@ -267,6 +281,22 @@ class Fusion:
         parts = self._blocks.split(g, self.cameras, self._trackers)
         poses = [self._fuse(robot, part) for robot, part in parts]
         return [p for p in poses if p is not None]
+
+    def provisional_poses(self, g: ViewGroup) -> list[PoseEstimated]:
+        """The poses of a group still open (reason "provisional"), marked provisional, fused
+        exactly as `on_group_poses` would fuse that group, but leaving no trace: association,
+        trackers and counters are those of copies, thrown away (`stats.provisional_poses` counts
+        them). So the closed groups' poses are the same with provisional groups or without."""
+        saved = self.stats, self._blocks, self._trackers
+        self.stats = FusionStats()
+        self._blocks = copy.deepcopy(saved[1])
+        self._trackers = OrderedDict((k, t.fork()) for k, t in saved[2].items())
+        try:
+            poses = self.on_group_poses(g)
+        finally:
+            self.stats, self._blocks, self._trackers = saved
+        self.stats.provisional_poses += len(poses)
+        return [dataclasses.replace(p, provisional=True) for p in poses]
 
     def _fuse(self, robot: int, g: ViewGroup) -> PoseEstimated | None:
         obs: list[ViewObservation] = []

@@ -182,9 +182,14 @@ class Pipeline:
         )
 
     def _closed(self, groups: Iterable[ViewGroup]) -> list[Event]:
-        """GroupClosed for each group, each followed by its PoseEstimated when fused."""
+        """GroupClosed for each group, each followed by its PoseEstimated when fused; a
+        provisional group gives only its (provisional) poses."""
         out: list[Event] = []
         for g in groups:
+            if g.reason == "provisional":  # an open group (ClusterConfig.provisional): poses only
+                if self.fusion is not None:
+                    out.extend(self.fusion.provisional_poses(g))
+                continue
             out.append(GroupClosed(g))
             if self.fusion is not None:
                 out.extend(self.fusion.on_group_poses(g))

@@ -67,12 +67,14 @@ def test_pose_record_has_the_issue_fields_then_the_stream_fields() -> None:
     rec = pose.pose_record()
     assert list(rec) == ["type", "robot", "t", "index", "position", "views", "method",
                          "reproj_rms_px", "tracked",
-                         "velocity", "accepted", "latency_s", "revision", "covariance"]  # fmt: skip
+                         "velocity", "accepted", "latency_s", "revision", "provisional",
+                         "covariance"]  # fmt: skip
     assert rec["type"] == "pose" and rec["method"] == "robust" and rec["views"] == [2, 4]
     assert rec["t"] == 1.5 and rec["index"] == 3 and rec["robot"] == 1
     # A track's first measurement: at rest, accepted; the group closed when _group says.
     assert rec["velocity"] == [0.0, 0.0, 0.0] and rec["accepted"] is True
     assert rec["latency_s"] == 1.0 and rec["revision"] == 0  # _group closes it 1 s later
+    assert rec["provisional"] is False
 
 
 def test_motion_compensation_moves_each_view_to_the_group_instant() -> None:
