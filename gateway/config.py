@@ -110,6 +110,11 @@ class MqttSettings(BaseModel):
         default=True, description="retain node state, health and the node map on the broker"
     )
     groups: bool = Field(default=False, description="also publish every closed view group")
+    provisional: bool = Field(
+        default=True,
+        description="publish provisional poses too (with provisional_poses on): false sends "
+        "only closed groups' poses",
+    )
     keepalive_s: int = Field(default=30, ge=5, description="MQTT keepalive")
     reconnect_min_s: float = Field(
         default=1.0, gt=0, description="first wait before reconnecting; doubles per failure"

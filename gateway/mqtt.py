@@ -7,7 +7,8 @@ sends them; `encode_event`):
 
     <prefix>/status               "online" on connect, "offline" on a clean stop; the same
                                   "offline" is the last will the broker sends if we die
-    <prefix>/robots/<sig>/pose    every pose
+    <prefix>/robots/<sig>/pose    every pose: provisional ones (unless `provisional = false`)
+                                  and each closed group's
     <prefix>/robots/<sig>/group   every closed view group (only with `groups = true`)
     <prefix>/nodes/<id>           the REST record of a node (GET /api/v1/nodes/<id>), retained
     <prefix>/health               the REST health record (GET /api/v1/health), retained
@@ -216,6 +217,8 @@ class MqttBridge:
         try:
             kind = event.get("type") if isinstance(event, dict) else None
             if kind == "pose":
+                if event.get("provisional") is True and not self.settings.provisional:
+                    return
                 self._enqueue(self.pose_topic(_int_field(event, "robot")), encode_event(event))
             elif kind == "group":
                 if self.settings.groups:

@@ -122,6 +122,25 @@ def test_groups_are_published_when_asked(
         assert live.next("gw2/robots/3/group").payload == encode_event(group)
 
 
+def test_provisional_poses_are_published_unless_turned_off(
+    broker: Broker, subscribe: Callable[..., Subscriber]
+) -> None:
+    pose = {"type": "pose", "robot": 2, "index": 8, "t": 4.0, "views": [1, 2]}
+    provisional = {**pose, "provisional": True}
+    final = {**pose, "views": [1, 2, 3], "provisional": False}
+    for prefix, on in (("gw8", True), ("gw9", False)):
+        rt = RecordRuntime()
+        live = subscribe(f"{prefix}/robots/#")
+        with BridgeThread(settings(broker, prefix, qos=1, provisional=on), rt) as b:
+            wait_until(drained(b), "the first snapshot to be sent")
+            b.call(rt.publish, provisional)
+            b.call(rt.publish, final)
+            first = live.next(f"{prefix}/robots/2/pose").payload
+            assert first == encode_event(provisional if on else final)
+            if on:
+                assert live.next(f"{prefix}/robots/2/pose").payload == encode_event(final)
+
+
 def test_a_clean_stop_says_offline(broker: Broker, subscribe: Callable[..., Subscriber]) -> None:
     status = subscribe("gw3/status")
     b = BridgeThread(settings(broker, "gw3"), RecordRuntime())
