@@ -40,7 +40,6 @@ import asyncio
 import contextlib
 import dataclasses
 import json
-import statistics
 import subprocess
 import sys
 import tempfile
@@ -59,7 +58,7 @@ from gateway.commands.demo import calibrate
 from gateway.config import load_settings
 from gateway.core.association import SLOT_SHIFT
 from gateway.core.clustering import ClusterConfig
-from gateway.core.events import Event, GroupClosed, PoseEstimated
+from gateway.core.events import Event, GroupClosed, PoseEstimated, ViewGroup
 from gateway.core.pipeline import Pipeline
 from gateway.emulator.process import EmulatorProcess
 from gateway.io.capture import Capture, read_capture
@@ -116,16 +115,21 @@ def replay(cap: Path, cams: Path, provisional: bool) -> Run:
     return Run(events, slots, pipeline)
 
 
-def floors(g: Any, slots: dict[int, int]) -> tuple[float, float, float]:
+def floors(g: ViewGroup, slots: dict[int, int]) -> tuple[float, float, float]:
     """(floor over the run's nodes, over the group's views, at its 2nd view), in s after g.t."""
     end_ms = (g.index * 500 // 1000) * 1000 + 1000
     run_max = max(slots.values())
     mine = sorted(slots.get(n, run_max) for n in g.nodes)
     second = mine[1] if len(mine) > 1 else mine[0]
-    return tuple((end_ms + s) / 1000.0 - g.t for s in (run_max, mine[-1], second))  # type: ignore[return-value]
+    run_floor, views_floor, second_floor = (
+        (end_ms + s) / 1000.0 - g.t for s in (run_max, mine[-1], second)
+    )
+    return run_floor, views_floor, second_floor
 
 
-def summarise(name: str, run: Run, warmup_s: float, ws: list[tuple[float, dict[str, Any]]]) -> dict[str, Any]:
+def summarise(
+    name: str, run: Run, warmup_s: float, ws: list[tuple[float, dict[str, Any]]]
+) -> dict[str, Any]:
     t0 = min(e.group.t for e in run.events if isinstance(e, GroupClosed))
     start = t0 + warmup_s
     groups = [e.group for e in run.events if isinstance(e, GroupClosed) and e.group.t >= start]
@@ -150,25 +154,33 @@ def summarise(name: str, run: Run, warmup_s: float, ws: list[tuple[float, dict[s
     by_key = {(g.signature, g.index): g for g in first_groups.values()}
     lat_closed = [p.closed_at - p.t for p in closed]
     lat_first = [p.closed_at - p.t for p in first.values()]
-    fl_run, fl_views, fl_second, excess, excess_first = [], [], [], [], []
+    fl_run: list[float] = []
+    fl_views: list[float] = []
+    fl_second: list[float] = []
+    excess: list[float] = []
+    excess_first: list[float] = []
+    by_reason: dict[str, list[float]] = {}
     for p in closed:
-        g = by_key.get((p.robot % (1 << SLOT_SHIFT), p.index))  # robot id: signature + slot
-        if g is None:
+        cg = by_key.get((p.robot % (1 << SLOT_SHIFT), p.index))  # robot id: signature + slot
+        if cg is None:
             continue
-        a, b, c = floors(g, run.slots)
+        a, b, _ = floors(cg, run.slots)
         fl_run.append(a)
         fl_views.append(b)
         excess.append(p.closed_at - p.t - a)
+        by_reason.setdefault(cg.reason, []).append(p.closed_at - p.t - a)
     for p in first.values():
-        g = by_key.get((p.robot % (1 << SLOT_SHIFT), p.index))
-        if g is not None:
-            fl_second.append(floors(g, run.slots)[2])
-            excess_first.append(p.closed_at - p.t - floors(g, run.slots)[2])
+        fg = by_key.get((p.robot % (1 << SLOT_SHIFT), p.index))
+        if fg is not None:
+            fl_second.append(floors(fg, run.slots)[2])
+            excess_first.append(p.closed_at - p.t - floors(fg, run.slots)[2])
     res: dict[str, Any] = {
         "run": name,
         "groups": len(first_groups),
         "poses": len(closed),
-        "close reasons": {k: round(v / max(1, len(first_groups)), 4) for k, v in sorted(reasons.items())},
+        "close reasons": {
+            k: round(v / max(1, len(first_groups)), 4) for k, v in sorted(reasons.items())
+        },
         "late revisions / groups": round(len(late) / max(1, len(first_groups)), 4),
         "first poses out of time order": round(out_of_order / max(1, len(first)), 4),
         "slots ms": run.slots,
@@ -181,6 +193,8 @@ def summarise(name: str, run: Run, warmup_s: float, ws: list[tuple[float, dict[s
     res["floor (run's slots)"] = dist(fl_run)
     res["floor (its views)"] = dist(fl_views)
     res["excess over floor"] = dist(excess)
+    for reason, values in sorted(by_reason.items()):
+        res[f"  excess, closed {reason}"] = dist(values)
     res["first pose latency_s (provisional)"] = dist(lat_first)
     res["floor (2nd view)"] = dist(fl_second)
     res["first excess over 2nd-view floor"] = dist(excess_first)
@@ -204,8 +218,8 @@ def summarise(name: str, run: Run, warmup_s: float, ws: list[tuple[float, dict[s
         for k, v in dataclasses.asdict(run.pipeline.fusion.stats).items()  # type: ignore[union-attr]
         if k in ("groups", "poses", "provisional_poses")
     }
-    c = run.pipeline.clusterer.stats
-    res["clustering"] = {"provisional": c.provisional, "provisional_held": c.provisional_held}
+    cs = run.pipeline.clusterer.stats
+    res["clustering"] = {"provisional": cs.provisional, "provisional_held": cs.provisional_held}
     return res
 
 
@@ -237,7 +251,9 @@ class WsClient(threading.Thread):
                         self.poses.append((arrived, rec))
 
 
-def live(workdir: Path, duration: float, seed: int, scenario: str) -> tuple[Path, Path, list[tuple[float, dict[str, Any]]]]:
+def live(
+    workdir: Path, duration: float, seed: int, scenario: str
+) -> tuple[Path, Path, list[tuple[float, dict[str, Any]]]]:
     obs, cams = workdir / "live-obs.json", workdir / "live-cameras.json"
     import socket
 
@@ -302,10 +318,18 @@ def main() -> int:
         wd.mkdir(parents=True, exist_ok=True)
         results = []
         cap, cams = emulate_fast(wd, args.replay_duration, args.seed, args.scenario)
-        results.append(summarise("replay (emulate --fast, live timer)", replay(cap, cams, True), args.warmup, []))
+        results.append(
+            summarise(
+                "replay (emulate --fast, live timer)", replay(cap, cams, True), args.warmup, []
+            )
+        )
         if not args.skip_live:
             lcap, lcams, ws = live(wd, args.duration, args.seed, args.scenario)
-            results.append(summarise("live (service on the emulator pty)", replay(lcap, lcams, True), args.warmup, ws))
+            results.append(
+                summarise(
+                    "live (service on the emulator pty)", replay(lcap, lcams, True), args.warmup, ws
+                )
+            )
         for r in results:
             print(f"== {r.pop('run')}")
             for k, v in r.items():

@@ -31,7 +31,11 @@ def _camera(center: tuple[float, float, float]) -> CameraModel:
     return CameraModel.looking_at(center, target, (F, F), (160.0, 100.0), (0.0,) * 5, (320, 200))
 
 
-CAMERAS = {1: _camera((0.15, 0.15, 2.3)), 2: _camera((3.45, 0.15, 2.3)), 3: _camera((1.8, 4.3, 2.3))}
+CAMERAS = {
+    1: _camera((0.15, 0.15, 2.3)),
+    2: _camera((3.45, 0.15, 2.3)),
+    3: _camera((1.8, 4.3, 2.3)),
+}
 
 
 def _report(node: int, seq: int, t_ms: int, robot: bool = True) -> ReceivePacket:
