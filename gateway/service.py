@@ -144,6 +144,9 @@ class GatewayService:
         self._queried_reconnects = 0
         self.mqtt: MqttBridge | None = MqttBridge(settings.mqtt) if settings.mqtt.enabled else None
         self._handlers: dict[type[Any], Callable[[Any], None]] = {}
+        self._due_tick: asyncio.TimerHandle | None = None  # _arm_due_tick
+        self._due_tick_at: float | None = None
+        self._stopping = False
         self._on(SendFrame, self._send_frame)
         self._on(GroupClosed, self._group_closed)
         self._on(PoseEstimated, self._pose_estimated)
@@ -406,6 +409,23 @@ class GatewayService:
             self.monitor.frame(rx_time, frame)
             self._handle(self.pipeline.feed_received(rx_time, frame))
         self.liveness.processed(rx_time, len(frames))
+        self._arm_due_tick()
+
+    def _arm_due_tick(self) -> None:
+        """Tick once more when the pipeline's next group is due (Pipeline.next_timer), besides
+        the TICK_S period: a missing report is given up when due, not up to TICK_S later.
+        Such ticks are recorded like the others, so a replay of the capture ticks there too."""
+        loop, due = self._loop, self.pipeline.next_timer()
+        if loop is None or self._stopping or due is None or due == self._due_tick_at:
+            return
+        if self._due_tick is not None:
+            self._due_tick.cancel()
+        self._due_tick_at = due
+        self._due_tick = loop.call_at(self.t0 + due, self._due_tick_fired)
+
+    def _due_tick_fired(self) -> None:
+        self._due_tick = self._due_tick_at = None
+        self._tick()
 
     def _tick(self) -> None:
         link = self.link
@@ -419,6 +439,7 @@ class GatewayService:
         self._handle(self.pipeline.tick(t_ns / 1e9))
         self.monitor.tick(t_ns / 1e9, self.pipeline.coordinator, link.bytes_in if link else 0)
         self._maybe_recompute_nodemap()
+        self._arm_due_tick()
 
     # --- event fan-out: one handler per event type -------------------------------------
     def _on(self, kind: type[E], handler: Callable[[E], None]) -> None:
@@ -544,6 +565,9 @@ class GatewayService:
                         sd_notify("WATCHDOG=1")
         finally:
             sd_notify("STOPPING=1")
+            self._stopping = True
+            if self._due_tick is not None:
+                self._due_tick.cancel()
             self.link.close()
             self._handle(self.pipeline.finish())
             self.store.flush(wait=5.0)  # the writer thread commits; a full disk ends the wait

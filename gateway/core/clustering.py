@@ -136,6 +136,7 @@ class Clusterer:
         "_closed",
         "_expected",
         "_last_view",
+        "_next_close",
         "_open",
         "_seen",
         "config",
@@ -152,6 +153,7 @@ class Clusterer:
         # signature -> node -> newest index of a view; node -> recent arrival offsets (ms)
         self._last_view: dict[int, dict[int, int]] = {}
         self._arrivals: dict[int, deque[int]] = {}
+        self._next_close: int | None = None  # next_close_ms
         self.watermark_ms = 0
         self.stats = ClusterStats()
 
@@ -332,31 +334,42 @@ class Clusterer:
         self._closed.setdefault(bucket.index, {})
         return [self._close_group(bucket, sig, reason, wm) for sig in sorted(bucket.views)]
 
-    def _ready(self, bucket: _Bucket, sig: int, wm: int) -> str | None:
-        """Why the group (bucket.index, sig) can close now, or None while it must wait."""
+    def _ready(self, bucket: _Bucket, sig: int, wm: int) -> tuple[str | None, int]:
+        """Why the group (bucket.index, sig) can close now (None while it must wait), and the
+        watermark at which it will close if nothing arrives before."""
         if not self._expected:
-            return None  # the node set has not settled: the watermark decides
+            return None, bucket.deadline_ms  # the node set has not settled: the watermark
         waiting = (self.contributors(bucket.index, sig) | set(bucket.views[sig])) - bucket.reported
         if not waiting:
-            return "complete"
-        if all(self.expected_arrival_ms(n, bucket.index) <= wm for n in waiting):
-            return "schedule"
-        return None
+            return "complete", wm
+        due = max(self.expected_arrival_ms(n, bucket.index) for n in waiting)
+        return ("schedule" if due <= wm else None), due
+
+    def next_close_ms(self) -> int | None:
+        """The earliest watermark at which `advance` would close a group open now, if no report
+        came before it (its schedule or watermark deadline); None when no group is open. As
+        of the last `advance` (every `add` ends with one). The shell's timer wakes then, so a
+        missing report is given up when it is due, not at the next periodic tick."""
+        return self._next_close
 
     def advance(self, now_ms: int) -> list[ViewGroup]:
         """Close the groups the schedule or the watermark allows; forget old closed ones."""
         self.watermark_ms = max(self.watermark_ms, now_ms)
         wm = self.watermark_ms
         out: list[ViewGroup] = []
+        next_close: int | None = None
         for index in sorted(self._open):
             bucket = self._open[index]
             if bucket.deadline_ms <= wm:
                 out.extend(self._close(bucket, "watermark", wm))
                 continue
             for sig in sorted(bucket.views):
-                reason = self._ready(bucket, sig, wm)
+                reason, due = self._ready(bucket, sig, wm)
                 if reason is not None:
                     out.append(self._close_group(bucket, sig, reason, wm))
+                elif next_close is None or due < next_close:
+                    next_close = due
+        self._next_close = next_close
         if self.config.provisional:
             out.extend(self._provisionals(wm))
         horizon = wm - self.config.retention_ms

@@ -289,6 +289,13 @@ class Pipeline:
                 out.append(SendFrame(tx, "beacon"))
         return out
 
+    def next_timer(self) -> float | None:
+        """Gateway time (s) at which `tick` would next close a group if nothing arrived before
+        (Clusterer.next_close_ms, half a millisecond after it so the watermark in whole ms has
+        passed it); None when no group is open. The shell ticks then besides its period."""
+        due = self.clusterer.next_close_ms()
+        return None if due is None else (due + 0.5) / 1000.0
+
     def _timing_holds(self, r: DetectionReport, now_ms: int) -> bool:
         """SPEC.md 5.3: report period j holds key frame k at K = j * report_period_ms +
         k * keyframe_period_ms, claimed in [K, K + SAMPLE_TOLERANCE_MS); both of one j."""

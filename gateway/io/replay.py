@@ -6,9 +6,10 @@ FrameDecoder into `feed_received`, tx records through another into `feed_sent` (
 the pipeline learns each beacon's send time), times from `mono_ns`. The pipeline's timer
 ticks where the live service ticked when the capture recorded it (`recorded_ticks`: its tick
 records); a capture without them (the emulator's, a raw dump) gets the live service's timer
-instead: a tick every LIVE_TICK_S of record time, and one before each record, so groups close
-at the instants a live gateway would close them, not only when the next record arrives. It
-reads no clock and no file: the same records give the same events, byte for byte.
+instead: a tick every LIVE_TICK_S of record time, one when the pipeline's next group is due
+(`Pipeline.next_timer`, as the live timer also wakes then), and one before each record, so
+groups close at the instants a live gateway would close them, not only when the next record
+arrives. It reads no clock and no file: the same records give the same events, byte for byte.
 
 `timing_problem(capture, counters)` says, after a replay, when the capture's times cannot be
 the ones the live gateway saw: most key frames claimed instants beyond the clustering window
@@ -42,6 +43,7 @@ class CaptureFeeder:
         self.rx, self.tx = FrameDecoder(api_mode), FrameDecoder(api_mode)
         self.recorded_ticks = recorded_ticks
         self._next_tick_ns: int | None = None  # the next synthetic tick (no recorded ticks)
+        self._last_tick_ns = -1  # the last synthetic tick
 
     def _synthetic_ticks(self, until_ns: int) -> list[Event]:
         """The live timer's ticks strictly before `until_ns` since the last record."""
@@ -49,10 +51,20 @@ class CaptureFeeder:
         nxt = self._next_tick_ns
         if nxt is None:
             nxt = (until_ns // _TICK_NS + 1) * _TICK_NS
-        while nxt < until_ns:
-            events += self.pipeline.tick(nxt / 1e9)
-            nxt += _TICK_NS
-        self._next_tick_ns = nxt
+        last = self._last_tick_ns
+        while True:
+            due = self.pipeline.next_timer()  # the live timer also wakes when a group is due
+            due_ns = round(due * 1e9) if due is not None else None
+            if due_ns is not None and last < due_ns < min(nxt, until_ns):
+                t_ns = due_ns
+            elif nxt < until_ns:
+                t_ns = nxt
+                nxt += _TICK_NS
+            else:
+                break
+            events += self.pipeline.tick(t_ns / 1e9)
+            last = t_ns
+        self._next_tick_ns, self._last_tick_ns = nxt, last
         return events
 
     def feed(self, rec: CaptureRecord) -> list[Event]:

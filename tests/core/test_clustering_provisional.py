@@ -72,3 +72,15 @@ def test_a_held_group_still_closes_on_the_schedule_with_the_older_one() -> None:
         (20, (1,), "schedule"),
         (21, (1, 2), "schedule"),
     ]
+
+
+def test_the_next_close_is_when_the_missing_report_is_given_up() -> None:
+    c = Clusterer(ClusterConfig(arrival_margin_ms=150))
+    _history(c, {1: 100, 2: 200})
+    c.set_expected(frozenset({1, 2}))
+    c.add(1, [view(1, 20, 10_003)], [20, 21], 11_100)
+    assert c.next_close_ms() == 11_350  # node 2's arrival offset 200 ms + 150 ms margin
+    assert c.advance(11_349) == []
+    (g,) = c.advance(11_350)
+    assert (g.nodes, g.reason) == ((1,), "schedule")
+    assert c.next_close_ms() is None  # nothing open

@@ -33,10 +33,11 @@ def test_groups_close_on_the_live_timer_between_records() -> None:
     groups = _groups(records, recorded_ticks=False)
     closed_ms = [round(g.group.closed_at * 1000) for g in groups]
     between = [t for t in closed_ms if t not in times_ms]
-    # Lost reports are given up on the schedule, at a tick of the timer, before the next record.
+    # Lost reports are given up on the schedule before the next record: when due (the timer
+    # wakes at Pipeline.next_timer), else at a tick of the periodic timer.
     assert len(between) > len(groups) // 4
     tick_ms = round(LIVE_TICK_S * 1000)
-    assert all(t % tick_ms == 0 for t in between)
+    assert any(t % tick_ms != 0 for t in between)
 
 
 def test_the_timer_changes_when_groups_close_not_what_they_hold() -> None:
