@@ -66,7 +66,7 @@ class ClusterConfig:
     seq_window: int = 64  # recent (seq, crc) keys per node for the duplicate filter
     seen_within_ms: int = 10_000  # a node that saw a signature this recently can contribute
     arrival_window: int = 16  # reports per node whose arrival offsets give its expected one
-    arrival_margin_ms: int = 100  # beyond a node's expected arrival before it is given up
+    arrival_margin_ms: int = 50  # beyond a node's expected arrival before it is given up
     provisional: bool = False  # also emit open groups of two views or more ("provisional")
 
 
