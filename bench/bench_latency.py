@@ -22,7 +22,8 @@ For each run it prints, over the groups whose instant is after the warm-up (`--w
 - the excess (latency - floor) per group, median and p99;
 - how groups closed (complete, schedule, watermark, flush), the share of late revisions (late
   key frames reopening a closed group) among groups, and the share of first poses that went
-  out older than a pose of the same robot already out (out of time order).
+  out older than a pose of the same robot already out (out of time order), and the same
+  among the closed groups' poses alone (what a consumer without provisional poses sees).
 
 Live poses are those of the replay of the live capture (recorded ticks): the same groups and
 poses the live service made (tests/commands/test_demo.py checks that), with their close
@@ -151,6 +152,12 @@ def summarise(
         if p.t < newest.get(p.robot, -1.0):
             out_of_order += 1
         newest[p.robot] = max(newest.get(p.robot, -1.0), p.t)
+    newest_closed: dict[int, float] = {}
+    closed_out_of_order = 0  # what a consumer of closed groups' poses alone sees
+    for p in closed:
+        if p.t < newest_closed.get(p.robot, -1.0):
+            closed_out_of_order += 1
+        newest_closed[p.robot] = max(newest_closed.get(p.robot, -1.0), p.t)
     by_key = {(g.signature, g.index): g for g in first_groups.values()}
     lat_closed = [p.closed_at - p.t for p in closed]
     lat_first = [p.closed_at - p.t for p in first.values()]
@@ -183,6 +190,9 @@ def summarise(
         },
         "late revisions / groups": round(len(late) / max(1, len(first_groups)), 4),
         "first poses out of time order": round(out_of_order / max(1, len(first)), 4),
+        "closed groups' poses out of time order": round(
+            closed_out_of_order / max(1, len(closed)), 4
+        ),
         "slots ms": run.slots,
     }
 
