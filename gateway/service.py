@@ -5,7 +5,8 @@ One asyncio loop owns the pipeline and everything it keeps. The serial link's re
 loop appends it to the capture (when recording), decodes frames, feeds the pipeline, writes
 the frames the pipeline asks for, and hands each event to the handler its type is registered
 with (`_handlers`, one entry per event type of gateway/core/events.py): store, WebSocket
-subscribers, log. A timer ticks the pipeline every 100 ms (watermarks, beacons). The HTTP
+subscribers, log. A timer ticks the pipeline every 100 ms (watermarks, beacons), and once
+more when a group is due (`Pipeline.next_timer`: a missing report given up). The HTTP
 server (uvicorn) and the MQTT bridge run on the same loop.
 
 The API's views (`health()`, `nodes()`, the node map) are typed records (gateway/api/
