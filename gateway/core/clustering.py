@@ -16,8 +16,10 @@ Rules.
   the index (a report covers both indices of its period, with or without the robot), and
   "schedule" when the ones still missing can no longer report in time: a node's report for
   period j is expected by the start of period j + 1 plus that node's arrival offset (its
-  slot plus the link's delivery delay, the largest of its last `arrival_window` reports) plus
-  `arrival_margin_ms`. A node with no arrival history is waited for up to the watermark
+  slot plus the link's delivery delay: the largest of its last `arrival_window` reports but
+  the `arrival_outliers` largest, so one stall of the link does not set the wait for the
+  next 16 s) plus `arrival_margin_ms`. The shell's timer wakes when a group is due
+  (`next_close_ms`). A node with no arrival history is waited for up to the watermark
   deadline. Until `set_expected` names a settled node set (the pipeline's start-up), groups
   wait for the watermark.
 - Provisional groups (`provisional`, off by default): while a group is open, each time it
@@ -67,6 +69,7 @@ class ClusterConfig:
     seen_within_ms: int = 10_000  # a node that saw a signature this recently can contribute
     arrival_window: int = 16  # reports per node whose arrival offsets give its expected one
     arrival_margin_ms: int = 50  # beyond a node's expected arrival before it is given up
+    arrival_outliers: int = 1  # the largest offsets of a node's window left out (a stall)
     provisional: bool = False  # also emit open groups of two views or more ("provisional")
 
 
@@ -190,7 +193,9 @@ class Clusterer:
         if not arrivals:
             return self.deadline_ms(index)
         end = self._period_end_ms(index)
-        return min(self.deadline_ms(index), end + max(arrivals) + self.config.arrival_margin_ms)
+        skip = self.config.arrival_outliers
+        usual = max(arrivals) if len(arrivals) <= skip else sorted(arrivals)[-1 - skip]
+        return min(self.deadline_ms(index), end + usual + self.config.arrival_margin_ms)
 
     def contributors(self, index: int, signature: int) -> set[int]:
         """Nodes that saw `signature` within `seen_within_ms` before the instant `index`."""
