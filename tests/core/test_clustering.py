@@ -144,3 +144,21 @@ def test_feed_is_deterministic() -> None:
         for _ in range(2)
     ]
     assert runs[0] == runs[1]
+
+
+def _stalled_history(config: ClusterConfig) -> Clusterer:
+    """Node 2 reports 200 ms after each period's end, once 900 ms (a stall of the link)."""
+    c = Clusterer(config)
+    c.set_expected(frozenset({1, 2}))
+    for j in range(8, 24):
+        for n, offset in ((1, 100), (2, 900 if j == 10 else 200)):
+            kfs = [view(n, 2 * j, j * 1000 + 2), view(n, 2 * j + 1, j * 1000 + 502)]
+            c.add(n, kfs, [2 * j, 2 * j + 1], (j + 1) * 1000 + offset)
+    return c
+
+
+def test_one_stalled_report_does_not_set_the_wait_for_the_next_ones() -> None:
+    c = _stalled_history(ClusterConfig())
+    assert c.expected_arrival_ms(2, 60) == 31_000 + 200 + 50  # period 30 ends at 31 s
+    every = _stalled_history(ClusterConfig(arrival_outliers=0))
+    assert every.expected_arrival_ms(2, 60) == 31_000 + 900 + 50
