@@ -30,6 +30,12 @@ poses the live service made (tests/commands/test_demo.py checks that), with thei
 reasons, which the store does not keep.
 
     python bench/bench_latency.py [--quick] [--duration 600] [--replay-duration 600] [--seed 1]
+    python bench/bench_latency.py --capture F.wcap --cameras C.json [--synthetic-ticks]
+                                  [--margin-ms 50] [--outliers 1]
+
+The second form summarises one capture (e.g. a live one kept with --workdir DIR: DIR/captures)
+with other clustering settings; --synthetic-ticks replays it with the live timer (periodic
+and due ticks) instead of its recorded ticks, which were those of the settings it ran with.
 
 `--quick`: 90 s live and 120 s replay. Real time: the live run takes its whole duration.
 """
@@ -105,12 +111,13 @@ class Run:
     pipeline: Pipeline
 
 
-def replay(cap: Path, cams: Path, provisional: bool) -> Run:
+def replay(cap: Path, cams: Path, cluster: ClusterConfig, recorded_ticks: bool = True) -> Run:
+    """The capture through the pipeline with `cluster`; its tick records when it has them and
+    `recorded_ticks`, else the live timer's (gateway/io/replay.py)."""
     capture = read_capture(cap)
     setup = for_capture(capture.meta, cameras=load_cameras(cams))
-    config = dataclasses.replace(setup.config, cluster=ClusterConfig(provisional=provisional))
-    pipeline = Pipeline(config)
-    ticks = any(r.direction == "tick" for r in capture.records)
+    pipeline = Pipeline(dataclasses.replace(setup.config, cluster=cluster))
+    ticks = recorded_ticks and any(r.direction == "tick" for r in capture.records)
     events = CaptureFeeder(pipeline, setup.api_mode, recorded_ticks=ticks).replay(capture.records)
     slots = slot_table(capture, setup.api_mode, sorted(pipeline.registry.nodes))
     return Run(events, slots, pipeline)
@@ -310,6 +317,14 @@ def emulate_fast(workdir: Path, duration: float, seed: int, scenario: str) -> tu
     return cap, cams
 
 
+def report(results: list[dict[str, Any]]) -> None:
+    for r in results:
+        print(f"== {r.pop('run')}")
+        for k, v in r.items():
+            print(f"  {k}: {v}")
+    sys.stdout.flush()
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--quick", action="store_true", help="90 s live, 120 s replay")
@@ -320,31 +335,39 @@ def main() -> int:
     ap.add_argument("--warmup", type=float, default=10.0, help="groups before this are left out")
     ap.add_argument("--skip-live", action="store_true", help="the replay run only")
     ap.add_argument("--workdir", type=Path, help="keep the captures here (default: temporary)")
+    ap.add_argument("--capture", type=Path, help="only summarise this capture (with --cameras)")
+    ap.add_argument("--cameras", type=Path, help="CAMERAS.json of --capture")
+    ap.add_argument("--margin-ms", type=int, help="ClusterConfig.arrival_margin_ms")
+    ap.add_argument("--outliers", type=int, help="ClusterConfig.arrival_outliers")
+    ap.add_argument(
+        "--synthetic-ticks", action="store_true", help="--capture: the live timer, not its ticks"
+    )
     args = ap.parse_args()
     if args.quick:
         args.duration, args.replay_duration = 90.0, 120.0
+    tuned = {
+        k: v
+        for k, v in (("arrival_margin_ms", args.margin_ms), ("arrival_outliers", args.outliers))
+        if v is not None
+    }
+    cluster = ClusterConfig(provisional=True, **tuned)
+    if args.capture is not None:
+        if args.cameras is None:
+            ap.error("--capture needs --cameras")
+        run = replay(args.capture, args.cameras, cluster, not args.synthetic_ticks)
+        report([summarise(f"{args.capture.name} {tuned}", run, args.warmup, [])])
+        return 0
     with tempfile.TemporaryDirectory(prefix="wmsn-bench-latency-") as tmp:
         wd = args.workdir or Path(tmp)
         wd.mkdir(parents=True, exist_ok=True)
-        results = []
         cap, cams = emulate_fast(wd, args.replay_duration, args.seed, args.scenario)
-        results.append(
-            summarise(
-                "replay (emulate --fast, live timer)", replay(cap, cams, True), args.warmup, []
-            )
-        )
+        run = replay(cap, cams, cluster)
+        results = [summarise("replay (emulate --fast, live timer)", run, args.warmup, [])]
         if not args.skip_live:
             lcap, lcams, ws = live(wd, args.duration, args.seed, args.scenario)
-            results.append(
-                summarise(
-                    "live (service on the emulator pty)", replay(lcap, lcams, True), args.warmup, ws
-                )
-            )
-        for r in results:
-            print(f"== {r.pop('run')}")
-            for k, v in r.items():
-                print(f"  {k}: {v}")
-        sys.stdout.flush()
+            run = replay(lcap, lcams, cluster)
+            results.append(summarise("live (service on the emulator pty)", run, args.warmup, ws))
+        report(results)
     return 0
 
 
