@@ -36,7 +36,7 @@ _VEC: dict[str, tuple[str, ...]] = {
 _VEC["velocity"] = ("vx", "vy", "vz")
 POSE_FIELDS: tuple[str, ...] = ("robot", "t", "index", "position", "views", "method")
 POSE_FIELDS += ("reproj_rms_px", "tracked", "velocity", "accepted", "latency_s", "revision")
-POSE_FIELDS += ("covariance",)
+POSE_FIELDS += ("provisional", "covariance")
 # The 3 x 3 covariance, row by row: cov_xx, cov_xy, ..., cov_zz.
 _VEC["covariance"] = tuple(f"cov_{a}{b}" for a in "xyz" for b in "xyz")
 # The store's stamps (gateway/io/store.py): the run and the UTC instant; records that never
@@ -49,7 +49,7 @@ VIEW_FIELDS = ("node", "t_claimed", "t_est", "sigma")
 GROUP_COLUMNS: tuple[str, ...] = GROUP_FIELDS + VIEW_FIELDS
 
 _INT = {"robot", "index", "revision", "node", "run"}
-_BOOL = {"accepted", "late"}
+_BOOL = {"accepted", "late", "provisional"}
 _STR = {"method"}
 
 

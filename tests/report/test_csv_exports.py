@@ -192,6 +192,7 @@ def test_any_pose_record_round_trips(
         "accepted": accepted,
         "latency_s": latency,
         "revision": 0,
+        "provisional": False,
         "covariance": covariance,
     }
     assert from_csv("pose", to_csv("pose", [rec])) == [rec]
