@@ -242,8 +242,10 @@ def test_poses_of_the_emulated_room_reach_the_broker_as_the_websocket_sends_them
             stored = stored_poses()
     finally:
         emu.close()
-    # Byte for byte the WebSocket's messages; and as REST keeps them (stored before sent).
+    # Byte for byte the WebSocket's messages; and closed groups' poses as REST keeps them
+    # (stored before sent); provisional ones (settings provisional_poses) are never stored.
     for key, text in ws_poses.items():
         assert text.encode("utf-8") in mqtt_poses[key]
     for key, payloads in mqtt_poses.items():
-        assert all(json.loads(payload) in stored[key] for payload in payloads)
+        for pose in map(json.loads, payloads):
+            assert (pose in stored[key]) is not pose["provisional"]

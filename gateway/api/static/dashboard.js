@@ -305,14 +305,16 @@ function renderHealth(h) {
 }
 
 function onPose(p) {
-  poseCount++;
+  if (!p.provisional) poseCount++;  // provisional poses: revised by the closed group's
   let r = robots.get(p.robot);
   if (!r) { r = { trail: [] }; robots.set(p.robot, r); }
+  const revises = r.pose && r.pose.index === p.index && r.trail.length > 0;
   r.pose = p;
   const pos = p.tracked || p.position;
-  r.trail.push([pos[0], pos[1], pos[2]]);
+  if (revises) r.trail[r.trail.length - 1] = [pos[0], pos[1], pos[2]];
+  else r.trail.push([pos[0], pos[1], pos[2]]);
   if (r.trail.length > 400) r.trail.shift();
-  if (typeof p.latency_s === "number") { latencies.push(p.latency_s); if (latencies.length > 120) latencies.shift(); }
+  if (!p.provisional && typeof p.latency_s === "number") { latencies.push(p.latency_s); if (latencies.length > 120) latencies.shift(); }
 }
 
 function onGroup(g) {
