@@ -64,7 +64,8 @@ def fill(disk: Path) -> Path:
 
 
 class PoseListener:
-    """A WebSocket client collecting every pose event in a thread."""
+    """A WebSocket client collecting every closed group's pose event in a thread (provisional
+    poses, settings provisional_poses, are WebSocket and MQTT only, never stored)."""
 
     def __init__(self, gw: Gateway) -> None:
         self._connection = websockets.sync.client.connect(gw.base.replace("http", "ws") + "/ws")
@@ -77,7 +78,7 @@ class PoseListener:
         with contextlib.suppress(Exception):
             for text in self.ws:
                 ev = json.loads(text)
-                if ev.get("type") == "pose":
+                if ev.get("type") == "pose" and not ev.get("provisional"):
                     self.poses.append(ev)
 
     def close(self) -> None:
