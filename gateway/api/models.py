@@ -105,7 +105,7 @@ class Pose(Record):
         None, description="0; higher when late views revised the pose of this index"
     )
     provisional: bool | None = Field(
-        None,
+        default=None,
         description="true: from a group still open (WebSocket and MQTT only; the closed "
         "group's pose of this robot and index follows); stored poses are never provisional",
     )
