@@ -243,7 +243,10 @@ def test_raw_dump_replays_the_same_frames_as_the_capture_it_came_from(
     dump = tmp_path / "dump.bin"  # what `cat /dev/ttyUSB0 > dump.bin` would have kept
     dump.write_bytes(b"".join(r.data for r in cap.records if r.direction == "rx"))
     code, out, err = _replay(capsys, dump, tmp_path / "g_raw.jsonl")
-    assert code == 0 and err == ""
+    # The frames are the same; the groups are not (a dump has no receive times), and replay
+    # says so in one sentence on stderr (tests/faults/test_cli_replay.py checks that sentence).
+    assert code == 0
+    assert err == "" or (err.count("\n") == 1 and "a raw dump has no receive times" in err)
     assert "(raw," in out
     _, out_wcap, _ = _replay(capsys, fast_capture.path, tmp_path / "g_wcap.jsonl")
     rx_in, _, reports = _counts(out_wcap)
