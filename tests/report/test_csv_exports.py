@@ -11,7 +11,7 @@ from typing import Any
 
 import pytest
 from fastapi.testclient import TestClient
-from hypothesis import given, seed, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from report_rooms import Room
 
@@ -154,7 +154,6 @@ finite = st.floats(allow_nan=False, allow_infinity=False, width=64)
 vec = st.lists(finite, min_size=3, max_size=3)
 
 
-@seed(15)
 @settings(deadline=None, max_examples=200)
 @given(
     st.integers(1, 255),
