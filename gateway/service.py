@@ -53,6 +53,7 @@ from gateway.api.models import (
     Node,
     NodeMap,
     NodeMapStatus,
+    PosePrediction,
     ServiceCounters,
     StageCounters,
     StoreView,
@@ -373,6 +374,28 @@ class GatewayService:
             return fn()
 
         return asyncio.run_coroutine_threadsafe(call(), loop).result(timeout=30)
+
+    def predict(self, robot: int) -> PosePrediction | None:
+        """The now-cast: `robot`'s tracker predicted to the current gateway time, on the loop
+        (the trackers belong to it); None without fusion or a track of that robot."""
+
+        def on_loop() -> PosePrediction | None:
+            fusion = self.pipeline.fusion
+            p = fusion.predict(robot, self.now()) if fusion is not None else None
+            if p is None:
+                return None
+            return PosePrediction(
+                robot=p.robot,
+                t=p.t,
+                position=list(p.position),
+                velocity=list(p.velocity),
+                covariance=[list(row) for row in p.covariance],
+                t_measured=p.t_measured,
+                age_s=p.t - p.t_measured,
+                run=self.store.run,
+            )
+
+        return self._on_loop(on_loop)
 
     def cameras(self) -> CamerasDocument | None:
         return self._cameras

@@ -49,6 +49,7 @@ __all__ = [
     "NodeMapStatus",
     "NodeStatusView",
     "Pose",
+    "PosePrediction",
     "ServiceCounters",
     "ValidationErrors",
     "ValidationIssue",
@@ -118,6 +119,26 @@ class Pose(Record):
         None, description="the gateway run (one start) that produced it; null outside the store"
     )
     t_wall: float | None = Field(None, description="t as UTC seconds since 1970 (the store's)")
+
+
+class PosePrediction(Record):
+    """A robot's position now-cast: the tracker's state predicted from its newest accepted
+    pose to the gateway's current time, not a measurement (docs/cameras.md, "Now-cast")."""
+
+    type: Literal["prediction"] = "prediction"
+    robot: int = Field(description="robot id: the PIXY signature of its helmet")
+    predicted: Literal[True] = Field(
+        default=True, description="always true: a prediction, not a pose"
+    )
+    t: float = Field(description="gateway time the state is predicted to (s): now")
+    position: list[float] = Field(description="predicted position, metres, world frame")
+    velocity: list[float] = Field(description="tracked velocity, m/s")
+    covariance: list[list[float]] = Field(
+        description="3 x 3 covariance of `position` (m^2), grown by the motion model over age_s"
+    )
+    t_measured: float = Field(description="gateway time of the newest pose it is predicted from")
+    age_s: float = Field(description="t - t_measured: how far ahead of a measurement it is (s)")
+    run: int | None = Field(None, description="the gateway run (one start) it belongs to")
 
 
 class GroupView(Record):

@@ -35,7 +35,7 @@ from fastapi.responses import Response
 
 from gateway.api.deps import RuntimeDep
 from gateway.api.guards import error_response
-from gateway.api.models import Pose
+from gateway.api.models import Pose, PosePrediction
 from gateway.io.store import Cursor
 
 __all__ = ["DEFAULT_LIMIT", "MAX_LIMIT", "router"]
@@ -86,6 +86,18 @@ async def get_robot(robot: RobotId, rt: RuntimeDep) -> Pose:
     if pose is None:
         raise HTTPException(404, f"no pose of robot {robot} yet")
     return Pose.model_validate(pose)
+
+
+@router.get(
+    "/{robot}/now",
+    summary="Now-cast: the robot's tracked position predicted to the current time",
+    responses={404: error_response("no track of this robot (no fused pose yet, or no fusion)")},
+)
+async def robot_now(robot: RobotId, rt: RuntimeDep) -> PosePrediction:
+    prediction = rt.predict(robot)
+    if prediction is None:
+        raise HTTPException(404, f"no track of robot {robot} to predict from yet")
+    return prediction
 
 
 @router.get(

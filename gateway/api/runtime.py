@@ -17,6 +17,7 @@ from gateway.api.models import (
     Node,
     NodeMap,
     NodeMapStatus,
+    PosePrediction,
 )
 from gateway.io.store import Store
 
@@ -46,6 +47,10 @@ class Runtime(Protocol):
 
     def nodemap_status(self) -> NodeMapStatus:
         """What the node map is computed from and when (docs/nodemap.md)."""
+        ...
+
+    def predict(self, robot: int) -> PosePrediction | None:
+        """`robot`'s tracked state predicted to now, or None (no track, or no fusion)."""
         ...
 
     def cameras(self) -> CamerasDocument | None:

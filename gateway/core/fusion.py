@@ -69,7 +69,23 @@ from gateway.geometry.triangulation import (
     triangulate,
 )
 
-__all__ = ["Fusion", "FusionStats"]
+__all__ = ["Fusion", "FusionStats", "Prediction"]
+
+
+@dataclass(frozen=True, slots=True)
+class Prediction:
+    """A robot's tracked state predicted to a time (the now-cast): position (m), velocity
+    (m/s) and the position's 3 x 3 covariance (m^2) at gateway time t (s), from the tracker's
+    newest accepted measurement at t_measured (s)."""
+
+    robot: int
+    t: float
+    position: tuple[float, float, float]
+    velocity: tuple[float, float, float]
+    covariance: tuple[
+        tuple[float, float, float], tuple[float, float, float], tuple[float, float, float]
+    ]
+    t_measured: float
 
 
 @dataclass(slots=True)
@@ -375,6 +391,29 @@ class Fusion:
             late=g.late,
             revision=g.revision,
             closed_at=g.closed_at,
+        )
+
+    def predict(self, robot: int, t: float) -> Prediction | None:
+        """`robot`'s tracker state predicted to gateway time t (s) from its newest accepted
+        measurement, without changing the tracker (the now-cast); None for a robot with no
+        track. A t before that measurement gives the state at the measurement (no
+        back-prediction)."""
+        track = self._trackers.get(robot)
+        if track is None or not track.states:
+            return None
+        tracker = RobotTracker(accel_std=track.accel_std)
+        tracker.restore(track.states[-1])
+        if not tracker.initialised:
+            return None
+        x, P = tracker.predict(t)
+        t_measured = track.states[-1][2]
+        return Prediction(
+            robot=robot,
+            t=max(t, t_measured),
+            position=_triple(x[:3]),
+            velocity=_triple(x[3:]),
+            covariance=tuple(map(_triple, P[:3, :3])),  # type: ignore[arg-type]
+            t_measured=t_measured,
         )
 
     def sizes(self) -> dict[str, int]:

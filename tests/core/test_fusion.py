@@ -217,3 +217,34 @@ def test_a_failure_inside_the_solver_is_counted_not_raised(monkeypatch: pytest.M
     fusion = Fusion(CAMERAS)
     assert fusion.on_group(_group([_view(n, 1, X, 0.5) for n in (1, 2)])) is None
     assert fusion.stats.errors == 1 and fusion.stats.poses == 0
+
+
+def test_the_now_cast_extrapolates_the_track_and_leaves_it_untouched() -> None:
+    # A robot moving at 0.2 m/s along x, seen every half second: the prediction 1 s after
+    # its newest pose is that pose's tracked state carried on by its velocity, with a
+    # position covariance that has grown; asking for it changes nothing the fusion does next.
+    def pose_at(fusion: Fusion, k: int) -> PoseEstimated:
+        X = np.array([1.5 + 0.1 * k, 2.1, 0.75])
+        pose = fusion.on_group(_group([_view(n, k, X, 0.5 * k) for n in (1, 2, 3)]))
+        assert pose is not None
+        return pose
+
+    asked, quiet = Fusion(CAMERAS), Fusion(CAMERAS)
+    assert asked.predict(1, 1.0) is None  # no track yet
+    for k in range(8):
+        last = pose_at(asked, k)
+        pose_at(quiet, k)
+    pred = asked.predict(1, last.t + 1.0)
+    assert pred is not None and asked.predict(2, last.t) is None
+    assert pred.t == last.t + 1.0 and pred.t_measured == last.t
+    assert last.tracked is not None and last.velocity is not None
+    expected = np.array(last.tracked) + np.array(last.velocity) * 1.0
+    assert np.allclose(pred.position, expected, atol=1e-9)
+    assert pred.velocity == last.velocity
+    assert abs(pred.velocity[0] - 0.2) < 0.05  # the track did learn the motion
+    at_pose = asked.predict(1, last.t)
+    assert at_pose is not None and np.allclose(at_pose.position, last.tracked, atol=1e-12)
+    assert np.trace(np.array(pred.covariance)) > np.trace(np.array(at_pose.covariance))
+    before = asked.predict(1, last.t - 5.0)  # no back-prediction: the newest state
+    assert before is not None and before.t == last.t and before.position == at_pose.position
+    assert pose_at(asked, 8) == pose_at(quiet, 8)

@@ -23,6 +23,7 @@ from gateway.api.models import (
     Node,
     NodeMap,
     NodeMapStatus,
+    PosePrediction,
 )
 from gateway.cli import main
 from gateway.io.store import Store
@@ -90,6 +91,9 @@ class StoreRuntime:
 
     def nodemap_status(self) -> NodeMapStatus:
         raise NotImplementedError("a store-only runtime computes no node map")
+
+    def predict(self, robot: int) -> PosePrediction | None:
+        return None  # a store-only runtime has no tracker
 
     def cameras(self) -> CamerasDocument | None:
         return None

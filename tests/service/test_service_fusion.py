@@ -76,6 +76,12 @@ def test_poses_reach_the_websocket_rest_and_sqlite(tmp_path: Path) -> None:
             time.sleep(0.1)
         latest = got.json()
         assert latest["index"] == k0 // 500 + 1 and latest["position"] == poses[-1]["position"]
+        now = httpx.get(running.base + "/api/v1/robots/1/now").json()  # the now-cast
+        assert now["type"] == "prediction" and now["predicted"] is True and now["robot"] == 1
+        assert now["t_measured"] == latest["t"] and now["age_s"] == now["t"] - now["t_measured"]
+        assert now["t"] >= latest["t"] and now["run"] == latest["run"]
+        assert np.linalg.norm(np.array(now["position"]) - ROBOT) < 0.05  # a robot at rest
+        assert httpx.get(running.base + "/api/v1/robots/2/now").status_code == 404
         health = httpx.get(running.base + "/api/v1/health").json()
         assert health["fusion"]["poses"] == 2 and health["method"] == "rls"
         assert health["service"]["poses"] == 2
