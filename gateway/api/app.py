@@ -13,6 +13,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import hmac
+import math
 from collections.abc import Collection
 from pathlib import Path
 from typing import Annotated
@@ -52,6 +53,24 @@ STATIC = Path(__file__).resolve().parent / "static"
 
 
 NodeId = Annotated[int, PathParam(ge=1, le=254, description="node id")]
+
+PREDICTION_MAX_HZ = 50.0  # the WebSocket's `predict_hz` at most
+PREDICTION_MAX_AGE_S = 10.0  # no now-cast streamed for a robot whose newest pose is older
+
+
+def _prediction_rate(text: str | None) -> float | str:
+    """The WebSocket's `predict_hz` query parameter: 0 (absent: no predictions), a rate in
+    (0, PREDICTION_MAX_HZ], or the sentence saying why it is refused."""
+    if text is None:
+        return 0.0
+    try:
+        hz = float(text)
+    except ValueError:
+        hz = math.nan
+    if not 0.0 <= hz <= PREDICTION_MAX_HZ:  # NaN fails too
+        return f"predict_hz={text!r}: a rate in Hz from 0 to {PREDICTION_MAX_HZ:g} is needed"
+    return hz
+
 
 # --- routers -------------------------------------------------------------------------------
 nodes = APIRouter(prefix="/nodes", tags=["nodes"])
@@ -174,13 +193,19 @@ def create_app(
 
     @app.websocket("/api/v1/ws")
     async def stream(ws: WebSocket) -> None:
-        """Every live event as JSON: {"type": "pose"|"group"|"node"|"nodemap", ...}."""
+        """Every live event as JSON: {"type": "pose"|"group"|"node"|"nodemap", ...}; with
+        `?predict_hz=R` also each robot's now-cast R times a second ({"type": "prediction"},
+        docs/cameras.md)."""
         if token is not None and not hmac.compare_digest(
             ws.query_params.get("token", "").encode(), token.encode()
         ):
             await ws.close(code=4401, reason="missing or wrong token")
             return
         await ws.accept()
+        hz = _prediction_rate(ws.query_params.get("predict_hz"))
+        if isinstance(hz, str):
+            await ws.close(code=1008, reason=hz)  # policy violation, with the sentence
+            return
         queue = runtime.subscribe()
 
         async def pump() -> None:
@@ -196,7 +221,20 @@ def create_app(
                 if message["type"] == "websocket.disconnect":
                     return
 
+        async def predictions(period: float) -> None:
+            # The now-cast between fused poses, through the client's own queue so that one
+            # task alone writes to the socket; dropped (not counted) when the client lags.
+            while True:
+                await asyncio.sleep(period)
+                for robot in runtime.store.robots():
+                    p = runtime.predict(robot)
+                    if p is not None and p.age_s <= PREDICTION_MAX_AGE_S:
+                        with contextlib.suppress(asyncio.QueueFull):
+                            queue.put_nowait(p.model_dump(mode="json"))
+
         tasks = [asyncio.ensure_future(pump()), asyncio.ensure_future(until_closed())]
+        if hz:
+            tasks.append(asyncio.ensure_future(predictions(1.0 / hz)))
         try:
             await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
         finally:

@@ -11,6 +11,8 @@ from typing import Any
 
 import httpx
 import numpy as np
+import pytest
+import websockets.exceptions
 import websockets.sync.client
 from live_gateway import write_camera_models
 from test_service_pty import NODES, start_service
@@ -82,6 +84,21 @@ def test_poses_reach_the_websocket_rest_and_sqlite(tmp_path: Path) -> None:
         assert now["t"] >= latest["t"] and now["run"] == latest["run"]
         assert np.linalg.norm(np.array(now["position"]) - ROBOT) < 0.05  # a robot at rest
         assert httpx.get(running.base + "/api/v1/robots/2/now").status_code == 404
+        with websockets.sync.client.connect(ws_url + "?predict_hz=20") as ws:
+            predicted: list[dict[str, Any]] = []
+            while len(predicted) < 3:  # other events (node updates) may come between
+                ev = json.loads(ws.recv(timeout=10))
+                if ev["type"] == "prediction":
+                    predicted.append(ev)
+        assert all(p["robot"] == 1 and p["t_measured"] == latest["t"] for p in predicted)
+        assert predicted[0]["t"] < predicted[1]["t"] < predicted[2]["t"]  # now, moving on
+        with (
+            websockets.sync.client.connect(ws_url + "?predict_hz=fast") as ws,
+            pytest.raises(websockets.exceptions.ConnectionClosed) as closed,
+        ):
+            ws.recv(timeout=10)
+        assert closed.value.rcvd is not None and closed.value.rcvd.code == 1008
+        assert "predict_hz='fast'" in closed.value.rcvd.reason
         health = httpx.get(running.base + "/api/v1/health").json()
         assert health["fusion"]["poses"] == 2 and health["method"] == "rls"
         assert health["service"]["poses"] == 2
