@@ -14,11 +14,13 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import httpx
 import numpy as np
+import pytest
 from live_gateway import free_port, wait_for, write_camera_models
 
 from gateway.geometry.camera import CameraModel
@@ -157,3 +159,22 @@ class Gateway:
             return self.proc.wait(timeout=20)
         self.proc.kill()
         return self.proc.wait(timeout=10)
+
+
+@contextlib.contextmanager
+def tmpfs(where: Path, size: str, *, read_only: bool = False) -> Iterator[Path]:
+    """A real tmpfs of `size` mounted at `where`, read-only if asked (needs root: the test
+    skips otherwise); unmounted on exit."""
+    where.mkdir()
+    options = f"ro,size={size}" if read_only else f"size={size}"
+    done = subprocess.run(
+        ["mount", "-t", "tmpfs", "-o", options, "tmpfs", str(where)],
+        capture_output=True,
+        text=True,
+    )
+    if done.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
+    try:
+        yield where
+    finally:
+        subprocess.run(["umount", "-l", str(where)], check=False)

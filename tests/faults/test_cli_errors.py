@@ -11,10 +11,10 @@ import contextlib
 import os
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from gateway_process import tmpfs
 
 
 def _gateway(*args: str, **env: str) -> subprocess.CompletedProcess[str]:
@@ -33,23 +33,6 @@ def _one_sentence(done: subprocess.CompletedProcess[str], *expected: str) -> str
     for text in expected:
         assert text in err, (text, err)
     return err
-
-
-@contextlib.contextmanager
-def read_only_disk(where: Path) -> Iterator[Path]:
-    """A real tmpfs mounted read-only at `where` (needs root: skips otherwise)."""
-    where.mkdir()
-    done = subprocess.run(
-        ["mount", "-t", "tmpfs", "-o", "ro,size=1m", "tmpfs", str(where)],
-        capture_output=True,
-        text=True,
-    )
-    if done.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs here: {done.stderr.strip()}")
-    try:
-        yield where
-    finally:
-        subprocess.run(["umount", "-l", str(where)], check=False)
 
 
 def test_a_config_file_that_is_not_toml_names_file_line_and_column(tmp_path: Path) -> None:
@@ -111,7 +94,7 @@ def test_an_unusable_capture_folder_is_one_sentence_naming_it(tmp_path: Path, ca
         (tmp_path / "file").write_text("x")
         folder, expected = tmp_path / "file" / "captures", "cannot be created: Not a directory"
     else:
-        ctx = read_only_disk(tmp_path / "ro")
+        ctx = tmpfs(tmp_path / "ro", "1m", read_only=True)
         if case == "read-only folder":
             folder, expected = tmp_path / "ro", "cannot be written: it is on a read-only disk"
         else:
