@@ -279,6 +279,7 @@ def live(
         port = int(sock.getsockname()[1])
     emu = EmulatorProcess(scenario, seed, 2, 115200, "fine", calibration_obs=obs)
     clients: list[WsClient] = []
+    earlier = set((workdir / "captures").glob("*.wcap"))  # a kept workdir's former runs
     try:
         calibrate(obs, cams)  # the emulator writes OBS.json before it prints its pty
         settings = load_settings(
@@ -303,7 +304,7 @@ def live(
         for c in clients:
             c.stop.set()
         emu.close()
-    (cap,) = (workdir / "captures").glob("*.wcap")
+    (cap,) = set((workdir / "captures").glob("*.wcap")) - earlier
     return cap, cams, clients[0].poses if clients else []
 
 
