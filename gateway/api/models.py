@@ -130,7 +130,10 @@ class PosePrediction(Record):
     predicted: Literal[True] = Field(
         default=True, description="always true: a prediction, not a pose"
     )
-    t: float = Field(description="gateway time the state is predicted to (s): now")
+    t: float = Field(
+        description="gateway time the state is predicted to (s): now, or t_measured when "
+        "that is later (a key frame claimed ahead of the gateway's clock)"
+    )
     position: list[float] = Field(description="predicted position, metres, world frame")
     velocity: list[float] = Field(description="tracked velocity, m/s")
     covariance: list[list[float]] = Field(

@@ -85,13 +85,17 @@ def test_poses_reach_the_websocket_rest_and_sqlite(tmp_path: Path) -> None:
         assert np.linalg.norm(np.array(now["position"]) - ROBOT) < 0.05  # a robot at rest
         assert httpx.get(running.base + "/api/v1/robots/2/now").status_code == 404
         with websockets.sync.client.connect(ws_url + "?predict_hz=20") as ws:
+            # The reports above claim key frames up to 1.5 s ahead of the gateway's clock, so
+            # a prediction is first held at the newest pose's time, then runs on with now.
             predicted: list[dict[str, Any]] = []
-            while len(predicted) < 3:  # other events (node updates) may come between
+            while len(predicted) < 200 and (not predicted or predicted[-1]["t"] <= latest["t"]):
                 ev = json.loads(ws.recv(timeout=10))
-                if ev["type"] == "prediction":
+                if ev["type"] == "prediction":  # other events (node updates) may come between
                     predicted.append(ev)
         assert all(p["robot"] == 1 and p["t_measured"] == latest["t"] for p in predicted)
-        assert predicted[0]["t"] < predicted[1]["t"] < predicted[2]["t"]  # now, moving on
+        times = [p["t"] for p in predicted]
+        assert times == sorted(times) and times[0] >= latest["t"] and times[-1] > latest["t"]
+        assert all(p["age_s"] == p["t"] - p["t_measured"] >= 0.0 for p in predicted)
         with (
             websockets.sync.client.connect(ws_url + "?predict_hz=fast") as ws,
             pytest.raises(websockets.exceptions.ConnectionClosed) as closed,
