@@ -12,7 +12,9 @@ the capture feeder (frame decoding, time sync, clustering, fusion with `robust`)
 group and pose turned into its record, added to a real SQLite store (flushed every 0.5 s of
 capture time, as the service's timer does) and written as a JSON line to a file. Each run is a
 fresh process (CPU time from `time.process_time`, peak RSS from getrusage); every capture is
-replayed with fusion and without cameras (no fusion), and the ratios are printed:
+replayed with fusion and without cameras (no fusion), `--repeat` times each (the median rate is
+printed: these machines are shared and one process's rate moves by 10-40 %), and the ratios are
+printed:
 
 - reports/s over CPU seconds, and that as a multiple of the coordinator link's 127.5
   DetectionReport frames per second (115200 baud, 90.3 bytes a frame on the wire);
@@ -23,14 +25,19 @@ replayed with fusion and without cameras (no fusion), and the ratios are printed
   rest of `Fusion.on_group_poses` and `observe`: triangulation and tracking), store (SQLite
   adds and flushes on the main thread), store writer (the store's writer thread: process
   CPU less the main thread's), output (records and JSON lines), and pipeline (the rest:
-  payload routing, registry, the report path, timers, the capture feeder).
+  payload routing, registry, the report path, timers, the capture feeder). The stage clocks
+  cost about 3 us a wrapped call, so the shares come from one more run of their own and the
+  rates from runs without them.
+
+`--rss-minutes M` also emulates a paper-room1 capture of M minutes (e.g. 240) and prints the
+peak RSS of its robust replay after 10 min, 1 h and the whole capture (capture time).
 
 `--baseline-tree DIR` runs the same measurement a second time with DIR (a checkout of an
 earlier commit, e.g. `git worktree add /tmp/base main`) first on PYTHONPATH, in the same
 command, and prints new / baseline speed-ups.
 
-    python bench/bench_pipeline.py [--minutes 60] [--n32-minutes 10] [--seed 1]
-                                   [--baseline-tree DIR] [--keep DIR]
+    python bench/bench_pipeline.py [--minutes 60] [--n32-minutes 10] [--seed 1] [--repeat 3]
+                                   [--rss-minutes 240] [--baseline-tree DIR] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -135,7 +142,9 @@ STAGES = [
 ]
 
 
-def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any]:
+def measure(
+    capture: Path, cameras: Path | None, out_dir: Path, stages: bool = True
+) -> dict[str, Any]:
     from gateway.calibration.camera_files import load_cameras
     from gateway.core.events import GroupClosed
     from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
@@ -150,10 +159,15 @@ def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any
     records = read_capture(capture).records
     cams = load_cameras(cameras) if cameras is not None else None
     clock = _Clock()
-    for module, cls, name, stage in STAGES:
-        owner = importlib.import_module(module)
-        clock.wrap(getattr(owner, cls) if cls else owner, name, stage)
+    if stages:
+        for module, cls, name, stage in STAGES:
+            owner = importlib.import_module(module)
+            clock.wrap(getattr(owner, cls) if cls else owner, name, stage)
     clock.spent["output"] = 0.0
+    # peak RSS (MB) when the replay passes these capture times (s from the first record)
+    rss_marks = [600.0, 3600.0]
+    rss_at: dict[str, float] = {}
+    t_first = records[0].mono_ns / 1e9 if records else 0.0
     store = Store(out_dir / "bench.sqlite")
     out = (out_dir / "out.jsonl").open("w")
     pipeline = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False, cameras=cams))
@@ -185,6 +199,8 @@ def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any
         if next_flush is None or now >= next_flush:
             store.flush()
             next_flush = now + 0.5
+        if rss_marks and now - t_first >= rss_marks[0]:
+            rss_at[f"{rss_marks.pop(0) / 60:g} min"] = _maxrss_mb()
     for ev in pipeline.finish():
         pose_record = getattr(ev, "pose_record", None)
         if callable(pose_record):
@@ -194,6 +210,7 @@ def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any
     cpu, cpu_main = time.process_time() - t_start, time.thread_time() - t_main
     store.close()
     out.close()
+    rss_at[f"{(records[-1].mono_ns / 1e9 - t_first) / 60:.0f} min (all)"] = _maxrss_mb()
     spent = clock.spent
     spent["pipeline"] = cpu_main - sum(spent.values())
     spent["store writer"] = cpu - cpu_main
@@ -203,20 +220,42 @@ def measure(capture: Path, cameras: Path | None, out_dir: Path) -> dict[str, Any
         "groups": groups,
         "poses": poses,
         "cpu_s": cpu,
-        "shares": {k: v / cpu for k, v in spent.items()},
-        "maxrss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "shares": {k: v / cpu for k, v in spent.items()} if stages else {},
+        "maxrss_mb": _maxrss_mb(),
+        "rss_at": rss_at,
     }
 
 
-def run_child(case: dict[str, Any], fusion: bool, tree: Path | None) -> dict[str, Any]:
+def _maxrss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+def run_child(
+    case: dict[str, Any], fusion: bool, tree: Path | None, stages: bool = False
+) -> dict[str, Any]:
     env = dict(os.environ)
     if tree is not None:
         env["PYTHONPATH"] = f"{tree}{os.pathsep}{env.get('PYTHONPATH', '')}"
     args = [sys.executable, __file__, "--measure", str(case["capture"])]
     if fusion:
         args += ["--cameras", str(case["cameras"])]
+    if stages:
+        args.append("--stages")
     done = subprocess.run(args, check=True, env=env, capture_output=True, text=True)
     result: dict[str, Any] = json.loads(done.stdout.strip().splitlines()[-1])
+    return result
+
+
+def run_median(
+    case: dict[str, Any], fusion: bool, tree: Path | None, repeat: int
+) -> dict[str, Any]:
+    """The run of median CPU time among `repeat` fresh processes (no stage clocks), with the
+    CPU shares of one more run that has them."""
+    runs = sorted((run_child(case, fusion, tree) for _ in range(repeat)), key=lambda r: r["cpu_s"])
+    result = dict(runs[len(runs) // 2])
+    result["cpu_all"] = [r["cpu_s"] for r in runs]
+    if fusion:
+        result["shares"] = run_child(case, fusion, tree, stages=True)["shares"]
     return result
 
 
@@ -224,9 +263,10 @@ def report(case: dict[str, Any], label: str, fused: dict[str, Any], plain: dict[
     rate: float = fused["reports"] / fused["cpu_s"]
     rate0: float = plain["reports"] / plain["cpu_s"]
     shares = " ".join(f"{k} {100 * v:.0f}%" for k, v in sorted(fused["shares"].items()))
+    rates = "/".join(f"{fused['reports'] / c:.0f}" for c in fused.get("cpu_all", []))
     print(
         f"{case['name']:>12} {label:8} {fused['reports']:7d} reports {fused['poses']:6d} poses: "
-        f"robust {rate:7.0f} reports/s = {rate / LINK_FRAMES_PER_S:5.1f}x link, "
+        f"robust {rate:7.0f} reports/s = {rate / LINK_FRAMES_PER_S:5.1f}x link (runs {rates}), "
         f"no fusion {rate0:7.0f}/s = {rate0 / LINK_FRAMES_PER_S:5.1f}x link, "
         f"fused/unfused {rate / rate0:4.2f}; peak RSS {fused['maxrss_mb']:.0f} MB; CPU: {shares}",
         flush=True,
@@ -243,13 +283,18 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--baseline-tree", type=Path, help="a checkout to compare with")
     ap.add_argument("--keep", type=Path, help="keep (and reuse) the captures in this folder")
+    ap.add_argument("--repeat", type=int, default=3, help="fresh processes per measurement")
+    ap.add_argument("--rss-minutes", type=float, help="also: peak RSS over a capture this long")
     ap.add_argument("--measure", type=Path, help=argparse.SUPPRESS)
     ap.add_argument("--cameras", type=Path, help=argparse.SUPPRESS)
+    ap.add_argument("--stages", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.measure is not None:
         with tempfile.TemporaryDirectory() as tmp:
-            print(json.dumps(measure(args.measure, args.cameras, Path(tmp))))
+            print(json.dumps(measure(args.measure, args.cameras, Path(tmp), args.stages)))
         return
+    if args.repeat < 1:
+        ap.error("--repeat must be at least 1")
     with tempfile.TemporaryDirectory() as tmp:
         d = args.keep or Path(tmp)
         d.mkdir(parents=True, exist_ok=True)
@@ -257,15 +302,25 @@ def main() -> None:
             make_capture(d, "paper-room1", args.minutes, args.seed, []),
             make_capture(d, "32-nodes", args.n32_minutes, args.seed, N32_SETS),
         ]
+        n = args.repeat
         for case in cases:
-            rate = report(case, "new", run_child(case, True, None), run_child(case, False, None))
+            rate = report(
+                case, "new", run_median(case, True, None, n), run_median(case, False, None, n)
+            )
             if args.baseline_tree is not None:
-                base = run_child(case, True, args.baseline_tree)
-                base0 = run_child(case, False, args.baseline_tree)
+                base = run_median(case, True, args.baseline_tree, n)
+                base0 = run_median(case, False, args.baseline_tree, n)
                 rate_b = report(case, "baseline", base, base0)
                 print(
                     f"{case['name']:>12} new / baseline (robust): {rate / rate_b:.1f}x", flush=True
                 )
+        if args.rss_minutes:
+            long = make_capture(
+                d, f"paper-room1-{args.rss_minutes:g}min", args.rss_minutes, args.seed, []
+            )
+            run = run_child(long, True, None)
+            marks = ", ".join(f"{k} {v:.0f} MB" for k, v in run["rss_at"].items())
+            print(f"{long['name']:>12} peak RSS of the robust replay after {marks}", flush=True)
 
 
 if __name__ == "__main__":
