@@ -28,6 +28,7 @@ Adding a message type (four files besides tests and the generated header):
 from __future__ import annotations
 
 import binascii
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from dataclasses import fields as _fields
@@ -342,7 +343,9 @@ _KF_WIRE: Final = (
 _DR_WIRE: Final = _at(L.DETECTION_HEADER, key_frames="kf1_delta_ms")
 
 
-def _decode_detection(p: bytes) -> DetectionReport:
+def _decode_detection_checked(p: bytes) -> DetectionReport:
+    """The reference decoder: every field through the checked constructors, so every
+    error is raised with its message; `_decode_detection` falls back to it on any doubt."""
     _expect_size(p, L.DETECTION_REPORT_SIZE, "DetectionReport")
     h = _DR_HEADER.unpack(p)
     t0, counts, dropped = h["kf0_time_ms"], h["counts"], h["dropped"]
@@ -382,6 +385,127 @@ def _decode_detection(p: bytes) -> DetectionReport:
         flags=h["flags"],
         key_frames=(frames[0], frames[1]),
         skew_ppm=h["skew_ppm"],
+    )
+
+
+def _unchecked(cls: type[_T]) -> Callable[..., _T]:
+    """``cls(*values)`` for a frozen, slotted dataclass without its ``__init__``: the fields
+    are set through the slots' descriptors (as protocol.xbee.codec's parsers do), so neither
+    ``object.__setattr__`` nor the ``@checked`` ``__post_init__`` runs. Only for values the
+    caller has proven in range; the result equals (==, hash) the checked constructor's."""
+    names = [f.name for f in _fields(cls)]  # type: ignore[arg-type]
+    namespace: dict[str, object] = {"new": object.__new__, "cls": cls}
+    lines = [f"def make({', '.join(names)}):", "    obj = new(cls)"]
+    for i, name in enumerate(names):
+        namespace[f"set{i}"] = getattr(cls, name).__set__
+        lines.append(f"    set{i}(obj, {name})")
+    lines.append("    return obj")
+    exec("\n".join(lines), namespace)
+    make = namespace["make"]
+    assert callable(make)
+    return make  # type: ignore[return-value]
+
+
+# The fast path decodes a whole report with one struct: the header, then the six block slots
+# (key frame 0's three, then key frame 1's), the CRC apart. What the struct cannot guarantee
+# is checked here; every other field's declared range is all its code can hold (asserted),
+# and the packed bit fields are masked to exactly their width.
+_DR_UNPACK: Final = struct.Struct(
+    L.DETECTION_HEADER.fmt + L.BLOCK.fmt[1:] * (L.KEYFRAMES_PER_REPORT * L.BLOCKS_PER_KEYFRAME)
+).unpack_from
+assert _DR_HEADER.names == (
+    "type",
+    "version",
+    "node_id",
+    "flags",
+    "seq",
+    "beacon_seq",
+    "beacon_local_ms",
+    "skew_ppm",
+    "kf0_time_ms",
+    "kf1_delta_ms",
+    "counts",
+    "dropped",
+), _DR_HEADER.names
+_NODE_LO, _NODE_HI = L.DETECTION_HEADER.field("node_id").range
+assert L.DETECTION_HEADER.field("counts").range == (0, 0x33)  # follows from both nibbles <= 3
+assert L.BLOCKS_PER_KEYFRAME == 3
+assert all(
+    f.range == L.FieldSpec(f.name, f.code, "").range
+    for f in L.DETECTION_HEADER.fields
+    if f.name not in ("type", "version", "node_id", "counts")
+)
+assert L.BLOCK.field("signature").range == (1, 0xFFFF)
+assert L.DROPPED.range == (0, 15)
+assert [(f.name, f.range) for f in L.BLOCK_BITS[:4]] == [
+    ("x", (0, 0x1FF)),
+    ("y", (0, 0xFF)),
+    ("width", (0, 0x1FF)),
+    ("height", (0, 0xFF)),
+]
+assert L.BLOCK_BITS[4].range == (-(1 << (_ANGLE_BITS - 1)), (1 << (_ANGLE_BITS - 1)) - 1)
+_NEW_BLOCK: Final = _unchecked(Block)
+_NEW_KEY_FRAME: Final = _unchecked(KeyFrame)
+_NEW_REPORT: Final = _unchecked(DetectionReport)
+_ANGLE_SIGN: Final = 1 << (_ANGLE_BITS - 1)
+_ANGLE_WRAP: Final = 1 << _ANGLE_BITS
+
+
+def _fast_blocks(v: tuple[int, ...], first: int, n: int) -> tuple[Block, ...] | None:
+    """The n used blocks of the slots from ``v[first]`` (three values a slot); None when a
+    used slot has signature 0 or reserved bits set, or an unused slot is not all zero."""
+    blocks = []
+    end = first + 3 * n
+    for i in range(first, end, 3):
+        sig, hi, lo = v[i], v[i + 1], v[i + 2]
+        if sig == 0 or lo & _RESERVED_MASK:
+            return None
+        word = (hi << 32) | lo
+        angle = (word >> _SA) & _ANGLE_MASK
+        if angle >= _ANGLE_SIGN:
+            angle -= _ANGLE_WRAP
+        blocks.append(
+            _NEW_BLOCK(
+                sig,
+                (word >> _SX) & 0x1FF,
+                (word >> _SY) & 0xFF,
+                (word >> _SW) & 0x1FF,
+                (word >> _SH) & 0xFF,
+                angle,
+            )
+        )
+    if any(v[end : first + 3 * L.BLOCKS_PER_KEYFRAME]):
+        return None
+    return tuple(blocks)
+
+
+def _decode_detection(p: bytes) -> DetectionReport:
+    """A DetectionReport from its 72 bytes: one struct unpack, the checks the struct does not
+    make, the values set without re-checking; anything out of the ordinary (a field out of
+    range, a bad slot) is decoded again by `_decode_detection_checked`, which raises the
+    DecodeError that names it. Equal (==) to the checked decoder's result."""
+    _expect_size(p, L.DETECTION_REPORT_SIZE, "DetectionReport")
+    v = _DR_UNPACK(p)
+    counts, dropped = v[10], v[11]
+    n0, n1 = counts >> 4, counts & 0xF
+    if n0 > 3 or n1 > 3 or not _NODE_LO <= v[2] <= _NODE_HI:
+        return _decode_detection_checked(p)
+    b0 = _fast_blocks(v, 12, n0)
+    b1 = _fast_blocks(v, 21, n1)
+    if b0 is None or b1 is None:
+        return _decode_detection_checked(p)
+    t0 = v[8]
+    return _NEW_REPORT(
+        v[2],
+        v[4],
+        v[5],
+        v[6],
+        v[3],
+        (
+            _NEW_KEY_FRAME(t0, b0, dropped >> 4),
+            _NEW_KEY_FRAME((t0 + v[9]) % _U32, b1, dropped & 0xF),
+        ),
+        v[7],
     )
 
 

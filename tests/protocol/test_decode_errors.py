@@ -3,15 +3,21 @@ DecodeError, whatever the payload; gateway time wraps at 2**32 inside a report (
 
 from __future__ import annotations
 
+import random
+from collections.abc import Callable
+
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from protocol import layout as L
 from protocol.messages import (
+    Block,
     DecodeError,
     DetectionReport,
     KeyFrame,
+    _decode_detection,
+    _decode_detection_checked,
     crc16,
     decode,
     encode,
@@ -127,3 +133,59 @@ def test_decode_of_any_sealed_payload_raises_only_decode_error(
     except DecodeError:
         return
     assert decode(encode(message)) == message  # bits a message ignores (compass) may differ
+
+
+def _outcome(decoder: Callable[[bytes], DetectionReport], payload: bytes) -> object:
+    try:
+        return decoder(payload)
+    except DecodeError as exc:
+        return ("DecodeError", str(exc), exc.field, exc.offset)
+
+
+def test_fast_detection_decode_agrees_with_the_checked_decoder() -> None:
+    """The one-struct decode path (values set without the constructors' checks) gives the
+    checked decoder's report, or its very error, on valid reports and on reports with a few
+    random bytes changed (CRC resealed, so every field check is reached); fixed seed."""
+    rng = random.Random(20261217)
+    agreed = decoded = 0
+    for _ in range(3000):
+        frames = []
+        for _k in range(2):
+            blocks = tuple(
+                Block(
+                    rng.choice([1, 2, 7, 10, 0o1234, 0o77777, 0xFFFF]),
+                    rng.randrange(512),
+                    rng.randrange(256),
+                    rng.randrange(512),
+                    rng.randrange(256),
+                    rng.randrange(-512, 512),
+                )
+                for _ in range(rng.randrange(4))
+            )
+            frames.append(KeyFrame(0, blocks, rng.randrange(16)))
+        t0 = rng.randrange(1 << 32)
+        report = DetectionReport(
+            node_id=rng.randrange(1, 255),
+            seq=rng.randrange(1 << 16),
+            beacon_seq=rng.randrange(1 << 16),
+            beacon_local_ms=rng.randrange(1 << 32),
+            flags=rng.randrange(256),
+            key_frames=(
+                KeyFrame(t0, frames[0].blocks, frames[0].dropped),
+                KeyFrame((t0 + rng.randrange(1 << 16)) % (1 << 32), frames[1].blocks, 3),
+            ),
+            skew_ppm=rng.randrange(-(1 << 15), 1 << 15),
+        )
+        body = bytearray(encode(report)[:-2])
+        for _m in range(rng.choice([0, 0, 1, 2, 3])):
+            body[rng.randrange(2, len(body))] = rng.randrange(256)
+        payload = bytes(body) + crc16(bytes(body)).to_bytes(2, "big")
+        fast = _outcome(_decode_detection, payload)
+        assert fast == _outcome(_decode_detection_checked, payload)
+        if isinstance(fast, DetectionReport):
+            decoded += 1
+            assert hash(fast) == hash(_decode_detection_checked(payload))
+            assert all(type(b) is Block for kf in fast.key_frames for b in kf.blocks)
+        agreed += 1
+    assert agreed == 3000
+    assert 1500 < decoded < 3000  # both outcomes were exercised
