@@ -403,7 +403,7 @@ def _unchecked(cls: type[_T]) -> Callable[..., _T]:
     exec("\n".join(lines), namespace)
     make = namespace["make"]
     assert callable(make)
-    return make  # type: ignore[return-value]
+    return make
 
 
 # The fast path decodes a whole report with one struct: the header, then the six block slots
