@@ -202,54 +202,97 @@ class ClockModel:
         return ref + ((local_ms - ref + _HALF) % _U32) - _HALF
 
     def fit(self, prior_ppm: float = 0.0) -> ClockFit | None:
+        """The line through the pairs, outliers left out; kept until the next `add_pair`
+        (whatever `prior_ppm` a later call passes: it matters only for a single pair)."""
         if self._fit is not None:
             return self._fit
-        pts = list(self.pairs)
-        if not pts:
+        if not self.pairs:
             return None
+        ls = [p[0] for p in self.pairs]
+        gs = [p[1] for p in self.pairs]
         outliers = 0
-        fit = _line(pts, prior_ppm)
+        fit = _line(ls, gs, prior_ppm)
+        limit = self.config.outlier_ms
         # Leave-one-out: the pair furthest from the line through the others goes, if it is
         # further than `outlier_ms` and 5 residual RMS of that line (a beacon held up by
-        # MAC retries or a busy coordinator); at least 3 pairs stay.
-        while len(pts) >= 4:
+        # MAC retries or a busy coordinator); at least 3 pairs stay. Only the pairs that can
+        # be that far (`_maybe_far`) get the line through the others fitted.
+        while len(ls) >= 4:
             worst, worst_res, worst_fit = -1, 0.0, fit
-            for i in range(len(pts)):
-                rest = pts[:i] + pts[i + 1 :]
-                f = _line(rest, prior_ppm)
-                res = abs(pts[i][1] - f.at(pts[i][0]))
-                if res > max(self.config.outlier_ms, 5.0 * f.jitter_ms) and res > worst_res:
+            for i in _maybe_far(ls, gs, fit, limit):
+                l0, g0, slope, _, jitter, _ = f = _line(
+                    ls[:i] + ls[i + 1 :], gs[:i] + gs[i + 1 :], prior_ppm
+                )
+                res = abs(gs[i] - (g0 + slope * (ls[i] - l0)))  # ClockFit.at
+                if res > max(limit, 5.0 * jitter) and res > worst_res:
                     worst, worst_res, worst_fit = i, res, f
             if worst < 0:
                 break
-            del pts[worst]
+            del ls[worst], gs[worst]
             outliers += 1
             fit = worst_fit
-        fit = ClockFit(fit.l0, fit.g0, fit.slope, fit.n, fit.jitter_ms, fit.sxx, outliers)
-        self._fit = fit
-        return fit
+        self._fit = ClockFit(*fit, outliers)
+        return self._fit
 
 
-def _line(pts: list[tuple[int, float, int]], prior_ppm: float) -> ClockFit:
-    # sums over lists rather than generators (the same additions in the same order, so the
-    # same floats), the centred local times computed once: leave-one-out refits call this
-    # about n + 1 times per new pair
-    n = len(pts)
-    ls = [p[0] for p in pts]
-    gs = [p[1] for p in pts]
+def _maybe_far(
+    ls: list[int], gs: list[float], fit: tuple[float, float, float, int, float, float], limit: float
+) -> list[int]:
+    """Indices of the points (local ms, gateway ms) whose distance from the line through all
+    the others may exceed `limit` ms, in order; `fit` is `_line(ls, gs, ...)`.
+
+    That distance is e / (1 - h) exactly (the deleted residual of least squares: e the
+    point's residual from the line through all points, h its leverage 1/n + d^2 / sxx), so
+    a point whose e / (1 - h), computed here, stays below `limit` by far more than the
+    rounding of either computation (1e-12 of the largest time, a thousand times the error
+    of a few roundings) is not an outlier; a point with 1 - h near 0 (the others nearly at
+    one local time) or a line that is no fit (sxx 0) is always kept for the exact test.
+    """
+    l0, g0, slope, n, _, sxx = fit
+    if sxx <= 0:
+        return list(range(n))
+    margin = 1e-12 * (max(map(abs, gs)) + max(map(abs, ls))) + 1e-9
+    bound = limit - margin
+    out = []
+    for i in range(n):
+        d = ls[i] - l0
+        keep = 1.0 - 1.0 / n - d * d / sxx
+        if keep < 0.05 or abs(gs[i] - g0 - slope * d) > bound * keep:
+            out.append(i)
+    return out
+
+
+def _line(
+    ls: list[int], gs: list[float], prior_ppm: float
+) -> tuple[float, float, float, int, float, float]:
+    """(l0, g0, slope, n, jitter_ms, sxx) of the least-squares line through the points
+    (local ms, gateway ms); ClockFit's fields but the outlier count. Sums over lists rather
+    than generators (the same additions in the same order, so the same floats), the centred
+    local times computed once: leave-one-out refits call this about n + 1 times per pair."""
+    n = len(ls)
     lm = sum(ls) / n
     gm = sum(gs) / n
     dl = [x - lm for x in ls]
     sxx = sum([d**2 for d in dl])
     if n < 2 or sxx <= 0:
-        return ClockFit(lm, gm, 1.0 + prior_ppm * 1e-6, n, 0.5, 0.0, 0)
+        return lm, gm, 1.0 + prior_ppm * 1e-6, n, 0.5, 0.0
     slope = sum([d * (g - gm) for d, g in zip(dl, gs, strict=True)]) / sxx
     ss = sum([(g - gm - slope * d) ** 2 for d, g in zip(dl, gs, strict=True)])
     jitter = math.sqrt(ss / (n - 2)) if n > 2 else 0.5
-    return ClockFit(lm, gm, slope, n, max(jitter, 0.3), sxx, 0)
+    return lm, gm, slope, n, max(jitter, 0.3), sxx
 
 
-_ByLocal = tuple[tuple[int, int, int | None], list[tuple[float, "BeaconRecord", int]], list[int]]
+@dataclass(frozen=True, slots=True)
+class _Estimator:
+    """What `TimeSync.estimate` works from for one node, made once and kept until one of its
+    inputs changes (the node's beacon records, its mappings, its clock model's pairs): the
+    fit, and the mappings with a known beacon as (unwrapped local receipt time, the `G` the
+    node adopted, its rate) sorted by local time, with, for each but the first, the previous
+    mapping's clock (ms) at its receipt."""
+
+    fit: ClockFit | None
+    maps: tuple[tuple[float, int, float, BeaconRecord, int], ...]
+    clocks: tuple[int, ...]
 
 
 @dataclass(slots=True)
@@ -265,12 +308,9 @@ class _NodeSync:
     last_skew: int = 0
     synced_flag: bool = False
     slot_ms: int = L.SB_SLOT_DERIVE
-    mappings_changed: int = 0  # counts changes of `mappings`, for the cache below
-    # ((beacon records' version, mappings_changed, newest pair's local time), the mappings'
-    # (unwrapped local time, beacon record, skew) sorted by local time, and for each but the
-    # first the previous mapping's clock at its receipt): what `_mapping_for` works from,
-    # kept between reports while none of what it is made of changes
-    by_local: _ByLocal | None = None
+    # what `estimate` works from, None whenever what it is made of may have changed: the
+    # node's (or a broadcast) beacon records, `mappings`, or the clock model's pairs
+    estimator: _Estimator | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -296,9 +336,9 @@ class TimeSync:
 
     __slots__ = (
         "_beacons",
-        "_beacons_changed",
         "_broadcast_radio",
         "_by_frame_id",
+        "_floor_sq",
         "_frame_id",
         "_next_round_ms",
         "_nodes",
@@ -312,7 +352,6 @@ class TimeSync:
     def __init__(self, config: TimesyncConfig | None = None) -> None:
         self.config = config or TimesyncConfig()
         self._beacons: OrderedDict[tuple[int, int], BeaconRecord] = OrderedDict()
-        self._beacons_changed = 0  # counts changes of `_beacons` (see _NodeSync.by_local)
         self._by_frame_id: dict[int, tuple[int, int]] = {}
         self._nodes: dict[int, _NodeSync] = {}
         self._frame_id = 0
@@ -322,6 +361,8 @@ class TimeSync:
         self._uart_free_ms = -math.inf  # when the gateway's UART finishes what was written
         self._broadcast_radio: deque[float] = deque(maxlen=self.config.rtt_samples)
         self.stats = TimesyncStats()
+        # the millis() quantisation's variance (ms^2), the floor of every fine estimate's
+        self._floor_sq = (self.config.quantisation_ms / math.sqrt(12.0)) ** 2
 
     # --- state ---------------------------------------------------------------------------
     def _node(self, node_id: int) -> _NodeSync:
@@ -520,9 +561,10 @@ class TimeSync:
         key = (beacon.node_id, beacon.beacon_seq)
         self._beacons.pop(key, None)
         self._beacons[key] = rec
-        self._beacons_changed += 1
+        self._records_changed(beacon.node_id)
         while len(self._beacons) > self.config.beacons_kept:
             old_key, old = self._beacons.popitem(last=False)
+            self._records_changed(old_key[0])
             if self._by_frame_id.get(old.frame_id) == old_key:
                 del self._by_frame_id[old.frame_id]
         if frame.frame_id:
@@ -544,7 +586,7 @@ class TimeSync:
         delivered = status.delivery_status == 0
         new = replace(rec, rtt_ms=rtt, retries=status.retries, delivered=delivered)
         self._beacons[key] = new
-        self._beacons_changed += 1
+        self._records_changed(key[0])
         if delivered and status.retries == 0:
             radio = self._radio_ms(rec, rtt)
             if radio >= 0 and rec.node_id == L.SB_NODE_BROADCAST:
@@ -552,6 +594,17 @@ class TimeSync:
             elif radio >= 0:
                 self._node(rec.node_id).rtt_radio.append(radio)
         return new
+
+    def _records_changed(self, node_id: int) -> None:
+        """A beacon record of `node_id` (255: a broadcast, every node's) came, went or
+        changed: the estimators made from them are out of date."""
+        if node_id == L.SB_NODE_BROADCAST:
+            for each in self._nodes.values():
+                each.estimator = None
+        else:
+            ns = self._nodes.get(node_id)
+            if ns is not None:
+                ns.estimator = None
 
     def _beacon_for(self, node_id: int, seq: int) -> BeaconRecord | None:
         rec = self._beacons.get((node_id, seq))
@@ -570,7 +623,7 @@ class TimeSync:
         ns = self._node(report.node_id)
         if report.flags & L.DR_FLAG_FIRST and report.seq == 0:
             ns.mappings.clear()
-            ns.mappings_changed += 1
+            ns.estimator = None
             ns.uplink.clear()
         ns.last_skew = report.skew_ppm
         ns.synced_flag = bool(report.flags & L.DR_FLAG_SYNCED)
@@ -586,7 +639,7 @@ class TimeSync:
             return
         if key not in ns.mappings:
             ns.mappings[key] = (report.beacon_local_ms, report.skew_ppm)
-            ns.mappings_changed += 1
+            ns.estimator = None
             while len(ns.mappings) > L.SKEW_PAIRS:
                 ns.mappings.popitem(last=False)
             if rec is None:
@@ -595,6 +648,7 @@ class TimeSync:
                 ns.last_beacon_sent_ms = rec.sent_ms
                 arrival = rec.sent_ms + self.latency_estimate_ms(rec)
                 ns.model.add_pair(report.beacon_local_ms, arrival, key, report.skew_ppm)
+                ns.estimator = None
                 self.stats.pairs_added += 1
         if rx_time_s is not None and rec is not None:
             self._uplink_point(ns, report, rec, rx_time_s * 1000.0)
@@ -640,82 +694,76 @@ class TimeSync:
             return None
         return slope
 
-    def _mapping_for(
-        self, ns: _NodeSync, node_id: int, claimed: int
-    ) -> tuple[BeaconRecord, float, int] | None:
-        """The mapping the node used for a frame claimed at `claimed` (unwrapped ms).
-
-        Newest first: a frame belongs to the previous mapping when the previous clock had
-        already reached the claimed time at this beacon's receipt (the frame was read
-        before the beacon arrived); otherwise to this one.
-        """
-        maps, clocks = self._by_local(ns, node_id)
-        if not maps:
-            return None
-        for i in range(len(maps) - 1, 0, -1):
-            if clocks[i - 1] < claimed:
-                return maps[i][1], maps[i][0], maps[i][2]
-        return maps[0][1], maps[0][0], maps[0][2]
-
-    def _by_local(
-        self, ns: _NodeSync, node_id: int
-    ) -> tuple[list[tuple[float, BeaconRecord, int]], list[int]]:
-        """The node's mappings with a known beacon, (unwrapped local time, record, skew)
-        sorted by local time, and for each consecutive two the older mapping's clock (ms) at
-        the newer one's receipt; cached while the beacon records, the mappings and the
-        newest pair (which unwraps local times) stay as they are."""
-        pairs = ns.model.pairs
-        key = (self._beacons_changed, ns.mappings_changed, pairs[-1][0] if pairs else None)
-        cached = ns.by_local
-        if cached is not None and cached[0] == key:
-            return cached[1], cached[2]
-        maps: list[tuple[float, BeaconRecord, int]] = []
-        for seq, (local, skew) in ns.mappings.items():
+    def _estimator(self, ns: _NodeSync, node_id: int) -> _Estimator:
+        """The node's fit and its mappings with a known beacon, by local time (see
+        _Estimator); made when `ns.estimator` was cleared, else the kept one."""
+        est = ns.estimator
+        if est is not None:
+            return est
+        fit = ns.model.fit(ns.last_skew)
+        found: list[tuple[float, BeaconRecord, int]] = []
+        for seq, (received, skew) in ns.mappings.items():
             rec = self._beacon_for(node_id, seq)
             if rec is not None:
-                maps.append((ns.model.unwrap_local(local), rec, skew))
-        maps.sort(key=lambda m: m[0])
+                found.append((ns.model.unwrap_local(received), rec, skew))
+        found.sort(key=lambda m: m[0])
+        maps = []
+        for local, beacon, skew in found:
+            rate = 1.0 + (skew * 1e-6 if beacon.flags & L.SB_FLAG_FINE else 0.0)
+            maps.append((local, beacon.node_g_ms, rate, beacon, skew))
         clocks: list[int] = []
         for i in range(1, len(maps)):
             l_new = maps[i][0]
-            l_old, rec_old, skew_old = maps[i - 1]
+            l_old, g_old, _, rec_old, skew_old = maps[i - 1]
             d = int(l_new - l_old)
             fine = rec_old.flags & L.SB_FLAG_FINE
-            clocks.append(rec_old.node_g_ms + d + (int(d * skew_old / 1_000_000) if fine else 0))
-        ns.by_local = (key, maps, clocks)
-        return maps, clocks
+            clocks.append(g_old + d + (int(d * skew_old / 1_000_000) if fine else 0))
+        est = ns.estimator = _Estimator(fit, tuple(maps), tuple(clocks))
+        return est
 
     def estimate(
         self, node_id: int, claimed_ms: int, now_ms: int, *, interpolated: bool = False
     ) -> Estimate:
         """Estimated true instant (gateway ms) of a key frame claimed at `claimed_ms` (u32).
 
-        A frame read at local `millis() == l` was read somewhere in [l, l + 1) ms, like the
-        beacon receipts the model is fitted on, so the two roundings cancel. An interpolated
-        frame stands for the instant the node's clock turned to K, the start of that
-        millisecond, so it is half a millisecond earlier than the fit's reading of it.
+        The mapping the node used is the newest one unless the previous mapping's clock had
+        already reached the claimed time at this one's receipt (the frame was read before the
+        beacon arrived), and so on back. A frame read at local `millis() == l` was read
+        somewhere in [l, l + 1) ms, like the beacon receipts the model is fitted on, so the
+        two roundings cancel. An interpolated frame stands for the instant the node's clock
+        turned to K, the start of that millisecond, so it is half a millisecond earlier than
+        the fit's reading of it.
         """
-        claimed = unwrap_u32(claimed_ms, now_ms)
+        claimed = now_ms + ((claimed_ms - now_ms + _HALF) % _U32) - _HALF  # unwrap_u32
         cfg = self.config
         if cfg.mode == "coarse":
             return Estimate(float(claimed), cfg.coarse_sigma_ms, True)
         ns = self._nodes.get(node_id)
-        fit = ns.model.fit(ns.last_skew) if ns is not None else None
-        chosen = self._mapping_for(ns, node_id, claimed) if ns is not None else None
-        if ns is None or fit is None or chosen is None:
+        if ns is None:
             return Estimate(float(claimed), cfg.coarse_sigma_ms, False)
-        rec, local, skew = chosen
-        rate = 1.0 + (skew * 1e-6 if rec.flags & L.SB_FLAG_FINE else 0.0)
-        l_node = local + (claimed - rec.node_g_ms) / rate
+        est = ns.estimator or self._estimator(ns, node_id)
+        fit, maps, clocks = est.fit, est.maps, est.clocks
+        if fit is None or not maps:
+            return Estimate(float(claimed), cfg.coarse_sigma_ms, False)
+        i = len(maps) - 1
+        while i > 0 and not clocks[i - 1] < claimed:
+            i -= 1
+        local, g, rate, _, _ = maps[i]
+        l_node = local + (claimed - g) / rate
         if interpolated:
             l_node -= 0.5
-        sigma = fit.sigma_ms(l_node, cfg.quantisation_ms / math.sqrt(12.0))
+        # ClockFit.sigma_ms with the quantisation floor, the same operations in the same order
+        j2 = fit.jitter_ms**2
+        spread = j2 / max(fit.n, 1)
+        if fit.sxx > 0:
+            spread += j2 * (l_node - fit.l0) ** 2 / fit.sxx
+        sigma = math.sqrt(spread + self._floor_sq)
         if fit.n < 2:
             slope = self._first_period_slope(ns, fit)
             if slope is not None:
                 fit = ClockFit(fit.l0, fit.g0, slope, 1, fit.jitter_ms, 0.0, 0)
             sigma = math.hypot(sigma, 2.0)
-        return Estimate(fit.at(l_node), sigma, True)
+        return Estimate(fit.g0 + fit.slope * (l_node - fit.l0), sigma, True)
 
 
 def _slot_for(rec: BeaconRecord, node_id: int) -> int:

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import math
+import random
 import statistics
 
 import pytest
 
 from gateway.core.events import GroupClosed
 from gateway.core.pipeline import Pipeline, PipelineConfig
-from gateway.core.timesync import ClockModel, TimeSync, TimesyncConfig, unwrap_u32
+from gateway.core.timesync import ClockFit, ClockModel, TimeSync, TimesyncConfig, unwrap_u32
 from protocol import layout as L
 from protocol.messages import DetectionReport, KeyFrame, SyncBeacon, decode
 from protocol.xbee import TransmitStatus
@@ -151,30 +153,96 @@ def test_fine_gateway_corrects_coarse_nodes_that_coarse_gateway_leaves_off() -> 
 
 
 @pytest.mark.parametrize("loss", [0.0, 0.3])
-def test_cached_mappings_give_what_a_fresh_computation_gives(
-    monkeypatch: pytest.MonkeyPatch, loss: float
-) -> None:
-    # The mappings sorted by local time are kept per node between reports (_by_local); every
-    # estimate of a minute of traffic must pick what a computation from scratch picks.
-    original = TimeSync._mapping_for
-    calls = hits = 0
-
-    def checked(self: TimeSync, ns, node_id: int, claimed: int):  # type: ignore[no-untyped-def]
-        nonlocal calls, hits
-        before = ns.by_local
-        got = original(self, ns, node_id, claimed)
-        hits += before is not None and ns.by_local is before
-        kept, ns.by_local = ns.by_local, None
-        assert got == original(self, ns, node_id, claimed)
-        ns.by_local = kept
-        calls += 1
-        return got
-
-    monkeypatch.setattr(TimeSync, "_mapping_for", checked)
+def test_kept_estimators_give_what_a_fresh_computation_gives(loss: float) -> None:
+    # What an estimate works from (the fit, the mappings by local time) is kept per node
+    # until its inputs change (_NodeSync.estimator). A minute of traffic (losses, duplicates,
+    # reordering) goes in frame by frame; after each frame, estimates for random nodes and
+    # claimed times (seeded) made with what is kept must equal ones made from scratch, so
+    # kept estimators are asked at every kind of moment, not only where reports ask.
+    rng = random.Random(1214)
     tr = make_traffic(fine=True, duration_s=60.0, n_nodes=4, loss=loss, dup=loss, reorder_ms=50)
     p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
-    assert any(isinstance(e, GroupClosed) for e in feed(p, tr))
-    assert calls > 100 and 0 < hits < calls  # both cached and recomputed mappings were used
+    ts = p.timesync
+    hits = compared = 0
+    for t, direction, frame in tr.items:
+        p.tick(t)
+        if direction == "rx":
+            p.feed_received(t, frame)  # type: ignore[arg-type]
+        else:
+            p.feed_sent(t, frame)  # type: ignore[arg-type]
+        now_ms = int(t * 1000.0)
+        for _ in range(3):
+            node = rng.randrange(1, 5)
+            claimed = (now_ms - rng.randrange(0, 3000)) % (1 << 32)
+            interp = rng.random() < 0.5
+            ns = ts._nodes.get(node)
+            hit = ns is not None and ns.estimator is not None
+            got = ts.estimate(node, claimed, now_ms, interpolated=interp)
+            if ns is None or ns.estimator is None:
+                continue
+            kept, ns.estimator = ns.estimator, None
+            assert got == ts.estimate(node, claimed, now_ms, interpolated=interp)
+            ns.estimator = kept
+            hits += hit
+            compared += 1
+    assert compared > 500 and 0 < hits < compared  # kept and freshly made ones were compared
+
+
+def _reference_fit(pairs: list[tuple[int, float, int]], cfg: TimesyncConfig) -> ClockFit:
+    """ClockModel.fit as first written: every leave-one-out line fitted, no shortcut."""
+
+    def line(pts: list[tuple[int, float, int]]) -> ClockFit:
+        n = len(pts)
+        lm = sum([p[0] for p in pts]) / n
+        gm = sum([p[1] for p in pts]) / n
+        dl = [p[0] - lm for p in pts]
+        sxx = sum([d**2 for d in dl])
+        if n < 2 or sxx <= 0:
+            return ClockFit(lm, gm, 1.0, n, 0.5, 0.0, 0)
+        gs = [p[1] for p in pts]
+        slope = sum([d * (g - gm) for d, g in zip(dl, gs, strict=True)]) / sxx
+        ss = sum([(g - gm - slope * d) ** 2 for d, g in zip(dl, gs, strict=True)])
+        jitter = math.sqrt(ss / (n - 2)) if n > 2 else 0.5
+        return ClockFit(lm, gm, slope, n, max(jitter, 0.3), sxx, 0)
+
+    pts = list(pairs)
+    fit, outliers = line(pts), 0
+    while len(pts) >= 4:
+        worst, worst_res, worst_fit = -1, 0.0, fit
+        for i in range(len(pts)):
+            f = line(pts[:i] + pts[i + 1 :])
+            res = abs(pts[i][1] - f.at(pts[i][0]))
+            if res > max(cfg.outlier_ms, 5.0 * f.jitter_ms) and res > worst_res:
+                worst, worst_res, worst_fit = i, res, f
+        if worst < 0:
+            break
+        del pts[worst]
+        outliers += 1
+        fit = worst_fit
+    return ClockFit(fit.l0, fit.g0, fit.slope, fit.n, fit.jitter_ms, fit.sxx, outliers)
+
+
+def test_clock_fit_equals_the_plain_leave_one_out_on_random_pairs() -> None:
+    # The fit tries the line through the others only for pairs that may be outliers
+    # (_maybe_far); on random windows (jitter, late beacons near and far above the 2 ms
+    # limit, repeated and clustered local times, large time bases) it must equal, float
+    # for float, the fit that tries every pair.
+    rng = random.Random(14)
+    cfg = TimesyncConfig()
+    outliers = 0
+    for _ in range(1500):
+        base_l = rng.choice([0, 10_000, 2**31, 4_000_000_000])
+        base_g = rng.choice([0.0, 3.6e6, 1.7e12])
+        rate = 1.0 + rng.uniform(-100e-6, 100e-6)
+        m = ClockModel(cfg)
+        for k in range(rng.randrange(1, 13)):
+            local = base_l + rng.choice([5000 * k, 5000 * k + rng.randrange(3), 0])
+            late = rng.choice([0.0, 0.0, 0.0, rng.uniform(0.0, 4.0), rng.uniform(1.8, 2.2)])
+            m.add_pair(local % (1 << 32), base_g + local * rate + rng.gauss(0, 0.3) + late, k, 0.0)
+        fit = m.fit()
+        assert fit == _reference_fit(list(m.pairs), cfg)
+        outliers += fit is not None and fit.outliers > 0
+    assert outliers > 50  # windows with outliers were among them
 
 
 def test_a_restarted_node_drops_its_cached_mappings() -> None:
