@@ -57,6 +57,7 @@ from protocol.messages import (
     Block,
     DecodeError,
     DetectionReport,
+    KeyFrame,
     NodeStatus,
     RangingReport,
     SyncBeacon,
@@ -296,19 +297,22 @@ class Pipeline:
         due = self.clusterer.next_close_ms()
         return None if due is None else (due + 0.5) / 1000.0
 
-    def _timing_holds(self, r: DetectionReport, now_ms: int) -> bool:
+    def _timing_holds(self, claims: list[tuple[int, KeyFrame, int]]) -> bool:
         """SPEC.md 5.3: report period j holds key frame k at K = j * report_period_ms +
-        k * keyframe_period_ms, claimed in [K, K + SAMPLE_TOLERANCE_MS); both of one j."""
+        k * keyframe_period_ms, claimed in [K, K + SAMPLE_TOLERANCE_MS); both of one j.
+        `claims`: the sampled key frames as (k, key frame, claimed instant unwrapped, ms)."""
         report_ms = self.config.timesync.report_period_ms
         period = self.config.cluster.keyframe_period_ms
-        periods = set()
-        for k, kf in enumerate(r.key_frames):
-            if r.flags & (L.DR_FLAG_KF0_VALID << k):
-                j, offset = divmod(unwrap_u32(kf.time_ms, now_ms) - k * period, report_ms)
-                if offset >= L.SAMPLE_TOLERANCE_MS:
-                    return False
-                periods.add(j)
-        return len(periods) <= 1
+        first = None
+        for k, _, claimed in claims:
+            j, offset = divmod(claimed - k * period, report_ms)
+            if offset >= L.SAMPLE_TOLERANCE_MS:
+                return False
+            if first is None:
+                first = j
+            elif j != first:
+                return False
+        return True
 
     def _expire(self, now: float) -> None:
         for node_id in self.registry.silent(now, self.config.node_expiry_s):
@@ -403,66 +407,80 @@ class Pipeline:
         return False
 
     def _report(self, t: float, r: DetectionReport, crc: int) -> list[Event]:
-        node = self.registry.nodes[r.node_id]
-        if self.clusterer.is_duplicate(r.node_id, r.seq, crc):
+        node_id, seq, flags = r.node_id, r.seq, r.flags
+        node = self.registry.nodes[node_id]
+        if self.clusterer.is_duplicate(node_id, seq, crc):
             node.duplicates += 1
             return []
-        self.stats.reports += 1
+        stats = self.stats
+        stats.reports += 1
         node.reports += 1
         if self._first_report is None:
             self._first_report = t
-        synced = bool(r.flags & L.DR_FLAG_SYNCED)
+        synced = bool(flags & L.DR_FLAG_SYNCED)
         now_ms = int(t * 1000.0)
-        period = self.config.cluster.keyframe_period_ms
-        if synced and not self._timing_holds(r, now_ms):
-            self.stats.reports_bad_timing += 1
+        # the sampled key frames: (k, key frame, claimed instant unwrapped near now, ms)
+        claims = [
+            (k, kf, unwrap_u32(kf.time_ms, now_ms))
+            for k, kf in enumerate(r.key_frames)
+            if flags & (L.DR_FLAG_KF0_VALID << k)
+        ]
+        if synced and not self._timing_holds(claims):
+            stats.reports_bad_timing += 1
             return []  # neither a view nor a timing point for the clock model
         node.last_report_synced = synced
         node.last_report_time = t
         self._active = None
         self.timesync.observe_report(r, t)
         if not synced:
-            self.stats.unsynced_reports += 1
+            stats.unsynced_reports += 1
             return []
         if r.beacon_seq == 0:
             # The node set SYNCED when it sent, but these key frames were stamped before it
             # had any beacon: in its local time, not gateway time (SPEC.md 5.3).
-            self.stats.reports_before_first_beacon += 1
+            stats.reports_before_first_beacon += 1
             return []
         views: list[View] = []
         covered: set[int] = set()
-        node_id, seq, flags = r.node_id, r.seq, r.flags
+        period = self.config.cluster.keyframe_period_ms
         estimate = self.timesync.estimate
-        for k, kf in enumerate(r.key_frames):
-            if not flags & (L.DR_FLAG_KF0_VALID << k):
-                continue
-            claimed = unwrap_u32(kf.time_ms, now_ms)
+        for k, kf, claimed in claims:
             index = claimed // period
             pair = (index // L.KEYFRAMES_PER_REPORT) * L.KEYFRAMES_PER_REPORT
             covered.update(range(pair, pair + L.KEYFRAMES_PER_REPORT))
             interp = bool(flags & (L.DR_FLAG_KF0_INTERP << k))
             est = estimate(node_id, kf.time_ms, now_ms, interpolated=interp)
-            blocks = kf.blocks
-            by_sig: dict[int, list[Block]] = {}
-            for b in blocks:
-                if valid_signature(b.signature):
-                    by_sig.setdefault(b.signature, []).append(b)
-                else:
-                    self.stats.blocks_bad_signature += 1
+            by_sig = self._by_signature(kf.blocks)
             if not by_sig:
                 continue
             t_claimed = claimed / 1000.0
             t_est = round(est.t_est_ms / 1000.0, 6)
             sigma = round(est.sigma_ms / 1000.0, 6)
-            for sig, bs in by_sig.items():
-                views.append(
-                    View(node_id, sig, index, seq, t_claimed, t_est, sigma, interp, tuple(bs), t)
-                )
+            for sig, bs in by_sig:
+                views.append(View(node_id, sig, index, seq, t_claimed, t_est, sigma, interp, bs, t))
         if self.fusion is not None:
             self.fusion.observe(views)
         self.clusterer.set_expected(self._expected(t))
-        groups = self.clusterer.add(r.node_id, views, sorted(covered), now_ms)
+        groups = self.clusterer.add(node_id, views, sorted(covered), now_ms)
         return self._closed(groups)
+
+    def _by_signature(self, blocks: tuple[Block, ...]) -> list[tuple[int, tuple[Block, ...]]]:
+        """A key frame's blocks by signature, (signature, its blocks in PIXY order) in the
+        order of each signature's first block; blocks of a signature no PIXY sends are
+        counted and left out."""
+        if len(blocks) == 1:  # the usual key frame: one robot in view
+            sig = blocks[0].signature
+            if valid_signature(sig):
+                return [(sig, blocks)]
+            self.stats.blocks_bad_signature += 1
+            return []
+        by_sig: dict[int, list[Block]] = {}
+        for b in blocks:
+            if valid_signature(b.signature):
+                by_sig.setdefault(b.signature, []).append(b)
+            else:
+                self.stats.blocks_bad_signature += 1
+        return [(sig, tuple(bs)) for sig, bs in by_sig.items()]
 
 
 def group_record(g: ViewGroup) -> dict[str, object]:

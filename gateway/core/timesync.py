@@ -288,7 +288,11 @@ class _Estimator:
     inputs changes (the node's beacon records, its mappings, its clock model's pairs): the
     fit, and the mappings with a known beacon as (unwrapped local receipt time, the `G` the
     node adopted, its rate) sorted by local time, with, for each but the first, the previous
-    mapping's clock (ms) at its receipt."""
+    mapping's clock (ms) at its receipt.
+
+    Of a beacon record it uses the flags and what gives `node_g_ms`, never the round-trip
+    fields a 0x8B fills in later (`rtt_ms`, `retries`, `delivered`).
+    """
 
     fit: ClockFit | None
     maps: tuple[tuple[float, int, float, BeaconRecord, int], ...]
@@ -561,10 +565,10 @@ class TimeSync:
         key = (beacon.node_id, beacon.beacon_seq)
         self._beacons.pop(key, None)
         self._beacons[key] = rec
-        self._records_changed(beacon.node_id)
+        self._records_changed(beacon.node_id, beacon.beacon_seq)
         while len(self._beacons) > self.config.beacons_kept:
             old_key, old = self._beacons.popitem(last=False)
-            self._records_changed(old_key[0])
+            self._records_changed(*old_key)
             if self._by_frame_id.get(old.frame_id) == old_key:
                 del self._by_frame_id[old.frame_id]
         if frame.frame_id:
@@ -585,8 +589,7 @@ class TimeSync:
         rtt = rx_time_s * 1000.0 - rec.sent_ms
         delivered = status.delivery_status == 0
         new = replace(rec, rtt_ms=rtt, retries=status.retries, delivered=delivered)
-        self._beacons[key] = new
-        self._records_changed(key[0])
+        self._beacons[key] = new  # the estimators use none of what changed (see _Estimator)
         if delivered and status.retries == 0:
             radio = self._radio_ms(rec, rtt)
             if radio >= 0 and rec.node_id == L.SB_NODE_BROADCAST:
@@ -595,15 +598,16 @@ class TimeSync:
                 self._node(rec.node_id).rtt_radio.append(radio)
         return new
 
-    def _records_changed(self, node_id: int) -> None:
-        """A beacon record of `node_id` (255: a broadcast, every node's) came, went or
-        changed: the estimators made from them are out of date."""
+    def _records_changed(self, node_id: int, seq: int) -> None:
+        """The beacon record (node_id, seq) came or went (255: a broadcast, every node's):
+        the estimators of the nodes with a mapping of that beacon are out of date."""
         if node_id == L.SB_NODE_BROADCAST:
             for each in self._nodes.values():
-                each.estimator = None
+                if seq in each.mappings:
+                    each.estimator = None
         else:
             ns = self._nodes.get(node_id)
-            if ns is not None:
+            if ns is not None and seq in ns.mappings:
                 ns.estimator = None
 
     def _beacon_for(self, node_id: int, seq: int) -> BeaconRecord | None:
@@ -631,14 +635,21 @@ class TimeSync:
             return
         key = report.beacon_seq
         rec = self._beacon_for(report.node_id, key)
-        if any(lo == report.beacon_local_ms and k != key for k, (lo, _) in ns.mappings.items()):
+        received = report.beacon_local_ms
+        known = ns.mappings.get(key)
+        # The mappings' receipt times are distinct (one is only added when no other mapping
+        # has its receipt time, and never changes), so a report that repeats its beacon's
+        # known mapping, as all but the first under a beacon do, needs no search.
+        if (known is None or known[0] != received) and any(
+            lo == received and k != key for k, (lo, _) in ns.mappings.items()
+        ):
             # another beacon's receipt time under this beacon's number: a node that breaks
             # SPEC.md 5.3 (the emulator's model did, before it named the beacon of the
             # pending report); that pair would be wrong, skip it and count it
             self.stats.stale_mappings += 1
             return
-        if key not in ns.mappings:
-            ns.mappings[key] = (report.beacon_local_ms, report.skew_ppm)
+        if known is None:
+            ns.mappings[key] = (received, report.skew_ppm)
             ns.estimator = None
             while len(ns.mappings) > L.SKEW_PAIRS:
                 ns.mappings.popitem(last=False)
@@ -647,7 +658,7 @@ class TimeSync:
             else:
                 ns.last_beacon_sent_ms = rec.sent_ms
                 arrival = rec.sent_ms + self.latency_estimate_ms(rec)
-                ns.model.add_pair(report.beacon_local_ms, arrival, key, report.skew_ppm)
+                ns.model.add_pair(received, arrival, key, report.skew_ppm)
                 ns.estimator = None
                 self.stats.pairs_added += 1
         if rx_time_s is not None and rec is not None:
@@ -656,11 +667,14 @@ class TimeSync:
     def _uplink_point(
         self, ns: _NodeSync, r: DetectionReport, rec: BeaconRecord, rx_ms: float
     ) -> None:
-        kfs = r.valid_key_frames
-        if not kfs:
+        if r.flags & L.DR_FLAG_KF0_VALID:
+            first = r.key_frames[0]
+        elif r.flags & L.DR_FLAG_KF1_VALID:
+            first = r.key_frames[1]
+        else:
             return
         cfg = self.config
-        claimed = unwrap_u32(kfs[0].time_ms, int(rx_ms))
+        claimed = unwrap_u32(first.time_ms, int(rx_ms))
         period_start = (claimed // cfg.report_period_ms) * cfg.report_period_ms
         send_t = period_start + cfg.report_period_ms + _slot_for(rec, r.node_id)
         local, skew = ns.mappings[r.beacon_seq]
