@@ -428,8 +428,7 @@ class Pipeline:
         if synced and not self._timing_holds(claims):
             stats.reports_bad_timing += 1
             return []  # neither a view nor a timing point for the clock model
-        node.last_report_synced = synced
-        node.last_report_time = t
+        self.registry.note_report(node_id, t, synced)
         self._active = None
         self.timesync.observe_report(r, t)
         if not synced:

@@ -10,6 +10,7 @@ frames invent do not stay for good.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import TypeVar
 
@@ -39,7 +40,7 @@ class NodeRecord:
     beacons_delivered: int = 0
     beacons_failed: int = 0
     beacon_retries: int = 0
-    last_report_synced: bool = False
+    last_report_synced: bool = False  # both written by Registry.note_report
     last_report_time: float | None = None
     status: NodeStatus | None = None
     ranging: dict[int, RangingReport] = field(default_factory=dict)  # part -> newest round
@@ -56,11 +57,15 @@ class RegistryStats:
 
 
 class Registry:
-    __slots__ = ("_by64", "nodes", "stats")
+    __slots__ = ("_by64", "_synced_at", "nodes", "stats")
 
     def __init__(self) -> None:
         self.nodes: dict[int, NodeRecord] = {}
         self._by64: dict[int, int] = {}
+        # node id -> its last report's time if that report was SYNCED, else NaN (which is
+        # never within any window); the nodes of `nodes` in the same order, so `active`
+        # asks one number per node
+        self._synced_at: dict[int, float] = {}
         self.stats = RegistryStats()
 
     def note(self, node_id: int, src64: int, src16: int, time: float) -> bool:
@@ -69,11 +74,19 @@ class Registry:
         new = rec is None
         if rec is None:
             rec = self.nodes[node_id] = NodeRecord(node_id, src64, src16, time, time)
+            self._synced_at[node_id] = math.nan
         rec.src64, rec.src16 = src64, src16
         rec.last_seen = max(rec.last_seen, time)
         rec.messages += 1
         self._by64[src64] = node_id
         return new
+
+    def note_report(self, node_id: int, time: float, synced: bool) -> None:
+        """A report of a known node was accepted at `time`, SYNCED or not."""
+        rec = self.nodes[node_id]
+        rec.last_report_synced = synced
+        rec.last_report_time = time
+        self._synced_at[node_id] = time if synced else math.nan
 
     def node_for(self, src64: int) -> int | None:
         return self._by64.get(src64)
@@ -84,13 +97,7 @@ class Registry:
 
     def active(self, now: float, within_s: float) -> frozenset[int]:
         """Nodes whose last report was SYNCED and arrived at most `within_s` ago."""
-        return frozenset(
-            r.node_id
-            for r in self.nodes.values()
-            if r.last_report_synced
-            and r.last_report_time is not None
-            and now - r.last_report_time <= within_s
-        )
+        return frozenset([n for n, t in self._synced_at.items() if now - t <= within_s])
 
     def silent(self, now: float, for_s: float) -> list[int]:
         """Nodes not heard from for more than `for_s` seconds."""
@@ -99,6 +106,7 @@ class Registry:
     def forget(self, node_id: int) -> None:
         """Drop a node (silent too long); it is new again if it ever speaks."""
         rec = self.nodes.pop(node_id, None)
+        self._synced_at.pop(node_id, None)
         if rec is not None and self._by64.get(rec.src64) == node_id:
             del self._by64[rec.src64]
 

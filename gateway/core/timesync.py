@@ -39,7 +39,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field, replace
-from typing import Literal
+from typing import Literal, NamedTuple
 
 from protocol import layout as L
 from protocol.messages import DetectionReport, SyncBeacon, encode
@@ -317,8 +317,11 @@ class _NodeSync:
     estimator: _Estimator | None = None
 
 
-@dataclass(frozen=True, slots=True)
-class Estimate:
+class Estimate(NamedTuple):
+    """A key frame's estimated true instant (gateway ms) and its standard uncertainty (ms);
+    `known_beacon`: the node's beacon was known (else the claimed time, taken as it is).
+    A named tuple: one is made per key frame."""
+
     t_est_ms: float
     sigma_ms: float
     known_beacon: bool
@@ -673,10 +676,10 @@ class TimeSync:
             first = r.key_frames[1]
         else:
             return
-        cfg = self.config
+        period = self.config.report_period_ms
         claimed = unwrap_u32(first.time_ms, int(rx_ms))
-        period_start = (claimed // cfg.report_period_ms) * cfg.report_period_ms
-        send_t = period_start + cfg.report_period_ms + _slot_for(rec, r.node_id)
+        period_start = (claimed // period) * period
+        send_t = period_start + period + _slot_for(rec, r.node_id)
         local, skew = ns.mappings[r.beacon_seq]
         rate = 1.0 + (skew * 1e-6 if rec.flags & L.SB_FLAG_FINE else 0.0)
         l_send = ns.model.unwrap_local(local) + math.ceil((send_t - rec.node_g_ms) / rate)
