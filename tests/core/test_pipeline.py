@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import math
+import random
 from pathlib import Path
 
 import pytest
@@ -10,6 +12,7 @@ import pytest
 from gateway.cli import main
 from gateway.core.events import NodeJoined, PayloadRejected, SendFrame, StatusReceived
 from gateway.core.pipeline import Pipeline, PipelineConfig
+from gateway.core.registry import Registry
 from gateway.io.capture import CaptureWriter
 from protocol.messages import NodeStatus, SyncBeacon, decode, encode
 from protocol.xbee import FrameDecoder, ReceivePacket, TransmitRequest, encode_frame
@@ -116,3 +119,36 @@ def test_kept_active_node_set_is_what_the_registry_says(monkeypatch: pytest.Monk
     p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
     feed(p, tr)
     assert calls > 100 and 0 < hits < calls and dropped
+
+
+def test_registry_active_equals_its_definition_on_a_random_history() -> None:
+    # Registry.active reads a per-node number kept by note_report (not the records); after
+    # every step of a seeded history of messages, reports (SYNCED or not), and forgotten
+    # nodes, it must name exactly the nodes whose last report was SYNCED and recent.
+    rng = random.Random(5100)
+    reg = Registry()
+    t = 0.0
+    seen = set()
+    for _ in range(4000):
+        t += rng.uniform(0.0, 0.4)
+        node = rng.randrange(1, 12)
+        step = rng.random()
+        if step < 0.05:
+            reg.forget(node)
+        else:
+            reg.note(node, ADDR + node, 0x1000 + node, t)
+            if step < 0.9:
+                reg.note_report(node, t, rng.random() < 0.8)
+        now = t + rng.choice([0.0, 1.0, 3.0])
+        within = rng.choice([0.5, 3.0, math.inf])
+        want = {
+            r.node_id
+            for r in reg.nodes.values()
+            if r.last_report_synced
+            and r.last_report_time is not None
+            and now - r.last_report_time <= within
+        }
+        got = reg.active(now, within)
+        assert got == want
+        seen.add(len(got))
+    assert len(seen) > 5  # small and large active sets were both checked
