@@ -407,12 +407,19 @@ def _unchecked(cls: type[_T]) -> Callable[..., _T]:
 
 
 # The fast path decodes a whole report with one struct: the header, then the six block slots
-# (key frame 0's three, then key frame 1's), the CRC apart. What the struct cannot guarantee
+# (key frame 0's three, then key frame 1's), then the CRC. What the struct cannot guarantee
 # is checked here; every other field's declared range is all its code can hold (asserted),
 # and the packed bit fields are masked to exactly their width.
-_DR_UNPACK: Final = struct.Struct(
-    L.DETECTION_HEADER.fmt + L.BLOCK.fmt[1:] * (L.KEYFRAMES_PER_REPORT * L.BLOCKS_PER_KEYFRAME)
-).unpack_from
+_DR_STRUCT: Final = struct.Struct(
+    L.DETECTION_HEADER.fmt
+    + L.BLOCK.fmt[1:] * (L.KEYFRAMES_PER_REPORT * L.BLOCKS_PER_KEYFRAME)
+    + "H"  # the CRC
+)
+assert _DR_STRUCT.size == L.DETECTION_REPORT_SIZE
+_DR_UNPACK: Final = _DR_STRUCT.unpack_from
+assert struct.calcsize(L.BLOCK.fmt) == L.BLOCK_SIZE and L.CRC_SIZE == 2
+_SLOT_VALUES: Final = 3 * L.BLOCKS_PER_KEYFRAME  # values of one key frame's block slots
+_NO_BLOCKS: Final = (0,) * _SLOT_VALUES
 assert _DR_HEADER.names == (
     "type",
     "version",
@@ -454,8 +461,10 @@ _ANGLE_WRAP: Final = 1 << _ANGLE_BITS
 def _fast_blocks(v: tuple[int, ...], first: int, n: int) -> tuple[Block, ...] | None:
     """The n used blocks of the slots from ``v[first]`` (three values a slot); None when a
     used slot has signature 0 or reserved bits set, or an unused slot is not all zero."""
-    blocks = []
     end = first + 3 * n
+    if v[end : first + _SLOT_VALUES] != _NO_BLOCKS[3 * n :]:
+        return None
+    blocks = []
     for i in range(first, end, 3):
         sig, hi, lo = v[i], v[i + 1], v[i + 2]
         if sig == 0 or lo & _RESERVED_MASK:
@@ -474,24 +483,28 @@ def _fast_blocks(v: tuple[int, ...], first: int, n: int) -> tuple[Block, ...] | 
                 angle,
             )
         )
-    if any(v[end : first + 3 * L.BLOCKS_PER_KEYFRAME]):
-        return None
     return tuple(blocks)
 
 
 def _decode_detection(p: bytes) -> DetectionReport:
     """A DetectionReport from its 72 bytes: one struct unpack, the checks the struct does not
-    make, the values set without re-checking; anything out of the ordinary (a field out of
-    range, a bad slot) is decoded again by `_decode_detection_checked`, which raises the
-    DecodeError that names it. Equal (==) to the checked decoder's result."""
-    _expect_size(p, L.DETECTION_REPORT_SIZE, "DetectionReport")
+    make, the values set without re-checking; anything out of the ordinary (a wrong size or
+    CRC, a field out of range, a bad slot) is decoded again by `_decode_detection_checked`,
+    which raises the DecodeError that names it. Equal (==) to the checked decoder's result."""
+    if len(p) != L.DETECTION_REPORT_SIZE:
+        return _decode_detection_checked(p)
     v = _DR_UNPACK(p)
     counts, dropped = v[10], v[11]
     n0, n1 = counts >> 4, counts & 0xF
-    if n0 > 3 or n1 > 3 or not _NODE_LO <= v[2] <= _NODE_HI:
+    if (
+        n0 > 3
+        or n1 > 3
+        or not _NODE_LO <= v[2] <= _NODE_HI
+        or binascii.crc_hqx(p[:-2], 0xFFFF) != v[-1]  # crc16
+    ):
         return _decode_detection_checked(p)
     b0 = _fast_blocks(v, 12, n0)
-    b1 = _fast_blocks(v, 21, n1)
+    b1 = _fast_blocks(v, 12 + _SLOT_VALUES, n1)
     if b0 is None or b1 is None:
         return _decode_detection_checked(p)
     t0 = v[8]
