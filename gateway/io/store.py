@@ -10,8 +10,11 @@ after a restart (even after `kill -9`) no pose of an earlier run is ever current
 says), `since_wall`/`until_wall` are UTC bounds that reach across runs.
 
 Writes never block the caller and never raise for I/O. `add_pose`, `add_group` and
-`put_document` put the row on a bounded queue (`queue_max`); one writer thread commits them in
-batches, at once when `flush()` asks, else every COMMIT_S. A failed commit (disk full,
+`put_document` put the row on a bounded queue (`queue_max`, a deque under the store's lock:
+adding a row wakes nobody); one writer thread commits them in batches, at once when `flush()`
+asks, else every COMMIT_S. `add_pose` and `add_group` return the record's JSON as stored
+(`encode_event` of the stamped record): the bytes the WebSocket and MQTT send for it, so the
+caller can publish them without encoding the record again. A failed commit (disk full,
 SQLITE_BUSY while another process holds the write lock, an I/O error) is rolled back, counted
 and retried every RETRY_S with the same rows, so nothing accepted is lost and writing resumes
 by itself within RETRY_S of the cause going away. While the queue is full (a long outage) new
@@ -61,7 +64,6 @@ import json
 import logging
 import math
 import os
-import queue
 import sqlite3
 import threading
 import time
@@ -260,8 +262,13 @@ class Store:
         self._local = threading.local()
         self._lock = threading.Lock()
         self._committed_cv = threading.Condition(self._lock)
-        self._queue: queue.Queue[_Row | None] = queue.Queue(maxsize=queue_max)
-        self._flush_now = threading.Event()
+        # accepted rows the writer has not taken yet (at most queue_max), oldest first; the
+        # writer waits on _wake for a flush, close or a full batch, else COMMIT_S
+        self._queue: deque[_Row] = deque()
+        self._queue_max = queue_max
+        self._wake = threading.Condition(self._lock)
+        self._flush_now = False
+        self._stopping = False
         self._latest: dict[int, dict[str, Any]] = {}
         # accepted, not yet committed: per table, per robot, in id order; documents by name
         self._pending: dict[str, dict[int, deque[_Record]]] = {"poses": {}, "groups": {}}
@@ -337,12 +344,14 @@ class Store:
         return conn
 
     # --- writes ---------------------------------------------------------------------------
-    def add_pose(self, pose: dict[str, Any]) -> bool:
-        """Stamp `pose` with run and t_wall and queue it; False when the queue is full."""
+    def add_pose(self, pose: dict[str, Any]) -> bytes | None:
+        """Stamp `pose` with run and t_wall and queue it: its JSON as stored (module
+        docstring), None when the queue is full."""
         return self._add_record("poses", pose)
 
-    def add_group(self, group: dict[str, Any]) -> bool:
-        """Stamp `group` with run and t_wall and queue it; False when the queue is full."""
+    def add_group(self, group: dict[str, Any]) -> bytes | None:
+        """Stamp `group` with run and t_wall and queue it: its JSON as stored (module
+        docstring), None when the queue is full."""
         return self._add_record("groups", group)
 
     def put_document(self, name: str, body: dict[str, Any], updated: float) -> bool:
@@ -354,37 +363,45 @@ class Store:
             self._pending_documents[name] = row
         return True
 
-    def _add_record(self, table: str, record: dict[str, Any]) -> bool:
+    def _add_record(self, table: str, record: dict[str, Any]) -> bytes | None:
         """Stamp `record` in place (run, t_wall), queue it under the next id and keep it with
         the pending rows; for a pose, the robot's latest too. The stored JSON has no NaN or
         Infinity (null instead: the WebSocket's and REST's encoding), so reads pass it on."""
         robot, t = int(record["robot"]), float(record["t"])
-        record["run"] = self.run
+        run = self.run
+        record["run"] = run
         record["t_wall"] = wall = round(self.started_wall + t, 6)
-        body = encode_event(record).decode("utf-8")
+        data = encode_event(record)
+        body = data.decode("utf-8")
         with self._lock:
-            rec: _Record = (self._next_id, self.run, robot, t, wall, body)
+            rec: _Record = (self._next_id, run, robot, t, wall, body)
             if not self._put((table, rec)):
-                return False
+                return None
             self._next_id += 1
-            self._pending[table].setdefault(robot, deque()).append(rec)
+            per_robot = self._pending[table]
+            rows = per_robot.get(robot)
+            if rows is None:
+                per_robot[robot] = rows = deque()
+            rows.append(rec)
             if table == "poses":
                 old = self._latest.get(robot)
                 if old is None or t >= float(old["t"]):
                     self._latest[robot] = record
-        return True
+        return data
 
     def _put(self, row: _Row) -> bool:
         """Queue `row` (the caller holds the lock); False, counted, when the queue is full."""
         if self._closed:
             raise ValueError(f"store {self.path} is closed")
-        try:
-            self._queue.put_nowait(row)
-        except queue.Full:
+        waiting = len(self._queue)
+        if waiting >= self._queue_max:
             self.counters["dropped_queue_full"] += 1
             if self.counters["dropped_queue_full"] == 1:
                 log.error("store %s: write queue full, new rows are dropped", self.path)
             return False
+        self._queue.append(row)
+        if waiting + 1 == BATCH_MAX:
+            self._wake.notify()  # a full batch: no reason to wait for COMMIT_S
         self._accepted += 1
         self.counters["accepted"] += 1
         return True
@@ -394,7 +411,9 @@ class Store:
         (seconds) is given; True when all of it is committed."""
         with self._lock:
             target = self._accepted
-        self._flush_now.set()
+            if self._committed < target:
+                self._flush_now = True
+                self._wake.notify()
         return self._wait_committed(target, wait)
 
     def _wait_committed(self, target: int, timeout: float) -> bool:
@@ -414,9 +433,9 @@ class Store:
             return 0
         self._closed = True
         atexit.unregister(self.close)
-        self._flush_now.set()
-        with contextlib.suppress(queue.Full):
-            self._queue.put(None, timeout=timeout)  # the writer stops when it gets here
+        with self._lock:
+            self._stopping = True  # the writer commits what is queued, then stops
+            self._wake.notify()
         self._thread.join(timeout)
         with self._lock:
             lost = self._accepted - self._committed
@@ -434,18 +453,10 @@ class Store:
     # --- the writer thread ----------------------------------------------------------------
     def _write_loop(self, conn: sqlite3.Connection) -> None:
         batch: list[_Row] = []
-        stopping = False
         self._prune(conn)  # at open, then every PRUNE_S
         next_prune = time.monotonic() + PRUNE_S
         while True:
-            if not stopping:
-                if not batch:
-                    stopping = self._take(batch, COMMIT_S)
-                    if batch and not stopping:
-                        self._flush_now.wait(COMMIT_S)  # gather more unless asked to commit now
-                if not stopping and len(batch) < BATCH_MAX:
-                    stopping = self._take(batch, 0.0)
-                self._flush_now.clear()
+            stopping = self._take(batch)
             if batch:
                 if not self._commit(conn, batch):
                     time.sleep(RETRY_S)  # closing too: close() bounds its wait, not the retries
@@ -458,22 +469,23 @@ class Store:
                 next_prune = time.monotonic() + PRUNE_S
         conn.close()
 
-    def _take(self, batch: list[_Row], wait: float) -> bool:
-        """Move queued rows into `batch` (up to BATCH_MAX, waiting up to `wait` s for the
-        first); True when close()'s stop mark was reached."""
-        try:
-            item = self._queue.get(timeout=wait) if wait > 0 else self._queue.get_nowait()
-        except queue.Empty:
-            return False
-        while item is not None:
-            batch.append(item)
-            if len(batch) >= BATCH_MAX:
-                return False
-            try:
-                item = self._queue.get_nowait()
-            except queue.Empty:
-                return False
-        return True
+    def _take(self, batch: list[_Row]) -> bool:
+        """Move queued rows into `batch` (up to BATCH_MAX). With an empty batch, first wait up
+        to COMMIT_S for a flush, close() or a full batch (rows that came meanwhile go too).
+        True when close() asked to stop and nothing is left queued."""
+        with self._lock:
+            if not batch and not (
+                self._flush_now or self._stopping or len(self._queue) >= BATCH_MAX
+            ):
+                self._wake.wait(COMMIT_S)
+            self._flush_now = False
+            rows, room = self._queue, BATCH_MAX - len(batch)
+            if len(rows) <= room:
+                batch += rows
+                rows.clear()
+            else:
+                batch += (rows.popleft() for _ in range(room))
+            return self._stopping and not rows
 
     def _commit(self, conn: sqlite3.Connection, batch: list[_Row]) -> bool:
         # one executemany per table (rows keep their order within it; ids are already given)
@@ -578,7 +590,7 @@ class Store:
                 "run_started_utc": self.started_utc,
                 **self.counters,
                 "queued": self._accepted - self._committed,
-                "queue_max": self._queue.maxsize,
+                "queue_max": self._queue_max,
                 "writing": failing is None and self._thread.is_alive(),
                 "failing_for_s": None if failing is None else round(time.monotonic() - failing, 3),
                 "last_error": self.last_error,
