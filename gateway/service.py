@@ -80,6 +80,7 @@ from gateway.core.events import (
 from gateway.core.pipeline import Pipeline, group_record
 from gateway.io.capture import CaptureWriter
 from gateway.io.doctor import RunMonitor
+from gateway.io.json_records import EncodedRecord
 from gateway.io.liveness import SILENCE_PERIODS, Liveness
 from gateway.io.process import process_stats
 from gateway.io.replay import LIVE_TICK_S
@@ -493,17 +494,18 @@ class GatewayService:
     def _group_closed(self, ev: GroupClosed) -> None:
         rec = group_record(ev.group)
         self.counters["groups"] += 1
-        self.store.add_group(rec)
-        self._publish(rec)
+        data = self.store.add_group(rec)  # encoded once: the store's bytes are what goes out
+        self._publish(EncodedRecord(rec, data) if self._subscribers else rec)
 
     def _pose_estimated(self, ev: PoseEstimated) -> None:
         """A closed group's pose is stored and published; a provisional one (settings
         `provisional_poses`) only published: WebSocket and MQTT, never the store or REST."""
         pose = ev.pose_record()
+        data = None
         if not ev.provisional:
             self.counters["poses"] += 1
-            self.store.add_pose(pose)
-        self._publish(pose)
+            data = self.store.add_pose(pose)
+        self._publish(EncodedRecord(pose, data) if self._subscribers else pose)
 
     def _node_changed(self, node: int, t: float) -> None:
         self._publish({"type": "node", "node": node, "t": t})

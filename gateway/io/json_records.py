@@ -7,15 +7,18 @@ not JSON, and strict parsers (JavaScript's JSON.parse, Node-RED) reject the whol
 Cost: a record is encoded as it is, refusing non-finite floats; only when that refuses one
 is the record walked to replace them (`_finite`) and encoded again, so the common record
 (no NaN, no Infinity) costs one C-encoder pass. Both ways give the same bytes (tests/io).
+A record published to many consumers (the store, every WebSocket client, MQTT) is encoded
+once: `EncodedRecord` carries its bytes, and `encode_event` of one returns them as they are.
 """
 
 from __future__ import annotations
 
 import json
 import math
-from typing import Any
+from collections.abc import Mapping
+from typing import Any, NoReturn
 
-__all__ = ["encode_event"]
+__all__ = ["EncodedRecord", "encode_event"]
 
 # The strict encoder: compact, UTF-8 as is, ValueError on a non-finite float.
 _STRICT = json.JSONEncoder(separators=(",", ":"), ensure_ascii=False, allow_nan=False)
@@ -24,6 +27,8 @@ _STRICT = json.JSONEncoder(separators=(",", ":"), ensure_ascii=False, allow_nan=
 def encode_event(event: Any) -> bytes:
     """`event` as JSON bytes; ValueError on anything else JSON cannot carry (never emits NaN
     or Infinity)."""
+    if type(event) is EncodedRecord:
+        return event.json
     try:
         text = _STRICT.encode(event)
     except ValueError:  # a NaN or infinity somewhere (or a cycle, which the walk reports)
@@ -40,3 +45,22 @@ def _finite(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_finite(v) for v in value]
     return value
+
+
+class EncodedRecord(dict[str, Any]):
+    """A record and its JSON, `json` (what `encode_event` gives for it: `data` when the
+    caller already has those bytes, such as the store's `add_pose`, else encoded here).
+    Read-only, so the bytes always say what the dict holds: its mutators raise TypeError
+    (`dict(record)` is a mutable copy)."""
+
+    __slots__ = ("json",)
+
+    def __init__(self, record: Mapping[str, Any], data: bytes | None = None) -> None:
+        super().__init__(record)
+        self.json = encode_event(record) if data is None else data
+
+    def _refuse(self, *args: Any, **kwargs: Any) -> NoReturn:
+        raise TypeError("an EncodedRecord is read-only (its JSON is fixed); copy it with dict()")
+
+    __setitem__ = __delitem__ = __ior__ = _refuse
+    clear = pop = popitem = setdefault = update = _refuse

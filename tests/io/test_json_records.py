@@ -1,4 +1,5 @@
-"""encode_event: the strict first pass and the non-finite walk give the same bytes.
+"""encode_event: the strict first pass and the non-finite walk give the same bytes; a
+record encoded once (EncodedRecord, the store's add_pose/add_group) sends those bytes.
 
 The reference is the encoding as it was before the strict first pass: every record walked
 (`_finite`), then encoded with allow_nan=False. Records with and without NaN/Infinity, nested
@@ -9,12 +10,15 @@ from __future__ import annotations
 
 import json
 import math
+from pathlib import Path
 from typing import Any
 
+import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 
-from gateway.io.json_records import _finite, encode_event
+from gateway.io.json_records import EncodedRecord, _finite, encode_event
+from gateway.io.store import Store
 
 
 def _walked(record: Any) -> bytes:
@@ -74,3 +78,46 @@ def test_non_finite_become_null_and_finite_stay(record: dict[str, float]) -> Non
     assert list(decoded) == list(record)
     for key, value in record.items():
         assert decoded[key] == (value if math.isfinite(value) else None)
+
+
+@given(_values)
+@example({**_POSE, "reproj_rms_px": math.nan})
+def test_an_encoded_record_sends_the_bytes_of_its_record(value: Any) -> None:
+    record = {"type": "pose", "value": value}
+    encoded = EncodedRecord(record)
+    assert encoded == record and encoded.json == _walked(record)
+    assert encode_event(encoded) is encoded.json
+
+
+def test_an_encoded_record_is_read_only() -> None:
+    encoded = EncodedRecord({"type": "pose", "t": 1.0})
+    changes: list[tuple[str, tuple[Any, ...]]] = [
+        ("__setitem__", ("t", 2.0)),
+        ("__delitem__", ("t",)),
+        ("__ior__", ({"t": 2.0},)),
+        ("update", ({"t": 2.0},)),
+        ("pop", ("t",)),
+        ("setdefault", ("x", 1)),
+        ("popitem", ()),
+        ("clear", ()),
+    ]
+    for name, args in changes:
+        with pytest.raises(TypeError, match="read-only"):
+            getattr(encoded, name)(*args)
+    assert encoded == {"type": "pose", "t": 1.0}
+    assert encode_event(encoded) == b'{"type":"pose","t":1.0}'
+
+
+def test_the_store_returns_the_json_it_stored_and_serves(tmp_path: Path) -> None:
+    store = Store(tmp_path / "g.sqlite3", wall_clock=lambda: 1_800_000_000.0)
+    pose = {**_POSE, "reproj_rms_px": math.nan, "index": 4}
+    data = store.add_pose(pose)
+    group = {"type": "group", "robot": 1, "t": 2.0, "views": [{"node": 1, "sigma": math.inf}]}
+    group_data = store.add_group(group)
+    assert data == _walked(pose) and group_data == _walked(group)  # stamped in place
+    assert pose["run"] == store.run and pose["t_wall"] == 1_800_000_002.000627
+    assert [b.encode("utf-8") for b in store.pose_page(1).bodies] == [data]  # pending
+    assert store.flush(wait=10.0)
+    assert [b.encode("utf-8") for b in store.pose_page(1).bodies] == [data]  # on disk
+    assert [encode_event(g) for g in store.groups()] == [group_data]
+    store.close()
