@@ -149,6 +149,7 @@ def measure(
     from gateway.core.events import GroupClosed
     from gateway.core.pipeline import Pipeline, PipelineConfig, group_record
     from gateway.io.capture import read_capture
+    from gateway.io.json_records import encode_event
     from gateway.io.store import Store
 
     try:
@@ -169,7 +170,7 @@ def measure(
     rss_at: dict[str, float] = {}
     t_first = records[0].mono_ns / 1e9 if records else 0.0
     store = Store(out_dir / "bench.sqlite")
-    out = (out_dir / "out.jsonl").open("w")
+    out = (out_dir / "out.jsonl").open("wb")
     pipeline = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False, cameras=cams))
     feeder = CaptureFeeder(pipeline, 2)
     groups = poses = 0
@@ -185,16 +186,19 @@ def measure(
             pose_record = getattr(ev, "pose_record", None)
             if callable(pose_record):
                 rows.append(("p", pose_record()))
-        for _, row in rows:
-            out.write(json.dumps(row, separators=(",", ":")) + "\n")
         clock.spent["output"] += time.thread_time() - t0
         for kind, row in rows:
             if kind == "g":
-                store.add_group(row)
+                data = store.add_group(row)
                 groups += 1
             else:
-                store.add_pose(row)
+                data = store.add_pose(row)
                 poses += 1
+            # The JSON line is the record as the service publishes it (WebSocket, MQTT):
+            # the store's bytes, encoded once (a tree whose store returns none encodes again).
+            t0 = time.thread_time()
+            out.write((data if isinstance(data, bytes) else encode_event(row)) + b"\n")
+            clock.spent["output"] += time.thread_time() - t0
         now = rec.mono_ns / 1e9
         if next_flush is None or now >= next_flush:
             store.flush()
