@@ -115,18 +115,22 @@ class PoseEstimated:
 
     def pose_record(self) -> dict[str, object]:
         """The JSON-lines record (`replay --out`, REST, WebSocket, MQTT, SQLite): the pose
-        fields first, then what a motion-capture stream carries besides (docs/cameras.md)."""
+        fields first, then what a motion-capture stream carries besides (docs/cameras.md).
+        Vectors to 1e-6 m (m/s), the covariance to 1e-12 m^2 (`_matrix`)."""
+        x, y, z = self.position
+        tx, ty, tz = self.tracked
+        vx, vy, vz = self.velocity
         return {
             "type": "pose",
             "robot": self.robot,
             "t": self.t,
             "index": self.index,
-            "position": [round(c, 6) for c in self.position],
+            "position": [round(x, 6), round(y, 6), round(z, 6)],
             "views": list(self.views),
             "method": self.method,
             "reproj_rms_px": round(self.reproj_rms_px, 4),
-            "tracked": [round(c, 6) for c in self.tracked],
-            "velocity": [round(c, 6) for c in self.velocity],
+            "tracked": [round(tx, 6), round(ty, 6), round(tz, 6)],
+            "velocity": [round(vx, 6), round(vy, 6), round(vz, 6)],
             "accepted": self.accepted,
             "latency_s": round(self.closed_at - self.t, 6),
             "revision": self.revision,
@@ -137,9 +141,15 @@ class PoseEstimated:
 
 def _matrix(m: tuple[Vec3, Vec3, Vec3]) -> list[list[float]] | None:
     """A 3 x 3 covariance for JSON (m^2, to 1e-12 m^2), or None where it is not finite."""
-    if not all(math.isfinite(c) for row in m for c in row):
+    (a, b, c), (d, e, f), (g, h, i) = m
+    total = a + b + c + d + e + f + g + h + i  # finite only if every element is
+    if not math.isfinite(total) and not all(math.isfinite(v) for v in (a, b, c, d, e, f, g, h, i)):
         return None
-    return [[round(c, 12) for c in row] for row in m]
+    return [
+        [round(a, 12), round(b, 12), round(c, 12)],
+        [round(d, 12), round(e, 12), round(f, 12)],
+        [round(g, 12), round(h, 12), round(i, 12)],
+    ]
 
 
 @dataclass(frozen=True, slots=True)

@@ -17,6 +17,7 @@ import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
 
+from gateway.core.events import _matrix
 from gateway.io.json_records import EncodedRecord, _finite, encode_event
 from gateway.io.store import Store
 
@@ -121,3 +122,23 @@ def test_the_store_returns_the_json_it_stored_and_serves(tmp_path: Path) -> None
     assert [b.encode("utf-8") for b in store.pose_page(1).bodies] == [data]  # on disk
     assert [encode_event(g) for g in store.groups()] == [group_data]
     store.close()
+
+
+def _old_matrix(m: Any) -> Any:
+    """The covariance as `pose_record` wrote it before it was unrolled."""
+    if not all(math.isfinite(c) for row in m for c in row):
+        return None
+    return [[round(c, 12) for c in row] for row in m]
+
+
+_any_float = st.floats(allow_nan=True, allow_infinity=True)
+_vec = st.tuples(_any_float, _any_float, _any_float)
+
+
+@given(st.tuples(_vec, _vec, _vec))
+@example(((1e308, 1e308, 0.0), (0.0,) * 3, (0.0,) * 3))  # finite, but the sum overflows
+@example(((math.inf, -math.inf, 0.0), (0.0,) * 3, (0.0,) * 3))
+@example(((7.5275418e-05, -1.1584168e-05, -1.0e-05),) * 3)
+def test_the_covariance_is_written_as_before(m: Any) -> None:
+    got, want = _matrix(m), _old_matrix(m)
+    assert json.dumps(got) == json.dumps(want)
