@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 from hypothesis import example, given
 from hypothesis import strategies as st
@@ -67,6 +68,9 @@ _POSE = {
 @example({**_POSE, "reproj_rms_px": math.nan})
 @example({**_POSE, "position": (math.inf, -math.inf, 1.0)})
 @example({"views": [{"sigma": math.nan}, {"sigma": 0.5}], "t": 1.0})
+@example({"x": [np.float64(1.5), np.float64(math.nan)], "n": np.int64(3).item()})
+@example("é")
+@example(math.nan)
 def test_same_bytes_as_the_walk(record: Any) -> None:
     got = encode_event(record)
     assert got == _walked(record)
