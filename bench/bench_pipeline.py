@@ -10,7 +10,8 @@ For two emulated captures (`emulate --fast`, fine sync, cameras from `calibrate 
 this replays the capture the way the service handles the port: records in file order through
 the capture feeder (frame decoding, time sync, clustering, fusion with `robust`), each closed
 group and pose turned into its record, added to a real SQLite store (flushed every 0.5 s of
-capture time, as the service's timer does) and written as a JSON line to a file. Each run is a
+wall time, as the service's timer does: a service working through reports this fast commits
+twice a second, not twice per second of capture) and written as a JSON line to a file. Each run is a
 fresh process (CPU time from `time.process_time`, peak RSS from getrusage); every capture is
 replayed with fusion and without cameras (no fusion), `--repeat` times each (the median rate is
 printed: these machines are shared and one process's rate moves by 10-40 %), and the ratios are
@@ -200,9 +201,10 @@ def measure(
             out.write((data if isinstance(data, bytes) else encode_event(row)) + b"\n")
             clock.spent["output"] += time.thread_time() - t0
         now = rec.mono_ns / 1e9
-        if next_flush is None or now >= next_flush:
+        wall = time.monotonic()
+        if next_flush is None or wall >= next_flush:
             store.flush()
-            next_flush = now + 0.5
+            next_flush = wall + 0.5
         if rss_marks and now - t_first >= rss_marks[0]:
             rss_at[f"{rss_marks.pop(0) / 60:g} min"] = _maxrss_mb()
     for ev in pipeline.finish():
