@@ -524,8 +524,8 @@ def adjust(
     Unknowns: x, y of every placed node, the heading of every placed node that has vision
     observations or a compass reading. Residuals, each divided by its sigma: ranges
     |p_a - p_b| - d; vision p_j - p_i - R(h_i) v (observer i, target j, v in i's frame, the
-    relation of visionmap.py); compass wrap(h - c); the gauge (base x, y, and its heading
-    without a compass). Loss soft-L1 with scale f_scale (in sigmas), by reweighting.
+    relation of visionmap.py); compass wrap(h - c); the gauge (base x, y, and without a
+    compass the map's rotation, see below; the result keeps the base's start heading). Loss soft-L1 with scale f_scale (in sigmas), by reweighting.
     """
     placed = _placed(pos)
     idx = np.flatnonzero(placed)
@@ -550,25 +550,40 @@ def adjust(
     vs = vision_sigma * np.linalg.norm(ov, axis=1) + 0.01 * unit
     cidx = np.flatnonzero(has_c)
     ch, cval = hcol[cidx], meas.compass[cidx]
-    g = int(col[gauge])
-    gauge_heading = not has_c.any() and hcol[gauge] >= 0
     nc = len(ch)
-    gcols = [g, n + g] + ([int(hcol[gauge])] if gauge_heading else [])
-    ng = len(gcols)
-    gsig = 1e-3 * unit
-
     x = np.concatenate([pos[idx, 0], pos[idx, 1], np.nan_to_num(head[hidx])])
-    anchor = x[gcols].copy()
+    # The gauge: the base's x, y and, without a compass, the map's rotation, each held by a row
+    # coefficient . x[columns] = its start value (sigma gsig). The rotation is held by the
+    # position of the placed node farthest from the base across the line to it, not by the
+    # base's heading: held by its heading, the map turns about the base against only the
+    # base's own few observations, a mode so soft that Gauss-Newton crept along it (0.97 of
+    # the step before, step after step, on a 100 x 100 map). Every residual but the gauge is
+    # unchanged by turning the whole map and every heading about the base, so the minimum is
+    # the same; the result is turned afterwards to give the base its start heading.
+    g = int(col[gauge])
+    gauge_cols = [[g, n + g], [g, n + g]]
+    gauge_coef = [[1.0, 0.0], [0.0, 1.0]]
+    gsig = 1e-3 * unit
+    far = int(np.argmax(np.hypot(x[:n] - x[g], x[n : 2 * n] - x[n + g])))
+    reach_far = math.hypot(x[far] - x[g], x[n + far] - x[n + g])
+    if not has_c.any() and reach_far > 0.0:
+        gauge_cols.append([far, n + far])
+        gauge_coef.append([-(x[n + far] - x[n + g]) / reach_far, (x[far] - x[g]) / reach_far])
+    gcols = np.array(gauge_cols, dtype=np.int64)
+    gcoef = np.array(gauge_coef)
+    ng = len(gcols)
+    anchor = (gcoef * x[gcols]).sum(axis=1)
+    base_heading = float(x[hcol[gauge]]) if hcol[gauge] >= 0 and not has_c.any() else None
 
-    # Residual rows in blocks of the same unknowns (ranges 4, vision x and y 3, compass and
-    # gauge 1): the normal equations' structure, fixed; the values are filled per iteration.
+    # Residual rows in blocks of the same unknowns (ranges 4, vision x and y 3, compass 1,
+    # gauge 2): the normal equations' structure, fixed; the values are filled per iteration.
     normal_eq = _NormalEquations(
         [
             np.column_stack([ra, n + ra, rb, n + rb]),
             np.column_stack([vj, vi, vh]),
             np.column_stack([n + vj, n + vi, vh]),
             ch[:, None],
-            np.array(gcols, dtype=np.int64)[:, None],
+            gcols,
         ],
         nx,
     )
@@ -581,7 +596,7 @@ def adjust(
         ex = (px[vj] - px[vi] - (c * ov[:, 0] - s * ov[:, 1])) / vs
         ey = (py[vj] - py[vi] - (s * ov[:, 0] + c * ov[:, 1])) / vs
         r_comp = wrap_angle(h[ch - 2 * n] - cval) / compass_sigma
-        r_gauge = (x[gcols] - anchor) / gsig
+        r_gauge = ((gcoef * x[gcols]).sum(axis=1) - anchor) / gsig
         return r_range, ex, ey, np.concatenate([r_comp, r_gauge])
 
     def weights(
@@ -617,7 +632,7 @@ def adjust(
             np.column_stack([inv, -inv, dhx]),
             np.column_stack([inv, -inv, dhy]),
             np.full((nc, 1), 1.0 / compass_sigma),
-            np.full((ng, 1), 1.0 / gsig),
+            gcoef / gsig,
         ]
 
     def blocks(
@@ -662,6 +677,13 @@ def adjust(
         mu = max(mu / 10.0, 1e-9)
         if np.abs(step).max() < 1e-6 * unit or improvement < 1e-9 * max(cost, 1.0):
             break
+    if base_heading is not None:
+        turn = base_heading - float(x[hcol[gauge]])
+        ct, st = math.cos(turn), math.sin(turn)
+        rx, ry = x[:n] - x[g], x[n : 2 * n] - x[n + g]
+        x = np.concatenate(
+            [x[g] + ct * rx - st * ry, x[n + g] + st * rx + ct * ry, x[2 * n :] + turn]
+        )
     new_pos = pos.copy()
     new_pos[idx] = np.column_stack([x[:n], x[n : 2 * n]])
     new_head = head.copy()
