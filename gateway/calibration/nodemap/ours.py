@@ -264,6 +264,29 @@ COARSE_MIN_NODES = 400  # below this many placed nodes, Jacobi alone (the coarse
 CG_RTOL = 1e-5  # relative residual of the LM step's conjugate gradients (an inexact step)
 
 
+def _unique_inverse(keys: IntArray) -> tuple[IntArray, IntArray]:
+    """np.unique(keys, return_inverse=True) for non-negative int64 keys, the same arrays, by
+    one sort of the keys with each one's position packed into its low bits: a value sort is
+    several times faster than the argsort np.unique does (0.34 s against 1.2 s for the
+    6 million keys of a 10,000-node adjustment). Falls back to np.unique when the packed
+    values would not fit in 63 bits."""
+    count = len(keys)
+    bits = max(int(count - 1).bit_length(), 1)
+    if count == 0 or int(keys.max()) >= 1 << (63 - bits):
+        unique, inverse = np.unique(keys, return_inverse=True)
+        return np.asarray(unique, dtype=np.int64), np.asarray(inverse, dtype=np.int64)
+    packed = (keys.astype(np.int64) << bits) | np.arange(count, dtype=np.int64)
+    packed.sort()
+    order = packed & ((1 << bits) - 1)
+    packed >>= bits
+    first = np.empty(count, dtype=bool)
+    first[0] = True
+    np.not_equal(packed[1:], packed[:-1], out=first[1:])
+    inverse = np.empty(count, dtype=np.int64)
+    inverse[order] = np.cumsum(first) - 1
+    return packed[first], inverse
+
+
 class _NormalEquations:
     """J^T W J and J^T W r of a least-squares problem whose residual rows each touch a few
     unknowns, assembled straight from the rows (no sparse J, no sparse products).
@@ -276,7 +299,7 @@ class _NormalEquations:
 
     def __init__(self, cols: list[IntArray], nx: int) -> None:
         keys = np.concatenate([(c[:, :, None] * nx + c[:, None, :]).ravel() for c in cols])
-        unique, self.slot = np.unique(keys, return_inverse=True)
+        unique, self.slot = _unique_inverse(keys)
         row = unique // nx
         self.indices = (unique % nx).astype(np.int32)
         self.indptr = np.searchsorted(row, np.arange(nx + 1)).astype(np.int32)
@@ -317,7 +340,7 @@ class _CoarseSpace:
         self.aggregate = aggregate
         self.m = m = int(aggregate.max()) + 1
         row = np.repeat(np.arange(len(indptr) - 1), np.diff(indptr))
-        unique, self.slot = np.unique(aggregate[row] * m + aggregate[indices], return_inverse=True)
+        unique, self.slot = _unique_inverse(aggregate[row] * m + aggregate[indices])
         self.indices = unique % m
         self.indptr = np.searchsorted(unique // m, np.arange(m + 1))
 
