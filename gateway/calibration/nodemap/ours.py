@@ -128,7 +128,11 @@ def register_heading(seen: FloatArray, rel: FloatArray, unit: float) -> tuple[fl
     peak = (int(np.argmax(smooth)) + 0.5) / 360 * 2 * np.pi - np.pi
     c, s = math.cos(peak), math.sin(peak)
     pts = np.column_stack([rho * np.cos(beta), rho * np.sin(beta)]) @ np.array([[c, -s], [s, c]]).T
-    d, nn = cKDTree(rel).query(pts)
+    # nearest mapped node of each blob, by brute force over a few dozen points each
+    gap = pts[:, None, :] - rel[None, :, :]
+    dist = np.sqrt(gap[:, :, 0] ** 2 + gap[:, :, 1] ** 2)
+    nn = np.argmin(dist, axis=1)
+    d = dist[np.arange(len(nn)), nn]
     hit = d < 0.35 * unit
     if hit.sum() == 0:
         return math.nan, 0
@@ -149,8 +153,8 @@ def fill_headings(
         return head
     idx = np.flatnonzero(placed)
     tree = cKDTree(pos[idx])
-    for k in todo:
-        near = idx[tree.query_ball_point(pos[k], reach)]
+    for k, found in zip(todo, tree.query_ball_point(pos[todo], reach), strict=True):
+        near = idx[np.asarray(found, dtype=np.int64)]
         near = near[near != k]
         h, hits = register_heading(meas.vision[k], pos[near] - pos[k], unit)
         if hits >= 3:
@@ -234,17 +238,14 @@ def associate_vision(
     observer's frame, metres. Each (observer, target) pair is kept once, the closest.
     """
     placed = _placed(pos)
-    obs_i: list[IntArray] = []
-    obs_v: list[FloatArray] = []
-    for k in np.flatnonzero(placed & np.isfinite(head)):
-        v = vision_map(meas.vision[k])
-        if v.shape[0]:
-            obs_i.append(np.full(v.shape[0], k, dtype=np.int64))
-            obs_v.append(v)
-    if not obs_i:
+    observers = np.flatnonzero(placed & np.isfinite(head))
+    seen = [meas.vision[k] for k in observers]
+    counts = np.array([v.shape[0] for v in seen], dtype=np.int64)
+    if counts.sum() == 0:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2))
-    oi = np.concatenate(obs_i)
-    ov = np.vstack(obs_v)
+    # every observer's vision map (visionmap.py relation) at once
+    oi = np.repeat(observers, counts)
+    ov = vision_map(np.concatenate(seen).reshape(-1, 2))
     c, s = np.cos(head[oi]), np.sin(head[oi])
     q = pos[oi] + np.column_stack([c * ov[:, 0] - s * ov[:, 1], s * ov[:, 0] + c * ov[:, 1]])
     idx = np.flatnonzero(placed)
