@@ -160,8 +160,9 @@ def smacof_refine(
     target = wts * dist
     x = xy.copy()
     for _ in range(iterations):
-        diff = x[:, None, :] - x[None, :, :]
-        cur = np.sqrt(np.einsum("ijk,ijk->ij", diff, diff))
+        dx = x[:, 0, None] - x[None, :, 0]
+        dy = x[:, 1, None] - x[None, :, 1]
+        cur = np.sqrt(dx * dx + dy * dy)
         ratio = np.divide(target, cur, out=np.zeros_like(cur), where=cur > 1e-12)
         x = v_pinv @ (ratio.sum(axis=1)[:, None] * x - ratio @ x)
     return np.asarray(x, dtype=np.float64)
