@@ -293,18 +293,30 @@ class _NormalEquations:
     unknowns, assembled straight from the rows (no sparse J, no sparse products).
 
     The residuals come in blocks of rows with the same number k of unknowns: cols (R, k) of
-    each block. The sparsity of the normal matrix is found once (one sort of the k^2 pairs of
-    every row); each assembly is then a bincount over those pairs, linear in their number.
-    The pairs (p, q) and (q, p) of a row get the same product, so the matrix is symmetric to
-    the last bit."""
+    each block, an unknown at most once in a row. The sparsity of the normal matrix is found
+    once (one sort of the k (k + 1) / 2 pairs a <= b of every row); each assembly is then a
+    bincount of those pairs' products into the upper triangle, linear in their number, and
+    the lower triangle is its copy, so the matrix is symmetric to the last bit. Each entry
+    sums the same products in the same order as a bincount over all k^2 pairs would."""
 
     def __init__(self, cols: list[IntArray], nx: int) -> None:
-        keys = np.concatenate([(c[:, :, None] * nx + c[:, None, :]).ravel() for c in cols])
-        unique, self.slot = _unique_inverse(keys)
-        row = unique // nx
-        self.indices = (unique % nx).astype(np.int32)
-        self.indptr = np.searchsorted(row, np.arange(nx + 1)).astype(np.int32)
-        self.diagonal = np.searchsorted(unique, np.arange(nx) * (nx + 1))
+        self.pairs = [np.triu_indices(c.shape[1]) for c in cols]
+        keys = np.concatenate(
+            [
+                (np.minimum(c[:, a], c[:, b]) * nx + np.maximum(c[:, a], c[:, b])).ravel()
+                for c, (a, b) in zip(cols, self.pairs, strict=True)
+            ]
+        )
+        upper, self.slot = _unique_inverse(keys)
+        self.n_upper = len(upper)
+        row, col = upper // nx, upper % nx
+        off = np.flatnonzero(row != col)
+        full, where = _unique_inverse(np.concatenate([upper, col[off] * nx + row[off]]))
+        self.gather = np.empty(len(full), dtype=np.int64)
+        self.gather[where] = np.concatenate([np.arange(self.n_upper), off])
+        self.indices = (full % nx).astype(np.int32)
+        self.indptr = np.searchsorted(full // nx, np.arange(nx + 1)).astype(np.int32)
+        self.diagonal = np.searchsorted(full, np.arange(nx) * (nx + 1))
         self.cols = np.concatenate([c.ravel() for c in cols])
         self.nx = nx
 
@@ -315,16 +327,16 @@ class _NormalEquations:
         normal matrix's data (in the fixed structure) and the gradient (nx,)."""
         prods = np.concatenate(
             [
-                ((j[:, :, None] * j[:, None, :]) * wb[:, None, None]).ravel()
-                for j, wb in zip(jac, w, strict=True)
+                ((j[:, a] * j[:, b]) * wb[:, None]).ravel()
+                for j, wb, (a, b) in zip(jac, w, self.pairs, strict=True)
             ]
         )
-        data = np.bincount(self.slot, weights=prods, minlength=len(self.indices))
+        upper = np.bincount(self.slot, weights=prods, minlength=self.n_upper)
         wr = np.concatenate(
             [(j * (wb * rb)[:, None]).ravel() for j, wb, rb in zip(jac, w, r, strict=True)]
         )
         grad = np.bincount(self.cols, weights=wr, minlength=self.nx)
-        return np.asarray(data, dtype=np.float64), np.asarray(grad, dtype=np.float64)
+        return np.asarray(upper[self.gather], dtype=np.float64), np.asarray(grad, dtype=np.float64)
 
     def matrix(self, data: FloatArray) -> csr_matrix:
         return csr_matrix((data, self.indices, self.indptr), shape=(self.nx, self.nx))
@@ -697,6 +709,8 @@ def adjust(
             break
         x, parts, wts = x_new, parts_new, wts_new
         improvement = cost - cost_new
+        if __import__("os").environ.get("NM_DEBUG"):
+            print(f"  step cost {cost_new:.6e} impr {improvement:.3e} pos rms {np.sqrt((step[:2*n]**2).mean()):.2e} max {np.abs(step[:2*n]).max():.2e} head max {np.abs(step[2*n:]).max():.2e}")
         cost = cost_new
         mu = max(mu / 10.0, 1e-9)
         if np.abs(step).max() < 1e-6 * unit or improvement < 1e-9 * max(cost, 1.0):
