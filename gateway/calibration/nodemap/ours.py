@@ -262,7 +262,10 @@ def associate_vision(
 
 COARSE_CELL = 4.0  # side of an aggregate of the global adjustment's preconditioner, in units
 COARSE_MIN_NODES = 400  # below this many placed nodes, Jacobi alone (the coarse solve costs more)
-CG_RTOL = 1e-5  # relative residual of the LM step's conjugate gradients (an inexact step)
+CG_RTOL = (
+    1e-5  # relative residual of the LM step's conjugate gradients: the first step, and the floor
+)
+CG_RTOL_MAX = 1e-2  # the loosest relative residual of a later step (see adjust)
 
 
 def _unique_inverse(keys: IntArray) -> tuple[IntArray, IntArray]:
@@ -373,6 +376,7 @@ def _solve_spd(
     inv_diag: FloatArray,
     coarse: _CoarseSpace | None = None,
     guess: FloatArray | None = None,
+    rtol: float = CG_RTOL,
 ) -> FloatArray:
     """Solve a x = b for a sparse symmetric positive definite a: conjugate gradients
     preconditioned by Jacobi plus, with `coarse`, an exact solve on the aggregates (two-level
@@ -402,7 +406,7 @@ def _solve_spd(
         curv = float(guess @ ag)
         if curv > 0.0:
             x0 = guess * (float(guess @ b) / curv)
-    x, _ = cg(a, b, x0=x0, rtol=CG_RTOL, maxiter=20 * len(b), M=precond)
+    x, _ = cg(a, b, x0=x0, rtol=rtol, maxiter=20 * len(b), M=precond)
     return np.asarray(x, dtype=np.float64)
 
 
@@ -692,13 +696,25 @@ def adjust(
     wts, cost = weights(*parts)
     mu = 1e-6
     step: FloatArray | None = None
+    gnorm_prev = None
     for _ in range(iterations):
         normal, grad = normal_eq.assemble(jacobian(x), wts, blocks(*parts))
+        # Inexact Newton (Eisenstat and Walker's forcing term, their choice 2): each step's
+        # conjugate gradients stop at a relative residual of 0.9 (|g_k| / |g_k-1|)^2 of the
+        # gradients' norms, the tighter the faster the gradient falls, between CG_RTOL and
+        # CG_RTOL_MAX (the result is the map, so no step is solved worse than to 1 %).
+        gnorm = float(np.linalg.norm(grad))
+        eta = CG_RTOL
+        if gnorm_prev is not None and gnorm_prev > 0.0:
+            eta = min(CG_RTOL_MAX, max(CG_RTOL, 0.9 * (gnorm / gnorm_prev) ** 2))
+        gnorm_prev = gnorm
         d = np.maximum(normal[normal_eq.diagonal], 1e-12)
         while True:
             damped = normal.copy()
             damped[normal_eq.diagonal] += mu * d
-            step = _solve_spd(normal_eq.matrix(damped), -grad, 1.0 / ((1.0 + mu) * d), coarse, step)
+            step = _solve_spd(
+                normal_eq.matrix(damped), -grad, 1.0 / ((1.0 + mu) * d), coarse, step, eta
+            )
             x_new = x + step
             parts_new = residuals(x_new)
             wts_new, cost_new = weights(*parts_new)
@@ -709,8 +725,6 @@ def adjust(
             break
         x, parts, wts = x_new, parts_new, wts_new
         improvement = cost - cost_new
-        if __import__("os").environ.get("NM_DEBUG"):
-            print(f"  step cost {cost_new:.6e} impr {improvement:.3e} pos rms {np.sqrt((step[:2*n]**2).mean()):.2e} max {np.abs(step[:2*n]).max():.2e} head max {np.abs(step[2*n:]).max():.2e}")
         cost = cost_new
         mu = max(mu / 10.0, 1e-9)
         if np.abs(step).max() < 1e-6 * unit or improvement < 1e-9 * max(cost, 1.0):
