@@ -221,6 +221,11 @@ def scale(counts: list[int], clock: Callable[[], float]) -> None:
     """`ours` at each node count, seed 0, 10 % placement error; the time of each run as a
     ratio to the first, and 10,000 against 1,000 nodes when both ran."""
     times: dict[int, float] = {}
+    # An untimed 100-node run first: calibrate_nodes imports its method's module (and scipy's
+    # spatial and sparse solvers) on its first call, a one-time 0.1-0.3 s that would otherwise
+    # fall on the first timed run.
+    cols, rows = SCALE_GRIDS[100]
+    calibrate_nodes(parse_measurements(generate_grid(0, n=cols, rows=rows).measurements()), "ours")
     for count in counts:
         if count not in SCALE_GRIDS:
             raise SystemExit(
