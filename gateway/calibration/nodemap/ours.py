@@ -23,19 +23,21 @@
    compass readings when given (sigma = compass_sigma); soft-L1 loss against wrong
    associations by iteratively reweighted Gauss-Newton (Levenberg-Marquardt damping), each
    step solved by conjugate gradients on the sparse normal equations (assembled straight from
-   the residual rows), preconditioned by Jacobi plus a coarse solve on 4 x 4-unit aggregates.
-   Three rounds of re-association and adjustment; vision that matched nothing before can
-   match a recovered node in the next round.
+   the residual rows), preconditioned by Jacobi plus a coarse solve on 4 x 4-unit aggregates,
+   each to a relative residual set by the gradient's fall (inexact Newton); the map's rotation
+   is held by its farthest node, not by the base's heading (see adjust). Three rounds of
+   re-association and adjustment; vision that matched nothing before can match a recovered
+   node in the next round.
 6. Anchors (>= 3) move the result into the world frame.
 
 Cost: each local map is O(1) work on neighbourhood-sized matrices (it reads only its members'
 rows of the range graph) and about one node in five asks for one; growing is O(N log N) with
 a heap; recovery and the adjustment use a k-d tree and sparse matrices with O(N) unknowns and
 residuals, the normal equations and the coarse matrix assembled by bincounts over a structure
-sorted once per adjustment. What still grows faster than N is the adjustment's iteration
-count: conjugate-gradient iterations per step (about 55 at 1,000 nodes, 65-70 at 10,000) and
-Gauss-Newton steps (24 and 30: a wider map's soft long-wave modes settle more slowly under
-the reweighting, so the last round runs to its 10-step limit); BENCHMARKS.md "Node map".
+sorted once per adjustment. The adjustment still grows faster than N (12-14 x
+from 1,000 to 10,000 nodes against 9-11 x for the rest): a 10,000-node normal matrix (2
+million entries) no longer fits in the cache, and the first round runs to its 10-step limit
+on the wider map; BENCHMARKS.md "Node map".
 """
 
 from __future__ import annotations
