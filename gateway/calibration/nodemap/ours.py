@@ -350,7 +350,7 @@ class _NormalEquations:
 class _CoarseSpace:
     """The aggregates of the two-level preconditioner (see `_solve_spd`): aggregate (nx,) of
     every unknown, and the coarse matrix C^T A C of a matrix A with a fixed structure (indices,
-    indptr) assembled by one bincount over A's entries."""
+    indptr) assembled by one bincount over A's entries; `lu`, its factor once made."""
 
     def __init__(
         self, aggregate: IntArray, indices: npt.NDArray[np.int32], indptr: npt.NDArray[np.int32]
@@ -361,6 +361,7 @@ class _CoarseSpace:
         unique, self.slot = _unique_inverse(aggregate[row] * m + aggregate[indices])
         self.indices = unique % m
         self.indptr = np.searchsorted(unique // m, np.arange(m + 1))
+        self.lu: SuperLU | None = None
 
     def factor(self, data: FloatArray) -> SuperLU:
         """LU of C^T A C for A's entries `data` (symmetric: its CSR arrays read as CSC)."""
@@ -388,11 +389,16 @@ def _solve_spd(
     constant. A sparse direct solve (SuperLU) of the whole 30,000-unknown system of a
     10,000-node map takes 12-50 s (the vision rows make it dense: 66 entries a row).
     `guess` (the previous LM step: in the slow last iterations the steps keep their shape)
-    starts the iteration at its best multiple."""
+    starts the iteration at its best multiple. The coarse matrix is factored at the first
+    solve with `coarse` and kept for the later ones (one adjustment round): a preconditioner
+    need not be exact, a stale one only costs iterations (here fewer than refactoring would),
+    and the answer is still held to the tolerance."""
     if coarse is None:
         precond: LinearOperator | csr_matrix = diags(inv_diag)
     else:
-        lu = coarse.factor(a.data)
+        if coarse.lu is None:
+            coarse.lu = coarse.factor(a.data)
+        lu = coarse.lu
         agg, m = coarse.aggregate, coarse.m
 
         def apply(r: FloatArray) -> FloatArray:
