@@ -34,10 +34,10 @@ Cost: each local map is O(1) work on neighbourhood-sized matrices (it reads only
 rows of the range graph) and about one node in five asks for one; growing is O(N log N) with
 a heap; recovery and the adjustment use a k-d tree and sparse matrices with O(N) unknowns and
 residuals, the normal equations and the coarse matrix assembled by bincounts over a structure
-sorted once per adjustment. The adjustment still grows faster than N (12-14 x
-from 1,000 to 10,000 nodes against 9-11 x for the rest): a 10,000-node normal matrix (2
-million entries) no longer fits in the cache, and the first round runs to its 10-step limit
-on the wider map; BENCHMARKS.md "Node map".
+sorted once per adjustment. The adjustment still grows faster than N (12-14 x from 1,000 to
+10,000 nodes against 9-11 x for the rest; per step it is linear): on the wider map its first
+round runs to its 10-step limit, the far corner coming out of growing bent and the soft-L1
+reweighting straightening it slowly; BENCHMARKS.md "Node map".
 """
 
 from __future__ import annotations
