@@ -46,12 +46,23 @@ Memory. Open indices lie inside [watermark - retention, watermark + horizon], cl
 inside the retention window, and the duplicate filter keeps `seq_window` keys per node, so
 every structure is bounded by the windows and the number of node ids (at most 254),
 however long the run and whatever arrives. `sizes()` reports the structure sizes.
+
+Cost. Readiness is kept, not recomputed: each open group's due watermark (its schedule or
+watermark deadline) waits in a heap, and a group is looked at again only when something it
+depends on changed (a report for its index, a new view of it, a new usual arrival of a node
+it waits for, a node entering or leaving its contributors, the node set settling or emptying)
+or when its due time comes. So `advance` with nothing due, the shell's timer ticks, costs a
+few comparisons, and `add` looks at the groups its report touches. Groups close at the same
+watermarks with the same views, and `next_close_ms` is the same, as with a scan of every open
+group at every call (tests/core/test_clustering_incremental.py compares the two on random
+traffic).
 """
 
 from __future__ import annotations
 
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
+from heapq import heappop, heappush
 
 from gateway.core.events import View, ViewGroup
 
@@ -95,11 +106,17 @@ class ClusterStats:
 class _Bucket:
     index: int
     deadline_ms: int
+    period_end_ms: int  # end of the report period that carries the index
+    first_seen: int  # the oldest index of a view that makes a node a contributor
     reported: set[int] = field(default_factory=set)
     views: dict[int, dict[int, View]] = field(default_factory=dict)  # sig -> node -> view
     closed: set[int] = field(default_factory=set)  # signatures whose group has closed
     sent: dict[int, int] = field(default_factory=dict)  # sig -> views in its last provisional
     held: set[int] = field(default_factory=set)  # signatures whose provisional waited (order)
+    # of each open group that was looked at and must wait: its due watermark and the nodes it
+    # waits for (none before the node set settles), as of that look (see Clusterer.advance)
+    due: dict[int, int] = field(default_factory=dict)
+    waiting: dict[int, set[int]] = field(default_factory=dict)
 
 
 def make_group(
@@ -137,11 +154,19 @@ class Clusterer:
     __slots__ = (
         "_arrivals",
         "_closed",
+        "_closed_order",
+        "_deadlines",
+        "_dirty",
+        "_dirty_all",
+        "_due",
         "_expected",
         "_last_view",
         "_next_close",
         "_open",
+        "_provisional_stale",
         "_seen",
+        "_usual",
+        "_view_order",
         "config",
         "stats",
         "watermark_ms",
@@ -150,12 +175,23 @@ class Clusterer:
     def __init__(self, config: ClusterConfig | None = None) -> None:
         self.config = config or ClusterConfig()
         self._open: dict[int, _Bucket] = {}
-        self._closed: OrderedDict[int, dict[int, ViewGroup]] = OrderedDict()
+        self._closed: dict[int, dict[int, ViewGroup]] = {}
         self._seen: dict[int, OrderedDict[tuple[int, int], None]] = {}
         self._expected: frozenset[int] = frozenset()
-        # signature -> node -> newest index of a view; node -> recent arrival offsets (ms)
+        # signature -> node -> newest index of a view; node -> recent arrival offsets (ms),
+        # and the usual one of them (expected_arrival_ms)
         self._last_view: dict[int, dict[int, int]] = {}
         self._arrivals: dict[int, deque[int]] = {}
+        self._usual: dict[int, int] = {}
+        # Min-heaps; an entry that no longer matches the state is dropped when it comes up.
+        self._deadlines: list[tuple[int, int]] = []  # (deadline_ms, index) of open indices
+        self._due: list[tuple[int, int, int]] = []  # (due, index, signature) of waiting groups
+        self._closed_order: list[int] = []  # the indices in _closed
+        self._view_order: list[tuple[int, int, int]] = []  # (index, signature, node), _last_view
+        # groups to look at in the next advance, (index, signature); or all of them
+        self._dirty: set[tuple[int, int]] = set()
+        self._dirty_all = False
+        self._provisional_stale = False  # views or open groups changed since _provisionals
         self._next_close: int | None = None  # next_close_ms
         self.watermark_ms = 0
         self.stats = ClusterStats()
@@ -170,10 +206,16 @@ class Clusterer:
             "seen_nodes": len(self._seen),
             "tracked_signatures": len(self._last_view),
             "arrival_nodes": len(self._arrivals),
+            "heap_entries": len(self._deadlines)
+            + len(self._due)
+            + len(self._closed_order)
+            + len(self._view_order),
         }
 
     def set_expected(self, nodes: frozenset[int]) -> None:
         """The nodes that could contribute to an index (active and synced)."""
+        if bool(nodes) != bool(self._expected):
+            self._dirty_all = True  # groups wait for the watermark only while there are none
         self._expected = nodes
 
     def deadline_ms(self, index: int) -> int:
@@ -189,12 +231,10 @@ class Clusterer:
     def expected_arrival_ms(self, node_id: int, index: int) -> int:
         """When `node_id`'s report covering `index` is given up (the watermark deadline for a
         node with no arrival history yet)."""
-        arrivals = self._arrivals.get(node_id)
-        if not arrivals:
+        usual = self._usual.get(node_id)
+        if usual is None:
             return self.deadline_ms(index)
         end = self._period_end_ms(index)
-        skip = self.config.arrival_outliers
-        usual = max(arrivals) if len(arrivals) <= skip else sorted(arrivals)[-1 - skip]
         return min(self.deadline_ms(index), end + usual + self.config.arrival_margin_ms)
 
     def contributors(self, index: int, signature: int) -> set[int]:
@@ -207,19 +247,53 @@ class Clusterer:
     def _note_arrival(self, node_id: int, covered: list[int], now_ms: int) -> None:
         if not covered:
             return
+        cfg = self.config
         offset = now_ms - self._period_end_ms(max(covered))
-        if offset < 0 or offset > self.config.report_period_ms + self.config.allowed_delay_ms:
+        if offset < 0 or offset > cfg.report_period_ms + cfg.allowed_delay_ms:
             return  # early (a clock error) or retried past any schedule: not a slot arrival
         arrivals = self._arrivals.get(node_id)
         if arrivals is None:
-            arrivals = self._arrivals[node_id] = deque(maxlen=self.config.arrival_window)
+            arrivals = self._arrivals[node_id] = deque(maxlen=cfg.arrival_window)
         arrivals.append(offset)
+        skip = cfg.arrival_outliers
+        usual = max(arrivals) if len(arrivals) <= skip else sorted(arrivals)[-1 - skip]
+        if self._usual.get(node_id) != usual:
+            self._usual[node_id] = usual
+            for bucket in self._open.values():  # the groups that wait for the node
+                for sig, waiting in bucket.waiting.items():
+                    if node_id in waiting:
+                        self._dirty.add((bucket.index, sig))
 
     def _note_views(self, views: list[View]) -> None:
         for v in views:
-            per_node = self._last_view.setdefault(v.signature, {})
-            if per_node.get(v.node_id, -1) < v.index:
-                per_node[v.node_id] = v.index
+            sig, node, index = v.signature, v.node_id, v.index
+            per_node = self._last_view.get(sig)
+            old = None if per_node is None else per_node.get(node)
+            if (-1 if old is None else old) >= index:
+                continue
+            if per_node is None:
+                per_node = self._last_view[sig] = {}
+            per_node[node] = index
+            heappush(self._view_order, (index, sig, node))
+            for bucket in self._open.values():  # groups of which the node becomes a contributor
+                first = bucket.first_seen
+                if index >= first and (old is None or old < first) and sig in bucket.views:
+                    self._dirty.add((bucket.index, sig))
+
+    def _forget_old_views(self, oldest: int) -> None:
+        """Forget which nodes saw a signature before index `oldest`."""
+        order = self._view_order
+        while order and order[0][0] < oldest:
+            index, sig, node = heappop(order)
+            per_node = self._last_view.get(sig)
+            if per_node is None or per_node.get(node) != index:
+                continue  # the node has seen it since
+            del per_node[node]
+            if not per_node:
+                del self._last_view[sig]
+            for bucket in self._open.values():  # groups of which the node was a contributor
+                if index >= bucket.first_seen and sig in bucket.views:
+                    self._dirty.add((bucket.index, sig))
 
     def seen(self, node_id: int, seq: int, crc: int) -> bool:
         """True if (node, seq, crc) was seen recently (remembers nothing)."""
@@ -240,6 +314,22 @@ class Clusterer:
             seen.popitem(last=False)
         return False
 
+    def _closed_index(self, index: int) -> dict[int, ViewGroup]:
+        """The closed groups of `index` (signature -> latest revision), kept from now on."""
+        closed = self._closed.get(index)
+        if closed is None:
+            closed = self._closed[index] = {}
+            heappush(self._closed_order, index)
+        return closed
+
+    def _open_index(self, index: int) -> _Bucket:
+        cfg = self.config
+        first = index - cfg.seen_within_ms // cfg.keyframe_period_ms
+        deadline = self.deadline_ms(index)
+        bucket = self._open[index] = _Bucket(index, deadline, self._period_end_ms(index), first)
+        heappush(self._deadlines, (deadline, index))
+        return bucket
+
     def add(
         self, node_id: int, views: list[View], covered: list[int], now_ms: int
     ) -> list[ViewGroup]:
@@ -251,6 +341,7 @@ class Clusterer:
         out: list[ViewGroup] = []
         self._note_arrival(node_id, covered, now_ms)
         self._note_views(views)
+        dirty = self._dirty
         by_index: dict[int, list[View]] = {i: [] for i in covered}
         for v in views:
             by_index.setdefault(v.index, []).append(v)
@@ -271,11 +362,15 @@ class Clusterer:
                     if t_ms < wm - cfg.retention_ms:
                         self.stats.too_late += len(vs)
                         continue
-                    self._closed[index] = {}
+                    self._closed_index(index)
                     out.extend(self._revise(index, vs, wm))
                     continue
-                bucket = self._open[index] = _Bucket(index, self.deadline_ms(index))
-            bucket.reported.add(node_id)
+                bucket = self._open_index(index)
+            if node_id not in bucket.reported:
+                bucket.reported.add(node_id)
+                for sig, waiting in bucket.waiting.items():
+                    if node_id in waiting:
+                        dirty.add((index, sig))
             for v in vs:
                 if v.signature in bucket.closed:
                     out.extend(self._revise(index, [v], wm))
@@ -285,12 +380,14 @@ class Clusterer:
                     self.stats.duplicate_views += 1
                     continue
                 per_sig[v.node_id] = v
+                dirty.add((index, v.signature))
+                self._provisional_stale = True
         out.extend(self.advance(now_ms))
         out.sort(key=lambda g: (g.index, g.signature, g.revision))
         return out
 
     def _revise(self, index: int, vs: list[View], wm: int) -> list[ViewGroup]:
-        closed = self._closed.setdefault(index, {})
+        closed = self._closed_index(index)
         out: list[ViewGroup] = []
         for v in vs:
             self.stats.late += 1
@@ -323,7 +420,10 @@ class Clusterer:
             period_ms=self.config.keyframe_period_ms,
         )
         bucket.closed.add(sig)
-        self._closed.setdefault(bucket.index, {})[sig] = g
+        bucket.due.pop(sig, None)
+        bucket.waiting.pop(sig, None)
+        self._provisional_stale = True
+        self._closed_index(bucket.index)[sig] = g
         self.stats.groups += 1
         if reason == "complete":
             self.stats.closed_complete += 1
@@ -336,15 +436,20 @@ class Clusterer:
     def _close(self, bucket: _Bucket, reason: str, wm: int) -> list[ViewGroup]:
         """Close every group of the index still open and forget the index's bucket."""
         del self._open[bucket.index]
-        self._closed.setdefault(bucket.index, {})
+        self._closed_index(bucket.index)
         return [self._close_group(bucket, sig, reason, wm) for sig in sorted(bucket.views)]
 
     def _ready(self, bucket: _Bucket, sig: int, wm: int) -> tuple[str | None, int]:
         """Why the group (bucket.index, sig) can close now (None while it must wait), and the
-        watermark at which it will close if nothing arrives before."""
+        watermark at which it will close if nothing arrives before. Keeps the nodes it waits
+        for in `bucket.waiting`."""
         if not self._expected:
+            bucket.waiting[sig] = set()
             return None, bucket.deadline_ms  # the node set has not settled: the watermark
-        waiting = (self.contributors(bucket.index, sig) | set(bucket.views[sig])) - bucket.reported
+        waiting = self.contributors(bucket.index, sig)
+        waiting.update(bucket.views[sig])
+        waiting -= bucket.reported
+        bucket.waiting[sig] = waiting
         if not waiting:
             return "complete", wm
         due = max(self.expected_arrival_ms(n, bucket.index) for n in waiting)
@@ -358,36 +463,59 @@ class Clusterer:
         return self._next_close
 
     def advance(self, now_ms: int) -> list[ViewGroup]:
-        """Close the groups the schedule or the watermark allows; forget old closed ones."""
+        """Close the groups the schedule or the watermark allows; forget old closed ones.
+
+        Looks at the groups whose due watermark has come and those something changed for
+        since (`_dirty`); every other open group would still wait (module docstring, Cost)."""
         self.watermark_ms = max(self.watermark_ms, now_ms)
         wm = self.watermark_ms
         out: list[ViewGroup] = []
-        next_close: int | None = None
-        for index in sorted(self._open):
-            bucket = self._open[index]
-            if bucket.deadline_ms <= wm:
+        deadlines = self._deadlines
+        while deadlines and deadlines[0][0] <= wm:
+            bucket = self._open.get(heappop(deadlines)[1])
+            if bucket is not None:
                 out.extend(self._close(bucket, "watermark", wm))
-                continue
-            for sig in sorted(bucket.views):
-                reason, due = self._ready(bucket, sig, wm)
+        due = self._due
+        todo = self._dirty
+        if self._dirty_all:
+            self._dirty_all = False
+            todo.update((i, sig) for i, b in self._open.items() for sig in b.views)
+        while due and due[0][0] <= wm:
+            at, index, sig = heappop(due)
+            bucket = self._open.get(index)
+            if bucket is not None and bucket.due.get(sig) == at:
+                todo.add((index, sig))
+        if todo:
+            self._dirty = set()
+            for index, sig in todo:
+                bucket = self._open.get(index)
+                if bucket is None or sig not in bucket.views:
+                    continue  # closed meanwhile
+                reason, at = self._ready(bucket, sig, wm)
                 if reason is not None:
                     out.append(self._close_group(bucket, sig, reason, wm))
-                elif next_close is None or due < next_close:
-                    next_close = due
-        self._next_close = next_close
-        if self.config.provisional:
+                elif bucket.due.get(sig) != at:
+                    bucket.due[sig] = at
+                    heappush(due, (at, index, sig))
+        if len(out) > 1:
+            out.sort(key=lambda g: (g.index, g.signature))
+        while due:  # every waiting group has one entry of its due watermark (> wm) in `due`
+            at, index, sig = due[0]
+            bucket = self._open.get(index)
+            if bucket is not None and bucket.due.get(sig) == at:
+                break
+            heappop(due)
+        self._next_close = due[0][0] if due else None
+        if self.config.provisional and self._provisional_stale:
+            # nothing a provisional depends on changed since the last scan: it would emit none
+            self._provisional_stale = False
             out.extend(self._provisionals(wm))
-        horizon = wm - self.config.retention_ms
-        stale = [i for i in self._closed if i * self.config.keyframe_period_ms < horizon]
-        for i in stale:
-            del self._closed[i]
-        oldest = horizon // self.config.keyframe_period_ms
-        for sig in list(self._last_view):
-            per_node = self._last_view[sig]
-            for n in [n for n, i in per_node.items() if i < oldest]:
-                del per_node[n]
-            if not per_node:
-                del self._last_view[sig]
+        cfg = self.config
+        horizon = wm - cfg.retention_ms
+        order = self._closed_order
+        while order and order[0] * cfg.keyframe_period_ms < horizon:
+            self._closed.pop(heappop(order), None)
+        self._forget_old_views(horizon // cfg.keyframe_period_ms)
         return out
 
     def _provisionals(self, wm: int) -> list[ViewGroup]:
