@@ -167,6 +167,7 @@ class Clusterer:
         "_seen",
         "_usual",
         "_view_order",
+        "_wake",
         "config",
         "stats",
         "watermark_ms",
@@ -192,11 +193,14 @@ class Clusterer:
         self._dirty: set[tuple[int, int]] = set()
         self._dirty_all = False
         self._provisional_stale = False  # views or open groups changed since _provisionals
+        # the lowest watermark at which a heap's top needs work (advance); 0 after an add
+        self._wake = 0
         self._next_close: int | None = None  # next_close_ms
         self.watermark_ms = 0
         self.stats = ClusterStats()
 
     def sizes(self) -> dict[str, int]:
+        self._forget_closed()
         return {
             "open_indices": len(self._open),
             "open_views": sum(len(d) for b in self._open.values() for d in b.views.values()),
@@ -214,6 +218,8 @@ class Clusterer:
 
     def set_expected(self, nodes: frozenset[int]) -> None:
         """The nodes that could contribute to an index (active and synced)."""
+        if nodes is self._expected:
+            return
         if bool(nodes) != bool(self._expected):
             self._dirty_all = True  # groups wait for the watermark only while there are none
         self._expected = nodes
@@ -265,6 +271,10 @@ class Clusterer:
                         self._dirty.add((bucket.index, sig))
 
     def _note_views(self, views: list[View]) -> None:
+        # A node that saw the signature at `old` already counts for every open index up to
+        # old + span; only a node new to the newest open indices changes a group's contributors.
+        span = self.config.seen_within_ms // self.config.keyframe_period_ms
+        newest = max(self._open, default=None)
         for v in views:
             sig, node, index = v.signature, v.node_id, v.index
             per_node = self._last_view.get(sig)
@@ -275,17 +285,23 @@ class Clusterer:
                 per_node = self._last_view[sig] = {}
             per_node[node] = index
             heappush(self._view_order, (index, sig, node))
+            if newest is None or (old is not None and old + span >= newest):
+                continue
             for bucket in self._open.values():  # groups of which the node becomes a contributor
                 first = bucket.first_seen
                 if index >= first and (old is None or old < first) and sig in bucket.views:
                     self._dirty.add((bucket.index, sig))
 
     def _forget_old_views(self, oldest: int) -> None:
-        """Forget which nodes saw a signature before index `oldest`."""
+        """Forget which nodes saw a signature before index `oldest`; drop the entries of
+        `_view_order` at its top that a newer view of the same node superseded."""
         order = self._view_order
-        while order and order[0][0] < oldest:
-            index, sig, node = heappop(order)
+        while order:
+            index, sig, node = order[0]
             per_node = self._last_view.get(sig)
+            if per_node is not None and per_node.get(node) == index and index >= oldest:
+                return
+            heappop(order)
             if per_node is None or per_node.get(node) != index:
                 continue  # the node has seen it since
             del per_node[node]
@@ -336,6 +352,7 @@ class Clusterer:
         """Views of one (non-duplicate) report of `node_id`; returns groups closed by it."""
         cfg = self.config
         self.stats.reports += 1
+        self._forget_closed()  # as of the last advance, which may have left it to this call
         self.watermark_ms = max(self.watermark_ms, now_ms)
         wm = self.watermark_ms
         out: list[ViewGroup] = []
@@ -382,6 +399,7 @@ class Clusterer:
                 per_sig[v.node_id] = v
                 dirty.add((index, v.signature))
                 self._provisional_stale = True
+        self._wake = 0  # whatever the report changed, advance looks
         out.extend(self.advance(now_ms))
         out.sort(key=lambda g: (g.index, g.signature, g.revision))
         return out
@@ -446,13 +464,25 @@ class Clusterer:
         if not self._expected:
             bucket.waiting[sig] = set()
             return None, bucket.deadline_ms  # the node set has not settled: the watermark
-        waiting = self.contributors(bucket.index, sig)
+        first = bucket.first_seen  # contributors(), with the bucket's numbers
+        last = self._last_view.get(sig)
+        waiting = {n for n, i in last.items() if i >= first} if last is not None else set()
         waiting.update(bucket.views[sig])
         waiting -= bucket.reported
         bucket.waiting[sig] = waiting
         if not waiting:
             return "complete", wm
-        due = max(self.expected_arrival_ms(n, bucket.index) for n in waiting)
+        # the latest expected_arrival_ms of the nodes waited for (min(deadline, ...) rises
+        # with the usual arrival, so it is taken of the latest usual one)
+        usual = self._usual
+        latest = -1
+        for n in waiting:
+            offset = usual.get(n)
+            if offset is None:  # no arrival history: the watermark deadline
+                return ("schedule" if bucket.deadline_ms <= wm else None), bucket.deadline_ms
+            if offset > latest:
+                latest = offset
+        due = min(bucket.deadline_ms, bucket.period_end_ms + latest + self.config.arrival_margin_ms)
         return ("schedule" if due <= wm else None), due
 
     def next_close_ms(self) -> int | None:
@@ -467,8 +497,11 @@ class Clusterer:
 
         Looks at the groups whose due watermark has come and those something changed for
         since (`_dirty`); every other open group would still wait (module docstring, Cost)."""
-        self.watermark_ms = max(self.watermark_ms, now_ms)
+        if now_ms > self.watermark_ms:
+            self.watermark_ms = now_ms
         wm = self.watermark_ms
+        if wm < self._wake and not self._dirty and not self._dirty_all:
+            return []  # nothing due, nothing changed (the timer's ticks)
         out: list[ViewGroup] = []
         deadlines = self._deadlines
         while deadlines and deadlines[0][0] <= wm:
@@ -506,17 +539,30 @@ class Clusterer:
                 break
             heappop(due)
         self._next_close = due[0][0] if due else None
-        if self.config.provisional and self._provisional_stale:
-            # nothing a provisional depends on changed since the last scan: it would emit none
-            self._provisional_stale = False
-            out.extend(self._provisionals(wm))
         cfg = self.config
-        horizon = wm - cfg.retention_ms
-        order = self._closed_order
-        while order and order[0] * cfg.keyframe_period_ms < horizon:
-            self._closed.pop(heappop(order), None)
-        self._forget_old_views(horizon // cfg.keyframe_period_ms)
+        if self._provisional_stale:
+            # else nothing a provisional depends on changed since the last scan: none to emit
+            self._provisional_stale = False
+            if cfg.provisional:
+                out.extend(self._provisionals(wm))
+        self._forget_closed()
+        self._forget_old_views((wm - cfg.retention_ms) // cfg.keyframe_period_ms)
+        # the next watermark at which a deadline, a due group or a contributor's expiry comes
+        # (closed groups are forgotten when next looked at: add, sizes)
+        wake = [deadlines[0][0]] if deadlines else []
+        if self._view_order:
+            wake.append(cfg.retention_ms + (self._view_order[0][0] + 1) * cfg.keyframe_period_ms)
+        if due:
+            wake.append(due[0][0])
+        self._wake = min(wake, default=wm + 1)
         return out
+
+    def _forget_closed(self) -> None:
+        """Forget the closed groups of indices older than the retention window."""
+        horizon = self.watermark_ms - self.config.retention_ms
+        order, period = self._closed_order, self.config.keyframe_period_ms
+        while order and order[0] * period < horizon:
+            self._closed.pop(heappop(order), None)
 
     def _provisionals(self, wm: int) -> list[ViewGroup]:
         """Open groups of two views or more that gained a view since their last provisional
@@ -559,4 +605,5 @@ class Clusterer:
         out: list[ViewGroup] = []
         for index in sorted(self._open):
             out.extend(self._close(self._open[index], "flush", self.watermark_ms))
+        self._wake = 0
         return out

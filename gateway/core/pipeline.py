@@ -284,7 +284,8 @@ class Pipeline:
             self._expire(now)
             self._next_expiry = now + 1.0
         self.clusterer.set_expected(self._expected(now))
-        out = self._closed(self.clusterer.advance(int(now * 1000.0)))
+        groups = self.clusterer.advance(int(now * 1000.0))
+        out = self._closed(groups) if groups else []  # most ticks close nothing
         if self.config.generate_beacons:
             for tx in self.timesync.due_beacons(now, self.registry.addresses()):
                 out.append(SendFrame(tx, "beacon"))

@@ -52,8 +52,9 @@ class CaptureFeeder:
         if nxt is None:
             nxt = (until_ns // _TICK_NS + 1) * _TICK_NS
         last = self._last_tick_ns
+        next_timer, tick = self.pipeline.next_timer, self.pipeline.tick
         while True:
-            due = self.pipeline.next_timer()  # the live timer also wakes when a group is due
+            due = next_timer()  # the live timer also wakes when a group is due
             due_ns = round(due * 1e9) if due is not None else None
             if due_ns is not None and last < due_ns < min(nxt, until_ns):
                 t_ns = due_ns
@@ -62,7 +63,9 @@ class CaptureFeeder:
                 nxt += _TICK_NS
             else:
                 break
-            events += self.pipeline.tick(t_ns / 1e9)
+            ticked = tick(t_ns / 1e9)
+            if ticked:
+                events += ticked
             last = t_ns
         self._next_tick_ns, self._last_tick_ns = nxt, last
         return events
