@@ -214,6 +214,21 @@ class Pipeline:
         self._active = (now, active, oldest)
         return active
 
+    def _active_after_report(
+        self, node_id: int, t: float, synced: bool
+    ) -> tuple[float, frozenset[int], float] | None:
+        """The kept active set after `node_id` reported at `t`: it joins the set (SYNCED) or
+        leaves it. The kept oldest report time stays a lower bound of the set's (the report
+        is the newest), so `_expected`'s check still drops the set no later than a node
+        falls out of the window, perhaps earlier (then it is computed afresh)."""
+        cached = self._active
+        if cached is None or t < cached[0]:
+            return None
+        active = cached[1]
+        if synced != (node_id in active):
+            active = active | {node_id} if synced else active - {node_id}
+        return (t, active, cached[2])
+
     # --- input -----------------------------------------------------------------------------
     def feed_received(self, rx_time: float, frame: Frame) -> list[Event]:
         """Events from one received frame. Whatever goes wrong with this frame (a payload that
@@ -430,7 +445,7 @@ class Pipeline:
             stats.reports_bad_timing += 1
             return []  # neither a view nor a timing point for the clock model
         self.registry.note_report(node_id, t, synced)
-        self._active = None
+        self._active = self._active_after_report(node_id, t, synced)
         self.timesync.observe_report(r, t)
         if not synced:
             stats.unsynced_reports += 1

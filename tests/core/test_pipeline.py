@@ -152,3 +152,25 @@ def test_registry_active_equals_its_definition_on_a_random_history() -> None:
         assert got == want
         seen.add(len(got))
     assert len(seen) > 5  # small and large active sets were both checked
+
+
+@pytest.mark.parametrize("seed", [3, 8])
+def test_the_kept_active_set_is_the_registrys_at_every_moment(seed: int) -> None:
+    # The pipeline keeps the set of nodes a group waits for from one report to the next
+    # (a report adds or removes only its own node); at every moment of lossy, reordered
+    # traffic it must be what the registry says from scratch.
+    tr = make_traffic(n_nodes=5, duration_s=90.0, loss=0.3, reorder_ms=40.0, seed=seed)
+    p = Pipeline(PipelineConfig.for_mode("fine"))
+    window = p.config.active_within_s
+    sizes = set()
+    for t, direction, frame in tr.items:
+        p.tick(t)
+        if direction == "rx":
+            p.feed_received(t, frame)  # type: ignore[arg-type]
+        else:
+            p.feed_sent(t, frame)  # type: ignore[arg-type]
+        got = p._expected(t)  # (a later moment would be kept and drop the set at t's report)
+        if p._first_report is not None and t - p._first_report >= window:
+            assert got == p.registry.active(t, window), t
+            sizes.add(len(got))
+    assert len(sizes) >= 2  # sets of several sizes were compared
