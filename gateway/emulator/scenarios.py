@@ -25,6 +25,7 @@ from gateway.emulator.camera import BlobModel, CameraEffects, CameraModel
 from gateway.emulator.clock import NodeClock
 from gateway.emulator.node import NodeConfig
 from gateway.emulator.radio import Link
+from gateway.emulator.traffic import RightOfWay
 from gateway.emulator.world import Robot, Room, Trajectory
 
 Vec3 = tuple[float, float, float]
@@ -341,6 +342,12 @@ def build(p: ScenarioParams, seed: int) -> World:
         raise ValueError(f"cross_arms takes two lengths (along X, along Y), got {p.cross_arms}")
     if p.decoy and len(p.decoy) != 4:
         raise ValueError(f"decoy takes x, y, z, radius, got {p.decoy}")
+    if p.trajectory == "cross" and rooms and p.robots > 2 * len(rooms):
+        raise ValueError(
+            f"robots={p.robots} on the cross: at most two robots per room (half a lap apart); a "
+            "third follows another onto an arm, meets it head-on after its U-turn and is caught "
+            "between two robots with right of way (docs/emulator.md, 'Robots keep clear')"
+        )
     robots: list[Robot] = []
     for r in range(p.robots):
         room = rooms[r % len(rooms)] if rooms else Room("none", (0.0, 0.0), (1.0, 1.0, 1.0))
@@ -355,6 +362,10 @@ def build(p: ScenarioParams, seed: int) -> World:
         )
         sig = 1 if p.same_signature else r + 1
         robots.append(Robot(r + 1, traj, p.robot_height, p.helmet_radius, sig))
+    if len(robots) >= 2:
+        # Robots never occupy the same space: the lower id has right of way (traffic.py).
+        traffic = RightOfWay([(r.robot_id, r.trajectory, r.helmet_radius) for r in robots])
+        robots = [dataclasses.replace(r, traffic=traffic) for r in robots]
     cameras: list[CameraModel | None] = []
     truths: list[dict[str, Any]] = []
     for room in rooms:

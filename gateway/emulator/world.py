@@ -4,13 +4,18 @@ The paper's robots carry a coloured helmet on a tripod (paper section 3, "a red 
 fix atop the tripod") and follow three trajectories (section 5): a circle around the room's
 centre, a cross (out and back along two perpendicular arms through the centre) and a square.
 A trajectory is a closed path walked at constant speed; `Robot.position(t)` is exact for any t.
+Robots that share a floor keep clear of each other by a right-of-way rule (traffic.py): a robot
+without right of way waits, or backs away along its own path, so its progress is not always its
+trajectory's own clock.
 """
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Protocol
 
 Vec3 = tuple[float, float, float]
 
@@ -28,7 +33,10 @@ class Room:
         return (self.origin[0] + self.size[0] / 2.0, self.origin[1] + self.size[1] / 2.0)
 
 
-def _polyline(points: list[tuple[float, float]]) -> tuple[list[tuple[float, float]], list[float]]:
+@functools.lru_cache(maxsize=64)
+def _polyline(
+    points: tuple[tuple[float, float], ...],
+) -> tuple[tuple[tuple[float, float], ...], list[float]]:
     cum = [0.0]
     for a, b in itertools.pairwise(points):
         cum.append(cum[-1] + math.hypot(b[0] - a[0], b[1] - a[1]))
@@ -50,12 +58,12 @@ class Trajectory:
         if self.kind not in ("circle", "cross", "square", "still"):
             raise ValueError(f"unknown trajectory {self.kind!r} (circle, cross, square, still)")
 
-    def _points(self) -> list[tuple[float, float]]:
+    def _points(self) -> tuple[tuple[float, float], ...]:
         cx, cy = self.centre
         s = self.size
         if self.kind == "cross":
             sy = self.size_y or s
-            return [
+            return (
                 (cx, cy),
                 (cx + s, cy),
                 (cx, cy),
@@ -65,14 +73,14 @@ class Trajectory:
                 (cx, cy),
                 (cx, cy - sy),
                 (cx, cy),
-            ]
-        return [
+            )
+        return (
             (cx - s, cy - s),
             (cx + s, cy - s),
             (cx + s, cy + s),
             (cx - s, cy + s),
             (cx - s, cy - s),
-        ]
+        )
 
     @property
     def length(self) -> float:
@@ -82,11 +90,25 @@ class Trajectory:
             return 2.0 * math.pi * self.size
         return _polyline(self._points())[1][-1]
 
+    @property
+    def moves(self) -> bool:
+        """Whether the path has a length and is walked (a 'still' robot, or speed or size 0,
+        stays at the centre)."""
+        return not (self.kind == "still" or self.speed == 0.0 or self.size == 0.0)
+
     def xy(self, t: float) -> tuple[float, float]:
-        if self.kind == "still" or self.speed == 0.0 or self.size == 0.0:
+        """Where the path is at time t (s), walked from `phase` at constant `speed`."""
+        if not self.moves:
             return self.centre
         total = self.length
-        s = (self.phase * total + self.speed * t) % total
+        return self.point((self.phase * total + self.speed * t) % total)
+
+    def point(self, s: float) -> tuple[float, float]:
+        """The point `s` metres along the path from its start (taken modulo the length)."""
+        if not self.moves:
+            return self.centre
+        total = self.length
+        s = s % total
         if self.kind == "circle":
             a = s / self.size
             return (
@@ -103,6 +125,12 @@ class Trajectory:
         return pts[-1]
 
 
+class RightOfWayClock(Protocol):
+    """What a Robot needs of traffic.RightOfWay (which imports this module)."""
+
+    def xy(self, robot_id: int, t: float) -> tuple[float, float]: ...
+
+
 @dataclass(frozen=True, slots=True)
 class Robot:
     """A robot with a helmet (sphere of `helmet_radius` at `height`) and a PIXY signature."""
@@ -112,7 +140,13 @@ class Robot:
     height: float
     helmet_radius: float
     signature: int
+    # The progress clocks of the robots sharing its floor (traffic.RightOfWay); None: the
+    # robot walks its trajectory's own clock (alone, or nothing ever in its way).
+    traffic: RightOfWayClock | None = field(default=None, compare=False, repr=False)
 
     def position(self, t: float) -> Vec3:
-        x, y = self.trajectory.xy(t)
+        if self.traffic is None:
+            x, y = self.trajectory.xy(t)
+        else:
+            x, y = self.traffic.xy(self.robot_id, t)
         return (x, y, self.height)

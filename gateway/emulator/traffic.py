@@ -1,0 +1,237 @@
+"""Right of way: robots on one floor never occupy the same space.
+
+What it is for: each robot walks its own closed path (world.Trajectory) at its own speed, and
+two robots whose paths cross or share a piece (two robots on one cross, or on one circle) would
+otherwise pass through each other, which two real robots cannot do. `RightOfWay` gives every
+robot a progress clock, the distance it has walked along its own path, and decides it from the
+robots' sizes alone:
+
+- Clearance: robots i and j keep their helmet centres at least r_i + r_j + CLEARANCE_MARGIN_M
+  apart (the helmet is the robot's only body the emulator has; see the constant's reason).
+- Priority: the lower robot id has right of way. Time is cut in steps of STEP_S. In each step
+  the robots decide in id order; the first never waits. Every other robot takes the first of
+  these that keeps it clear, at the step's end, of every robot with right of way over it (at
+  that robot's position at the step's end, already decided): advance along its path, wait
+  where it is, or back away along its own path (when one with right of way comes at it, e.g.
+  head-on on the arm of a cross). "Clear" means the clearance plus what both robots can walk
+  in one step, so the robots are at least the clearance apart at every instant, not only at
+  the steps' ends (a path is walked by arc length: a robot moves at most its speed times the
+  time).
+- Start: a robot whose starting point is not clear of those with right of way starts behind
+  it on its own path, at the nearest whole step of its walk that is clear, as if it had
+  waited there.
+
+Guarantees: a robot's position is a pure function of time (the steps are decided once, from
+t = 0 up, as far as anything has asked; every sampler, the cameras, the truth writer, fast and
+real-time runs, sees the same path whatever the order of its questions). A robot that never
+comes within reach of another (one robot alone, robots in other rooms, two robots half a lap
+apart on a circle or a square) is never held and keeps its trajectory's own clock, bit for
+bit (`Trajectory.xy`). A robot that waited or backed away goes on along its own path from where
+it stopped: it never leaves its path and never skips a piece of it.
+
+What it does not do: robots do not leave their paths to let another pass, so the rule fails
+where a robot is caught between two with right of way over it, or cannot back away (a 'still'
+robot in another's way); `position` then raises ValueError saying which robots and when. It
+does not model acceleration (waiting and resuming are instantaneous) nor the robots' bodies
+below the helmet. docs/emulator.md ("Robots keep clear") lists the preset path shapes it has
+been checked on.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from gateway.emulator.world import Trajectory
+
+# The helmet (radius 0.13 m in the presets) is the only part of a robot the emulator has; the
+# paper's robots carry it on a tripod and give no other size. Two helmets must not touch: the
+# margin keeps a gap between the two spheres (2 cm: a few PIXY pixels at the room's distances,
+# so that touching helmets of one colour are not drawn as one sphere) and is not a parameter
+# of any result.
+CLEARANCE_MARGIN_M = 0.02
+# The rule's time step: 1 ms, 0.25 mm of walk at the presets' 0.25 m/s, far below the camera's
+# 20 ms frame and the truth file's 10 ms.
+STEP_S = 0.001
+
+_FORWARD, _WAIT, _BACK = 1.0, 0.0, -1.0
+
+
+@dataclass(frozen=True, slots=True)
+class _Walker:
+    robot_id: int
+    trajectory: Trajectory
+    radius: float
+    speed: float  # m/s along the path (0 for a robot that does not move)
+
+
+class RightOfWay:
+    """The progress clocks of robots that share a floor (module docstring: the rule).
+
+    walkers: (robot_id, trajectory, helmet_radius in metres) per robot; ids distinct.
+    """
+
+    def __init__(self, walkers: Sequence[tuple[int, Trajectory, float]]) -> None:
+        ids = [w[0] for w in walkers]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"robot ids must be distinct, got {ids}")
+        self._walkers = [
+            _Walker(rid, traj, radius, abs(traj.speed) if traj.moves else 0.0)
+            for rid, traj, radius in sorted(walkers, key=lambda w: w[0])
+        ]
+        self._index = {w.robot_id: k for k, w in enumerate(self._walkers)}
+        n = len(self._walkers)
+        # Per robot, the runs of its progress: from t0[k] on, s = s0[k] + rate[k] * (t - t0[k]).
+        self._t0: list[list[float]] = [[] for _ in range(n)]
+        self._s0: list[list[float]] = [[] for _ in range(n)]
+        self._rate: list[list[float]] = [[] for _ in range(n)]
+        self._own_clock = [False] * n  # run 0 is the trajectory's own clock (Trajectory.xy)
+        self._steps = 0  # steps decided: the runs hold for t < self._steps * STEP_S
+        self._place()
+
+    # --- public ---------------------------------------------------------------------------
+    def clearance(self, a: int, b: int) -> float:
+        """The least distance (m) between the helmet centres of robots a and b."""
+        wa, wb = self._walkers[self._index[a]], self._walkers[self._index[b]]
+        return wa.radius + wb.radius + CLEARANCE_MARGIN_M
+
+    def xy(self, robot_id: int, t: float) -> tuple[float, float]:
+        """Where robot `robot_id` is on the floor at time t (s; before 0: its first run)."""
+        k = self._index[robot_id]
+        self._decide_until(t)
+        t0 = self._t0[k]
+        run = max(0, bisect.bisect_right(t0, t) - 1)
+        w = self._walkers[k]
+        if run == 0 and self._own_clock[k]:
+            return w.trajectory.xy(t)
+        return w.trajectory.point(self._s0[k][run] + self._rate[k][run] * (t - t0[run]))
+
+    def progress(self, robot_id: int, t: float) -> float:
+        """Metres robot `robot_id` has walked along its own path by time t (from phase 0)."""
+        k = self._index[robot_id]
+        self._decide_until(t)
+        t0 = self._t0[k]
+        run = max(0, bisect.bisect_right(t0, t) - 1)
+        return self._s0[k][run] + self._rate[k][run] * (t - t0[run])
+
+    def held(self, robot_id: int, until_s: float) -> list[tuple[float, float]]:
+        """The spans (start s, end s) before until_s in which the robot did not advance."""
+        k = self._index[robot_id]
+        self._decide_until(until_s)
+        out = []
+        t0, rate = self._t0[k], self._rate[k]
+        for r in range(len(t0)):
+            if rate[r] < self._walkers[k].speed and t0[r] < until_s:
+                end = t0[r + 1] if r + 1 < len(t0) else until_s
+                out.append((t0[r], min(end, until_s)))
+        return out
+
+    # --- the rule -------------------------------------------------------------------------
+    def _guard(self, a: int, b: int) -> float:
+        wa, wb = self._walkers[a], self._walkers[b]
+        return wa.radius + wb.radius + CLEARANCE_MARGIN_M + (wa.speed + wb.speed) * STEP_S
+
+    def _place(self) -> None:
+        """Run 0 of every robot: its trajectory's start, or behind it where that is not clear."""
+        starts: list[tuple[float, float]] = []
+        for k, w in enumerate(self._walkers):
+            traj = w.trajectory
+            s_nominal = traj.phase * traj.length if traj.moves else 0.0
+            step = w.speed * STEP_S
+            limit = math.ceil(traj.length / step) if step > 0.0 else 0
+            back = 0
+            while True:
+                s = s_nominal - back * step if back else s_nominal
+                p = traj.point(s)
+                blocked = [
+                    self._walkers[j].robot_id
+                    for j in range(k)
+                    if math.dist(p, starts[j]) < self._guard(j, k)
+                ]
+                if not blocked:
+                    break
+                back += 1
+                if back > limit:
+                    raise ValueError(
+                        f"robot {w.robot_id} cannot start clear of robot {blocked[0]} "
+                        f"({self.clearance(blocked[0], w.robot_id):.3f} m between helmet centres) "
+                        f"anywhere on its path ({traj.kind})"
+                    )
+            starts.append(p)
+            self._t0[k].append(0.0)
+            self._s0[k].append(s)
+            self._rate[k].append(w.speed)
+            self._own_clock[k] = back == 0
+
+    def _s(self, k: int, t: float) -> float:
+        return self._s0[k][-1] + self._rate[k][-1] * (t - self._t0[k][-1])
+
+    def _decide_until(self, t: float) -> None:
+        target = math.floor(t / STEP_S) + 1
+        walkers = self._walkers
+        n = len(walkers)
+        while self._steps < target:
+            k = self._steps
+            t_k = k * STEP_S
+            pos = [walkers[i].trajectory.point(self._s(i, t_k)) for i in range(n)]
+            if all(self._rate[i][-1] == walkers[i].speed for i in range(n)):
+                skip = self._free_steps(pos)
+                if skip >= 1:
+                    self._steps += skip
+                    continue
+            self._step(k, pos)
+            self._steps += 1
+
+    def _free_steps(self, pos: list[tuple[float, float]]) -> int:
+        """Steps in which no robot can come within reach of another, all walking on."""
+        n = len(pos)
+        free = math.inf
+        for a in range(n):
+            for b in range(a + 1, n):
+                closing = (self._walkers[a].speed + self._walkers[b].speed) * STEP_S
+                if closing == 0.0:
+                    continue
+                slack = math.dist(pos[a], pos[b]) - self._guard(a, b)
+                free = min(free, math.floor(slack / closing) - 1)
+        return 1_000_000 if free == math.inf else max(0, int(free))
+
+    def _step(self, k: int, pos: list[tuple[float, float]]) -> None:
+        """Decide step k (from t_k to t_k+1) for every robot, in order of right of way."""
+        t_k, t_next = k * STEP_S, (k + 1) * STEP_S
+        walkers = self._walkers
+        after: list[tuple[float, float]] = []
+        for i, w in enumerate(walkers):
+            s_now = self._s(i, t_k)
+            choices = (_FORWARD, _WAIT, _BACK) if w.speed > 0.0 else (_WAIT,)
+            if i == 0:
+                choices = choices[:1]
+            chosen = None
+            for c in choices:
+                rate = c * w.speed
+                if rate == self._rate[i][-1]:
+                    s_next = self._s(i, t_next)
+                else:
+                    s_next = s_now + rate * (t_next - t_k)
+                p = w.trajectory.point(s_next)
+                if all(math.dist(p, after[j]) >= self._guard(j, i) for j in range(i)):
+                    chosen = (rate, p)
+                    break
+            if chosen is None:
+                j = min(range(i), key=lambda j: math.dist(pos[i], after[j]) - self._guard(j, i))
+                raise ValueError(
+                    f"robot {w.robot_id} can neither walk on, wait nor back away from robot "
+                    f"{walkers[j].robot_id} at t = {t_k:.3f} s: the right-of-way rule keeps "
+                    f"robots on their paths and cannot resolve this meeting "
+                    f"({w.trajectory.kind} paths; docs/emulator.md, 'Robots keep clear')"
+                )
+            rate, p = chosen
+            if rate != self._rate[i][-1] and self._t0[i][-1] == t_k:  # at t = 0 only
+                self._rate[i][-1] = rate
+                self._own_clock[i] = False
+            elif rate != self._rate[i][-1]:
+                self._t0[i].append(t_k)
+                self._s0[i].append(s_now)
+                self._rate[i].append(rate)
+            after.append(p)
