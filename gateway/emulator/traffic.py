@@ -16,7 +16,7 @@ robots' sizes alone:
   head-on on the arm of a cross). "Clear" means the clearance plus what both robots can walk
   in one step, so the robots are at least the clearance apart at every instant, not only at
   the steps' ends (a path is walked by arc length: a robot moves at most its speed times the
-  time).
+  time), to within float rounding (ROUNDING_M, a nanometre).
 - Start: a robot whose starting point is not clear of those with right of way starts behind
   it on its own path, at the nearest whole step of its walk that is clear, as if it had
   waited there.
@@ -56,6 +56,11 @@ CLEARANCE_MARGIN_M = 0.02
 # 20 ms frame and the truth file's 10 ms.
 STEP_S = 0.001
 
+# Float rounding of a step: a robot backing away as fast as one with right of way comes at it
+# keeps the distance it had, to a few ulps; the rule accepts that (1 nm, far below anything the
+# cameras see), so "at least the clearance" below means to within ROUNDING_M.
+ROUNDING_M = 1e-9
+
 _FORWARD, _WAIT, _BACK = 1.0, 0.0, -1.0
 
 
@@ -64,7 +69,12 @@ class _Walker:
     robot_id: int
     trajectory: Trajectory
     radius: float
-    speed: float  # m/s along the path (0 for a robot that does not move)
+    speed: float  # m/s along the path, signed as the trajectory's (0: it does not move)
+
+    @property
+    def reach(self) -> float:
+        """The most it can move in a second (m)."""
+        return abs(self.speed)
 
 
 class RightOfWay:
@@ -78,7 +88,7 @@ class RightOfWay:
         if len(set(ids)) != len(ids):
             raise ValueError(f"robot ids must be distinct, got {ids}")
         self._walkers = [
-            _Walker(rid, traj, radius, abs(traj.speed) if traj.moves else 0.0)
+            _Walker(rid, traj, radius, traj.speed if traj.moves else 0.0)
             for rid, traj, radius in sorted(walkers, key=lambda w: w[0])
         ]
         self._index = {w.robot_id: k for k, w in enumerate(self._walkers)}
@@ -123,7 +133,7 @@ class RightOfWay:
         out = []
         t0, rate = self._t0[k], self._rate[k]
         for r in range(len(t0)):
-            if rate[r] < self._walkers[k].speed and t0[r] < until_s:
+            if rate[r] != self._walkers[k].speed and t0[r] < until_s:
                 end = t0[r + 1] if r + 1 < len(t0) else until_s
                 out.append((t0[r], min(end, until_s)))
         return out
@@ -131,7 +141,7 @@ class RightOfWay:
     # --- the rule -------------------------------------------------------------------------
     def _guard(self, a: int, b: int) -> float:
         wa, wb = self._walkers[a], self._walkers[b]
-        return wa.radius + wb.radius + CLEARANCE_MARGIN_M + (wa.speed + wb.speed) * STEP_S
+        return wa.radius + wb.radius + CLEARANCE_MARGIN_M + (wa.reach + wb.reach) * STEP_S
 
     def _place(self) -> None:
         """Run 0 of every robot: its trajectory's start, or behind it where that is not clear."""
@@ -139,8 +149,8 @@ class RightOfWay:
         for k, w in enumerate(self._walkers):
             traj = w.trajectory
             s_nominal = traj.phase * traj.length if traj.moves else 0.0
-            step = w.speed * STEP_S
-            limit = math.ceil(traj.length / step) if step > 0.0 else 0
+            step = w.speed * STEP_S  # signed: backing up goes against the walk
+            limit = math.ceil(traj.length / abs(step)) if step != 0.0 else 0
             back = 0
             while True:
                 s = s_nominal - back * step if back else s_nominal
@@ -190,7 +200,7 @@ class RightOfWay:
         free = math.inf
         for a in range(n):
             for b in range(a + 1, n):
-                closing = (self._walkers[a].speed + self._walkers[b].speed) * STEP_S
+                closing = (self._walkers[a].reach + self._walkers[b].reach) * STEP_S
                 if closing == 0.0:
                     continue
                 slack = math.dist(pos[a], pos[b]) - self._guard(a, b)
@@ -204,7 +214,7 @@ class RightOfWay:
         after: list[tuple[float, float]] = []
         for i, w in enumerate(walkers):
             s_now = self._s(i, t_k)
-            choices = (_FORWARD, _WAIT, _BACK) if w.speed > 0.0 else (_WAIT,)
+            choices = (_FORWARD, _WAIT, _BACK) if w.speed != 0.0 else (_WAIT,)
             if i == 0:
                 choices = choices[:1]
             chosen = None
@@ -215,7 +225,7 @@ class RightOfWay:
                 else:
                     s_next = s_now + rate * (t_next - t_k)
                 p = w.trajectory.point(s_next)
-                if all(math.dist(p, after[j]) >= self._guard(j, i) for j in range(i)):
+                if all(math.dist(p, after[j]) >= self._guard(j, i) - ROUNDING_M for j in range(i)):
                     chosen = (rate, p)
                     break
             if chosen is None:
