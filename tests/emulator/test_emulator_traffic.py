@@ -14,10 +14,14 @@ from gateway.emulator.traffic import CLEARANCE_MARGIN_M, ROUNDING_M, RightOfWay
 from gateway.emulator.world import Robot, Trajectory
 
 
+def _traffic(robot: Robot) -> RightOfWay:
+    assert isinstance(robot.traffic, RightOfWay)
+    return robot.traffic
+
+
 def _closest(robots: list[Robot], duration_s: float, stride_s: float) -> tuple[float, float]:
     """(least distance minus the pair's clearance, at t) over samples every stride_s."""
-    traffic = robots[0].traffic
-    assert traffic is not None
+    traffic = _traffic(robots[0])
     worst, when = math.inf, 0.0
     for k in range(int(duration_s / stride_s)):
         t = k * stride_s
@@ -34,7 +38,9 @@ def _closest(robots: list[Robot], duration_s: float, stride_s: float) -> tuple[f
 
 # Every preset with two or more robots, and every preset with rooms given two robots on each
 # path shape (the bench's cases); 30 emulated minutes, sampled off the rule's 1 ms grid.
-CASES = [(name, {}) for name, p in SCENARIOS.items() if p.robots >= 2]
+CASES: list[tuple[str, dict[str, object]]] = [
+    (name, {}) for name, p in SCENARIOS.items() if p.robots >= 2
+]
 CASES += [
     (name, {"robots": 2, "trajectory": shape})
     for name, p in SCENARIOS.items()
@@ -61,8 +67,7 @@ def test_five_robots_on_one_square_keep_clear() -> None:
 
 def test_the_clearance_is_the_two_helmets_and_the_margin() -> None:
     world = build(scenario("paper-room1", robots=2, trajectory="cross"), 1)
-    traffic = world.robots[0].traffic
-    assert traffic is not None
+    traffic = _traffic(world.robots[0])
     assert traffic.clearance(1, 2) == pytest.approx(2 * 0.13 + CLEARANCE_MARGIN_M)
     # Without the rule the two robots would start on the same spot (the cross's centre).
     a, b = (r.trajectory for r in world.robots)
@@ -84,8 +89,7 @@ def _on_cross(traj: Trajectory, xy: tuple[float, float]) -> bool:
 def test_a_robot_that_waited_goes_on_along_its_own_path() -> None:
     world = build(scenario("paper-room1-hard", robots=2), 1)
     first, second = world.robots
-    traffic = second.traffic
-    assert traffic is not None
+    traffic = _traffic(second)
     held = traffic.held(2, 600.0)
     assert held, "robot 2 should have had to wait for robot 1 at the cross's centre"
     assert traffic.held(1, 600.0) == []
