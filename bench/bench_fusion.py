@@ -355,7 +355,8 @@ HARD_CASES = [
     Case("paper-room1-hard", "cross", 2),
     Case("paper-room1-hard", "cross", 2, sets=("same_signature=true",)),
     # a control for identities: squares half a lap apart never bring the robots together,
-    # where the crosses bring them to the centre at one instant (see BENCHMARKS.md)
+    # where the crosses bring them past each other at the centre on every return, the second
+    # about 1.6 s after the first (right of way, docs/emulator.md; BENCHMARKS.md)
     Case("paper-room1-hard", "square", 2),
     Case("paper-room1-hard", "square", 2, sets=("same_signature=true",)),
 ]
@@ -397,7 +398,7 @@ def label_map(
     return best[1]
 
 
-MEETING_M = 0.3  # two helmets of 0.13 m radius this close are one blob or touching
+MEETING_M = 0.3  # two 0.13 m helmets this close nearly touch (the emulator keeps them >= 0.28 m)
 
 
 def meetings(truth: Truth) -> list[tuple[float, float]]:
