@@ -100,7 +100,7 @@ import numpy as np
 
 from gateway.core.events import View, ViewGroup
 from gateway.geometry.camera import CameraModel
-from gateway.geometry.triangulation import camera_array, linear_point
+from gateway.geometry.triangulation import camera_array, consistent_combinations, linear_point
 from protocol.messages import Block
 
 __all__ = ["BlockSelector", "robot_id", "select_blocks"]
@@ -134,6 +134,8 @@ MAX_SPEED_MPS = 3.0  # the tracker's bound (gateway.geometry.tracking)
 
 # an identity's prediction: (x, y, z) m, variance per floor axis m^2, reach m (`_Identity.gate`)
 Gate = tuple[tuple[float, float, float], float, float]
+# a consistent point: (xyz (3,) m, largest reprojection error px, views used, each view's block)
+Candidate = tuple[np.ndarray, float, int, tuple[int | None, ...]]
 
 
 @dataclass(slots=True)
@@ -253,13 +255,22 @@ class BlockSelector:
         self.tentative: dict[int, list[_Identity]] = {}  # signature -> not yet confirmed
 
     def select(
-        self, g: ViewGroup, cameras: Mapping[int, CameraModel], track: object | None = None
+        self,
+        g: ViewGroup,
+        cameras: Mapping[int, CameraModel],
+        track: object | None = None,
+        known: Sequence[Candidate] | None = None,
     ) -> ViewGroup:
+        """`select_blocks` of `g` without the blocks of known static points away from the
+        track. `known`: `_candidates` of g's views already computed (`select_blocks`), used
+        only when no block is dropped (the views are then the same)."""
         if not self.enabled:
             return g
         last = _last_position(track)
-        g = self._drop_static_blocks(g, cameras, [] if last is None else [last])
-        return select_blocks(g, cameras, track, self.max_reproj_px, self)
+        dropped = self._drop_static_blocks(g, cameras, [] if last is None else [last])
+        if dropped is not g:
+            known = None
+        return select_blocks(dropped, cameras, track, self.max_reproj_px, self, known)
 
     def _drop_static_blocks(
         self, g: ViewGroup, cameras: Mapping[int, CameraModel], robots: Sequence[Sequence[float]]
@@ -269,8 +280,8 @@ class BlockSelector:
         colour (more than ELSEWHERE_M from each position in `robots`): a view that sees the
         object is no evidence of the robot, and with a helmet in another view it would make
         a two-view ghost. With no robot position known nothing is dropped."""
-        if not robots:
-            return g
+        if not robots or not self.static_at.get(g.signature):
+            return g  # static_at: the static points' positions (`_remember` keeps it)
         static = [
             p.xyz
             for p in self.points.get(g.signature, ())
@@ -328,15 +339,19 @@ class BlockSelector:
         views = [v for v in g.views if v.blocks and v.node_id in cameras]
         if len(views) < 2:
             return [(sig, g)]
-        cands = [
-            c
-            for c in _candidates(views, cameras, self.max_reproj_px)
-            if not self._is_static(sig, c[0])
-        ]
-        points = _disjoint(cands)
         simple = not tentative and all(s == 0 for s in ids)
+        full = _full_point(views, cameras, self.max_reproj_px) if simple else None
+        if full is not None and not self._is_static(sig, full[0]):
+            # one block per view, all of them consistent and not static: every other
+            # combination shares a block with this one, so it is the only point
+            found: list[Candidate] = [full]
+            cands = points = found
+        else:
+            found = _candidates(views, cameras, self.max_reproj_px)
+            cands = [c for c in found if not self._is_static(sig, c[0])]
+            points = _disjoint(cands)
         if simple and len([p for p in points if p[2] >= BIRTH_VIEWS]) <= 1:
-            picked = self.select(g, cameras, tracks.get(sig))
+            picked = self.select(g, cameras, tracks.get(sig), found)
             if len(points) == 1:
                 self._see(sig, points[0][0], g)
             elif points:
@@ -445,36 +460,42 @@ def select_blocks(
     track: object | None = None,
     max_reproj_px: float = MAX_REPROJ_PX,
     memory: BlockSelector | None = None,
+    known: Sequence[Candidate] | None = None,
 ) -> ViewGroup:
     """`g` with each view's chosen block first and left-out views emptied (module note).
 
     `track`: the robot's track in the fusion (its `window` of time-sorted measurements
-    (t, index, position, covariance)), or a position (3,), or None."""
+    (t, index, position, covariance)), or a position (3,), or None. `known`: `_candidates`
+    of g's views with `max_reproj_px` when the caller has them (with one block per view,
+    at least the combination of every view when it is consistent), else None."""
     last_position = _last_position(track)
-    height = _track_height(track, g.index)
     views = [v for v in g.views if v.blocks and v.node_id in cameras]
     if len(views) < 2:
         return g
     if not any(len(v.blocks) > 1 for v in views):
         if memory is None:
             return g
-        res = _triangulate(
-            [cameras[v.node_id] for v in views],
-            [(float(v.blocks[0].x), float(v.blocks[0].y)) for v in views],
-        )
-        if res is None or res[1] > max_reproj_px:
+        if known is None:
+            res = _full_point(views, cameras, max_reproj_px)
+        else:  # the combination of every view comes first in product order
+            res = known[0] if known and known[0][2] == len(views) else None
+        if res is None:
             return g
+        height = _track_height(track, g.index)
         static = memory._is_static(g.signature, res[0])
         memory._remember(g.signature, g.index, [res[0]])
         if (static and _elsewhere(last_position, res[0])) or _off_height(height, res[0]):
             return _with_views(g, tuple(_with_blocks(v, ()) for v in g.views))
         return g
+    if known is None:
+        known = _candidates(views, cameras, max_reproj_px)
     candidates = [
         (X, err, n, _preference(X, n, combo, views, last_position), combo)
-        for X, err, n, combo in _candidates(views, cameras, max_reproj_px)
+        for X, err, n, combo in known
     ]
     if not candidates:
         return g
+    height = _track_height(track, g.index)
     best: tuple[tuple[float, ...], tuple[int | None, ...]] | None = None
     for X, err, n, pref, combo in candidates:
         static = memory is not None and memory._is_static(g.signature, X)
@@ -500,24 +521,40 @@ def select_blocks(
     return _with_views(g, tuple(out))
 
 
+def _full_point(
+    views: Sequence[View], cameras: Mapping[int, CameraModel], max_reproj_px: float
+) -> Candidate | None:
+    """The combination of every view's first block when each view has one block and it is
+    consistent, as `_candidates` gives it (its first entry then), else None."""
+    if any(len(v.blocks) != 1 for v in views):
+        return None
+    res = _triangulate(
+        [cameras[v.node_id] for v in views],
+        [(float(v.blocks[0].x), float(v.blocks[0].y)) for v in views],
+    )
+    if res is None or res[1] > max_reproj_px:
+        return None
+    return res[0], res[1], len(views), (0,) * len(views)
+
+
 def _candidates(
     views: Sequence[View], cameras: Mapping[int, CameraModel], max_reproj_px: float
-) -> list[tuple[np.ndarray, float, int, tuple[int | None, ...]]]:
+) -> list[Candidate]:
     """Every consistent combination of one block or none per view (at least two views):
-    (point (3,), max reprojection error px, views used, combination), in product order."""
-    options: list[list[int | None]] = [[*range(len(v.blocks)), None] for v in views]
-    out: list[tuple[np.ndarray, float, int, tuple[int | None, ...]]] = []
-    for combo in itertools.product(*options):
-        used = [(v, k) for v, k in zip(views, combo, strict=True) if k is not None]
-        if len(used) < 2:
-            continue
-        res = _triangulate(
-            [cameras[v.node_id] for v, _ in used],
-            [(float(v.blocks[k].x), float(v.blocks[k].y)) for v, k in used],
-        )
-        if res is None or res[1] > max_reproj_px:
-            continue
-        out.append((res[0], res[1], len(used), combo))
+    (point (3,), max reprojection error px, views used, combination), in product order
+    (geometry.triangulation.consistent_combinations: one compiled call for them all)."""
+    width = max(len(v.blocks) for v in views)
+    pad = [(math.nan, math.nan)] * width
+    blocks = np.array(
+        [[(b.x, b.y) for b in v.blocks] + pad[len(v.blocks) :] for v in views], dtype=np.float64
+    )
+    counts = np.array([len(v.blocks) for v in views], dtype=np.int64)
+    cams = camera_array(tuple(cameras[v.node_id] for v in views))
+    X, err, combos = consistent_combinations(cams, blocks, counts, max_reproj_px)
+    out: list[Candidate] = []
+    for i, (e, row) in enumerate(zip(err.tolist(), combos.tolist(), strict=True)):
+        combo = tuple(None if k < 0 else k for k in row)
+        out.append((X[i], e, len(row) - row.count(-1), combo))
     return out
 
 
@@ -553,9 +590,6 @@ def _disjoint(
         taken |= used
         out.append(c)
     return out
-
-
-Candidate = tuple[np.ndarray, float, int, tuple[int | None, ...]]
 
 
 def _distance2(X: np.ndarray, gate: Gate) -> float:

@@ -557,6 +557,40 @@ def compensate_views(
 
 
 @_jit
+def _checked_dlt(
+    A: FloatArray,
+    b: FloatArray,
+    Mn: FloatArray,
+    fc: FloatArray,
+    cc: FloatArray,
+    alpha: FloatArray,
+    co: FloatArray,
+    pixels: FloatArray,
+    xn: FloatArray,
+    used: NDArray[np.bool_],
+    X: FloatArray,
+) -> tuple[float, bool]:
+    """The DLT point of the used views (pixels (V, 2) and their undistorted normalized
+    coordinates xn (V, 2)) written to X (3,), its largest reprojection error (px) over the
+    used views, in view order, and whether it is usable (`dlt_max_reprojection`)."""
+    h = _dlt_homogeneous(Mn, xn, used)
+    if abs(h[3]) < 1e-12:
+        X[:] = np.nan
+        return np.inf, False
+    for j in range(3):
+        X[j] = h[j] / h[3]
+    pix, J = np.empty(2), np.empty((2, 3))
+    worst = 0.0
+    for v in range(used.shape[0]):
+        if not used[v]:
+            continue
+        if not project_view(X, A, b, fc, cc, alpha, co, v, pix, J) > 0.0:
+            return np.inf, False
+        worst = max(worst, math.hypot(pix[0] - pixels[v, 0], pix[1] - pixels[v, 1]))
+    return worst, True
+
+
+@_jit
 def dlt_max_reprojection(
     A: FloatArray,
     b: FloatArray,
@@ -574,17 +608,69 @@ def dlt_max_reprojection(
     xn = np.empty((V, 2))
     for v in range(V):
         xn[v, 0], xn[v, 1] = undistort_view(pixels[v, 0], pixels[v, 1], fc, cc, alpha, co, v)
-    h = _dlt_homogeneous(Mn, xn, np.ones(V, dtype=np.bool_))
     X = np.empty(3)
-    if abs(h[3]) < 1e-12:
-        X[:] = np.nan
-        return X, np.inf, False
-    for j in range(3):
-        X[j] = h[j] / h[3]
-    pix, J = np.empty(2), np.empty((2, 3))
-    worst = 0.0
+    worst, ok = _checked_dlt(A, b, Mn, fc, cc, alpha, co, pixels, xn, np.ones(V, np.bool_), X)
+    return X, worst, ok
+
+
+@_jit
+def consistent_points(
+    A: FloatArray,
+    b: FloatArray,
+    Mn: FloatArray,
+    fc: FloatArray,
+    cc: FloatArray,
+    alpha: FloatArray,
+    co: FloatArray,
+    blocks: FloatArray,
+    counts: NDArray[np.int64],
+    max_reproj_px: float,
+) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+    """`dlt_max_reprojection` of every combination of one block or none per view that uses
+    at least two views, in the order of itertools.product over each view's options (its
+    blocks, then none; the last view fastest): V views' block centres blocks (V, B, 2) px,
+    view v having counts[v] of them. Returns the usable combinations whose largest
+    reprojection error is not above max_reproj_px: points (C, 3), errors (C,) px and the
+    combinations (C, V), the block of each view or -1 for none. The same arithmetic as
+    `dlt_max_reprojection` on the used views alone, so the same bits."""
+    V = blocks.shape[0]
+    xn_all = np.empty((V, blocks.shape[1], 2))
+    total = 1
     for v in range(V):
-        if not project_view(X, A, b, fc, cc, alpha, co, v, pix, J) > 0.0:
-            return X, np.inf, False
-        worst = max(worst, math.hypot(pix[0] - pixels[v, 0], pix[1] - pixels[v, 1]))
-    return X, worst, True
+        total *= counts[v] + 1
+        for k in range(counts[v]):
+            xn_all[v, k, 0], xn_all[v, k, 1] = undistort_view(
+                blocks[v, k, 0], blocks[v, k, 1], fc, cc, alpha, co, v
+            )
+    X_out = np.empty((total, 3))
+    err_out = np.empty(total)
+    combo_out = np.empty((total, V), dtype=np.int64)
+    digit = np.zeros(V, dtype=np.int64)
+    used = np.zeros(V, dtype=np.bool_)
+    pix, xn, X = np.zeros((V, 2)), np.zeros((V, 2)), np.empty(3)
+    c = 0
+    for _ in range(total):
+        n = 0
+        for v in range(V):
+            used[v] = digit[v] < counts[v]
+            if used[v]:
+                n += 1
+                k = digit[v]
+                pix[v, 0], pix[v, 1] = blocks[v, k, 0], blocks[v, k, 1]
+                xn[v, 0], xn[v, 1] = xn_all[v, k, 0], xn_all[v, k, 1]
+        if n >= 2:
+            worst, ok = _checked_dlt(A, b, Mn, fc, cc, alpha, co, pix, xn, used, X)
+            if ok and not worst > max_reproj_px:
+                X_out[c] = X
+                err_out[c] = worst
+                for v in range(V):
+                    combo_out[c, v] = digit[v] if used[v] else -1
+                c += 1
+        v = V - 1  # the next combination: the last view's option first
+        while v >= 0:
+            digit[v] += 1
+            if digit[v] <= counts[v]:
+                break
+            digit[v] = 0
+            v -= 1
+    return X_out[:c], err_out[:c], combo_out[:c]

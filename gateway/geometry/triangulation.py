@@ -351,6 +351,21 @@ def linear_point(
     return (X, worst) if ok else None
 
 
+def consistent_combinations(
+    cameras: CameraArray, blocks: FloatArray, counts: NDArray[np.int64], max_reproj_px: float
+) -> tuple[FloatArray, FloatArray, NDArray[np.int64]]:
+    """`linear_point` of every combination of one block or none per view (at least two
+    views) in one compiled call, keeping those whose largest reprojection error is at most
+    max_reproj_px: blocks (V, B, 2) px, view v having counts[v] (V,) of them. Returns points
+    (C, 3) m, errors (C,) px and the combinations (C, V), each view's block or -1 for none,
+    in the order of itertools.product over each view's blocks then none. Each equals
+    `linear_point` of its views alone, bit for bit."""
+    c = cameras
+    return robust_kernel.consistent_points(
+        c.A, c.b, c.Mn, c.fc, c.cc, c.alpha, c.coefficients, blocks, counts, float(max_reproj_px)
+    )
+
+
 def triangulate_points(
     pixels: ArrayLike,
     cameras: CameraSet,

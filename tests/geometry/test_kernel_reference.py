@@ -155,3 +155,50 @@ def test_linear_point_matches_the_per_camera_code() -> None:
             assert np.max(np.abs(new[0] - old[0])) < 1e-9
             assert abs(new[1] - old[1]) <= 1e-6 * max(1.0, old[1])
     assert n_none > 0
+
+
+def test_consistent_combinations_are_linear_point_of_each_combination() -> None:
+    import itertools
+
+    from geom_scene import points_in_room, room_cameras
+
+    from gateway.geometry.triangulation import (
+        camera_array,
+        consistent_combinations,
+        linear_point,
+    )
+
+    rng = np.random.default_rng(9)
+    cams = room_cameras()
+    array = camera_array(tuple(cams))
+    X = points_in_room(rng, 40)
+    kept = dropped = 0
+    for n in range(0, 40, 2):  # views of two points, some blobs moved, some views of one
+        counts = rng.integers(1, 4, len(cams))
+        blocks = np.full((len(cams), 3, 2), np.nan)
+        for v, c in enumerate(cams):
+            for k in range(counts[v]):
+                blocks[v, k] = c.project(X[n + k % 2][None])[0] + rng.normal(0, 1.0, 2)
+            if rng.random() < 0.3:
+                blocks[v, counts[v] - 1] += rng.normal(0, 40.0, 2)
+        blocks[0, 0] = (-5000.0, 100.0) if n % 8 == 0 else blocks[0, 0]
+        Xs, err, combos = consistent_combinations(array, blocks, counts, 8.0)
+        expected = []
+        options = [[*range(int(k)), -1] for k in counts]
+        for combo in itertools.product(*options):
+            used = [v for v, k in enumerate(combo) if k >= 0]
+            if len(used) < 2:
+                continue
+            res = linear_point(
+                camera_array(tuple(cams[v] for v in used)),
+                [(float(blocks[v, combo[v], 0]), float(blocks[v, combo[v], 1])) for v in used],
+            )
+            if res is None or res[1] > 8.0:
+                dropped += 1
+                continue
+            expected.append((combo, res))
+        assert [tuple(c) for c in combos.tolist()] == [c for c, _ in expected]
+        for k, (_, (Xe, ee)) in enumerate(expected):
+            assert Xs[k].tolist() == Xe.tolist() and float(err[k]) == ee  # bit for bit
+        kept += len(expected)
+    assert kept > 100 and dropped > 100
