@@ -140,11 +140,10 @@ Candidate = tuple[np.ndarray, float, int, tuple[int | None, ...]]
 
 @dataclass(slots=True)
 class _Point:
-    xyz: np.ndarray
+    at: tuple[float, float, float]  # the mean of its sightings, m
     first: int
     last: int
     hits: int
-    at: tuple[float, float, float]  # xyz as floats, for cheap distances
 
     def static(self) -> bool:
         span = self.last - self.first + 1
@@ -283,9 +282,9 @@ class BlockSelector:
         if not robots or not self.static_at.get(g.signature):
             return g  # static_at: the static points' positions (`_remember` keeps it)
         static = [
-            p.xyz
+            p.at
             for p in self.points.get(g.signature, ())
-            if p.static() and all(_elsewhere(r, p.xyz) for r in robots)
+            if p.static() and all(_elsewhere(r, p.at) for r in robots)
         ]
         if not static:
             return g
@@ -424,26 +423,43 @@ class BlockSelector:
         touched: set[int] = set()
         for xyz in found:
             q = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
-            k = next((k for k, p in enumerate(pts) if math.dist(p.at, q) <= STATIC_RADIUS_M), -1)
+            k = -1
+            for j, p in enumerate(pts):
+                if math.dist(p.at, q) <= STATIC_RADIUS_M:
+                    k = j
+                    break
             if k >= 0:
                 if k in touched:
                     continue
                 p = pts[k]
-                p.xyz = p.xyz + (xyz - p.xyz) / (p.hits + 1)
-                p.at = (float(p.xyz[0]), float(p.xyz[1]), float(p.xyz[2]))
+                h = p.hits + 1  # the running mean, as numpy's x + (q - x) / h per axis
+                x, y, z = p.at
+                p.at = (x + (q[0] - x) / h, y + (q[1] - y) / h, z + (q[2] - z) / h)
                 p.first, p.last = min(p.first, index), max(p.last, index)
-                p.hits += 1
+                p.hits = h
                 touched.add(k)
             else:
-                pts.append(_Point(xyz.copy(), index, index, 1, q))
+                pts.append(_Point(q, index, index, 1))
                 touched.add(len(pts) - 1)
-        if len(pts) > MAX_POINTS or any(index - p.last > FORGET_AFTER for p in pts):
+        stale = len(pts) > MAX_POINTS
+        if not stale:
+            oldest = index - FORGET_AFTER
+            for p in pts:
+                if p.last < oldest:
+                    stale = True
+                    break
+        if stale:
             keep = [p for p in pts if index - p.last <= FORGET_AFTER]
-            keep.sort(key=lambda p: (-p.hits, p.first))
+            keep.sort(key=_point_order)
             self.points[signature] = pts = keep[:MAX_POINTS]
         else:
-            pts.sort(key=lambda p: (-p.hits, p.first))
+            pts.sort(key=_point_order)
         self.static_at[signature] = [p.at for p in pts if p.static()]
+
+
+def _point_order(p: _Point) -> tuple[int, int]:
+    """Remembered points: the most sightings first, then the earliest."""
+    return -p.hits, p.first
 
 
 def _triangulate(
@@ -698,11 +714,11 @@ def candidates_point(
     return next(c[0] for c in candidates if c[4] == combo)
 
 
-def _elsewhere(last_position: Sequence[float] | None, xyz: np.ndarray) -> bool:
+def _elsewhere(last_position: Sequence[float] | None, xyz: Sequence[float] | np.ndarray) -> bool:
     """The robot's track is away from a static point: the point is not the robot."""
     if last_position is None:
         return False
-    d = float(np.linalg.norm(np.asarray(last_position, dtype=np.float64) - xyz))
+    d = float(np.linalg.norm(np.asarray(last_position, dtype=np.float64) - np.asarray(xyz)))
     return d > ELSEWHERE_M
 
 

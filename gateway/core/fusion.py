@@ -67,6 +67,7 @@ from gateway.geometry.triangulation import (
     check_method,
     linear_point,
     triangulate,
+    triangulate_views,
 )
 
 __all__ = ["Fusion", "FusionStats", "Prediction"]
@@ -315,50 +316,59 @@ class Fusion:
         return [dataclasses.replace(p, provisional=True) for p in poses]
 
     def _fuse(self, robot: int, g: ViewGroup) -> PoseEstimated | None:
-        obs: list[ViewObservation] = []
-        corners: list[ViewObservation] = []
-        seen: set[int] = set()
+        stats, cameras, edges, compensate = self.stats, self.cameras, self.edges, self.compensate
+        rows: list[tuple[float, float, float, float, float, float]] = []  # triangulate_views
+        ids: list[int] = []
+        corners: list[tuple[int, tuple[float, float, float, float, float, float]]] = []
+        nan = math.nan
         for v in g.views:
-            if v.node_id not in self.cameras:
-                self.stats.unknown_camera_views += 1
+            cam = cameras.get(v.node_id)
+            if cam is None:
+                stats.unknown_camera_views += 1
                 continue
-            if not v.blocks or v.node_id in seen:
+            if not v.blocks or v.node_id in ids or any(v.node_id == c[0] for c in corners):
                 continue
-            seen.add(v.node_id)
-            u, w, cut = block_pixel(v, self.cameras[v.node_id].image_size, self.edges)
-            nb = self._neighbour(v, g.t) if self.compensate else None
-            ob = ViewObservation(v.node_id, (u, w), v.t_est, nb)
-            if self.edges and cut == 2:
-                corners.append(ob)
+            u, w, cut = block_pixel(v, cam.image_size, edges)
+            nb = self._neighbour(v, g.t) if compensate else None
+            if nb is None:
+                row = (u, w, v.t_est, nan, nan, nan)
+            else:
+                row = (u, w, v.t_est, nb[0][0], nb[0][1], nb[1])
+            if edges and cut == 2:
+                corners.append((v.node_id, row))
                 continue
-            if self.edges and cut == 1:
-                self.stats.edge_corrected_views += 1
-            if self.compensate:
+            if edges and cut == 1:
+                stats.edge_corrected_views += 1
+            if compensate:
                 if nb is None:
-                    self.stats.uncompensated_views += 1
+                    stats.uncompensated_views += 1
                 else:
-                    self.stats.compensated_views += 1
-            obs.append(ob)
-        if len(obs) >= 2:
-            self.stats.corner_views_dropped += len(corners)
+                    stats.compensated_views += 1
+            ids.append(v.node_id)
+            rows.append(row)
+        if len(rows) >= 2:
+            stats.corner_views_dropped += len(corners)
         else:
-            obs += corners
-        if len(obs) < 2:
-            self.stats.too_few_views += 1
+            for node, row in corners:
+                ids.append(node)
+                rows.append(row)
+        if len(rows) < 2:
+            stats.too_few_views += 1
             return None
         try:
-            pose = triangulate(
-                obs,
-                self.cameras,
+            pose = triangulate_views(
+                camera_array(tuple(cameras[i] for i in ids)),
+                ids,
+                np.array(rows, dtype=np.float64),
+                g.t,
                 self.method,
-                t_group=g.t,
-                motion_compensation=self.compensate,
+                motion_compensation=compensate,
             )
         except Exception:  # a numerical corner case must not stop the pipeline: counted
-            self.stats.errors += 1
+            stats.errors += 1
             return None
         if pose is None or not _finite(pose.position):
-            self.stats.degenerate += 1
+            stats.degenerate += 1
             return None
         track = self._trackers.get(robot)
         if track is None:

@@ -479,6 +479,47 @@ def robust_points(
 
 
 @_jit
+def robust_group(
+    A: FloatArray,
+    b: FloatArray,
+    Mn: FloatArray,
+    fc: FloatArray,
+    cc: FloatArray,
+    alpha: FloatArray,
+    co: FloatArray,
+    views: FloatArray,
+    t_group: float,
+    compensate: bool,
+    loss: int,
+    f_scale_px: float,
+    outlier_px: float,
+    max_outliers: int,
+    pixel_sigma: float,
+    iterations: int,
+    xtol: float,
+) -> tuple[FloatArray, NDArray[np.bool_], float, FloatArray]:
+    """One group's point by ``robust``: its V views (V, 6) as rows (u, v px, t s,
+    neighbour u, v px, neighbour t s; NaN for no neighbour), moved to t_group first when
+    `compensate` (`compensate_views`, at most one key-frame interval), then `robust_points`
+    of that one point. Returns position (3,), views used (V,), rms px and covariance (3, 3)."""
+    V = views.shape[0]
+    pixels = np.empty((V, 1, 2))
+    for v in range(V):
+        pixels[v, 0, 0], pixels[v, 0, 1] = views[v, 0], views[v, 1]
+    if compensate:
+        moved = compensate_views(
+            views[:, 0:2], views[:, 2], views[:, 3:5], views[:, 5], np.full(V, t_group), 1.0
+        )
+        for v in range(V):
+            pixels[v, 0, 0], pixels[v, 0, 1] = moved[v, 0], moved[v, 1]
+    X, used, rms, cov = robust_points(
+        A, b, Mn, fc, cc, alpha, co, pixels, loss, f_scale_px, outlier_px, max_outliers,
+        pixel_sigma, iterations, xtol,
+    )  # fmt: skip
+    return X[0], used[0], rms[0], cov[0]
+
+
+@_jit
 def covariance_inverse(H: FloatArray) -> FloatArray:
     """(J^T J)^-1 of H = J^T J (3, 3, symmetric): the inverse by cofactors, or the
     pseudo-inverse when |det H| is at most 1e-9 (trace(H) / 3)^3."""

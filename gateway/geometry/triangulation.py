@@ -459,39 +459,82 @@ def triangulate(
             views.append(obs)
     if len(views) < 2:
         return None
-    cams = camera_array(tuple(cameras[v.camera_id] for v in views))
-    pix = np.array([v.pixel for v in views], dtype=np.float64)
     compensate = (
         method in MOTION_COMPENSATED if motion_compensation is None else motion_compensation
     )
-    if compensate:
-        ts = [v.t for v in views]
-        t_ref = sum(ts) / len(ts) if t_group is None else float(t_group)
-        nan2 = (np.nan, np.nan)
-        npix = np.array([v.neighbour[0] if v.neighbour else nan2 for v in views])
-        nt = np.array([v.neighbour[1] if v.neighbour else np.nan for v in views])
-        pix = robust_kernel.compensate_views(
-            pix, np.array(ts), npix, nt, np.full(len(views), t_ref), 1.0
-        )
-    res = triangulate_points(
-        pix[:, None, :],
-        cams,
+    ts = [v.t for v in views]
+    rows = []
+    for v in views:
+        (u, w), nb = _pair(v.pixel), v.neighbour
+        (nu, nw), nt = (_pair(nb[0]), nb[1]) if nb else ((math.nan, math.nan), math.nan)
+        rows.append((u, w, v.t, nu, nw, nt))
+    return triangulate_views(
+        camera_array(tuple(cameras[v.camera_id] for v in views)),
+        [v.camera_id for v in views],
+        np.array(rows, dtype=np.float64),
+        sum(ts) / len(ts) if t_group is None else float(t_group),
         method,
+        motion_compensation=compensate,
         loss=loss,
         f_scale_px=f_scale_px,
         outlier_px=outlier_px,
         max_outliers=max_outliers,
         pixel_sigma=pixel_sigma,
     )
-    position = res.positions[0]
+
+
+def triangulate_views(
+    cameras: CameraArray,
+    camera_ids: Sequence[int],
+    views: FloatArray,
+    t_group: float,
+    method: Method = "robust",
+    *,
+    motion_compensation: bool,
+    loss: Loss = "soft_l1",
+    f_scale_px: float = 2.0,
+    outlier_px: float = 6.0,
+    max_outliers: int = 1,
+    pixel_sigma: float = 1.0,
+) -> PoseEstimate | None:
+    """`triangulate` of V >= 2 views of distinct cameras already as arrays (the fusion's
+    entry point): `cameras` their CameraArray, `camera_ids` their ids, `views` (V, 6) rows
+    (u, v px, t s, neighbour u, v px, neighbour t s; NaN for no neighbour), moved to t_group
+    (s) first when motion_compensation. ``robust`` is one compiled call for it all."""
+    if method == "robust":
+        X, used, rms, cov = robust_kernel.robust_group(
+            cameras.A, cameras.b, cameras.Mn, cameras.fc, cameras.cc, cameras.alpha,
+            cameras.coefficients, views, float(t_group), bool(motion_compensation),
+            robust_kernel.LOSS_CODES[loss], float(f_scale_px), float(outlier_px),
+            int(max_outliers), float(pixel_sigma), 20, REFINE_XTOL_M,
+        )  # fmt: skip
+        position, covariance, rms_px, used_views = X, cov, float(rms), used.tolist()
+    else:
+        pix = np.ascontiguousarray(views[:, 0:2])
+        if motion_compensation:
+            V = len(views)
+            pix = robust_kernel.compensate_views(
+                pix, views[:, 2].copy(), np.ascontiguousarray(views[:, 3:5]),
+                views[:, 5].copy(), np.full(V, float(t_group)), 1.0,
+            )  # fmt: skip
+        res = triangulate_points(
+            pix[:, None, :],
+            cameras,
+            method,
+            loss=loss,
+            f_scale_px=f_scale_px,
+            outlier_px=outlier_px,
+            max_outliers=max_outliers,
+            pixel_sigma=pixel_sigma,
+        )
+        position, covariance = res.positions[0], res.covariance[0]
+        rms_px, used_views = float(res.reproj_rms_px[0]), res.views_used[0].tolist()
     if not math.isfinite(position[0] + position[1] + position[2]):
         return None
     return PoseEstimate(
         position=position,
-        covariance=res.covariance[0],
-        reproj_rms_px=float(res.reproj_rms_px[0]),
-        views_used=tuple(
-            v.camera_id for v, u in zip(views, res.views_used[0].tolist(), strict=True) if u
-        ),
+        covariance=covariance,
+        reproj_rms_px=rms_px,
+        views_used=tuple(c for c, u in zip(camera_ids, used_views, strict=True) if u),
         method=method,
     )

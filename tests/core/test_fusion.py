@@ -212,7 +212,7 @@ def test_a_failure_inside_the_solver_is_counted_not_raised(monkeypatch: pytest.M
     def broken(*args: object, **kwargs: object) -> None:
         raise np.linalg.LinAlgError("singular matrix")
 
-    monkeypatch.setattr(fusion_module, "triangulate", broken)
+    monkeypatch.setattr(fusion_module, "triangulate_views", broken)
     X = np.array([1.9, 2.1, 0.75])
     fusion = Fusion(CAMERAS)
     assert fusion.on_group(_group([_view(n, 1, X, 0.5) for n in (1, 2)])) is None

@@ -434,3 +434,29 @@ class Track:
             if w is item:
                 mine = st
         return mine, late
+
+
+def compensate(views, t_group):
+    """The former motion compensation in numpy: each view's pixel moved to t_group along the
+    line to its neighbour key frame, the fraction clipped to [-1, 1]; none without one."""
+    p, t, pn, tn = views[:, 0:2], views[:, 2], views[:, 3:5], views[:, 5]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        f = np.clip((t_group - t) / (tn - t), -1.0, 1.0)
+    ok = np.isfinite(f) & np.all(np.isfinite(pn), axis=1)
+    return np.where(ok[:, None], p + f[:, None] * (pn - p), p)
+
+
+def triangulate_views(
+    cameras, camera_ids, views, t_group, method="robust", *, motion_compensation, **kw
+):
+    """The fusion's per-group entry point (triangulation.triangulate_views) on the reference
+    code above."""
+    from gateway.geometry.triangulation import PoseEstimate
+
+    pix = compensate(views, t_group) if motion_compensation else views[:, 0:2]
+    res = triangulate_points(pix[:, None, :], cameras.cameras, method, **kw)
+    X = res.positions[0]
+    if not np.all(np.isfinite(X)):
+        return None
+    used = tuple(c for c, u in zip(camera_ids, res.views_used[0]) if u)
+    return PoseEstimate(X, res.covariance[0], float(res.reproj_rms_px[0]), used, method)

@@ -111,6 +111,7 @@ def test_replayed_poses_match_the_reference_within_0_01_mm(
 ) -> None:
     new = _poses(capture, cameras, method)
     monkeypatch.setattr(triangulation, "triangulate_points", ref.triangulate_points)
+    monkeypatch.setattr(fusion_module, "triangulate_views", ref.triangulate_views)
     monkeypatch.setattr(fusion_module, "_Track", ref.Track)
     old = _poses(capture, cameras, method)
     assert len(old) >= 40
