@@ -419,13 +419,21 @@ class BlockSelector:
         return any(math.dist(a, q) <= STATIC_RADIUS_M for a in static)
 
     def _remember(self, signature: int, index: int, found: list[np.ndarray]) -> None:
+        """Count the points found in a group at key frame `index` towards the remembered
+        points of the signature (module note). The list is kept sorted by `_point_order`;
+        new points (one sighting, first seen now) that sort after every remembered one are
+        only appended, so it is re-sorted only when a remembered point was seen again or a
+        group comes out of order."""
         pts = self.points.setdefault(signature, [])
+        n0 = len(pts)
         touched: set[int] = set()
+        again = False  # a point seen again: its place in the order may change
+        dist, radius = math.dist, STATIC_RADIUS_M
         for xyz in found:
             q = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
             k = -1
             for j, p in enumerate(pts):
-                if math.dist(p.at, q) <= STATIC_RADIUS_M:
+                if dist(p.at, q) <= radius:
                     k = j
                     break
             if k >= 0:
@@ -438,22 +446,21 @@ class BlockSelector:
                 p.first, p.last = min(p.first, index), max(p.last, index)
                 p.hits = h
                 touched.add(k)
+                again = True
             else:
                 pts.append(_Point(q, index, index, 1))
                 touched.add(len(pts) - 1)
-        stale = len(pts) > MAX_POINTS
-        if not stale:
-            oldest = index - FORGET_AFTER
-            for p in pts:
-                if p.last < oldest:
-                    stale = True
-                    break
-        if stale:
-            keep = [p for p in pts if index - p.last <= FORGET_AFTER]
-            keep.sort(key=_point_order)
+        unsorted = again or (0 < n0 < len(pts) and _point_order(pts[n0 - 1]) > (-1, index))
+        oldest = index - FORGET_AFTER
+        if len(pts) > MAX_POINTS or any(p.last < oldest for p in pts):
+            keep = [p for p in pts if p.last >= oldest]
+            if unsorted:
+                keep.sort(key=_point_order)
             self.points[signature] = pts = keep[:MAX_POINTS]
-        else:
+        elif unsorted:
             pts.sort(key=_point_order)
+        else:
+            return  # new points appended, none static (seen once): nothing else changed
         self.static_at[signature] = [p.at for p in pts if p.static()]
 
 

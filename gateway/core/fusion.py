@@ -170,30 +170,31 @@ class _Track:
 
         A measurement older than the whole window goes to the checkpoint tracker, which
         rejects it as out of order and returns its last state."""
-        start = len(self.window)
-        for k, w in enumerate(self.window):
+        window, states = self.window, self.states
+        start = len(window)
+        for k, w in enumerate(window):
             if w[1] == index:
-                del self.window[k]
-                del self.states[k]
+                del window[k]
+                del states[k]
                 start = k
                 break
-        late = bool(self.window) and t < self.window[-1][0]
+        late = bool(window) and t < window[-1][0]
         item = (t, index, _triple(position), np.array(cov, dtype=np.float64))
-        at = bisect.bisect_right([w[0] for w in self.window], t)
-        self.window.insert(at, item)
+        at = bisect.bisect_right(window, t, key=_time) if late else len(window)
+        window.insert(at, item)
         start = min(start, at)
-        del self.states[start:]
+        del states[start:]
         tracker = self.tracker
-        tracker.restore(self.states[start - 1] if start else self._checkpoint)
+        tracker.restore(states[start - 1] if start else self._checkpoint)
         mine: TrackedState | None = None
-        for w in self.window[start:]:
+        for w in window[start:]:
             st = tracker.update(w[0], w[2], w[3])
-            self.states.append(tracker.snapshot())
+            states.append(tracker.snapshot())
             if w is item:
                 mine = st
-        if len(self.window) > self.size:
-            del self.window[0]
-            self._checkpoint = self.states.pop(0)
+        if len(window) > self.size:
+            del window[0]
+            self._checkpoint = states.pop(0)
         assert mine is not None
         return mine, late
 
@@ -448,6 +449,10 @@ def _load_kernels(camera: CameraModel, method: Method) -> None:
         tracker = RobotTracker()
         tracker.update(0.0, (0.0, 0.0, 0.0), np.eye(3))
         tracker.update(0.5, (0.0, 0.0, 0.0), np.eye(3))
+
+
+def _time(w: tuple[float, int, tuple[float, float, float], np.ndarray]) -> float:
+    return w[0]
 
 
 def _triple(a: object) -> tuple[float, float, float]:

@@ -155,6 +155,17 @@ def _kalman_step(
     return xp, Pp, d2, math.sqrt(jump2), xn, Pn
 
 
+@numba.njit(cache=True, nogil=True)
+def _measured_step(
+    x: FloatArray, P: FloatArray, dt: float, q: float, z: FloatArray, cov: FloatArray, floor: float
+) -> tuple[FloatArray, float, FloatArray, FloatArray, float, float, FloatArray, FloatArray]:
+    """`_measurement_cov` of cov (3, 3) and `_kalman_step` with it, in one call: returns R,
+    its trace, then what `_kalman_step` returns."""
+    R = _measurement_cov(cov, floor)
+    xp, Pp, d2, jump, xn, Pn = _kalman_step(x, P, dt, q, z, R)
+    return R, R[0, 0] + R[1, 1] + R[2, 2], xp, Pp, d2, jump, xn, Pn
+
+
 class RobotTracker:
     """One robot's constant-velocity Kalman filter."""
 
@@ -237,18 +248,18 @@ class RobotTracker:
 
         Returns the tracked state at t: updated when accepted, predicted when gated out, and
         the last accepted state (at its own time) when the measurement is out of order."""
-        z = np.asarray(position, dtype=np.float64).reshape(3).copy()
-        R = self._measurement_cov(covariance)
+        z = np.array(position, dtype=np.float64).reshape(3)  # a copy
         if self._x is None:
-            self._start(t, z, R)
+            self._start(t, z, self._measurement_cov(covariance))
             return self._state(t, z, True, True, 0.0)
         if t < self._t:
             return self._state(self._t, z, False, False, float("inf"))
         dt = t - self._t
-        x_pred, P_pred, d2, jump, x_new, P_new = _kalman_step(
-            self._x, self._P, dt, self.accel_std**2, z, R
+        cov = np.ascontiguousarray(covariance, dtype=np.float64).reshape(3, 3)
+        R, trace_R, x_pred, P_pred, d2, jump, x_new, P_new = _measured_step(
+            self._x, self._P, dt, self.accel_std**2, z, cov, self.min_meas_std**2
         )
-        slack = 3.0 * math.sqrt(R[0, 0] + R[1, 1] + R[2, 2])
+        slack = 3.0 * math.sqrt(trace_R)
         too_fast = jump > self.max_speed * dt + slack
         if d2 > self.gate_chi2 or too_fast:
             self._rejected += 1

@@ -315,3 +315,61 @@ def test_robots_of_one_colour_keep_their_ids_through_a_shallow_crossing() -> Non
     for seq in labels.values():  # the same helmet before and after (one pose may slip)
         assert len(seq) > 10 and seq[:5] == [seq[0]] * 5 and seq[-5:] == [seq[0]] * 5, seq
         assert sum(x != seq[0] for x in seq) <= 1, seq
+
+
+def test_remembered_points_are_those_of_the_plain_sorted_list() -> None:
+    # `_remember` re-sorts its list only when it has to (a point seen again, a group out of
+    # order): the plain version, sorting and recomputing everything on every call, must
+    # give the same points in the same order and the same static ones, on groups that come
+    # out of order, see points again and leave them behind for longer than FORGET_AFTER.
+    from gateway.core.association import (
+        FORGET_AFTER,
+        MAX_POINTS,
+        STATIC_RADIUS_M,
+        BlockSelector,
+        _Point,
+    )
+
+    def plain(pts: list[_Point], index: int, found: list[np.ndarray]) -> list[_Point]:
+        touched: set[int] = set()
+        for xyz in found:
+            q = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
+            k = next((k for k, p in enumerate(pts) if math.dist(p.at, q) <= STATIC_RADIUS_M), -1)
+            if k >= 0:
+                if k in touched:
+                    continue
+                p = pts[k]
+                at = np.array(p.at) + (xyz - np.array(p.at)) / (p.hits + 1)
+                p.at = (float(at[0]), float(at[1]), float(at[2]))
+                p.first, p.last, p.hits = min(p.first, index), max(p.last, index), p.hits + 1
+                touched.add(k)
+            else:
+                pts.append(_Point(q, index, index, 1))
+                touched.add(len(pts) - 1)
+        keep = [p for p in pts if index - p.last <= FORGET_AFTER]
+        keep.sort(key=lambda p: (-p.hits, p.first))
+        return keep[:MAX_POINTS]
+
+    rng = np.random.default_rng(11)
+    sel, ref = BlockSelector(), [_Point((0.0, 0.0, 0.0), 0, 0, 1)][:0]
+    spots = rng.uniform(0.0, 3.0, (3, 3))  # some places come back, most are new
+    index, resorted, statics = 0, 0, 0
+    for _ in range(3000):
+        index += int(rng.choice([1, 1, 1, 2, -3, 150], p=[0.5, 0.2, 0.1, 0.1, 0.08, 0.02]))
+        found = [
+            spots[rng.integers(3)] + rng.normal(0, 0.01, 3)
+            if rng.random() < 0.4
+            else rng.uniform(0.0, 3.0, 3)
+            for _ in range(int(rng.integers(0, 4)))
+        ]
+        before = [(p.hits, p.first) for p in sel.points.get(1, [])]
+        sel._remember(1, index, found)
+        ref = plain(ref, index, found)
+        mine = sel.points[1]
+        assert [(p.at, p.first, p.last, p.hits) for p in mine] == [
+            (p.at, p.first, p.last, p.hits) for p in ref
+        ]
+        assert sel.static_at.get(1, []) == [p.at for p in ref if p.static()]
+        resorted += before != [(p.hits, p.first) for p in mine[: len(before)]]
+        statics += bool(sel.static_at.get(1))
+    assert resorted > 100 and statics > 100
