@@ -452,15 +452,17 @@ class BlockSelector:
                 touched.add(len(pts) - 1)
         unsorted = again or (0 < n0 < len(pts) and _point_order(pts[n0 - 1]) > (-1, index))
         oldest = index - FORGET_AFTER
-        if len(pts) > MAX_POINTS or any(p.last < oldest for p in pts):
+        if any(p.last < oldest for p in pts):
             keep = [p for p in pts if p.last >= oldest]
             if unsorted:
                 keep.sort(key=_point_order)
             self.points[signature] = pts = keep[:MAX_POINTS]
-        elif unsorted:
-            pts.sort(key=_point_order)
         else:
-            return  # new points appended, none static (seen once): nothing else changed
+            if unsorted:
+                pts.sort(key=_point_order)
+            del pts[MAX_POINTS:]
+            if not unsorted:
+                return  # new points appended or left out, none static (seen once)
         self.static_at[signature] = [p.at for p in pts if p.static()]
 
 

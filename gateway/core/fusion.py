@@ -48,6 +48,7 @@ import bisect
 import contextlib
 import copy
 import dataclasses
+import itertools
 import math
 from collections import OrderedDict
 from collections.abc import Mapping, Sequence
@@ -69,6 +70,7 @@ from gateway.geometry.triangulation import (
     triangulate,
     triangulate_views,
 )
+from protocol.messages import Block
 
 __all__ = ["Fusion", "FusionStats", "Prediction"]
 
@@ -106,6 +108,9 @@ class FusionStats:
     tracker_resets: int = 0
     provisional_poses: int = 0  # poses of groups still open (provisional_poses), not in `poses`
 
+
+# an observed key frame: block_pixel's (u, v) px, t_est s, the block and block_pixel's cut
+KeyFrame = tuple[float, float, float, Block, int]
 
 EDGE_TOLERANCE_PX = 1.0  # box centre and size are rounded to whole pixels
 DEFAULT_IMAGE_SIZE = (320, 200)  # PIXY
@@ -164,7 +169,11 @@ class _Track:
         return tracker
 
     def update(
-        self, t: float, index: int, position: np.ndarray, cov: np.ndarray
+        self,
+        t: float,
+        index: int,
+        position: np.ndarray | tuple[float, float, float],
+        cov: np.ndarray,
     ) -> tuple[TrackedState, bool]:
         """Add a measurement; returns the tracked state at t and whether it was out of order.
 
@@ -252,8 +261,8 @@ class Fusion:
         self.history = history
         self.max_tracks = max_tracks
         self.stats = FusionStats()
-        # (node, signature) -> {index: (pixel, t_est)}, oldest key first
-        self._recent: OrderedDict[tuple[int, int], dict[int, tuple[tuple[float, float], float]]]
+        # (node, signature) -> {index: KeyFrame}, oldest key first
+        self._recent: OrderedDict[tuple[int, int], dict[int, KeyFrame]]
         self._recent = OrderedDict()
         self._trackers: OrderedDict[int, _Track] = OrderedDict()
         self._blocks = BlockSelector(method == "robust")  # which block is the robot: association.py
@@ -262,29 +271,46 @@ class Fusion:
 
     def observe(self, views: Sequence[View]) -> None:
         """Remember the views' key frames, for motion compensation of later groups."""
+        recent, cameras = self._recent, self.cameras
         for v in views:
-            if not v.blocks or v.node_id not in self.cameras:
+            if not v.blocks:
+                continue
+            cam = cameras.get(v.node_id)
+            if cam is None:
                 continue
             key = (v.node_id, v.signature)
-            kfs = self._recent.get(key)
+            kfs = recent.get(key)
             if kfs is None:
-                kfs = self._recent[key] = {}
-                while len(self._recent) > self.max_tracks:
-                    self._recent.popitem(last=False)
+                kfs = recent[key] = {}
+                while len(recent) > self.max_tracks:
+                    recent.popitem(last=False)
             else:
-                self._recent.move_to_end(key)
-            u, w, _ = block_pixel(v, self.cameras[v.node_id].image_size, self.edges)
-            kfs[v.index] = ((u, w), v.t_est)
+                recent.move_to_end(key)
+            u, w, cut = block_pixel(v, cam.image_size, self.edges)
+            kfs[v.index] = (u, w, v.t_est, v.blocks[0], cut)
             while len(kfs) > self.history:
                 del kfs[min(kfs)]
 
-    def _neighbour(self, v: View, t_group: float) -> tuple[tuple[float, float], float] | None:
+    def _pixel(
+        self, v: View, cam: CameraModel, t_group: float
+    ) -> tuple[float, float, int, KeyFrame | None]:
+        """`block_pixel` of the view (u, v px and the cut; that of `observe` when it saw this
+        very block) and the adjacent key frame of its node for motion compensation, or None:
+        the one on the side of t_group when both are known."""
         kfs = self._recent.get((v.node_id, v.signature))
         if kfs is None:
-            return None
+            u, w, cut = block_pixel(v, cam.image_size, self.edges)
+            return u, w, cut, None
+        mine = kfs.get(v.index)
+        if mine is not None and mine[3] is v.blocks[0]:
+            u, w, cut = mine[0], mine[1], mine[4]
+        else:
+            u, w, cut = block_pixel(v, cam.image_size, self.edges)
+        if not self.compensate:
+            return u, w, cut, None
         before, after = kfs.get(v.index - 1), kfs.get(v.index + 1)
         first, second = (after, before) if t_group >= v.t_est else (before, after)
-        return first if first is not None else second
+        return u, w, cut, first if first is not None else second
 
     def on_group(self, g: ViewGroup) -> PoseEstimated | None:
         """The first pose of `on_group_poses` (with one robot per colour, its only one)."""
@@ -321,20 +347,21 @@ class Fusion:
         rows: list[tuple[float, float, float, float, float, float]] = []  # triangulate_views
         ids: list[int] = []
         corners: list[tuple[int, tuple[float, float, float, float, float, float]]] = []
+        seen: set[int] = set()
         nan = math.nan
         for v in g.views:
             cam = cameras.get(v.node_id)
             if cam is None:
                 stats.unknown_camera_views += 1
                 continue
-            if not v.blocks or v.node_id in ids or any(v.node_id == c[0] for c in corners):
+            if not v.blocks or v.node_id in seen:
                 continue
-            u, w, cut = block_pixel(v, cam.image_size, edges)
-            nb = self._neighbour(v, g.t) if compensate else None
+            seen.add(v.node_id)
+            u, w, cut, nb = self._pixel(v, cam, g.t)
             if nb is None:
                 row = (u, w, v.t_est, nan, nan, nan)
             else:
-                row = (u, w, v.t_est, nb[0][0], nb[0][1], nb[1])
+                row = (u, w, v.t_est, nb[0], nb[1], nb[2])
             if edges and cut == 2:
                 corners.append((v.node_id, row))
                 continue
@@ -368,31 +395,34 @@ class Fusion:
         except Exception:  # a numerical corner case must not stop the pipeline: counted
             stats.errors += 1
             return None
-        if pose is None or not _finite(pose.position):
+        position = _triple(pose.position) if pose is not None else (math.nan,) * 3
+        if pose is None or not all(map(math.isfinite, position)):
             stats.degenerate += 1
             return None
-        track = self._trackers.get(robot)
+        trackers = self._trackers
+        track = trackers.get(robot)
         if track is None:
-            track = self._trackers[robot] = _Track(self.replay_window, self.accel_std)
-            while len(self._trackers) > self.max_robots:
-                self._trackers.popitem(last=False)
+            track = trackers[robot] = _Track(self.replay_window, self.accel_std)
+            while len(trackers) > self.max_robots:
+                trackers.popitem(last=False)
         else:
-            self._trackers.move_to_end(robot)
-        cov = pose.covariance if _finite(pose.covariance) else np.eye(3)
-        state, late = track.update(g.t, g.index, pose.position, cov)
+            trackers.move_to_end(robot)
+        covariance = pose.covariance.tolist()
+        finite = all(map(math.isfinite, itertools.chain.from_iterable(covariance)))
+        state, late = track.update(g.t, g.index, position, pose.covariance if finite else np.eye(3))
         if late:
-            self.stats.out_of_order += 1
+            stats.out_of_order += 1
         if not state.accepted:
-            self.stats.tracker_rejected += 1
-        if state.reset and self.stats.poses > 0:
-            self.stats.tracker_resets += 1
-        self.stats.poses += 1
+            stats.tracker_rejected += 1
+        if state.reset and stats.poses > 0:
+            stats.tracker_resets += 1
+        stats.poses += 1
         return PoseEstimated(
             robot=robot,
             index=g.index,
             t=g.t,
-            position=_triple(pose.position),
-            covariance=tuple(map(_triple, pose.covariance)),  # type: ignore[arg-type]
+            position=position,
+            covariance=tuple(map(tuple, covariance)),  # type: ignore[arg-type]
             views=pose.views_used,
             method=pose.method,
             reproj_rms_px=float(pose.reproj_rms_px),
@@ -458,6 +488,8 @@ def _time(w: tuple[float, int, tuple[float, float, float], np.ndarray]) -> float
 def _triple(a: object) -> tuple[float, float, float]:
     if isinstance(a, np.ndarray) and a.shape == (3,) and a.dtype == np.float64:
         x, y, z = a.tolist()  # the fusion's case: Python floats already, no conversion
+    elif type(a) is tuple and len(a) == 3 and all(type(c) is float for c in a):
+        x, y, z = a  # already a triple of floats
     else:
         x, y, z = (float(c) for c in np.asarray(a, dtype=np.float64).reshape(3))
     return x, y, z
