@@ -223,14 +223,15 @@ class _Identity:
             (x, y, vx, vy), (pp, pv, vv) = self.state, self.cov
         S = pp + POINT_SIGMA_M**2
         kp, kv = pp / S, pv / S
-        ex, ey = float(xyz[0]) - x, float(xyz[1]) - y
+        at = xyz.tolist()
+        ex, ey = at[0] - x, at[1] - y
         self.state = (x + kp * ex, y + kp * ey, vx + kv * ex, vy + kv * ey)
         self.cov = (pp - kp * pp, pv - kp * pv, vv - kv * pv)
         self.xyz, self.t, self.index = xyz.copy(), max(self.t, t), max(self.index, index)
         self.coasted = 0
-        self.heights = [*self.heights[-(HEIGHT_POINTS - 1) :], float(xyz[2])]
+        self.heights = [*self.heights[-(HEIGHT_POINTS - 1) :], at[2]]
         self.hits += views >= BIRTH_VIEWS
-        moved = math.dist(xyz, self.born_xyz) > CONFIRM_MOVED_M
+        moved = math.dist(at, self.born_xyz.tolist()) > CONFIRM_MOVED_M
         self.confirmed = self.confirmed or (self.hits >= CONFIRM_HITS and moved)
 
 
@@ -350,7 +351,12 @@ class BlockSelector:
             cands = [c for c in found if not self._is_static(sig, c[0])]
             points = _disjoint(cands)
         if simple and len([p for p in points if p[2] >= BIRTH_VIEWS]) <= 1:
-            picked = self.select(g, cameras, tracks.get(sig), found)
+            track = tracks.get(sig)
+            if full is not None and not self.static_at.get(sig):
+                # `select` of it: no static block to drop, the only point is this one
+                picked = _one_point(g, full[0], self, track, _last_position(track))
+            else:
+                picked = self.select(g, cameras, track, found)
             if len(points) == 1:
                 self._see(sig, points[0][0], g)
             elif points:
@@ -506,12 +512,7 @@ def select_blocks(
             res = known[0] if known and known[0][2] == len(views) else None
         if res is None:
             return g
-        height = _track_height(track, g.index)
-        static = memory._is_static(g.signature, res[0])
-        memory._remember(g.signature, g.index, [res[0]])
-        if (static and _elsewhere(last_position, res[0])) or _off_height(height, res[0]):
-            return _with_views(g, tuple(_with_blocks(v, ()) for v in g.views))
-        return g
+        return _one_point(g, res[0], memory, track, last_position)
     if known is None:
         known = _candidates(views, cameras, max_reproj_px)
     candidates = [
@@ -544,6 +545,25 @@ def select_blocks(
         blocks = () if k is None else (v.blocks[k], *v.blocks[:k], *v.blocks[k + 1 :])
         out.append(_with_blocks(v, blocks))
     return _with_views(g, tuple(out))
+
+
+def _one_point(
+    g: ViewGroup,
+    xyz: np.ndarray,
+    memory: BlockSelector,
+    track: object | None,
+    last_position: Sequence[float] | None,
+) -> ViewGroup:
+    """`select_blocks` of a group of one block per view whose views all agree on xyz (3,):
+    remembered; the group unchanged, or with every view emptied when xyz is static and
+    away from the track or off the track's height (module note)."""
+    static = memory._is_static(g.signature, xyz)
+    memory._remember(g.signature, g.index, [xyz])
+    if (static and _elsewhere(last_position, xyz)) or _off_height(
+        _track_height(track, g.index), xyz
+    ):
+        return _with_views(g, tuple(_with_blocks(v, ()) for v in g.views))
+    return g
 
 
 def _full_point(

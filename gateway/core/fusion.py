@@ -488,7 +488,7 @@ def _time(w: tuple[float, int, tuple[float, float, float], np.ndarray]) -> float
 def _triple(a: object) -> tuple[float, float, float]:
     if isinstance(a, np.ndarray) and a.shape == (3,) and a.dtype == np.float64:
         x, y, z = a.tolist()  # the fusion's case: Python floats already, no conversion
-    elif type(a) is tuple and len(a) == 3 and all(type(c) is float for c in a):
+    elif type(a) is tuple and len(a) == 3 and float is type(a[0]) is type(a[1]) is type(a[2]):
         x, y, z = a  # already a triple of floats
     else:
         x, y, z = (float(c) for c in np.asarray(a, dtype=np.float64).reshape(3))

@@ -508,7 +508,7 @@ def triangulate_views(
             robust_kernel.LOSS_CODES[loss], float(f_scale_px), float(outlier_px),
             int(max_outliers), float(pixel_sigma), 20, REFINE_XTOL_M,
         )  # fmt: skip
-        position, covariance, rms_px, used_views = X, cov, float(rms), used.tolist()
+        position, covariance, rms_px, used_views = X, cov, rms, used.tolist()
     else:
         pix = np.ascontiguousarray(views[:, 0:2])
         if motion_compensation:
@@ -529,12 +529,13 @@ def triangulate_views(
         )
         position, covariance = res.positions[0], res.covariance[0]
         rms_px, used_views = float(res.reproj_rms_px[0]), res.views_used[0].tolist()
-    if not math.isfinite(position[0] + position[1] + position[2]):
+    x, y, z = position.tolist()
+    if not math.isfinite(x + y + z):
         return None
     return PoseEstimate(
         position=position,
         covariance=covariance,
-        reproj_rms_px=rms_px,
-        views_used=tuple(c for c, u in zip(camera_ids, used_views, strict=True) if u),
+        reproj_rms_px=float(rms_px),
+        views_used=tuple(itertools.compress(camera_ids, used_views)),
         method=method,
     )
