@@ -92,6 +92,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import operator
 import statistics
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -434,14 +435,12 @@ class BlockSelector:
         n0 = len(pts)
         touched: set[int] = set()
         again = False  # a point seen again: its place in the order may change
-        dist, radius = math.dist, STATIC_RADIUS_M
+        within = STATIC_RADIUS_M.__ge__  # radius >= d: d <= radius
         for xyz in found:
             q = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
-            k = -1
-            for j, p in enumerate(pts):
-                if dist(p.at, q) <= radius:
-                    k = j
-                    break
+            # the first remembered point within the radius (iterators, no Python loop)
+            near = map(within, map(math.dist, map(_AT, pts), itertools.repeat(q)))
+            k = next(itertools.compress(itertools.count(), near), -1)
             if k >= 0:
                 if k in touched:
                     continue
@@ -458,7 +457,7 @@ class BlockSelector:
                 touched.add(len(pts) - 1)
         unsorted = again or (0 < n0 < len(pts) and _point_order(pts[n0 - 1]) > (-1, index))
         oldest = index - FORGET_AFTER
-        if any(p.last < oldest for p in pts):
+        if pts and min(map(_LAST, pts)) < oldest:
             keep = [p for p in pts if p.last >= oldest]
             if unsorted:
                 keep.sort(key=_point_order)
@@ -470,6 +469,9 @@ class BlockSelector:
             if not unsorted:
                 return  # new points appended or left out, none static (seen once)
         self.static_at[signature] = [p.at for p in pts if p.static()]
+
+
+_AT, _LAST = operator.attrgetter("at"), operator.attrgetter("last")
 
 
 def _point_order(p: _Point) -> tuple[int, int]:
