@@ -66,6 +66,7 @@ from gateway.geometry.triangulation import (
     ViewObservation,
     camera_array,
     check_method,
+    consistent_combinations,
     linear_point,
     triangulate,
     triangulate_views,
@@ -473,6 +474,8 @@ def _load_kernels(camera: CameraModel, method: Method) -> None:
         width, height = camera.image_size or DEFAULT_IMAGE_SIZE
         centre = (width / 2.0, height / 2.0)
         linear_point(cams, [centre, (centre[0] + 1.0, centre[1])])
+        pair = np.array([[centre], [(centre[0] + 1.0, centre[1])]], dtype=np.float64)
+        consistent_combinations(cams, pair, np.ones(2, dtype=np.int64), 1.0)
         view = ViewObservation(camera_id=0, pixel=centre, t=0.0, neighbour=(centre, 0.5))
         other = ViewObservation(camera_id=1, pixel=(centre[0] + 1.0, centre[1]), t=0.0)
         triangulate([view, other], {0: camera, 1: camera}, method, motion_compensation=True)

@@ -24,6 +24,12 @@ Guarantees: the results equal the former per-view numpy code to 0.01 mm
 stacked arrays of `CameraArray` (A = Kn R, b = Kn t, Mn = Kn [R | t], fc, cc, alpha and the
 distortion coefficients in the order of camera._coefficients, shape (9, V)).
 
+Entry points: `robust_points` (N points), `robust_group` (one group's views as rows of
+pixel, time and neighbour key frame: motion compensation, then `robust_points`, in one
+call, since the call itself costs microseconds), `dlt_max_reprojection` (the block
+selector's linear check) and `consistent_points` (that check for every combination of a
+group's blocks, the same arithmetic per combination, so the same bits).
+
 What it does not do: no input checking (triangulation.py does it), no Python objects.
 """
 

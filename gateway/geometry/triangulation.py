@@ -24,10 +24,14 @@ views. ``robust`` runs as one compiled kernel (gateway.geometry.robust_kernel: n
 loops over the points, their views and candidate subsets; the LM stops before a step below
 REFINE_XTOL_M), because the pipeline fuses one group of a few views at a time and numpy on
 arrays that small costs its per-call overhead. The paper's methods stay array code over all
-V views and N points at once (`CameraArray`). `triangulate` is the per-group entry point the
-pipeline calls; it keeps the CameraArray of each set of cameras it has seen
-(`camera_array`). The results equal those of the former per-camera, per-view code to
-0.01 mm (tests/geometry/test_fusion_reference.py).
+V views and N points at once (`CameraArray`). `triangulate` is the per-group entry point on
+`ViewObservation`s; `triangulate_views` is the same on a group's views already as one
+(V, 6) array, which the fusion builds once per group (for ``robust`` one compiled call
+does the motion compensation and the solve). Both keep the CameraArray of each set of
+cameras seen (`camera_array`). The results equal those of the former per-camera, per-view
+code to 0.01 mm (tests/geometry/test_fusion_reference.py). `linear_point` is the block
+selector's DLT and reprojection check; `consistent_combinations` is that of every
+combination of a group's blocks in one compiled call, bit for bit the same.
 
 The covariance of every estimate is first-order: pixel_sigma^2 (J^T J)^-1 with J the
 Jacobian of the reprojections (pixels per metre) of the views used; it ignores calibration
