@@ -48,7 +48,9 @@ LOSS_CODES = {"soft_l1": 0, "huber": 1, "linear": 2}
 _UNDISTORT_MAX_ITER = 20
 _UNDISTORT_TOL = 1e-9
 
-_jit = numba.njit(cache=True, nogil=True)
+# not nogil: a call of a few microseconds that releases the GIL hands it to any other
+# thread that wants it (the store's writer) and waits up to a switch interval to get it back
+_jit = numba.njit(cache=True)
 
 
 @_jit

@@ -53,7 +53,7 @@ class TrackedState:
     mahalanobis2: float
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _measurement_cov(R: FloatArray, floor: float) -> FloatArray:
     """(R + R^T) / 2 + floor I of a (3, 3) covariance; 1e6 I + floor I when R is not finite."""
     finite = True
@@ -68,7 +68,7 @@ def _measurement_cov(R: FloatArray, floor: float) -> FloatArray:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _predict(x: FloatArray, P: FloatArray, dt: float, q: float) -> tuple[FloatArray, FloatArray]:
     """x (6,), P (6, 6) -> F x, F P F^T + Q for a step of dt seconds, spectral density q."""
     xp = x.copy()
@@ -92,7 +92,7 @@ def _predict(x: FloatArray, P: FloatArray, dt: float, q: float) -> tuple[FloatAr
     return xp, Pp
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _kalman_step(
     x: FloatArray, P: FloatArray, dt: float, q: float, z: FloatArray, R: FloatArray
 ) -> tuple[FloatArray, FloatArray, float, float, FloatArray, FloatArray]:
@@ -155,7 +155,7 @@ def _kalman_step(
     return xp, Pp, d2, math.sqrt(jump2), xn, Pn
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True)
 def _measured_step(
     x: FloatArray, P: FloatArray, dt: float, q: float, z: FloatArray, cov: FloatArray, floor: float
 ) -> tuple[FloatArray, float, FloatArray, FloatArray, float, float, FloatArray, FloatArray]:
