@@ -573,12 +573,14 @@ def _full_point(
 ) -> Candidate | None:
     """The combination of every view's first block when each view has one block and it is
     consistent, as `_candidates` gives it (its first entry then), else None."""
-    if any(len(v.blocks) != 1 for v in views):
-        return None
-    res = _triangulate(
-        [cameras[v.node_id] for v in views],
-        [(float(v.blocks[0].x), float(v.blocks[0].y)) for v in views],
-    )
+    cams, pixels = [], []
+    for v in views:
+        if len(v.blocks) != 1:
+            return None
+        b = v.blocks[0]
+        cams.append(cameras[v.node_id])
+        pixels.append((float(b.x), float(b.y)))
+    res = _triangulate(cams, pixels)
     if res is None or res[1] > max_reproj_px:
         return None
     return res[0], res[1], len(views), (0,) * len(views)
