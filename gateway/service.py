@@ -595,6 +595,10 @@ class GatewayService:
             if self._due_tick is not None:
                 self._due_tick.cancel()
             self.link.close()
+            # the reader thread is joined: what it handed over before it stopped is queued on
+            # the loop; let it run, so those bytes are captured and processed, not dropped
+            # against a closed capture
+            await asyncio.sleep(0)
             self._handle(self.pipeline.finish())
             self.store.flush(wait=5.0)  # the writer thread commits; a full disk ends the wait
             if self.capture is not None:

@@ -22,6 +22,7 @@ import websockets.sync.client
 from live_gateway import live_service
 
 from gateway.config import load_settings
+from gateway.io.capture import read_capture
 from gateway.service import GatewayService
 from protocol import layout as L
 from protocol.messages import Block, DetectionReport, KeyFrame, SyncBeacon, decode, encode
@@ -160,3 +161,31 @@ def test_api_token_is_required_when_configured(tmp_path: Path) -> None:
     ok = client.get("/api/v1/health", headers={"Authorization": "Bearer s3cret"})
     assert ok.status_code == 200 and ok.json()["version"]
     assert client.get("/").status_code == 200  # the dashboard page itself is public
+
+
+def test_bytes_handed_over_while_the_port_closes_are_captured_and_processed(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # At stop the service closes the port, joining its reader thread; a chunk the thread
+    # handed to the loop just before is still queued then. It must reach the capture and the
+    # pipeline before they finish, not raise against a closed capture (and be lost).
+    report = encode_frame(_report(1, 1, 0, 100), api_mode=2)
+    with start_service(tmp_path, capture_dir=tmp_path / "captures") as r:
+        link, service = r.service.link, r.service
+        real_close = link.close
+
+        def close_after_a_last_chunk() -> None:
+            handed = service.liveness._handed
+            os.write(r.master, report)
+            end = time.monotonic() + 10
+            while service.liveness._handed == handed and time.monotonic() < end:
+                time.sleep(0.005)
+            assert service.liveness._handed > handed, "the reader thread handed nothing over"
+            real_close()
+
+        link.close = close_after_a_last_chunk  # type: ignore[method-assign]
+    assert not [rec for rec in caplog.records if "closed" in rec.getMessage()]
+    assert r.service.pipeline.stats.reports == 1
+    (path,) = (tmp_path / "captures").glob("*.wcap")
+    captured = b"".join(rec.data for rec in read_capture(path).records if rec.direction == "rx")
+    assert report in captured
