@@ -172,6 +172,7 @@ def test_bytes_handed_over_while_the_port_closes_are_captured_and_processed(
     report = encode_frame(_report(1, 1, 0, 100), api_mode=2)
     with start_service(tmp_path, capture_dir=tmp_path / "captures") as r:
         link, service = r.service.link, r.service
+        assert link is not None
         real_close = link.close
 
         def close_after_a_last_chunk() -> None:
