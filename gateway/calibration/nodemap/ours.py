@@ -251,15 +251,30 @@ def associate_vision(
     c, s = np.cos(head[oi]), np.sin(head[oi])
     q = pos[oi] + np.column_stack([c * ov[:, 0] - s * ov[:, 1], s * ov[:, 0] + c * ov[:, 1]])
     idx = np.flatnonzero(placed)
-    d, nn = cKDTree(pos[idx]).query(q)
-    tj = idx[nn]
-    keep = (d < gate) & (tj != oi)
+    # Bounded by the gate: an observation farther than it from every node is dropped anyway,
+    # and the bound lets the tree stop early (misses come back as d = inf, nn = len(idx)).
+    d, nn = cKDTree(pos[idx]).query(q, distance_upper_bound=gate)
+    hit = d < gate
+    oi, ov, d, tj = oi[hit], ov[hit], d[hit], idx[nn[hit]]
+    keep = tj != oi
     oi, tj, ov, d = oi[keep], tj[keep], ov[keep], d[keep]
-    order = np.lexsort((d, tj, oi))
-    oi, tj, ov = oi[order], tj[order], ov[order]
-    first = np.ones(len(oi), dtype=bool)
-    first[1:] = (oi[1:] != oi[:-1]) | (tj[1:] != tj[:-1])
-    return oi[first], tj[first], ov[first]
+    # Rows ordered by (observer, target), the closest of each pair kept: one stable sort of
+    # the packed pair (the rows already run in observer order, so it is nearly sorted), then
+    # the first row at its pair's least distance (what a lexsort on (d, target, observer)
+    # followed by taking each pair's first row gives, row for row).
+    pair = oi * meas.n + tj
+    order = np.argsort(pair, kind="stable")
+    pair, d = pair[order], d[order]
+    new = np.ones(len(pair), dtype=bool)
+    new[1:] = pair[1:] != pair[:-1]
+    group = np.cumsum(new) - 1
+    starts = np.flatnonzero(new)
+    least = d == np.minimum.reduceat(d, starts)[group] if len(d) else new
+    at = np.flatnonzero(least)
+    first_least = np.ones(len(at), dtype=bool)
+    first_least[1:] = group[at[1:]] != group[at[:-1]]
+    rows = order[at[first_least]]
+    return oi[rows], tj[rows], ov[rows]
 
 
 COARSE_CELL = 4.0  # side of an aggregate of the global adjustment's preconditioner, in units
