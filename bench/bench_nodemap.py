@@ -41,6 +41,7 @@ import numpy as np  # noqa: E402
 from gateway.calibration.nodemap import calibrate_nodes, parse_measurements  # noqa: E402
 from gateway.calibration.nodemap.association import associate_thesis  # noqa: E402
 from gateway.calibration.nodemap.idmap import RangeGraph  # noqa: E402
+from gateway.calibration.nodemap.measurements import Measurements  # noqa: E402
 from gateway.calibration.nodemap.metrics import score_local_map, score_map  # noqa: E402
 from gateway.calibration.nodemap.nodemap import build_local_map, estimate_unit  # noqa: E402
 from gateway.emulator.grid_world import generate_grid  # noqa: E402
@@ -217,10 +218,16 @@ def main() -> None:
 SCALE_GRIDS = {100: (10, 10), 1000: (40, 25), 1024: (32, 32), 4900: (70, 70), 10000: (100, 100)}
 
 
+def measurement_count(meas: Measurements) -> tuple[int, int]:
+    """(ranges, vision rows) of one world's measurements."""
+    return len(meas.edges), sum(v.shape[0] for v in meas.vision)
+
+
 def scale(counts: list[int], clock: Callable[[], float]) -> None:
     """`ours` at each node count, seed 0, 10 % placement error; the time of each run as a
     ratio to the first, and 10,000 against 1,000 nodes when both ran."""
     times: dict[int, float] = {}
+    work: dict[int, tuple[int, int]] = {}
     # An untimed 100-node run first: calibrate_nodes imports its method's module (and scipy's
     # spatial and sparse solvers) on its first call, a one-time 0.1-0.3 s that would otherwise
     # fall on the first timed run.
@@ -238,12 +245,15 @@ def scale(counts: list[int], clock: Callable[[], float]) -> None:
         nm = calibrate_nodes(meas, method="ours")
         dt = clock() - t0
         times[count] = dt
+        work[count] = measurement_count(meas)
         s = score_map(nm.positions, nm.headings, w.truth.positions, w.truth.headings, 1.0)
         first = times[counts[0]]
         print(
             f"scale ours {count:6d} nodes ({cols} x {rows}): {dt:7.2f} s "
             f"({dt / first:6.1f} x the {counts[0]}-node run), correct {s.share_correct:.4f}, "
-            f"MSE {s.mse_r2:.5f} r^2, heading {s.heading_median_deg:.3f} deg",
+            f"MSE {s.mse_r2:.5f} r^2, heading {s.heading_median_deg:.3f} deg; "
+            f"per node {work[count][0] / count:.2f} ranges, {work[count][1] / count:.2f} "
+            "vision rows",
             flush=True,
         )
     if 1000 in times and 10000 in times:
@@ -260,6 +270,17 @@ def scale(counts: list[int], clock: Callable[[], float]) -> None:
             f"scale ours 10,000 / 1,000 nodes: {ratio:.2f} x ({times[10000]:.2f} s against "
             f"{small:.2f} s, the mean of {times[1000]:.2f} s before and {again:.2f} s after; "
             "must hold: at most 11 x and at most 20 s)",
+            flush=True,
+        )
+        # What the ratio is measured against: a smaller grid has a larger share of nodes near
+        # its edge, which see fewer neighbours, so 10 x the nodes is more than 10 x the
+        # measurements (the 40 x 25 grid against the 100 x 100 one).
+        (r1, v1), (r10, v10) = work[1000], work[10000]
+        print(
+            f"scale ours 10,000 / 1,000 nodes, measurements: {r10 / r1:.2f} x the ranges, "
+            f"{v10 / v1:.2f} x the vision rows, {(r10 + v10) / (r1 + v1):.2f} x both; "
+            f"time ratio / measurement ratio {ratio * (r1 + v1) / (r10 + v10):.3f} "
+            "(1 = time linear in the measurements)",
             flush=True,
         )
 
