@@ -48,6 +48,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 from scipy.sparse import csc_matrix, csr_matrix, diags
+from scipy.sparse.csgraph import shortest_path
 from scipy.sparse.linalg import LinearOperator, SuperLU, cg, splu
 from scipy.spatial import cKDTree
 
@@ -442,6 +443,29 @@ def _aggregates(xy: FloatArray, kinds: IntArray, cell: float) -> IntArray:
     return np.asarray(agg, dtype=np.int64)
 
 
+def hop_centre(graph: RangeGraph) -> int:
+    """A node near the middle of the range graph's part that holds node 0, in radio hops: the
+    node whose larger hop count to the two ends of a long path is least (two breadth-first
+    sweeps find the ends: the farthest node from node 0, then the farthest from that); ties
+    go to the lowest index. Linear in the number of ranges."""
+    adj = graph.weights
+    if adj.shape[0] == 0:
+        return 0
+
+    def hops(k: int) -> FloatArray:
+        return np.asarray(
+            shortest_path(adj, directed=False, unweighted=True, indices=k), dtype=np.float64
+        )
+
+    def farthest(d: FloatArray) -> int:
+        return int(np.argmax(np.where(np.isfinite(d), d, -1.0)))
+
+    end_a = farthest(hops(0))
+    from_a = hops(end_a)
+    from_b = hops(farthest(from_a))
+    return int(np.argmin(np.maximum(from_a, from_b)))
+
+
 def grow_map(
     meas: Measurements, graph: RangeGraph, unit: float, *, gate: float, min_new: int = 6
 ) -> tuple[FloatArray, FloatArray, int | None]:
@@ -491,12 +515,15 @@ def grow_map(
         yes, no = sum(v is True for v in votes), sum(v is False for v in votes)
         return yes >= 2 and yes > no
 
-    # Base (thesis 2.2 steps 2-3): the lowest index with a good, confirmed map, else the next
-    # one found breadth first through radio neighbours.
+    # Base (thesis 2.2 steps 2-3): a node with a good, confirmed map, the first found breadth
+    # first through radio neighbours from the middle of the network (`hop_centre`), then from
+    # the lowest index of each part the search has not reached. Grown from a corner, the map's
+    # far side is twice as far from the base as from the middle, and comes out bent by the
+    # drift of the longer chains of merges.
     base: int | None = None
     base_map: LocalMap | None = None
     seen = np.zeros(n, dtype=bool)
-    for start in range(n):
+    for start in [hop_centre(graph), *range(n)]:
         if seen[start] or base is not None:
             continue
         queue = [start]
