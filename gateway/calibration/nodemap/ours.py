@@ -8,8 +8,8 @@
 2. Validation against independent measurements: every range measured between two members of a
    local map must match their distance in it; contradicting IDs are pruned (validation.py).
 3. Growing (thesis 3.3 with rigid transforms: vision maps are metric and never mirrored):
-   the base is the lowest index whose map is good and agrees rigidly with most of its radio
-   neighbours' maps; then the next map requested is that of the placed node nearest the base
+   the base is the first node, breadth first from the middle of the range graph in hops,
+   whose map is good and agrees rigidly with most of its radio neighbours' maps; then the next map requested is that of the placed node nearest the base
    with unplaced nodes within two radio hops (a disc, see grow_map), fitted robustly on its
    placed IDs (gate 0.3 r, >= 3 inliers and at least half of the common IDs); its unplaced IDs
    are added and its heading is the rotation of its transform.
