@@ -8,8 +8,8 @@
 2. Validation against independent measurements: every range measured between two members of a
    local map must match their distance in it; contradicting IDs are pruned (validation.py).
 3. Growing (thesis 3.3 with rigid transforms: vision maps are metric and never mirrored):
-   the base is the lowest index whose map is good and agrees rigidly with most of its radio
-   neighbours' maps; then the next map requested is that of the placed node nearest the base
+   the base is the first node, breadth first from the middle of the range graph in hops,
+   whose map is good and agrees rigidly with most of its radio neighbours' maps; then the next map requested is that of the placed node nearest the base
    with unplaced nodes within two radio hops (a disc, see grow_map), fitted robustly on its
    placed IDs (gate 0.3 r, >= 3 inliers and at least half of the common IDs); its unplaced IDs
    are added and its heading is the rotation of its transform.
@@ -48,6 +48,7 @@ import math
 import numpy as np
 import numpy.typing as npt
 from scipy.sparse import csc_matrix, csr_matrix, diags
+from scipy.sparse.csgraph import shortest_path
 from scipy.sparse.linalg import LinearOperator, SuperLU, cg, splu
 from scipy.spatial import cKDTree
 
@@ -251,15 +252,30 @@ def associate_vision(
     c, s = np.cos(head[oi]), np.sin(head[oi])
     q = pos[oi] + np.column_stack([c * ov[:, 0] - s * ov[:, 1], s * ov[:, 0] + c * ov[:, 1]])
     idx = np.flatnonzero(placed)
-    d, nn = cKDTree(pos[idx]).query(q)
-    tj = idx[nn]
-    keep = (d < gate) & (tj != oi)
+    # Bounded by the gate: an observation farther than it from every node is dropped anyway,
+    # and the bound lets the tree stop early (misses come back as d = inf, nn = len(idx)).
+    d, nn = cKDTree(pos[idx]).query(q, distance_upper_bound=gate)
+    hit = d < gate
+    oi, ov, d, tj = oi[hit], ov[hit], d[hit], idx[nn[hit]]
+    keep = tj != oi
     oi, tj, ov, d = oi[keep], tj[keep], ov[keep], d[keep]
-    order = np.lexsort((d, tj, oi))
-    oi, tj, ov = oi[order], tj[order], ov[order]
-    first = np.ones(len(oi), dtype=bool)
-    first[1:] = (oi[1:] != oi[:-1]) | (tj[1:] != tj[:-1])
-    return oi[first], tj[first], ov[first]
+    # Rows ordered by (observer, target), the closest of each pair kept: one stable sort of
+    # the packed pair (the rows already run in observer order, so it is nearly sorted), then
+    # the first row at its pair's least distance (what a lexsort on (d, target, observer)
+    # followed by taking each pair's first row gives, row for row).
+    pair = oi * meas.n + tj
+    order = np.argsort(pair, kind="stable")
+    pair, d = pair[order], d[order]
+    new = np.ones(len(pair), dtype=bool)
+    new[1:] = pair[1:] != pair[:-1]
+    group = np.cumsum(new) - 1
+    starts = np.flatnonzero(new)
+    least = d == np.minimum.reduceat(d, starts)[group] if len(d) else new
+    at = np.flatnonzero(least)
+    first_least = np.ones(len(at), dtype=bool)
+    first_least[1:] = group[at[1:]] != group[at[:-1]]
+    rows = order[at[first_least]]
+    return oi[rows], tj[rows], ov[rows]
 
 
 COARSE_CELL = 4.0  # side of an aggregate of the global adjustment's preconditioner, in units
@@ -427,6 +443,29 @@ def _aggregates(xy: FloatArray, kinds: IntArray, cell: float) -> IntArray:
     return np.asarray(agg, dtype=np.int64)
 
 
+def hop_centre(graph: RangeGraph) -> int:
+    """A node near the middle of the range graph's part that holds node 0, in radio hops: the
+    node whose larger hop count to the two ends of a long path is least (two breadth-first
+    sweeps find the ends: the farthest node from node 0, then the farthest from that); ties
+    go to the lowest index. Linear in the number of ranges."""
+    adj = graph.weights
+    if adj.shape[0] == 0:
+        return 0
+
+    def hops(k: int) -> FloatArray:
+        return np.asarray(
+            shortest_path(adj, directed=False, unweighted=True, indices=k), dtype=np.float64
+        )
+
+    def farthest(d: FloatArray) -> int:
+        return int(np.argmax(np.where(np.isfinite(d), d, -1.0)))
+
+    end_a = farthest(hops(0))
+    from_a = hops(end_a)
+    from_b = hops(farthest(from_a))
+    return int(np.argmin(np.maximum(from_a, from_b)))
+
+
 def grow_map(
     meas: Measurements, graph: RangeGraph, unit: float, *, gate: float, min_new: int = 6
 ) -> tuple[FloatArray, FloatArray, int | None]:
@@ -476,12 +515,15 @@ def grow_map(
         yes, no = sum(v is True for v in votes), sum(v is False for v in votes)
         return yes >= 2 and yes > no
 
-    # Base (thesis 2.2 steps 2-3): the lowest index with a good, confirmed map, else the next
-    # one found breadth first through radio neighbours.
+    # Base (thesis 2.2 steps 2-3): a node with a good, confirmed map, the first found breadth
+    # first through radio neighbours from the middle of the network (`hop_centre`), then from
+    # the lowest index of each part the search has not reached. Grown from a corner, the map's
+    # far side is twice as far from the base as from the middle, and comes out bent by the
+    # drift of the longer chains of merges.
     base: int | None = None
     base_map: LocalMap | None = None
     seen = np.zeros(n, dtype=bool)
-    for start in range(n):
+    for start in [hop_centre(graph), *range(n)]:
         if seen[start] or base is not None:
             continue
         queue = [start]
