@@ -122,7 +122,16 @@ class Gateway:
         cmd += ["--port", str(self.port), *args]
         with self.log.open("a") as log:
             self.proc = subprocess.Popen(cmd, stdout=log, stderr=log, text=True, env=self.env)
-        wait_for(lambda: self._alive() and self.get("/health") is not None, "the gateway's HTTP")
+        try:
+            wait_for(
+                lambda: self._alive() and self.get("/health") is not None, "the gateway's HTTP"
+            )
+        except BaseException:
+            # a gateway left running would keep reopening its port's path, and take the next
+            # pty that gets the same /dev/pts number from a later test
+            self.proc.kill()
+            self.proc.wait(timeout=10)
+            raise
         return self
 
     def _alive(self) -> bool:
