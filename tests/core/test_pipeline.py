@@ -17,7 +17,7 @@ from gateway.io.capture import CaptureWriter
 from protocol.messages import NodeStatus, SyncBeacon, decode, encode
 from protocol.xbee import FrameDecoder, ReceivePacket, TransmitRequest, encode_frame
 
-from .traffic import feed, make_traffic
+from .traffic import feed, make_traffic, steps
 
 ADDR = 0x0013A20040000001
 
@@ -163,12 +163,7 @@ def test_the_kept_active_set_is_the_registrys_at_every_moment(seed: int) -> None
     p = Pipeline(PipelineConfig.for_mode("fine"))
     window = p.config.active_within_s
     sizes = set()
-    for t, direction, frame in tr.items:
-        p.tick(t)
-        if direction == "rx":
-            p.feed_received(t, frame)  # type: ignore[arg-type]
-        else:
-            p.feed_sent(t, frame)  # type: ignore[arg-type]
+    for t in steps(p, tr):
         got = p._expected(t)  # (a later moment would be kept and drop the set at t's report)
         if p._first_report is not None and t - p._first_report >= window:
             assert got == p.registry.active(t, window), t

@@ -15,7 +15,7 @@ from protocol import layout as L
 from protocol.messages import DetectionReport, KeyFrame, SyncBeacon, decode
 from protocol.xbee import TransmitStatus
 
-from .traffic import feed, make_traffic
+from .traffic import feed, make_traffic, steps
 
 
 def test_unwrap_u32_picks_the_value_nearest_the_reference() -> None:
@@ -164,12 +164,7 @@ def test_kept_estimators_give_what_a_fresh_computation_gives(loss: float) -> Non
     p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
     ts = p.timesync
     hits = compared = 0
-    for t, direction, frame in tr.items:
-        p.tick(t)
-        if direction == "rx":
-            p.feed_received(t, frame)  # type: ignore[arg-type]
-        else:
-            p.feed_sent(t, frame)  # type: ignore[arg-type]
+    for t in steps(p, tr):
         now_ms = int(t * 1000.0)
         for _ in range(3):
             node = rng.randrange(1, 5)

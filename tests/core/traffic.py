@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 from protocol import layout as L
@@ -238,6 +239,21 @@ def make_traffic(
 
 def _read_time(sample: tuple[int, float, bool] | None) -> float:
     return math.inf if sample is None else sample[1]
+
+
+def steps(pipeline: object, traffic: Traffic) -> Iterator[float]:
+    """Run `traffic` through a Pipeline item by item (a tick before each, as `feed`), yielding
+    each item's time after it was fed, for checks between items."""
+    from gateway.core.pipeline import Pipeline
+
+    assert isinstance(pipeline, Pipeline)
+    for t, direction, frame in traffic.items:
+        pipeline.tick(t)
+        if direction == "rx":
+            pipeline.feed_received(t, frame)  # type: ignore[arg-type]
+        else:
+            pipeline.feed_sent(t, frame)  # type: ignore[arg-type]
+        yield t
 
 
 def feed(pipeline: object, traffic: Traffic) -> list[object]:
