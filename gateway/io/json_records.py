@@ -14,29 +14,14 @@ once: `EncodedRecord` carries its bytes, and `encode_event` of one returns them 
 from __future__ import annotations
 
 import json
-import json.encoder
 import math
-from collections.abc import Callable, Mapping
+from collections.abc import Mapping
 from typing import Any, NoReturn
 
 __all__ = ["EncodedRecord", "encode_event"]
 
-# The strict encoder: compact, UTF-8 as is, ValueError on a non-finite float. Where the C
-# accelerator exists it is built once and called directly (what JSONEncoder.encode builds
-# anew on every call, without the circular-reference markers: a cycle is a RecursionError,
-# as the walk gives for one).
-_STRICT = json.JSONEncoder(separators=(",", ":"), ensure_ascii=False, allow_nan=False)
-_strict: Callable[[Any], str] = _STRICT.encode
-_c_make_encoder = getattr(json.encoder, "c_make_encoder", None)
-if _c_make_encoder is not None:  # CPython always has it
-    _c_strict = _c_make_encoder(
-        None, _STRICT.default, json.encoder.encode_basestring, None, ":", ",", False, False, False
-    )
-
-    def _c_encode(value: Any) -> str:
-        return "".join(_c_strict(value, 0))
-
-    _strict = _c_encode
+# The strict encoder: compact, UTF-8 as is, ValueError on a non-finite float (built once).
+_strict = json.JSONEncoder(separators=(",", ":"), ensure_ascii=False, allow_nan=False).encode
 
 
 def encode_event(event: Any) -> bytes:
