@@ -218,6 +218,21 @@ def summarise(
     k0 = [x for p, x in zip(closed, lat_closed, strict=True) if p.index % 2 == 0]
     k1 = [x for p, x in zip(closed, lat_closed, strict=True) if p.index % 2 == 1]
     res["closed latency K0 / K1 median"] = f"{pct(k0, 50):.3f} / {pct(k1, 50):.3f}"
+    # The first pose's floor is bimodal (SPEC.md 5.3: a K0 instant's report leaves at least
+    # 1 s after it, a K1 instant's 0.5 s), so the median of all first poses is whichever
+    # half has more indices: each half, and its count, separately.
+    halves: dict[int, tuple[list[float], list[float]]] = {0: ([], []), 1: ([], [])}
+    for p in first.values():
+        fg = by_key.get((p.robot % (1 << SLOT_SHIFT), p.index))
+        if fg is not None:
+            lat, floor = halves[p.index % 2]
+            lat.append(p.closed_at - p.t)
+            floor.append(floors(fg, run.slots)[2])
+    for k, (lat, floor) in halves.items():
+        res[f"first pose latency_s, K{k} indices"] = dist(lat)
+        res[f"floor (2nd view), K{k} indices"] = (
+            f"min {min(floor, default=float('nan')):.3f} " + dist(floor)
+        )
     if ws:
         ws_first: dict[tuple[int, int], float] = {}
         ws_final: list[float] = []
@@ -229,6 +244,10 @@ def summarise(
             if not rec.get("provisional") and rec.get("revision") == 0:
                 ws_final.append(arrived - rec["t"])
         res["WebSocket age, first pose of an index"] = dist(list(ws_first.values()))
+        for k in (0, 1):
+            res[f"WebSocket age, first pose, K{k} indices"] = dist(
+                [a for (_, index), a in ws_first.items() if index % 2 == k]
+            )
         res["WebSocket age, closed group's pose"] = dist(ws_final)
     res["fusion"] = {
         k: v
