@@ -93,7 +93,6 @@ import dataclasses
 import itertools
 import math
 import operator
-import statistics
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -184,7 +183,7 @@ class _Identity:
     def height(self) -> float:
         """The helmet's height, m: the median of its last HEIGHT_POINTS points' z (one ghost
         at another height does not move it)."""
-        return statistics.median(self.heights) if len(self.heights) > 1 else self.heights[0]
+        return _median(self.heights) if len(self.heights) > 1 else self.heights[0]
 
     def predicted(
         self, t: float
@@ -232,8 +231,8 @@ class _Identity:
         self.coasted = 0
         self.heights = [*self.heights[-(HEIGHT_POINTS - 1) :], at[2]]
         self.hits += views >= BIRTH_VIEWS
-        moved = math.dist(at, self.born_xyz.tolist()) > CONFIRM_MOVED_M
-        self.confirmed = self.confirmed or (self.hits >= CONFIRM_HITS and moved)
+        if not self.confirmed and self.hits >= CONFIRM_HITS:
+            self.confirmed = math.dist(at, self.born_xyz.tolist()) > CONFIRM_MOVED_M
 
 
 def robot_id(signature: int, slot: int) -> int:
@@ -332,7 +331,7 @@ class BlockSelector:
             for i in tentative
             if g.index - i.index <= DELETE_AFTER and g.index - i.born < STATIC_SPAN
         ]
-        robots: list[Sequence[float]] = [tuple(map(float, i.xyz)) for i in ids.values()]
+        robots: list[Sequence[float]] = [tuple(i.xyz.tolist()) for i in ids.values()]
         last = _last_position(tracks.get(sig))
         if not robots and last is not None:
             robots = [last]
@@ -385,7 +384,7 @@ class BlockSelector:
         )
         heights = [i.height for i in ids.values()]
         for X, _err, n, _combo in rest:  # seen by no identity: perhaps one more robot
-            same_height = not heights or abs(X[2] - statistics.median(heights)) <= HEIGHT_GATE_M
+            same_height = not heights or abs(X[2] - _median(heights)) <= HEIGHT_GATE_M
             if n >= BIRTH_VIEWS and same_height and len(ids) + len(tentative) < MAX_SLOTS:
                 tentative.append(_Identity(-1, X.copy(), g.t, g.index, X.copy()))
         unsure = _ambiguous(known, chosen, gates)
@@ -760,9 +759,20 @@ def _track_height(track: object | None, index: int) -> float | None:
     newest measurement more than DELETE_AFTER key frames before `index` (the robot may have
     been lost; its height is then not trusted)."""
     window = getattr(track, "window", None)
-    if not window or index - max(w[1] for w in window) > DELETE_AFTER:
+    if not window or index - max(map(_INDEX, window)) > DELETE_AFTER:
         return None
-    return statistics.median([float(w[2][2]) for w in window])
+    return _median([float(w[2][2]) for w in window])
+
+
+_INDEX = operator.itemgetter(1)
+
+
+def _median(values: list[float]) -> float:
+    """statistics.median of a non-empty list of floats, the same arithmetic (the middle
+    value, or the mean of the two middle ones as (a + b) / 2) without its generality."""
+    data = sorted(values)
+    i = len(data) // 2
+    return data[i] if len(data) % 2 else (data[i - 1] + data[i]) / 2
 
 
 def _off_height(height: float | None, xyz: np.ndarray) -> bool:
