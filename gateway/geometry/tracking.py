@@ -158,12 +158,15 @@ def _kalman_step(
 @numba.njit(cache=True)
 def _measured_step(
     x: FloatArray, P: FloatArray, dt: float, q: float, z: FloatArray, cov: FloatArray, floor: float
-) -> tuple[FloatArray, float, FloatArray, FloatArray, float, float, FloatArray, FloatArray]:
-    """`_measurement_cov` of cov (3, 3) and `_kalman_step` with it, in one call: returns R,
-    its trace, then what `_kalman_step` returns."""
+) -> tuple[float, float, float, FloatArray, FloatArray]:
+    """`_measurement_cov` R of cov (3, 3) and `_kalman_step` with it, in one call: returns
+    R's trace, the squared Mahalanobis distance, the jump and the updated x (6,), P (6, 6).
+    The prediction and R are not returned (each returned array costs its boxing): a caller
+    that needs them (a rejected or reset measurement) computes them again with `_predict` and
+    `_measurement_cov`, the same arithmetic on the same inputs."""
     R = _measurement_cov(cov, floor)
-    xp, Pp, d2, jump, xn, Pn = _kalman_step(x, P, dt, q, z, R)
-    return R, R[0, 0] + R[1, 1] + R[2, 2], xp, Pp, d2, jump, xn, Pn
+    _, _, d2, jump, xn, Pn = _kalman_step(x, P, dt, q, z, R)
+    return R[0, 0] + R[1, 1] + R[2, 2], d2, jump, xn, Pn
 
 
 class RobotTracker:
@@ -256,7 +259,7 @@ class RobotTracker:
             return self._state(self._t, z, False, False, float("inf"))
         dt = t - self._t
         cov = np.ascontiguousarray(covariance, dtype=np.float64).reshape(3, 3)
-        R, trace_R, x_pred, P_pred, d2, jump, x_new, P_new = _measured_step(
+        trace_R, d2, jump, x_new, P_new = _measured_step(
             self._x, self._P, dt, self.accel_std**2, z, cov, self.min_meas_std**2
         )
         slack = 3.0 * math.sqrt(trace_R)
@@ -264,8 +267,9 @@ class RobotTracker:
         if d2 > self.gate_chi2 or too_fast:
             self._rejected += 1
             if self._rejected >= self.reset_after:
-                self._start(t, z, R)
+                self._start(t, z, _measurement_cov(cov, self.min_meas_std**2))
                 return self._state(t, z, True, True, d2)
+            x_pred, P_pred = _predict(self._x, self._P, dt, self.accel_std**2)
             return self._state(t, z, False, False, d2, x_pred, P_pred)
         self._x, self._P = x_new, P_new  # Joseph form: P stays symmetric and positive
         self._t = t

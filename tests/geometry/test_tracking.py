@@ -84,3 +84,35 @@ def test_out_of_order_measurement_is_rejected() -> None:
     late = tracker.update(1.2, _line(1.2), COV)
     assert not late.accepted
     assert late.t == 1.5
+
+
+def test_every_state_is_that_of_the_full_kalman_step() -> None:
+    """Accepted, rejected and reset measurements (seeded jumps among noisy points) give
+    exactly the state `_kalman_step` computes (its prediction when rejected), bit for bit."""
+    from gateway.geometry.tracking import _kalman_step, _measurement_cov
+
+    rng = np.random.default_rng(7)
+    tracker = RobotTracker()
+    kinds = set()
+    for k in range(300):
+        t = 0.5 * k
+        z = _line(t) + rng.normal(0.0, 0.01, 3) + (JUMP if rng.random() < 0.2 else 0.0)
+        cov = COV * rng.uniform(0.5, 2.0)
+        x, P, t0 = tracker._x, tracker._P, tracker._t
+        state = tracker.update(t, z, cov)
+        if x is None:
+            continue
+        R = _measurement_cov(cov, tracker.min_meas_std**2)
+        xp, Pp, _d2, _jump, xn, Pn = _kalman_step(x, P, t - t0, tracker.accel_std**2, z, R)
+        if state.reset:
+            expected_x, expected_P = np.concatenate([z, np.zeros(3)]), tracker._P
+            assert np.array_equal(tracker._P[:3, :3], R)
+        elif state.accepted:
+            expected_x, expected_P = xn, Pn
+        else:
+            expected_x, expected_P = xp, Pp
+        kinds.add((state.accepted, state.reset))
+        assert np.array_equal(state.position, expected_x[:3])
+        assert np.array_equal(state.velocity, expected_x[3:])
+        assert np.array_equal(state.covariance, expected_P[:3, :3])
+    assert kinds == {(True, False), (False, False), (True, True)}
