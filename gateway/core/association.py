@@ -89,6 +89,7 @@ paper does. Pure computation: no I/O, deterministic.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import itertools
 import math
@@ -429,21 +430,22 @@ class BlockSelector:
         points of the signature (module note). The list is kept sorted by `_point_order`;
         new points (one sighting, first seen now) that sort after every remembered one are
         only appended, so it is re-sorted only when a remembered point was seen again or a
-        group comes out of order."""
+        group comes out of order. With one point found and seen again, only that point's
+        place can change (its key fell, every other stays in order): it moves left to where
+        a stable sort puts it, and the static ones are listed again only when it is or was
+        static (the others' are unchanged)."""
         pts = self.points.setdefault(signature, [])
         n0 = len(pts)
         touched: set[int] = set()
         again = False  # a point seen again: its place in the order may change
-        within = STATIC_RADIUS_M.__ge__  # radius >= d: d <= radius
         for xyz in found:
             q = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
-            # the first remembered point within the radius (iterators, no Python loop)
-            near = map(within, map(math.dist, map(_AT, pts), itertools.repeat(q)))
-            k = next(itertools.compress(itertools.count(), near), -1)
+            k = _first_within(pts, q, STATIC_RADIUS_M)  # the first remembered point that near
             if k >= 0:
                 if k in touched:
                     continue
                 p = pts[k]
+                was_static = p.static()
                 h = p.hits + 1  # the running mean, as numpy's x + (q - x) / h per axis
                 x, y, z = p.at
                 p.at = (x + (q[0] - x) / h, y + (q[1] - y) / h, z + (q[2] - z) / h)
@@ -461,6 +463,14 @@ class BlockSelector:
             if unsorted:
                 keep.sort(key=_point_order)
             self.points[signature] = pts = keep[:MAX_POINTS]
+        elif again and len(found) == 1:
+            # p (at k) was the only change and its key only fell; pts[:k] is sorted, and a
+            # stable sort keeps before p those of them whose key is not above p's new one
+            at = bisect.bisect_right(pts, _point_order(p), 0, k, key=_point_order)
+            if at < k:
+                pts.insert(at, pts.pop(k))
+            if not (was_static or p.static()):
+                return  # the static ones (not p) are the same, in the same order
         else:
             if unsorted:
                 pts.sort(key=_point_order)
@@ -468,6 +478,20 @@ class BlockSelector:
             if not unsorted:
                 return  # new points appended or left out, none static (seen once)
         self.static_at[signature] = [p.at for p in pts if p.static()]
+
+
+def _first_within(pts: list[_Point], q: tuple[float, float, float], radius: float) -> int:
+    """The index of the first point whose `at` is within `radius` m of q (math.dist), or -1.
+    A point farther than radius (1 + 1e-9) along one axis is skipped unmeasured: math.dist is
+    at least the largest coordinate difference to within an ulp, so it is then above radius."""
+    qx, qy, qz = q
+    reach = radius * (1.0 + 1e-9)
+    for k, p in enumerate(pts):
+        x, y, z = a = p.at
+        near = abs(x - qx) <= reach and abs(y - qy) <= reach and abs(z - qz) <= reach
+        if near and math.dist(a, q) <= radius:
+            return k
+    return -1
 
 
 _AT, _LAST = operator.attrgetter("at"), operator.attrgetter("last")

@@ -354,13 +354,15 @@ def test_remembered_points_are_those_of_the_plain_sorted_list() -> None:
     sel, ref = BlockSelector(), [_Point((0.0, 0.0, 0.0), 0, 0, 1)][:0]
     spots = rng.uniform(0.0, 3.0, (3, 3))  # some places come back, most are new
     index, resorted, statics = 0, 0, 0
-    for _ in range(3000):
+    for step in range(6000):
         index += int(rng.choice([1, 1, 1, 2, -3, 150], p=[0.5, 0.2, 0.1, 0.1, 0.08, 0.02]))
+        # the first half: up to three points a group; the second: one a group (a robot),
+        # often at a spot, so that a point seen again moves left alone and turns static
         found = [
             spots[rng.integers(3)] + rng.normal(0, 0.01, 3)
-            if rng.random() < 0.4
+            if rng.random() < (0.4 if step < 3000 else 0.6)
             else rng.uniform(0.0, 3.0, 3)
-            for _ in range(int(rng.integers(0, 4)))
+            for _ in range(int(rng.integers(0, 4)) if step < 3000 else 1)
         ]
         before = [(p.hits, p.first) for p in sel.points.get(1, [])]
         sel._remember(1, index, found)
@@ -372,4 +374,4 @@ def test_remembered_points_are_those_of_the_plain_sorted_list() -> None:
         assert sel.static_at.get(1, []) == [p.at for p in ref if p.static()]
         resorted += before != [(p.hits, p.first) for p in mine[: len(before)]]
         statics += bool(sel.static_at.get(1))
-    assert resorted > 100 and statics > 100
+    assert resorted > 200 and statics > 200
