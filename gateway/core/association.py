@@ -332,11 +332,12 @@ class BlockSelector:
             for i in tentative
             if g.index - i.index <= DELETE_AFTER and g.index - i.born < STATIC_SPAN
         ]
-        robots: list[Sequence[float]] = [tuple(i.xyz.tolist()) for i in ids.values()]
-        last = _last_position(tracks.get(sig))
-        if not robots and last is not None:
-            robots = [last]
-        g = self._drop_static_blocks(g, cameras, robots)
+        if self.static_at.get(sig):  # else no block is dropped (`_drop_static_blocks`)
+            robots: list[Sequence[float]] = [tuple(i.xyz.tolist()) for i in ids.values()]
+            last = _last_position(tracks.get(sig))
+            if not robots and last is not None:
+                robots = [last]
+            g = self._drop_static_blocks(g, cameras, robots)
         views = [v for v in g.views if v.blocks and v.node_id in cameras]
         if len(views) < 2:
             return [(sig, g)]

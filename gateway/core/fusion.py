@@ -396,8 +396,12 @@ class Fusion:
         except Exception:  # a numerical corner case must not stop the pipeline: counted
             stats.errors += 1
             return None
-        position = _triple(pose.position) if pose is not None else (math.nan,) * 3
-        if pose is None or not all(map(math.isfinite, position)):
+        if pose is None:
+            stats.degenerate += 1
+            return None
+        px, py, pz = pose.position.tolist()  # (3,) float64: Python floats, as _triple gives
+        position = (px, py, pz)
+        if not all(map(math.isfinite, position)):
             stats.degenerate += 1
             return None
         trackers = self._trackers
@@ -418,6 +422,8 @@ class Fusion:
         if state.reset and stats.poses > 0:
             stats.tracker_resets += 1
         stats.poses += 1
+        tx, ty, tz = state.position.tolist()  # (3,) float64 copies of the tracker's state
+        vx, vy, vz = state.velocity.tolist()
         return PoseEstimated(
             robot=robot,
             index=g.index,
@@ -427,8 +433,8 @@ class Fusion:
             views=pose.views_used,
             method=pose.method,
             reproj_rms_px=float(pose.reproj_rms_px),
-            tracked=_triple(state.position),
-            velocity=_triple(state.velocity),
+            tracked=(tx, ty, tz),
+            velocity=(vx, vy, vz),
             accepted=state.accepted,
             late=g.late,
             revision=g.revision,
