@@ -230,7 +230,10 @@ class _Identity:
         self.cov = (pp - kp * pp, pv - kp * pv, vv - kv * pv)
         self.xyz, self.t, self.index = xyz.copy(), max(self.t, t), max(self.index, index)
         self.coasted = 0
-        self.heights = [*self.heights[-(HEIGHT_POINTS - 1) :], at[2]]
+        heights = self.heights  # the last HEIGHT_POINTS points' z (this identity's own list)
+        heights.append(at[2])
+        if len(heights) > HEIGHT_POINTS:
+            del heights[0]
         self.hits += views >= BIRTH_VIEWS
         if not self.confirmed and self.hits >= CONFIRM_HITS:
             self.confirmed = math.dist(at, self.born_xyz.tolist()) > CONFIRM_MOVED_M
@@ -245,13 +248,25 @@ def robot_id(signature: int, slot: int) -> int:
 class BlockSelector:
     """`select_blocks` with the memory of static points (module note); one per fusion."""
 
-    __slots__ = ("enabled", "identities", "max_reproj_px", "points", "static_at", "tentative")
+    __slots__ = (
+        "enabled",
+        "identities",
+        "max_reproj_px",
+        "points",
+        "static_at",
+        "tentative",
+        "unseen_since",
+    )
 
     def __init__(self, enabled: bool = True, max_reproj_px: float = MAX_REPROJ_PX) -> None:
         self.enabled = enabled  # off: every group comes back as it is (the paper's methods)
         self.max_reproj_px = max_reproj_px
         self.points: dict[int, list[_Point]] = {}
         self.static_at: dict[int, list[tuple[float, float, float]]] = {}  # the static ones' at
+        # per signature, at most the least `last` of its points (`_remember`: lasts only
+        # grow, points only leave, new ones come in at their index), so that no point needs
+        # forgetting while this is within FORGET_AFTER of the key frame
+        self.unseen_since: dict[int, int] = {}
         self.identities: dict[int, dict[int, _Identity]] = {}  # signature -> slot -> identity
         self.tentative: dict[int, list[_Identity]] = {}  # signature -> not yet confirmed
 
@@ -459,7 +474,14 @@ class BlockSelector:
                 touched.add(len(pts) - 1)
         unsorted = again or (0 < n0 < len(pts) and _point_order(pts[n0 - 1]) > (-1, index))
         oldest = index - FORGET_AFTER
-        if pts and min(map(_LAST, pts)) < oldest:
+        if n0 < len(pts):  # new points: their last is index
+            since = self.unseen_since.get(signature, index)
+            self.unseen_since[signature] = since = min(since, index)
+        else:
+            since = self.unseen_since.get(signature, index)
+        if pts and since < oldest:  # a point may be due: its true least last
+            self.unseen_since[signature] = since = min(map(_LAST, pts))
+        if pts and since < oldest:
             keep = [p for p in pts if p.last >= oldest]
             if unsorted:
                 keep.sort(key=_point_order)

@@ -388,7 +388,7 @@ class Fusion:
             pose = triangulate_views(
                 camera_array(tuple(cameras[i] for i in ids)),
                 ids,
-                np.array(rows, dtype=np.float64),
+                np.array([x for row in rows for x in row], dtype=np.float64).reshape(-1, 6),
                 g.t,
                 self.method,
                 motion_compensation=compensate,
