@@ -356,7 +356,7 @@ class BlockSelector:
         views = [v for v in g.views if v.blocks and v.node_id in cameras]
         if len(views) < 2:
             return [(sig, g)]
-        simple = not tentative and all(s == 0 for s in ids)
+        simple = not tentative and not any(ids)  # no identity but slot 0's
         full = _full_point(views, cameras, self.max_reproj_px) if simple else None
         if full is not None and not self._is_static(sig, full[0]):
             # one block per view, all of them consistent and not static: every other
@@ -367,7 +367,7 @@ class BlockSelector:
             found = _candidates(views, cameras, self.max_reproj_px)
             cands = [c for c in found if not self._is_static(sig, c[0])]
             points = _disjoint(cands)
-        if simple and len([p for p in points if p[2] >= BIRTH_VIEWS]) <= 1:
+        if simple and (len(points) <= 1 or sum(p[2] >= BIRTH_VIEWS for p in points) <= 1):
             track = tracks.get(sig)
             if full is not None and not self.static_at.get(sig):
                 # `select` of it: no static block to drop, the only point is this one
