@@ -347,7 +347,9 @@ class Fusion:
         stats, cameras, edges, compensate = self.stats, self.cameras, self.edges, self.compensate
         rows: list[tuple[float, float, float, float, float, float]] = []  # triangulate_views
         ids: list[int] = []
-        corners: list[tuple[int, tuple[float, float, float, float, float, float]]] = []
+        cams: list[CameraModel] = []  # ids' cameras
+        corners: list[tuple[int, CameraModel, tuple[float, float, float, float, float, float]]]
+        corners = []
         seen: set[int] = set()
         nan = math.nan
         for v in g.views:
@@ -364,7 +366,7 @@ class Fusion:
             else:
                 row = (u, w, v.t_est, nb[0], nb[1], nb[2])
             if edges and cut == 2:
-                corners.append((v.node_id, row))
+                corners.append((v.node_id, cam, row))
                 continue
             if edges and cut == 1:
                 stats.edge_corrected_views += 1
@@ -374,19 +376,21 @@ class Fusion:
                 else:
                     stats.compensated_views += 1
             ids.append(v.node_id)
+            cams.append(cam)
             rows.append(row)
         if len(rows) >= 2:
             stats.corner_views_dropped += len(corners)
         else:
-            for node, row in corners:
+            for node, cam, row in corners:
                 ids.append(node)
+                cams.append(cam)
                 rows.append(row)
         if len(rows) < 2:
             stats.too_few_views += 1
             return None
         try:
             pose = triangulate_views(
-                camera_array(tuple(cameras[i] for i in ids)),
+                camera_array(tuple(cams)),
                 ids,
                 np.array([x for row in rows for x in row], dtype=np.float64).reshape(-1, 6),
                 g.t,
