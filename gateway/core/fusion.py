@@ -345,7 +345,7 @@ class Fusion:
 
     def _fuse(self, robot: int, g: ViewGroup) -> PoseEstimated | None:
         stats, cameras, edges, compensate = self.stats, self.cameras, self.edges, self.compensate
-        rows: list[tuple[float, float, float, float, float, float]] = []  # triangulate_views
+        rows: list[float] = []  # triangulate_views' (V, 6) rows, one after another
         ids: list[int] = []
         cams: list[CameraModel] = []  # ids' cameras
         corners: list[tuple[int, CameraModel, tuple[float, float, float, float, float, float]]]
@@ -377,22 +377,22 @@ class Fusion:
                     stats.compensated_views += 1
             ids.append(v.node_id)
             cams.append(cam)
-            rows.append(row)
-        if len(rows) >= 2:
+            rows += row
+        if len(ids) >= 2:
             stats.corner_views_dropped += len(corners)
         else:
             for node, cam, row in corners:
                 ids.append(node)
                 cams.append(cam)
-                rows.append(row)
-        if len(rows) < 2:
+                rows += row
+        if len(ids) < 2:
             stats.too_few_views += 1
             return None
         try:
             pose = triangulate_views(
                 camera_array(tuple(cams)),
                 ids,
-                np.array([x for row in rows for x in row], dtype=np.float64).reshape(-1, 6),
+                np.array(rows, dtype=np.float64).reshape(-1, 6),
                 g.t,
                 self.method,
                 motion_compensation=compensate,
