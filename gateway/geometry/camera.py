@@ -416,21 +416,43 @@ class CameraArray:
     def __init__(self, cameras: Sequence[CameraModel]) -> None:
         self.cameras = tuple(cameras)
         self.Mn = np.stack([c.normalized_projection for c in self.cameras])  # (V, 3, 4)
-        self.A = np.ascontiguousarray(self.Mn[:, :, :3])  # (V, 3, 3) Kn R
-        self.b = np.ascontiguousarray(self.Mn[:, :, 3])  # (V, 3) Kn t
         self.M = np.stack([c.M for c in self.cameras])  # (V, 3, 4), m34 = 1
         self.fc = np.ascontiguousarray(np.array([c.fc for c in self.cameras]).T)  # (2, V)
         self.cc = np.ascontiguousarray(np.array([c.cc for c in self.cameras]).T)  # (2, V)
         self.alpha = np.array([c.alpha_c for c in self.cameras])  # (V,)
         self.kc = np.array([c.kc for c in self.cameras]).T  # (5, V)
-        self.co = _coefficients(self.kc)  # each (V,)
-        self.co_points = tuple(c[:, None] for c in self.co)  # each (V, 1)
-        self.coefficients = np.ascontiguousarray(np.stack(self.co))  # (9, V), for kernels
         self.centers = np.stack([c.center for c in self.cameras])  # (V, 3)
         # world direction of the ray through normalized (x, y): (x, y, 1) @ ray_map[v]
         self.ray_map = np.stack(
             [c.R if c.Kn is None else np.linalg.solve(c.Kn.T, c.R) for c in self.cameras]
         )
+        self._derive()
+
+    def _derive(self) -> None:
+        """The arrays computed from Mn and kc (the kernels' A, b, coefficients)."""
+        self.A = np.ascontiguousarray(self.Mn[:, :, :3])  # (V, 3, 3) Kn R
+        self.b = np.ascontiguousarray(self.Mn[:, :, 3])  # (V, 3) Kn t
+        self.co = _coefficients(self.kc)  # each (V,)
+        self.co_points = tuple(c[:, None] for c in self.co)  # each (V, 1)
+        self.coefficients = np.ascontiguousarray(np.stack(self.co))  # (9, V), for kernels
+
+    @classmethod
+    def join(cls, parts: Sequence[CameraArray]) -> CameraArray:
+        """The CameraArray of the parts' cameras one after another, from the parts' arrays
+        (each camera's entries are computed per camera, so they are those of constructing
+        it from the cameras, bit for bit; kc may differ in memory order only)."""
+        out = cls.__new__(cls)
+        out.cameras = tuple(c for p in parts for c in p.cameras)
+        out.Mn = np.concatenate([p.Mn for p in parts])
+        out.M = np.concatenate([p.M for p in parts])
+        out.fc = np.concatenate([p.fc for p in parts], axis=1)
+        out.cc = np.concatenate([p.cc for p in parts], axis=1)
+        out.alpha = np.concatenate([p.alpha for p in parts])
+        out.kc = np.concatenate([p.kc for p in parts], axis=1)
+        out.centers = np.concatenate([p.centers for p in parts])
+        out.ray_map = np.concatenate([p.ray_map for p in parts])
+        out._derive()
+        return out
 
     def __len__(self) -> int:
         return len(self.cameras)

@@ -338,8 +338,14 @@ def _covariance(J: FloatArray, used: BoolArray, pixel_sigma: float) -> FloatArra
 @functools.lru_cache(maxsize=1024)
 def camera_array(cameras: tuple[CameraModel, ...]) -> CameraArray:
     """The CameraArray of these cameras in this order, built once (CameraModel is immutable
-    and hashed by identity; the cache holds the 1,024 most recent view sets)."""
-    return CameraArray(cameras)
+    and hashed by identity; the cache holds the 1,024 most recent view sets), joined from
+    each camera's own (`CameraArray.join`: the same arrays as CameraArray(cameras))."""
+    return CameraArray.join([_one_camera(c) for c in cameras])
+
+
+@functools.lru_cache(maxsize=1024)
+def _one_camera(camera: CameraModel) -> CameraArray:
+    return CameraArray((camera,))
 
 
 def linear_point(

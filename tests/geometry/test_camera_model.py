@@ -199,3 +199,32 @@ def test_kn_must_be_upper_triangular_with_a_unit_corner() -> None:
     with pytest.raises(ValueError, match="upper triangular"):
         _with_kn(cam, np.diag([1.0, 1.0, 2.0]))
     assert _with_kn(cam, np.eye(3)).Kn is None  # the identity is a rigid camera
+
+
+def test_a_joined_camera_array_is_the_constructed_one_bit_for_bit() -> None:
+    """camera_array joins each camera's own CameraArray: every array of it equals that of
+    CameraArray(cameras), for view sets of random cameras (skew, a normalising Kn or none) in
+    random order."""
+    import dataclasses
+
+    from gateway.geometry.camera import CameraArray
+    from gateway.geometry.triangulation import camera_array
+
+    rng = np.random.default_rng(5)
+    target = np.array([3.0, 2.5, 0.5])
+    cams = [random_camera(rng, target, skew=bool(k % 2)) for k in range(8)]
+    Kn = np.array([[1.0, 0.01, 0.02], [0.0, 1.02, -0.01], [0.0, 0.0, 1.0]])
+    cams[2], cams[5] = (dataclasses.replace(cams[k], Kn=Kn) for k in (2, 5))
+    assert cams[2].Kn is not None and cams[0].Kn is None
+    for _ in range(40):
+        views = tuple(cams[k] for k in rng.permutation(8)[: int(rng.integers(1, 9))])
+        joined, built = camera_array(views), CameraArray(views)
+        assert joined.cameras == built.cameras
+        for name in ("A", "M", "Mn", "alpha", "b", "cc", "centers", "coefficients", "fc", "kc"):
+            a, b = getattr(joined, name), getattr(built, name)
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), name
+        for name in ("A", "Mn", "alpha", "b", "cc", "coefficients", "fc"):  # the kernels'
+            assert getattr(joined, name).flags.c_contiguous, name
+        assert np.array_equal(joined.ray_map, built.ray_map)
+        for a, b in zip(joined.co + joined.co_points, built.co + built.co_points, strict=True):
+            assert a.shape == b.shape and np.array_equal(a, b)
