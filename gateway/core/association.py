@@ -474,11 +474,9 @@ class BlockSelector:
                 touched.add(len(pts) - 1)
         unsorted = again or (0 < n0 < len(pts) and _point_order(pts[n0 - 1]) > (-1, index))
         oldest = index - FORGET_AFTER
+        since = self.unseen_since.get(signature, index)
         if n0 < len(pts):  # new points: their last is index
-            since = self.unseen_since.get(signature, index)
             self.unseen_since[signature] = since = min(since, index)
-        else:
-            since = self.unseen_since.get(signature, index)
         if pts and since < oldest:  # a point may be due: its true least last
             self.unseen_since[signature] = since = min(map(_LAST, pts))
         if pts and since < oldest:
@@ -517,7 +515,7 @@ def _first_within(pts: list[_Point], q: tuple[float, float, float], radius: floa
     return -1
 
 
-_AT, _LAST = operator.attrgetter("at"), operator.attrgetter("last")
+_LAST = operator.attrgetter("last")
 
 
 def _point_order(p: _Point) -> tuple[int, int]:
