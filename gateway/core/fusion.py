@@ -323,9 +323,12 @@ class Fusion:
         association.py tells robots of one colour apart); none (counted) when it cannot
         be fused."""
         self.stats.groups += 1
-        parts = self._blocks.split(g, self.cameras, self._trackers)
-        poses = [self._fuse(robot, part) for robot, part in parts]
-        return [p for p in poses if p is not None]
+        poses = []
+        for robot, part in self._blocks.split(g, self.cameras, self._trackers):
+            pose = self._fuse(robot, part)
+            if pose is not None:
+                poses.append(pose)
+        return poses
 
     def provisional_poses(self, g: ViewGroup) -> list[PoseEstimated]:
         """The poses of a group still open (reason "provisional"), marked provisional, fused
