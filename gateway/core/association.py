@@ -89,11 +89,11 @@ paper does. Pure computation: no I/O, deterministic.
 
 from __future__ import annotations
 
+import bisect
 import dataclasses
 import itertools
 import math
 import operator
-import statistics
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
@@ -184,7 +184,7 @@ class _Identity:
     def height(self) -> float:
         """The helmet's height, m: the median of its last HEIGHT_POINTS points' z (one ghost
         at another height does not move it)."""
-        return statistics.median(self.heights) if len(self.heights) > 1 else self.heights[0]
+        return _median(self.heights) if len(self.heights) > 1 else self.heights[0]
 
     def predicted(
         self, t: float
@@ -230,10 +230,13 @@ class _Identity:
         self.cov = (pp - kp * pp, pv - kp * pv, vv - kv * pv)
         self.xyz, self.t, self.index = xyz.copy(), max(self.t, t), max(self.index, index)
         self.coasted = 0
-        self.heights = [*self.heights[-(HEIGHT_POINTS - 1) :], at[2]]
+        heights = self.heights  # the last HEIGHT_POINTS points' z (this identity's own list)
+        heights.append(at[2])
+        if len(heights) > HEIGHT_POINTS:
+            del heights[0]
         self.hits += views >= BIRTH_VIEWS
-        moved = math.dist(at, self.born_xyz.tolist()) > CONFIRM_MOVED_M
-        self.confirmed = self.confirmed or (self.hits >= CONFIRM_HITS and moved)
+        if not self.confirmed and self.hits >= CONFIRM_HITS:
+            self.confirmed = math.dist(at, self.born_xyz.tolist()) > CONFIRM_MOVED_M
 
 
 def robot_id(signature: int, slot: int) -> int:
@@ -245,13 +248,25 @@ def robot_id(signature: int, slot: int) -> int:
 class BlockSelector:
     """`select_blocks` with the memory of static points (module note); one per fusion."""
 
-    __slots__ = ("enabled", "identities", "max_reproj_px", "points", "static_at", "tentative")
+    __slots__ = (
+        "enabled",
+        "identities",
+        "max_reproj_px",
+        "points",
+        "static_at",
+        "tentative",
+        "unseen_since",
+    )
 
     def __init__(self, enabled: bool = True, max_reproj_px: float = MAX_REPROJ_PX) -> None:
         self.enabled = enabled  # off: every group comes back as it is (the paper's methods)
         self.max_reproj_px = max_reproj_px
         self.points: dict[int, list[_Point]] = {}
         self.static_at: dict[int, list[tuple[float, float, float]]] = {}  # the static ones' at
+        # per signature, at most the least `last` of its points (`_remember`: lasts only
+        # grow, points only leave, new ones come in at their index), so that no point needs
+        # forgetting while this is within FORGET_AFTER of the key frame
+        self.unseen_since: dict[int, int] = {}
         self.identities: dict[int, dict[int, _Identity]] = {}  # signature -> slot -> identity
         self.tentative: dict[int, list[_Identity]] = {}  # signature -> not yet confirmed
 
@@ -332,15 +347,16 @@ class BlockSelector:
             for i in tentative
             if g.index - i.index <= DELETE_AFTER and g.index - i.born < STATIC_SPAN
         ]
-        robots: list[Sequence[float]] = [tuple(map(float, i.xyz)) for i in ids.values()]
-        last = _last_position(tracks.get(sig))
-        if not robots and last is not None:
-            robots = [last]
-        g = self._drop_static_blocks(g, cameras, robots)
+        if self.static_at.get(sig):  # else no block is dropped (`_drop_static_blocks`)
+            robots: list[Sequence[float]] = [tuple(i.xyz.tolist()) for i in ids.values()]
+            last = _last_position(tracks.get(sig))
+            if not robots and last is not None:
+                robots = [last]
+            g = self._drop_static_blocks(g, cameras, robots)
         views = [v for v in g.views if v.blocks and v.node_id in cameras]
         if len(views) < 2:
             return [(sig, g)]
-        simple = not tentative and all(s == 0 for s in ids)
+        simple = not tentative and not any(ids)  # no identity but slot 0's
         full = _full_point(views, cameras, self.max_reproj_px) if simple else None
         if full is not None and not self._is_static(sig, full[0]):
             # one block per view, all of them consistent and not static: every other
@@ -351,7 +367,7 @@ class BlockSelector:
             found = _candidates(views, cameras, self.max_reproj_px)
             cands = [c for c in found if not self._is_static(sig, c[0])]
             points = _disjoint(cands)
-        if simple and len([p for p in points if p[2] >= BIRTH_VIEWS]) <= 1:
+        if simple and (len(points) <= 1 or sum(p[2] >= BIRTH_VIEWS for p in points) <= 1):
             track = tracks.get(sig)
             if full is not None and not self.static_at.get(sig):
                 # `select` of it: no static block to drop, the only point is this one
@@ -385,7 +401,7 @@ class BlockSelector:
         )
         heights = [i.height for i in ids.values()]
         for X, _err, n, _combo in rest:  # seen by no identity: perhaps one more robot
-            same_height = not heights or abs(X[2] - statistics.median(heights)) <= HEIGHT_GATE_M
+            same_height = not heights or abs(X[2] - _median(heights)) <= HEIGHT_GATE_M
             if n >= BIRTH_VIEWS and same_height and len(ids) + len(tentative) < MAX_SLOTS:
                 tentative.append(_Identity(-1, X.copy(), g.t, g.index, X.copy()))
         unsure = _ambiguous(known, chosen, gates)
@@ -430,21 +446,22 @@ class BlockSelector:
         points of the signature (module note). The list is kept sorted by `_point_order`;
         new points (one sighting, first seen now) that sort after every remembered one are
         only appended, so it is re-sorted only when a remembered point was seen again or a
-        group comes out of order."""
+        group comes out of order. With one point found and seen again, only that point's
+        place can change (its key fell, every other stays in order): it moves left to where
+        a stable sort puts it, and the static ones are listed again only when it is or was
+        static (the others' are unchanged)."""
         pts = self.points.setdefault(signature, [])
         n0 = len(pts)
         touched: set[int] = set()
         again = False  # a point seen again: its place in the order may change
-        within = STATIC_RADIUS_M.__ge__  # radius >= d: d <= radius
         for xyz in found:
             q = (float(xyz[0]), float(xyz[1]), float(xyz[2]))
-            # the first remembered point within the radius (iterators, no Python loop)
-            near = map(within, map(math.dist, map(_AT, pts), itertools.repeat(q)))
-            k = next(itertools.compress(itertools.count(), near), -1)
+            k = _first_within(pts, q, STATIC_RADIUS_M)  # the first remembered point that near
             if k >= 0:
                 if k in touched:
                     continue
                 p = pts[k]
+                was_static = p.static()
                 h = p.hits + 1  # the running mean, as numpy's x + (q - x) / h per axis
                 x, y, z = p.at
                 p.at = (x + (q[0] - x) / h, y + (q[1] - y) / h, z + (q[2] - z) / h)
@@ -457,11 +474,24 @@ class BlockSelector:
                 touched.add(len(pts) - 1)
         unsorted = again or (0 < n0 < len(pts) and _point_order(pts[n0 - 1]) > (-1, index))
         oldest = index - FORGET_AFTER
-        if pts and min(map(_LAST, pts)) < oldest:
+        since = self.unseen_since.get(signature, index)
+        if n0 < len(pts):  # new points: their last is index
+            self.unseen_since[signature] = since = min(since, index)
+        if pts and since < oldest:  # a point may be due: its true least last
+            self.unseen_since[signature] = since = min(map(_LAST, pts))
+        if pts and since < oldest:
             keep = [p for p in pts if p.last >= oldest]
             if unsorted:
                 keep.sort(key=_point_order)
             self.points[signature] = pts = keep[:MAX_POINTS]
+        elif again and len(found) == 1:
+            # p (at k) was the only change and its key only fell; pts[:k] is sorted, and a
+            # stable sort keeps before p those of them whose key is not above p's new one
+            at = bisect.bisect_right(pts, _point_order(p), 0, k, key=_point_order)
+            if at < k:
+                pts.insert(at, pts.pop(k))
+            if not (was_static or p.static()):
+                return  # the static ones (not p) are the same, in the same order
         else:
             if unsorted:
                 pts.sort(key=_point_order)
@@ -471,7 +501,21 @@ class BlockSelector:
         self.static_at[signature] = [p.at for p in pts if p.static()]
 
 
-_AT, _LAST = operator.attrgetter("at"), operator.attrgetter("last")
+def _first_within(pts: list[_Point], q: tuple[float, float, float], radius: float) -> int:
+    """The index of the first point whose `at` is within `radius` m of q (math.dist), or -1.
+    A point farther than radius (1 + 1e-9) along one axis is skipped unmeasured: math.dist is
+    at least the largest coordinate difference to within an ulp, so it is then above radius."""
+    qx, qy, qz = q
+    reach = radius * (1.0 + 1e-9)
+    for k, p in enumerate(pts):
+        x, y, z = a = p.at
+        near = abs(x - qx) <= reach and abs(y - qy) <= reach and abs(z - qz) <= reach
+        if near and math.dist(a, q) <= radius:
+            return k
+    return -1
+
+
+_LAST = operator.attrgetter("last")
 
 
 def _point_order(p: _Point) -> tuple[int, int]:
@@ -760,9 +804,20 @@ def _track_height(track: object | None, index: int) -> float | None:
     newest measurement more than DELETE_AFTER key frames before `index` (the robot may have
     been lost; its height is then not trusted)."""
     window = getattr(track, "window", None)
-    if not window or index - max(w[1] for w in window) > DELETE_AFTER:
+    if not window or index - max(map(_INDEX, window)) > DELETE_AFTER:
         return None
-    return statistics.median([float(w[2][2]) for w in window])
+    return _median([float(w[2][2]) for w in window])
+
+
+_INDEX = operator.itemgetter(1)
+
+
+def _median(values: list[float]) -> float:
+    """statistics.median of a non-empty list of floats, the same arithmetic (the middle
+    value, or the mean of the two middle ones as (a + b) / 2) without its generality."""
+    data = sorted(values)
+    i = len(data) // 2
+    return data[i] if len(data) % 2 else (data[i - 1] + data[i]) / 2
 
 
 def _off_height(height: float | None, xyz: np.ndarray) -> bool:

@@ -323,9 +323,12 @@ class Fusion:
         association.py tells robots of one colour apart); none (counted) when it cannot
         be fused."""
         self.stats.groups += 1
-        parts = self._blocks.split(g, self.cameras, self._trackers)
-        poses = [self._fuse(robot, part) for robot, part in parts]
-        return [p for p in poses if p is not None]
+        poses = []
+        for robot, part in self._blocks.split(g, self.cameras, self._trackers):
+            pose = self._fuse(robot, part)
+            if pose is not None:
+                poses.append(pose)
+        return poses
 
     def provisional_poses(self, g: ViewGroup) -> list[PoseEstimated]:
         """The poses of a group still open (reason "provisional"), marked provisional, fused
@@ -345,9 +348,11 @@ class Fusion:
 
     def _fuse(self, robot: int, g: ViewGroup) -> PoseEstimated | None:
         stats, cameras, edges, compensate = self.stats, self.cameras, self.edges, self.compensate
-        rows: list[tuple[float, float, float, float, float, float]] = []  # triangulate_views
+        rows: list[float] = []  # triangulate_views' (V, 6) rows, one after another
         ids: list[int] = []
-        corners: list[tuple[int, tuple[float, float, float, float, float, float]]] = []
+        cams: list[CameraModel] = []  # ids' cameras
+        corners: list[tuple[int, CameraModel, tuple[float, float, float, float, float, float]]]
+        corners = []
         seen: set[int] = set()
         nan = math.nan
         for v in g.views:
@@ -364,7 +369,7 @@ class Fusion:
             else:
                 row = (u, w, v.t_est, nb[0], nb[1], nb[2])
             if edges and cut == 2:
-                corners.append((v.node_id, row))
+                corners.append((v.node_id, cam, row))
                 continue
             if edges and cut == 1:
                 stats.edge_corrected_views += 1
@@ -374,21 +379,23 @@ class Fusion:
                 else:
                     stats.compensated_views += 1
             ids.append(v.node_id)
-            rows.append(row)
-        if len(rows) >= 2:
+            cams.append(cam)
+            rows += row
+        if len(ids) >= 2:
             stats.corner_views_dropped += len(corners)
         else:
-            for node, row in corners:
+            for node, cam, row in corners:
                 ids.append(node)
-                rows.append(row)
-        if len(rows) < 2:
+                cams.append(cam)
+                rows += row
+        if len(ids) < 2:
             stats.too_few_views += 1
             return None
         try:
             pose = triangulate_views(
-                camera_array(tuple(cameras[i] for i in ids)),
+                camera_array(tuple(cams)),
                 ids,
-                np.array(rows, dtype=np.float64),
+                np.array(rows, dtype=np.float64).reshape(-1, 6),
                 g.t,
                 self.method,
                 motion_compensation=compensate,
@@ -396,8 +403,12 @@ class Fusion:
         except Exception:  # a numerical corner case must not stop the pipeline: counted
             stats.errors += 1
             return None
-        position = _triple(pose.position) if pose is not None else (math.nan,) * 3
-        if pose is None or not all(map(math.isfinite, position)):
+        if pose is None:
+            stats.degenerate += 1
+            return None
+        px, py, pz = pose.position.tolist()  # (3,) float64: Python floats, as _triple gives
+        position = (px, py, pz)
+        if not all(map(math.isfinite, position)):
             stats.degenerate += 1
             return None
         trackers = self._trackers
@@ -418,6 +429,8 @@ class Fusion:
         if state.reset and stats.poses > 0:
             stats.tracker_resets += 1
         stats.poses += 1
+        tx, ty, tz = state.position.tolist()  # (3,) float64 copies of the tracker's state
+        vx, vy, vz = state.velocity.tolist()
         return PoseEstimated(
             robot=robot,
             index=g.index,
@@ -427,8 +440,8 @@ class Fusion:
             views=pose.views_used,
             method=pose.method,
             reproj_rms_px=float(pose.reproj_rms_px),
-            tracked=_triple(state.position),
-            velocity=_triple(state.velocity),
+            tracked=(tx, ty, tz),
+            velocity=(vx, vy, vz),
             accepted=state.accepted,
             late=g.late,
             revision=g.revision,
