@@ -177,9 +177,12 @@ def measure(
     groups = poses = 0
     next_flush = None
     t_start, t_main = time.process_time(), time.thread_time()
+    # The output stage's own clock only in the run with the stage clocks: a thread CPU clock
+    # read is a system call (about 1.4 us here), four a record, about 2 % of a replay.
+    thread_time = time.thread_time if stages else float
     for rec in records:
         events = feeder.feed(rec)
-        t0 = time.thread_time()
+        t0 = thread_time()
         rows = []
         for ev in events:
             if isinstance(ev, GroupClosed):
@@ -187,7 +190,7 @@ def measure(
             pose_record = getattr(ev, "pose_record", None)
             if callable(pose_record):
                 rows.append(("p", pose_record()))
-        clock.spent["output"] += time.thread_time() - t0
+        clock.spent["output"] += thread_time() - t0
         for kind, row in rows:
             if kind == "g":
                 data = store.add_group(row)
@@ -197,9 +200,9 @@ def measure(
                 poses += 1
             # The JSON line is the record as the service publishes it (WebSocket, MQTT):
             # the store's bytes, encoded once (a tree whose store returns none encodes again).
-            t0 = time.thread_time()
+            t0 = thread_time()
             out.write((data if isinstance(data, bytes) else encode_event(row)) + b"\n")
-            clock.spent["output"] += time.thread_time() - t0
+            clock.spent["output"] += thread_time() - t0
         now = rec.mono_ns / 1e9
         wall = time.monotonic()
         if next_flush is None or wall >= next_flush:
