@@ -224,6 +224,12 @@ class Clusterer:
             self._dirty_all = True  # groups wait for the watermark only while there are none
         self._expected = nodes
 
+    @property
+    def has_expected(self) -> bool:
+        """Whether `set_expected` last named any node (groups wait only for the watermark
+        while it names none)."""
+        return bool(self._expected)
+
     def deadline_ms(self, index: int) -> int:
         cfg = self.config
         start = (index * cfg.keyframe_period_ms // cfg.report_period_ms) * cfg.report_period_ms
@@ -491,6 +497,19 @@ class Clusterer:
         of the last `advance` (every `add` ends with one). The shell's timer wakes then, so a
         missing report is given up when it is due, not at the next periodic tick."""
         return self._next_close
+
+    def idle_below_ms(self) -> int:
+        """A watermark below which `advance`, with nothing added before it, does nothing but
+        move the watermark: no group is due and nothing changed since the last call (0 when
+        something did). What the timer's idle ticks are skipped by (gateway/io/replay.py)."""
+        if self._dirty or self._dirty_all:
+            return 0
+        return self._wake
+
+    def pass_time(self, now_ms: int) -> None:
+        """`advance(now_ms)` below `idle_below_ms()`: only the watermark moves."""
+        if now_ms > self.watermark_ms:
+            self.watermark_ms = now_ms
 
     def advance(self, now_ms: int) -> list[ViewGroup]:
         """Close the groups the schedule or the watermark allows; forget old closed ones.

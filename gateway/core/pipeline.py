@@ -306,6 +306,30 @@ class Pipeline:
                 out.append(SendFrame(tx, "beacon"))
         return out
 
+    def idle_until(self) -> float:
+        """Gateway time (s) before which `tick`, with no input before it and at a time no
+        earlier than the last input's, would only move the clustering watermark
+        (`pass_time`): no node expiry is due, no group is due or changed
+        (`Clusterer.idle_below_ms`), and whether any node is expected stays as the clusterer
+        has it (the newest SYNCED report stays within `active_within_s`, or the node set has
+        not settled). -inf when the next tick may do more (beacons are generated, say)."""
+        if self.config.generate_beacons:
+            return -math.inf
+        until = min(self._next_expiry, (self.clusterer.idle_below_ms() - 1) / 1000.0)
+        window = self.config.active_within_s
+        if self.clusterer.has_expected:
+            newest = self.registry.newest_synced()
+            if newest is None:
+                return -math.inf
+            until = min(until, newest + window - 1e-3)  # 1 ms inside: no rounding matters
+        elif self._first_report is not None:
+            until = min(until, self._first_report + window - 1e-3)
+        return until
+
+    def pass_time(self, now: float) -> None:
+        """`tick(now)` before `idle_until()`: what it changes (the clustering watermark)."""
+        self.clusterer.pass_time(int(now * 1000.0))
+
     def next_timer(self) -> float | None:
         """Gateway time (s) at which `tick` would next close a group if nothing arrived before
         (Clusterer.next_close_ms, half a millisecond after it so the watermark in whole ms has

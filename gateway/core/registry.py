@@ -99,6 +99,11 @@ class Registry:
         """Nodes whose last report was SYNCED and arrived at most `within_s` ago."""
         return frozenset([n for n, t in self._synced_at.items() if now - t <= within_s])
 
+    def newest_synced(self) -> float | None:
+        """The time of the newest last report that was SYNCED (None: no node's is): `active`
+        is not empty while that report is within its window."""
+        return max((t for t in self._synced_at.values() if t == t), default=None)  # not NaN
+
     def silent(self, now: float, for_s: float) -> list[int]:
         """Nodes not heard from for more than `for_s` seconds."""
         return [n for n, r in self.nodes.items() if now - r.last_seen > for_s]

@@ -44,18 +44,24 @@ class CaptureFeeder:
         self.recorded_ticks = recorded_ticks
         self._next_tick_ns: int | None = None  # the next synthetic tick (no recorded ticks)
         self._last_tick_ns = -1  # the last synthetic tick
+        self._fed_ns = -1  # the latest record time fed so far
 
     def _synthetic_ticks(self, until_ns: int) -> list[Event]:
-        """The live timer's ticks strictly before `until_ns` since the last record."""
+        """The live timer's ticks strictly before `until_ns` since the last record, then the
+        tick at `until_ns` itself. A tick before `Pipeline.idle_until` (and not before the
+        latest record) would only move the clustering watermark, so it does just that
+        (`Pipeline.pass_time`): most of the timer's ticks close nothing and change nothing."""
         events: list[Event] = []
         nxt = self._next_tick_ns
         if nxt is None:
             nxt = (until_ns // _TICK_NS + 1) * _TICK_NS
         last = self._last_tick_ns
-        next_timer, tick = self.pipeline.next_timer, self.pipeline.tick
+        pipeline = self.pipeline
+        next_timer, tick, pass_time = pipeline.next_timer, pipeline.tick, pipeline.pass_time
+        idle, fed = pipeline.idle_until(), self._fed_ns
+        due = next_timer()  # the live timer also wakes when a group is due
+        due_ns = round(due * 1e9) if due is not None else None
         while True:
-            due = next_timer()  # the live timer also wakes when a group is due
-            due_ns = round(due * 1e9) if due is not None else None
             if due_ns is not None and last < due_ns < min(nxt, until_ns):
                 t_ns = due_ns
             elif nxt < until_ns:
@@ -63,11 +69,25 @@ class CaptureFeeder:
                 nxt += _TICK_NS
             else:
                 break
-            ticked = tick(t_ns / 1e9)
-            if ticked:
-                events += ticked
+            t = t_ns / 1e9
+            if t < idle and t_ns >= fed:
+                pass_time(t)  # next_timer stays as it was
+            else:
+                ticked = tick(t)
+                if ticked:
+                    events += ticked
+                idle = pipeline.idle_until()
+                due = next_timer()
+                due_ns = round(due * 1e9) if due is not None else None
             last = t_ns
         self._next_tick_ns, self._last_tick_ns = nxt, last
+        t = until_ns / 1e9
+        if t < idle and until_ns >= fed:
+            pass_time(t)
+        else:
+            ticked = tick(t)
+            if ticked:
+                events += ticked
         return events
 
     def feed(self, rec: CaptureRecord) -> list[Event]:
@@ -75,7 +95,8 @@ class CaptureFeeder:
         if self.recorded_ticks:
             events = self.pipeline.tick(t) if rec.direction == "tick" else []
         else:
-            events = self._synthetic_ticks(rec.mono_ns) + self.pipeline.tick(t)
+            events = self._synthetic_ticks(rec.mono_ns)
+            self._fed_ns = max(self._fed_ns, rec.mono_ns)
         if rec.direction == "rx":
             for frame in self.rx.feed(rec.data):
                 events += self.pipeline.feed_received(t, frame)
