@@ -57,7 +57,7 @@ class RegistryStats:
 
 
 class Registry:
-    __slots__ = ("_by64", "_synced_at", "nodes", "stats")
+    __slots__ = ("_by64", "_newest", "_synced_at", "nodes", "stats")
 
     def __init__(self) -> None:
         self.nodes: dict[int, NodeRecord] = {}
@@ -66,6 +66,9 @@ class Registry:
         # never within any window); the nodes of `nodes` in the same order, so `active`
         # asks one number per node
         self._synced_at: dict[int, float] = {}
+        # (time, node) of the newest value in _synced_at ((-inf, -1): none is a time), or
+        # None when it must be looked for again (newest_synced)
+        self._newest: tuple[float, int] | None = (-math.inf, -1)
         self.stats = RegistryStats()
 
     def note(self, node_id: int, src64: int, src16: int, time: float) -> bool:
@@ -87,6 +90,12 @@ class Registry:
         rec.last_report_synced = synced
         rec.last_report_time = time
         self._synced_at[node_id] = time if synced else math.nan
+        newest = self._newest
+        if newest is not None:
+            if synced and time >= newest[0]:
+                self._newest = (time, node_id)
+            elif newest[1] == node_id:  # the newest one went back, or is no longer SYNCED
+                self._newest = None
 
     def node_for(self, src64: int) -> int | None:
         return self._by64.get(src64)
@@ -102,7 +111,14 @@ class Registry:
     def newest_synced(self) -> float | None:
         """The time of the newest last report that was SYNCED (None: no node's is): `active`
         is not empty while that report is within its window."""
-        return max((t for t in self._synced_at.values() if t == t), default=None)  # not NaN
+        newest = self._newest
+        if newest is None:
+            newest = (-math.inf, -1)
+            for node_id, t in self._synced_at.items():
+                if t >= newest[0]:  # never NaN
+                    newest = (t, node_id)
+            self._newest = newest
+        return None if newest[0] == -math.inf else newest[0]
 
     def silent(self, now: float, for_s: float) -> list[int]:
         """Nodes not heard from for more than `for_s` seconds."""
@@ -112,6 +128,8 @@ class Registry:
         """Drop a node (silent too long); it is new again if it ever speaks."""
         rec = self.nodes.pop(node_id, None)
         self._synced_at.pop(node_id, None)
+        if self._newest is not None and self._newest[1] == node_id:
+            self._newest = None
         if rec is not None and self._by64.get(rec.src64) == node_id:
             del self._by64[rec.src64]
 

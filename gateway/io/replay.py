@@ -57,8 +57,9 @@ class CaptureFeeder:
             nxt = (until_ns // _TICK_NS + 1) * _TICK_NS
         last = self._last_tick_ns
         pipeline = self.pipeline
-        next_timer, tick, pass_time = pipeline.next_timer, pipeline.tick, pipeline.pass_time
+        next_timer, tick = pipeline.next_timer, pipeline.tick
         idle, fed = pipeline.idle_until(), self._fed_ns
+        passed = None  # the latest tick skipped since the last one run (its time, s)
         due = next_timer()  # the live timer also wakes when a group is due
         due_ns = round(due * 1e9) if due is not None else None
         while True:
@@ -71,8 +72,11 @@ class CaptureFeeder:
                 break
             t = t_ns / 1e9
             if t < idle and t_ns >= fed:
-                pass_time(t)  # next_timer stays as it was
+                passed = t  # next_timer stays as it was
             else:
+                if passed is not None:
+                    pipeline.pass_time(passed)
+                    passed = None
                 ticked = tick(t)
                 if ticked:
                     events += ticked
@@ -83,8 +87,10 @@ class CaptureFeeder:
         self._next_tick_ns, self._last_tick_ns = nxt, last
         t = until_ns / 1e9
         if t < idle and until_ns >= fed:
-            pass_time(t)
+            pipeline.pass_time(t)  # the latest of the skipped ticks
         else:
+            if passed is not None:
+                pipeline.pass_time(passed)
             ticked = tick(t)
             if ticked:
                 events += ticked

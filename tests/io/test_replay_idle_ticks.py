@@ -17,7 +17,9 @@ from gateway.core.clustering import ClusterConfig
 from gateway.core.pipeline import Pipeline, PipelineConfig
 from gateway.io.capture import CaptureRecord
 from gateway.io.replay import CaptureFeeder
-from protocol.xbee import encode_frame
+from protocol import layout as L
+from protocol.messages import DetectionReport, decode, encode
+from protocol.xbee import ReceivePacket, encode_frame
 
 
 class _EveryTick(Pipeline):
@@ -39,8 +41,8 @@ def _records(seed: int) -> list[CaptureRecord]:
     )
     items = tr.items
     t0 = items[0][0]
-    # every node silent for a while (the node set empties, then settles again), and one node
-    # silent for longer (it is forgotten)
+    # every node silent for a while (the node set empties, then settles again), one node
+    # silent for longer (it is forgotten), and some reports not SYNCED (the node leaves the set)
     hush = (t0 + rng.uniform(20, 40), rng.uniform(2, 8))
     quiet = 0x0013A20040000000 + 1
     out = []
@@ -49,6 +51,11 @@ def _records(seed: int) -> list[CaptureRecord]:
             continue
         if 50 + t0 <= t < 75 + t0 and getattr(frame, "src64", None) == quiet:
             continue
+        if isinstance(frame, ReceivePacket) and rng.random() < 0.03:
+            msg = decode(frame.data)
+            if isinstance(msg, DetectionReport):
+                msg = dataclasses.replace(msg, flags=msg.flags & ~L.DR_FLAG_SYNCED)
+                frame = dataclasses.replace(frame, data=encode(msg))
         ns = round(t * 1e9)
         if rng.random() < 0.01:
             ns -= rng.randrange(1, 300_000_000)  # a record out of time order
@@ -93,3 +100,4 @@ def test_skipped_ticks_change_nothing(seed: int, provisional: bool) -> None:
     assert fast.finish() == full.finish()
     assert events > 100
     assert fast.stats.nodes_expired > 0
+    assert fast.stats.unsynced_reports > 0
