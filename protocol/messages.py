@@ -55,6 +55,7 @@ __all__ = [
     "crc16",
     "decode",
     "encode",
+    "unchecked",
 ]
 
 
@@ -388,11 +389,13 @@ def _decode_detection_checked(p: bytes) -> DetectionReport:
     )
 
 
-def _unchecked(cls: type[_T]) -> Callable[..., _T]:
+def unchecked(cls: type[_T]) -> Callable[..., _T]:
     """``cls(*values)`` for a frozen, slotted dataclass without its ``__init__``: the fields
     are set through the slots' descriptors (as protocol.xbee.codec's parsers do), so neither
     ``object.__setattr__`` nor the ``@checked`` ``__post_init__`` runs. Only for values the
-    caller has proven in range; the result equals (==, hash) the checked constructor's."""
+    caller has proven in range; the result equals (==, hash) the checked constructor's. For
+    any frozen, slotted dataclass without ``__post_init__`` (the gateway's per-key-frame
+    views and groups) it is the same object, made at about half the cost."""
     names = [f.name for f in _fields(cls)]  # type: ignore[arg-type]
     namespace: dict[str, object] = {"new": object.__new__, "cls": cls}
     lines = [f"def make({', '.join(names)}):", "    obj = new(cls)"]
@@ -451,9 +454,9 @@ assert [(f.name, f.range) for f in L.BLOCK_BITS[:4]] == [
     ("height", (0, 0xFF)),
 ]
 assert L.BLOCK_BITS[4].range == (-(1 << (_ANGLE_BITS - 1)), (1 << (_ANGLE_BITS - 1)) - 1)
-_NEW_BLOCK: Final = _unchecked(Block)
-_NEW_KEY_FRAME: Final = _unchecked(KeyFrame)
-_NEW_REPORT: Final = _unchecked(DetectionReport)
+_NEW_BLOCK: Final = unchecked(Block)
+_NEW_KEY_FRAME: Final = unchecked(KeyFrame)
+_NEW_REPORT: Final = unchecked(DetectionReport)
 _ANGLE_SIGN: Final = 1 << (_ANGLE_BITS - 1)
 _ANGLE_WRAP: Final = 1 << _ANGLE_BITS
 

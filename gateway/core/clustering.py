@@ -65,8 +65,13 @@ from dataclasses import dataclass, field
 from heapq import heappop, heappush
 
 from gateway.core.events import View, ViewGroup
+from protocol.messages import unchecked
 
 __all__ = ["ClusterConfig", "ClusterStats", "Clusterer", "make_group"]
+
+# ViewGroup(...) without the frozen dataclass's __init__ (one per group): the same object
+# (ViewGroup has no __post_init__; tests/core/test_pipeline_fast_objects.py)
+_NEW_GROUP = unchecked(ViewGroup)
 
 
 @dataclass(frozen=True, slots=True)
@@ -133,18 +138,18 @@ def make_group(
     claimed = [v.t_claimed for v in views]
     est = [v.t_est for v in views]
     first = views[0]
-    return ViewGroup(
-        signature=first.signature,
-        index=first.index,
-        instant=first.index * period_ms / 1000.0,
-        t=round(sum(est) / len(est), 6),
-        t_u_ms=round((max(claimed) - min(claimed)) * 1000.0, 6),
-        spread_est_ms=round((max(est) - min(est)) * 1000.0, 6),
-        views=views,
-        late=late,
-        revision=revision,
-        closed_at=closed_at,
-        reason=reason,
+    return _NEW_GROUP(
+        first.signature,
+        first.index,
+        first.index * period_ms / 1000.0,
+        round(sum(est) / len(est), 6),  # t
+        round((max(claimed) - min(claimed)) * 1000.0, 6),  # t_u_ms
+        round((max(est) - min(est)) * 1000.0, 6),  # spread_est_ms
+        views,
+        late,
+        revision,
+        closed_at,
+        reason,
     )
 
 

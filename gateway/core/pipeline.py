@@ -64,6 +64,7 @@ from protocol.messages import (
     UnknownMessage,
     VisionReport,
     decode,
+    unchecked,
 )
 from protocol.xbee import (
     AtCommandResponse,
@@ -77,6 +78,10 @@ from protocol.xbee import (
 )
 
 __all__ = ["Pipeline", "PipelineConfig", "PipelineStats"]
+
+# View(...) without the frozen dataclass's __init__ (one per key frame and signature): the
+# same object (View has no __post_init__; tests/core/test_pipeline_fast_objects.py)
+_NEW_VIEW = unchecked(View)
 
 
 @dataclass(frozen=True, slots=True)
@@ -313,17 +318,22 @@ class Pipeline:
         (`Clusterer.idle_below_ms`), and whether any node is expected stays as the clusterer
         has it (the newest SYNCED report stays within `active_within_s`, or the node set has
         not settled). -inf when the next tick may do more (beacons are generated, say)."""
-        if self.config.generate_beacons:
+        config, clusterer = self.config, self.clusterer
+        if config.generate_beacons:
             return -math.inf
-        until = min(self._next_expiry, (self.clusterer.idle_below_ms() - 1) / 1000.0)
-        window = self.config.active_within_s
-        if self.clusterer.has_expected:
-            newest = self.registry.newest_synced()
-            if newest is None:
+        until = (clusterer.idle_below_ms() - 1) / 1000.0
+        if self._next_expiry < until:
+            until = self._next_expiry
+        # whether `_expected` names any node stays as the clusterer has it while the newest
+        # SYNCED report is within the window, or the first report is not yet 1 ms inside it
+        if clusterer.has_expected:
+            since = self.registry.newest_synced()
+            if since is None:
                 return -math.inf
-            until = min(until, newest + window - 1e-3)  # 1 ms inside: no rounding matters
-        elif self._first_report is not None:
-            until = min(until, self._first_report + window - 1e-3)
+        else:
+            since = self._first_report
+        if since is not None and since + (config.active_within_s - 1e-3) < until:
+            until = since + (config.active_within_s - 1e-3)
         return until
 
     def pass_time(self, now: float) -> None:
@@ -496,7 +506,9 @@ class Pipeline:
             t_est = round(est.t_est_ms / 1000.0, 6)
             sigma = round(est.sigma_ms / 1000.0, 6)
             for sig, bs in by_sig:
-                views.append(View(node_id, sig, index, seq, t_claimed, t_est, sigma, interp, bs, t))
+                views.append(
+                    _NEW_VIEW(node_id, sig, index, seq, t_claimed, t_est, sigma, interp, bs, t)
+                )
         if self.fusion is not None:
             self.fusion.observe(views)
         self.clusterer.set_expected(self._expected(t))
