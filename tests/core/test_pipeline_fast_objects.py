@@ -21,7 +21,7 @@ def _rebuilt(obj: object) -> object:
 def test_views_and_groups_check_nothing_when_built() -> None:
     for cls in (View, ViewGroup):
         assert not hasattr(cls, "__post_init__")
-        params = dataclasses.fields(cls)  # type: ignore[arg-type]
+        params = dataclasses.fields(cls)
         assert all(f.init and f.default is dataclasses.MISSING for f in params)
 
 
