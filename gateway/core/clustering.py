@@ -63,6 +63,7 @@ from __future__ import annotations
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from heapq import heappop, heappush
+from operator import attrgetter
 
 from gateway.core.events import View, ViewGroup
 from protocol.messages import unchecked
@@ -72,6 +73,7 @@ __all__ = ["ClusterConfig", "ClusterStats", "Clusterer", "make_group"]
 # ViewGroup(...) without the frozen dataclass's __init__ (one per group): the same object
 # (ViewGroup has no __post_init__; tests/core/test_pipeline_fast_objects.py)
 _NEW_GROUP = unchecked(ViewGroup)
+_NODE_ID = attrgetter("node_id")
 
 
 @dataclass(frozen=True, slots=True)
@@ -134,7 +136,7 @@ def make_group(
     period_ms: int,
 ) -> ViewGroup:
     """A ViewGroup of `views` (all of one index and signature), sorted by node id."""
-    views = tuple(sorted(views, key=lambda v: v.node_id))
+    views = tuple(sorted(views, key=_NODE_ID))
     claimed = [v.t_claimed for v in views]
     est = [v.t_est for v in views]
     first = views[0]
@@ -363,8 +365,12 @@ class Clusterer:
         """Views of one (non-duplicate) report of `node_id`; returns groups closed by it."""
         cfg = self.config
         self.stats.reports += 1
-        self._forget_closed()  # as of the last advance, which may have left it to this call
-        self.watermark_ms = max(self.watermark_ms, now_ms)
+        # as of the last advance, which may have left it to this call
+        order = self._closed_order
+        if order and order[0] * cfg.keyframe_period_ms < self.watermark_ms - cfg.retention_ms:
+            self._forget_closed()
+        if now_ms > self.watermark_ms:
+            self.watermark_ms = now_ms
         wm = self.watermark_ms
         out: list[ViewGroup] = []
         self._note_arrival(node_id, covered, now_ms)
@@ -569,16 +575,20 @@ class Clusterer:
             self._provisional_stale = False
             if cfg.provisional:
                 out.extend(self._provisionals(wm))
-        self._forget_closed()
+        order = self._closed_order
+        if order and order[0] * cfg.keyframe_period_ms < wm - cfg.retention_ms:
+            self._forget_closed()
         self._forget_old_views((wm - cfg.retention_ms) // cfg.keyframe_period_ms)
         # the next watermark at which a deadline, a due group or a contributor's expiry comes
-        # (closed groups are forgotten when next looked at: add, sizes)
-        wake = [deadlines[0][0]] if deadlines else []
+        # (closed groups are forgotten when next looked at: add, sizes); wm + 1 if none
+        wake = deadlines[0][0] if deadlines else None
         if self._view_order:
-            wake.append(cfg.retention_ms + (self._view_order[0][0] + 1) * cfg.keyframe_period_ms)
-        if due:
-            wake.append(due[0][0])
-        self._wake = min(wake, default=wm + 1)
+            at = cfg.retention_ms + (self._view_order[0][0] + 1) * cfg.keyframe_period_ms
+            if wake is None or at < wake:
+                wake = at
+        if due and (wake is None or due[0][0] < wake):
+            wake = due[0][0]
+        self._wake = wm + 1 if wake is None else wake
         return out
 
     def _forget_closed(self) -> None:

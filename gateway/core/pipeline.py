@@ -499,9 +499,14 @@ class Pipeline:
             covered.update(range(pair, pair + L.KEYFRAMES_PER_REPORT))
             interp = bool(flags & (L.DR_FLAG_KF0_INTERP << k))
             est = estimate(node_id, kf.time_ms, now_ms, interpolated=interp)
-            by_sig = self._by_signature(kf.blocks)
-            if not by_sig:
-                continue
+            blocks: tuple[Block, ...] = kf.blocks
+            by_sig: list[tuple[int, tuple[Block, ...]]]
+            if len(blocks) == 1 and valid_signature(blocks[0].signature):
+                by_sig = [(blocks[0].signature, blocks)]  # the usual key frame (_by_signature)
+            else:
+                by_sig = self._by_signature(blocks)
+                if not by_sig:
+                    continue
             t_claimed = claimed / 1000.0
             t_est = round(est.t_est_ms / 1000.0, 6)
             sigma = round(est.sigma_ms / 1000.0, 6)
