@@ -313,8 +313,9 @@ class Pipeline:
 
     def idle_until(self) -> float:
         """Gateway time (s) before which `tick`, with no input before it and at a time no
-        earlier than the last input's, would only move the clustering watermark
-        (`pass_time`): no node expiry is due, no group is due or changed
+        earlier than the last input's, would only move the clustering watermark and the
+        expiry schedule (`pass_time`): no node can be silent long enough to expire, no
+        group is due or changed
         (`Clusterer.idle_below_ms`), and whether any node is expected stays as the clusterer
         has it (the newest SYNCED report stays within `active_within_s`, or the node set has
         not settled). -inf when the next tick may do more (beacons are generated, say)."""
@@ -322,8 +323,10 @@ class Pipeline:
         if config.generate_beacons:
             return -math.inf
         until = (clusterer.idle_below_ms() - 1) / 1000.0
-        if self._next_expiry < until:
-            until = self._next_expiry
+        # a look for silent nodes finds none (`pass_time` keeps the looks' schedule)
+        quiet = self.registry.seen_floor() + (config.node_expiry_s - 1e-3)
+        if quiet < until:
+            until = quiet
         # whether `_expected` names any node stays as the clusterer has it while the newest
         # SYNCED report is within the window, or the first report is not yet 1 ms inside it
         if clusterer.has_expected:
@@ -336,8 +339,17 @@ class Pipeline:
             until = since + (config.active_within_s - 1e-3)
         return until
 
+    @property
+    def expiry_due(self) -> float:
+        """Gateway time (s) of the next tick's look for silent nodes."""
+        return self._next_expiry
+
     def pass_time(self, now: float) -> None:
-        """`tick(now)` before `idle_until()`: what it changes (the clustering watermark)."""
+        """`tick(now)` before `idle_until()`: what it changes, the clustering watermark and,
+        at or after `expiry_due`, when the next look for silent nodes is (this one finds
+        none)."""
+        if now >= self._next_expiry:
+            self._next_expiry = now + 1.0
         self.clusterer.pass_time(int(now * 1000.0))
 
     def next_timer(self) -> float | None:

@@ -57,7 +57,7 @@ class RegistryStats:
 
 
 class Registry:
-    __slots__ = ("_by64", "_newest", "_synced_at", "nodes", "stats")
+    __slots__ = ("_by64", "_newest", "_seen_floor", "_synced_at", "nodes", "stats")
 
     def __init__(self) -> None:
         self.nodes: dict[int, NodeRecord] = {}
@@ -69,6 +69,8 @@ class Registry:
         # (time, node) of the newest value in _synced_at ((-inf, -1): none is a time), or
         # None when it must be looked for again (newest_synced)
         self._newest: tuple[float, int] | None = (-math.inf, -1)
+        # no node's last message is older than this (exact after `silent`, a bound between)
+        self._seen_floor = math.inf
         self.stats = RegistryStats()
 
     def note(self, node_id: int, src64: int, src16: int, time: float) -> bool:
@@ -80,6 +82,8 @@ class Registry:
             self._synced_at[node_id] = math.nan
         rec.src64, rec.src16 = src64, src16
         rec.last_seen = max(rec.last_seen, time)
+        if time < self._seen_floor:
+            self._seen_floor = time
         rec.messages += 1
         self._by64[src64] = node_id
         return new
@@ -122,7 +126,13 @@ class Registry:
 
     def silent(self, now: float, for_s: float) -> list[int]:
         """Nodes not heard from for more than `for_s` seconds."""
+        self._seen_floor = min((r.last_seen for r in self.nodes.values()), default=math.inf)
         return [n for n, r in self.nodes.items() if now - r.last_seen > for_s]
+
+    def seen_floor(self) -> float:
+        """A time no node's last message is older than (inf with no nodes): no node is
+        `silent(now, for_s)` while now - for_s is not past it."""
+        return self._seen_floor
 
     def forget(self, node_id: int) -> None:
         """Drop a node (silent too long); it is new again if it ever speaks."""

@@ -50,7 +50,8 @@ class CaptureFeeder:
         """The live timer's ticks strictly before `until_ns` since the last record, then the
         tick at `until_ns` itself. A tick before `Pipeline.idle_until` (and not before the
         latest record) would only move the clustering watermark, so it does just that
-        (`Pipeline.pass_time`): most of the timer's ticks close nothing and change nothing."""
+        (`Pipeline.pass_time`, which also keeps the schedule of the looks for silent nodes):
+        most of the timer's ticks close nothing and change nothing else."""
         events: list[Event] = []
         nxt = self._next_tick_ns
         if nxt is None:
@@ -58,7 +59,7 @@ class CaptureFeeder:
         last = self._last_tick_ns
         pipeline = self.pipeline
         next_timer, tick = pipeline.next_timer, pipeline.tick
-        idle, fed = pipeline.idle_until(), self._fed_ns
+        idle, fed, expiry = pipeline.idle_until(), self._fed_ns, pipeline.expiry_due
         passed = None  # the latest tick skipped since the last one run (its time, s)
         due = next_timer()  # the live timer also wakes when a group is due
         due_ns = round(due * 1e9) if due is not None else None
@@ -72,7 +73,11 @@ class CaptureFeeder:
                 break
             t = t_ns / 1e9
             if t < idle and t_ns >= fed:
-                passed = t  # next_timer stays as it was
+                if t >= expiry:  # its look for silent nodes finds none, the next one is later
+                    pipeline.pass_time(t)
+                    expiry, passed = pipeline.expiry_due, None
+                else:
+                    passed = t  # next_timer stays as it was
             else:
                 if passed is not None:
                     pipeline.pass_time(passed)
@@ -80,7 +85,7 @@ class CaptureFeeder:
                 ticked = tick(t)
                 if ticked:
                     events += ticked
-                idle = pipeline.idle_until()
+                idle, expiry = pipeline.idle_until(), pipeline.expiry_due
                 due = next_timer()
                 due_ns = round(due * 1e9) if due is not None else None
             last = t_ns

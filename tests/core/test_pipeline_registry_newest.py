@@ -1,9 +1,11 @@
 """`Registry.newest_synced` keeps the newest SYNCED last report instead of looking at every
 node each time it is asked: on random reports (SYNCED or not, out of time order) and forgotten
-nodes it must equal the newest one among all nodes' last reports (fixed seeds)."""
+nodes it must equal the newest one among all nodes' last reports; `seen_floor` must never be
+later than any node's last message, and be the oldest one right after `silent` (fixed seeds)."""
 
 from __future__ import annotations
 
+import math
 import random
 
 import pytest
@@ -33,3 +35,8 @@ def test_newest_synced_is_the_newest_synced_last_report(seed: int) -> None:
         if rng.random() < 0.5:
             want = max((w for w, s in last.values() if s), default=None)
             assert reg.newest_synced() == want
+        oldest = min((r.last_seen for r in reg.nodes.values()), default=math.inf)
+        assert reg.seen_floor() <= oldest
+        if rng.random() < 0.2:
+            reg.silent(t, 2.0)
+            assert reg.seen_floor() == oldest
