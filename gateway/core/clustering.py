@@ -468,6 +468,15 @@ class Clusterer:
             self.stats.closed_watermark += 1
         return g
 
+    def _can_forget_early(self, bucket: _Bucket) -> bool:
+        """Whether the bucket of an index whose groups have all closed can go before its
+        deadline. Every later key frame of the index is a revision of its closed groups
+        (`add` asks `_closed` first), and the index stays in `_closed` at least until its
+        deadline if the retention window reaches that far; then nothing reads the bucket
+        again, and its deadline (left in the heap) finds no bucket."""
+        cfg = self.config
+        return bucket.index * cfg.keyframe_period_ms + cfg.retention_ms >= bucket.deadline_ms
+
     def _close(self, bucket: _Bucket, reason: str, wm: int) -> list[ViewGroup]:
         """Close every group of the index still open and forget the index's bucket."""
         del self._open[bucket.index]
@@ -557,6 +566,8 @@ class Clusterer:
                 reason, at = self._ready(bucket, sig, wm)
                 if reason is not None:
                     out.append(self._close_group(bucket, sig, reason, wm))
+                    if not bucket.views and self._can_forget_early(bucket):
+                        del self._open[index]  # its last group closed (see _can_forget_early)
                 elif bucket.due.get(sig) != at:
                     bucket.due[sig] = at
                     heappush(due, (at, index, sig))
@@ -581,6 +592,8 @@ class Clusterer:
         self._forget_old_views((wm - cfg.retention_ms) // cfg.keyframe_period_ms)
         # the next watermark at which a deadline, a due group or a contributor's expiry comes
         # (closed groups are forgotten when next looked at: add, sizes); wm + 1 if none
+        while deadlines and deadlines[0][1] not in self._open:
+            heappop(deadlines)  # a bucket forgotten before its deadline (_can_forget_early)
         wake = deadlines[0][0] if deadlines else None
         if self._view_order:
             at = cfg.retention_ms + (self._view_order[0][0] + 1) * cfg.keyframe_period_ms

@@ -60,7 +60,16 @@ class _ScanEveryGroup:
 
     def sizes(self) -> dict[str, int]:
         return {
-            "open_indices": len(self._open),
+            # the kept clusterer forgets an index whose groups have all closed, before its
+            # deadline, when the retention window keeps it among the closed ones until then
+            "open_indices": sum(
+                1
+                for b in self._open.values()
+                if b.views
+                or not b.closed
+                or b.index * self.config.keyframe_period_ms + self.config.retention_ms
+                < b.deadline_ms
+            ),
             "open_views": sum(len(d) for b in self._open.values() for d in b.views.values()),
             "closed_indices": len(self._closed),
             "closed_groups": sum(len(d) for d in self._closed.values()),
@@ -371,6 +380,7 @@ def _same(kept: Clusterer, scan: _ScanEveryGroup, a: list[ViewGroup], b: list[Vi
         (2, ClusterConfig(provisional=True)),
         (3, ClusterConfig(arrival_outliers=0, arrival_margin_ms=150)),
         (4, ClusterConfig(provisional=True, seen_within_ms=4000, arrival_window=4)),
+        (5, ClusterConfig(retention_ms=1500)),  # closed indices forgotten before deadlines
     ],
 )
 def test_kept_readiness_closes_what_a_scan_of_every_group_closes(
