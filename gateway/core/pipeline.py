@@ -502,13 +502,12 @@ class Pipeline:
             stats.reports_before_first_beacon += 1
             return []
         views: list[View] = []
-        covered: set[int] = set()
+        pairs: set[int] = set()  # the first index of each report period the report covers
         period = self.config.cluster.keyframe_period_ms
         estimate = self.timesync.estimate
         for k, kf, claimed in claims:
             index = claimed // period
-            pair = (index // L.KEYFRAMES_PER_REPORT) * L.KEYFRAMES_PER_REPORT
-            covered.update(range(pair, pair + L.KEYFRAMES_PER_REPORT))
+            pairs.add((index // L.KEYFRAMES_PER_REPORT) * L.KEYFRAMES_PER_REPORT)
             interp = bool(flags & (L.DR_FLAG_KF0_INTERP << k))
             est = estimate(node_id, kf.time_ms, now_ms, interpolated=interp)
             blocks: tuple[Block, ...] = kf.blocks
@@ -529,7 +528,9 @@ class Pipeline:
         if self.fusion is not None:
             self.fusion.observe(views)
         self.clusterer.set_expected(self._expected(t))
-        groups = self.clusterer.add(node_id, views, sorted(covered), now_ms)
+        per = L.KEYFRAMES_PER_REPORT
+        covered = [i for p in sorted(pairs) for i in range(p, p + per)]  # ascending, distinct
+        groups = self.clusterer.add(node_id, views, covered, now_ms)
         return self._closed(groups)
 
     def _by_signature(self, blocks: tuple[Block, ...]) -> list[tuple[int, tuple[Block, ...]]]:

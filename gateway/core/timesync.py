@@ -297,6 +297,9 @@ class _Estimator:
     fit: ClockFit | None
     maps: tuple[tuple[float, int, float, BeaconRecord, int], ...]
     clocks: tuple[int, ...]
+    # of a fit of two pairs or more, what `estimate` reads of it: (jitter_ms**2, that over
+    # n, sxx, l0, g0, slope); None for no fit or a fit of one pair (the first sync period)
+    terms: tuple[float, float, float, float, float, float] | None = None
 
 
 @dataclass(slots=True)
@@ -325,6 +328,9 @@ class Estimate(NamedTuple):
     t_est_ms: float
     sigma_ms: float
     known_beacon: bool
+
+
+_new_estimate = tuple.__new__  # Estimate(...) without the named tuple's Python-level __new__
 
 
 @dataclass(slots=True)
@@ -735,7 +741,11 @@ class TimeSync:
             d = int(l_new - l_old)
             fine = rec_old.flags & L.SB_FLAG_FINE
             clocks.append(g_old + d + (int(d * skew_old / 1_000_000) if fine else 0))
-        est = ns.estimator = _Estimator(fit, tuple(maps), tuple(clocks))
+        terms = None
+        if fit is not None and fit.n >= 2:
+            j2 = fit.jitter_ms**2
+            terms = (j2, j2 / max(fit.n, 1), fit.sxx, fit.l0, fit.g0, fit.slope)
+        est = ns.estimator = _Estimator(fit, tuple(maps), tuple(clocks), terms)
         return est
 
     def estimate(
@@ -770,6 +780,14 @@ class TimeSync:
         if interpolated:
             l_node -= 0.5
         # ClockFit.sigma_ms with the quantisation floor, the same operations in the same order
+        terms = est.terms
+        if terms is not None:  # the usual fit (two pairs or more), its numbers at hand
+            j2, spread, sxx, l0, g0, rate_g = terms
+            if sxx > 0:
+                spread += j2 * (l_node - l0) ** 2 / sxx
+            return _new_estimate(
+                Estimate, (g0 + rate_g * (l_node - l0), math.sqrt(spread + self._floor_sq), True)
+            )
         j2 = fit.jitter_ms**2
         spread = j2 / max(fit.n, 1)
         if fit.sxx > 0:

@@ -259,3 +259,35 @@ def test_a_restarted_node_drops_its_cached_mappings() -> None:
     )
     ts.observe_report(first, now_ms / 1000.0)
     assert not ts.estimate(node, now_ms - 700, now_ms).known_beacon
+
+
+def test_estimate_reads_the_fit_as_clock_fit_does() -> None:
+    """`estimate` keeps the numbers it reads of a fit of two pairs or more with its estimator;
+    the instant and sigma must be ClockFit.at and ClockFit.sigma_ms (quantisation floor) of
+    the node's local reading, bit for bit, on random claimed times (fixed seed)."""
+    p = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
+    for _ in steps(p, make_traffic(duration_s=40.0, loss=0.1, seed=9)):
+        pass
+    ts = p.timesync
+    rng = random.Random(9)
+    checked = 0
+    for node_id, ns in ts._nodes.items():
+        est = ts._estimator(ns, node_id)
+        fit = est.fit
+        assert fit is not None and fit.n >= 2 and est.terms is not None
+        now_ms = int(ts._nodes[node_id].last_beacon_sent_ms or 0) + 2000
+        for _ in range(50):
+            claimed = now_ms - rng.randrange(0, 8000)
+            interp = rng.random() < 0.5
+            got = ts.estimate(node_id, claimed % (1 << 32), now_ms, interpolated=interp)
+            i = len(est.maps) - 1
+            while i > 0 and not est.clocks[i - 1] < claimed:
+                i -= 1
+            local, g, rate, _, _ = est.maps[i]
+            l_node = local + (claimed - g) / rate - (0.5 if interp else 0.0)
+            floor = ts.config.quantisation_ms / math.sqrt(12.0)
+            assert got.t_est_ms == fit.at(l_node)
+            assert got.sigma_ms == fit.sigma_ms(l_node, floor)
+            assert type(got).__name__ == "Estimate" and got.known_beacon
+            checked += 1
+    assert checked >= 200
