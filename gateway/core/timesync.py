@@ -318,6 +318,12 @@ class _NodeSync:
     # what `estimate` works from, None whenever what it is made of may have changed: the
     # node's (or a broadcast) beacon records, `mappings`, or the clock model's pairs
     estimator: _Estimator | None = None
+    # what `_uplink_point` works from under one beacon: (the beacon record, its mapping,
+    # the clock model's newest local time that unwraps the mapping, period + the node's
+    # slot, the node's G, its rate, the mapping's local time unwrapped); None until then
+    uplink_basis: (
+        tuple[BeaconRecord, tuple[int, int], int | None, int, int, float, float] | None
+    ) = None
 
 
 class Estimate(NamedTuple):
@@ -684,11 +690,25 @@ class TimeSync:
             return
         period = self.config.report_period_ms
         claimed = unwrap_u32(first.time_ms, int(rx_ms))
-        period_start = (claimed // period) * period
-        send_t = period_start + period + _slot_for(rec, r.node_id)
-        local, skew = ns.mappings[r.beacon_seq]
-        rate = 1.0 + (skew * 1e-6 if rec.flags & L.SB_FLAG_FINE else 0.0)
-        l_send = ns.model.unwrap_local(local) + math.ceil((send_t - rec.node_g_ms) / rate)
+        mapping = ns.mappings[r.beacon_seq]
+        pairs = ns.model.pairs
+        ref = pairs[-1][0] if pairs else None  # what ClockModel.unwrap_local unwraps near
+        basis = ns.uplink_basis
+        if basis is None or basis[0] is not rec or basis[1] is not mapping or basis[2] != ref:
+            local, skew = mapping
+            rate = 1.0 + (skew * 1e-6 if rec.flags & L.SB_FLAG_FINE else 0.0)
+            basis = ns.uplink_basis = (
+                rec,
+                mapping,
+                ref,
+                period + _slot_for(rec, r.node_id),
+                rec.node_g_ms,
+                rate,
+                ns.model.unwrap_local(local),
+            )
+        _, _, _, after_start, g, rate, l_mapped = basis
+        send_t = (claimed // period) * period + after_start  # period start + period + slot
+        l_send = l_mapped + math.ceil((send_t - g) / rate)
         ns.uplink.append((l_send, rx_ms))
 
     def _first_period_slope(self, ns: _NodeSync, fit: ClockFit) -> float | None:

@@ -291,3 +291,29 @@ def test_estimate_reads_the_fit_as_clock_fit_does() -> None:
             assert type(got).__name__ == "Estimate" and got.known_beacon
             checked += 1
     assert checked >= 200
+
+
+class _UplinkAfresh(TimeSync):
+    """TimeSync that works out every uplink point from scratch (no kept basis)."""
+
+    def _uplink_point(self, ns, r, rec, rx_ms):  # type: ignore[no-untyped-def]
+        ns.uplink_basis = None
+        super()._uplink_point(ns, r, rec, rx_ms)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_kept_uplink_basis_gives_the_points_worked_out_afresh(seed: int) -> None:
+    """`_uplink_point` keeps what it works from under one beacon (record, mapping, the clock
+    model's unwrap reference); on random traffic (lost, duplicated, reordered reports, new
+    beacons and pairs, fixed seeds) every node's uplink points must be the ones worked out
+    from scratch each time."""
+    tr = make_traffic(duration_s=40.0, loss=0.15, dup=0.05, reorder_ms=300.0, seed=seed)
+    kept = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
+    afresh = Pipeline(PipelineConfig.for_mode("fine", generate_beacons=False))
+    afresh.timesync = _UplinkAfresh(afresh.config.timesync)
+    points = 0
+    for _ in zip(steps(kept, tr), steps(afresh, tr), strict=True):
+        for node_id, ns in kept.timesync._nodes.items():
+            assert list(ns.uplink) == list(afresh.timesync._nodes[node_id].uplink)
+            points += len(ns.uplink)
+    assert points > 1000
