@@ -529,7 +529,11 @@ class Pipeline:
             self.fusion.observe(views)
         self.clusterer.set_expected(self._expected(t))
         per = L.KEYFRAMES_PER_REPORT
-        covered = [i for p in sorted(pairs) for i in range(p, p + per)]  # ascending, distinct
+        if len(pairs) == 1:  # the usual report: both key frames of one report period
+            (first,) = pairs
+            covered = list(range(first, first + per))
+        else:
+            covered = [i for p in sorted(pairs) for i in range(p, p + per)]  # ascending
         groups = self.clusterer.add(node_id, views, covered, now_ms)
         return self._closed(groups)
 
