@@ -60,6 +60,7 @@ traffic).
 
 from __future__ import annotations
 
+from bisect import bisect_left, insort
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from heapq import heappop, heappush
@@ -160,6 +161,7 @@ class Clusterer:
 
     __slots__ = (
         "_arrivals",
+        "_arrivals_ordered",
         "_closed",
         "_closed_order",
         "_deadlines",
@@ -191,6 +193,7 @@ class Clusterer:
         self._last_view: dict[int, dict[int, int]] = {}
         self._arrivals: dict[int, deque[int]] = {}
         self._usual: dict[int, int] = {}
+        self._arrivals_ordered: dict[int, list[int]] = {}  # node -> its arrivals, ascending
         # Min-heaps; an entry that no longer matches the state is dropped when it comes up.
         self._deadlines: list[tuple[int, int]] = []  # (deadline_ms, index) of open indices
         self._due: list[tuple[int, int, int]] = []  # (due, index, signature) of waiting groups
@@ -273,9 +276,16 @@ class Clusterer:
         arrivals = self._arrivals.get(node_id)
         if arrivals is None:
             arrivals = self._arrivals[node_id] = deque(maxlen=cfg.arrival_window)
+            ordered = self._arrivals_ordered[node_id] = []
+        else:
+            ordered = self._arrivals_ordered[node_id]
+        if len(arrivals) == arrivals.maxlen:  # its oldest leaves the window
+            del ordered[bisect_left(ordered, arrivals[0])]
         arrivals.append(offset)
+        insort(ordered, offset)
         skip = cfg.arrival_outliers
-        usual = max(arrivals) if len(arrivals) <= skip else sorted(arrivals)[-1 - skip]
+        # the largest but the `skip` largest (the largest of all when there are no more)
+        usual = ordered[-1] if len(ordered) <= skip else ordered[-1 - skip]
         if self._usual.get(node_id) != usual:
             self._usual[node_id] = usual
             for bucket in self._open.values():  # the groups that wait for the node
