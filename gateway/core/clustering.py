@@ -502,7 +502,12 @@ class Clusterer:
             return None, bucket.deadline_ms  # the node set has not settled: the watermark
         first = bucket.first_seen  # contributors(), with the bucket's numbers
         last = self._last_view.get(sig)
-        waiting = {n for n, i in last.items() if i >= first} if last is not None else set()
+        if not last:
+            waiting = set()
+        elif min(last.values()) >= first:  # the usual case: every node saw it recently
+            waiting = set(last)
+        else:
+            waiting = {n for n, i in last.items() if i >= first}
         waiting.update(bucket.views[sig])
         waiting -= bucket.reported
         bucket.waiting[sig] = waiting
