@@ -55,7 +55,9 @@ or when its due time comes. So `advance` with nothing due, the shell's timer tic
 few comparisons, and `add` looks at the groups its report touches. Groups close at the same
 watermarks with the same views, and `next_close_ms` is the same, as with a scan of every open
 group at every call (tests/core/test_clustering_incremental.py compares the two on random
-traffic).
+traffic). An index whose groups have all closed before its deadline is forgotten then, when
+the retention window keeps it among the closed ones until that deadline (its later key
+frames are revisions either way), so its deadline wakes nothing.
 """
 
 from __future__ import annotations

@@ -9,7 +9,11 @@ records); a capture without them (the emulator's, a raw dump) gets the live serv
 instead: a tick every LIVE_TICK_S of record time, one when the pipeline's next group is due
 (`Pipeline.next_timer`, as the live timer also wakes then), and one before each record, so
 groups close at the instants a live gateway would close them, not only when the next record
-arrives. It reads no clock and no file: the same records give the same events, byte for byte.
+arrives. Most of those ticks would change nothing but the clustering watermark (no group due,
+nothing changed, no node near expiry: `Pipeline.idle_until`); the feeder moves the watermark
+for them (`Pipeline.pass_time`) instead of running them, with the same events and the same
+state after every record (tests/io/test_replay_idle_ticks.py compares it with running every
+tick). It reads no clock and no file: the same records give the same events, byte for byte.
 
 `timing_problem(capture, counters)` says, after a replay, when the capture's times cannot be
 the ones the live gateway saw: most key frames claimed instants beyond the clustering window
