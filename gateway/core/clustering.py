@@ -55,18 +55,28 @@ or when its due time comes. So `advance` with nothing due, the shell's timer tic
 few comparisons, and `add` looks at the groups its report touches. Groups close at the same
 watermarks with the same views, and `next_close_ms` is the same, as with a scan of every open
 group at every call (tests/core/test_clustering_incremental.py compares the two on random
-traffic).
+traffic). An index whose groups have all closed before its deadline is forgotten then, when
+the retention window keeps it among the closed ones until that deadline (its later key
+frames are revisions either way), so its deadline wakes nothing.
 """
 
 from __future__ import annotations
 
+from bisect import bisect_left, insort
 from collections import OrderedDict, deque
 from dataclasses import dataclass, field
 from heapq import heappop, heappush
+from operator import attrgetter
 
 from gateway.core.events import View, ViewGroup
+from protocol.messages import unchecked
 
 __all__ = ["ClusterConfig", "ClusterStats", "Clusterer", "make_group"]
+
+# ViewGroup(...) without the frozen dataclass's __init__ (one per group): the same object
+# (ViewGroup has no __post_init__; tests/core/test_pipeline_fast_objects.py)
+_NEW_GROUP = unchecked(ViewGroup)
+_NODE_ID = attrgetter("node_id")
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,22 +139,22 @@ def make_group(
     period_ms: int,
 ) -> ViewGroup:
     """A ViewGroup of `views` (all of one index and signature), sorted by node id."""
-    views = tuple(sorted(views, key=lambda v: v.node_id))
+    views = tuple(sorted(views, key=_NODE_ID))
     claimed = [v.t_claimed for v in views]
     est = [v.t_est for v in views]
     first = views[0]
-    return ViewGroup(
-        signature=first.signature,
-        index=first.index,
-        instant=first.index * period_ms / 1000.0,
-        t=round(sum(est) / len(est), 6),
-        t_u_ms=round((max(claimed) - min(claimed)) * 1000.0, 6),
-        spread_est_ms=round((max(est) - min(est)) * 1000.0, 6),
-        views=views,
-        late=late,
-        revision=revision,
-        closed_at=closed_at,
-        reason=reason,
+    return _NEW_GROUP(
+        first.signature,
+        first.index,
+        first.index * period_ms / 1000.0,
+        round(sum(est) / len(est), 6),  # t
+        round((max(claimed) - min(claimed)) * 1000.0, 6),  # t_u_ms
+        round((max(est) - min(est)) * 1000.0, 6),  # spread_est_ms
+        views,
+        late,
+        revision,
+        closed_at,
+        reason,
     )
 
 
@@ -153,6 +163,7 @@ class Clusterer:
 
     __slots__ = (
         "_arrivals",
+        "_arrivals_ordered",
         "_closed",
         "_closed_order",
         "_deadlines",
@@ -184,6 +195,7 @@ class Clusterer:
         self._last_view: dict[int, dict[int, int]] = {}
         self._arrivals: dict[int, deque[int]] = {}
         self._usual: dict[int, int] = {}
+        self._arrivals_ordered: dict[int, list[int]] = {}  # node -> its arrivals, ascending
         # Min-heaps; an entry that no longer matches the state is dropped when it comes up.
         self._deadlines: list[tuple[int, int]] = []  # (deadline_ms, index) of open indices
         self._due: list[tuple[int, int, int]] = []  # (due, index, signature) of waiting groups
@@ -224,6 +236,12 @@ class Clusterer:
             self._dirty_all = True  # groups wait for the watermark only while there are none
         self._expected = nodes
 
+    @property
+    def has_expected(self) -> bool:
+        """Whether `set_expected` last named any node (groups wait only for the watermark
+        while it names none)."""
+        return bool(self._expected)
+
     def deadline_ms(self, index: int) -> int:
         cfg = self.config
         start = (index * cfg.keyframe_period_ms // cfg.report_period_ms) * cfg.report_period_ms
@@ -260,9 +278,16 @@ class Clusterer:
         arrivals = self._arrivals.get(node_id)
         if arrivals is None:
             arrivals = self._arrivals[node_id] = deque(maxlen=cfg.arrival_window)
+            ordered = self._arrivals_ordered[node_id] = []
+        else:
+            ordered = self._arrivals_ordered[node_id]
+        if len(arrivals) == arrivals.maxlen:  # its oldest leaves the window
+            del ordered[bisect_left(ordered, arrivals[0])]
         arrivals.append(offset)
+        insort(ordered, offset)
         skip = cfg.arrival_outliers
-        usual = max(arrivals) if len(arrivals) <= skip else sorted(arrivals)[-1 - skip]
+        # the largest but the `skip` largest (the largest of all when there are no more)
+        usual = ordered[-1] if len(ordered) <= skip else ordered[-1 - skip]
         if self._usual.get(node_id) != usual:
             self._usual[node_id] = usual
             for bucket in self._open.values():  # the groups that wait for the node
@@ -352,8 +377,12 @@ class Clusterer:
         """Views of one (non-duplicate) report of `node_id`; returns groups closed by it."""
         cfg = self.config
         self.stats.reports += 1
-        self._forget_closed()  # as of the last advance, which may have left it to this call
-        self.watermark_ms = max(self.watermark_ms, now_ms)
+        # as of the last advance, which may have left it to this call
+        order = self._closed_order
+        if order and order[0] * cfg.keyframe_period_ms < self.watermark_ms - cfg.retention_ms:
+            self._forget_closed()
+        if now_ms > self.watermark_ms:
+            self.watermark_ms = now_ms
         wm = self.watermark_ms
         out: list[ViewGroup] = []
         self._note_arrival(node_id, covered, now_ms)
@@ -451,6 +480,15 @@ class Clusterer:
             self.stats.closed_watermark += 1
         return g
 
+    def _can_forget_early(self, bucket: _Bucket) -> bool:
+        """Whether the bucket of an index whose groups have all closed can go before its
+        deadline. Every later key frame of the index is a revision of its closed groups
+        (`add` asks `_closed` first), and the index stays in `_closed` at least until its
+        deadline if the retention window reaches that far; then nothing reads the bucket
+        again, and its deadline (left in the heap) finds no bucket."""
+        cfg = self.config
+        return bucket.index * cfg.keyframe_period_ms + cfg.retention_ms >= bucket.deadline_ms
+
     def _close(self, bucket: _Bucket, reason: str, wm: int) -> list[ViewGroup]:
         """Close every group of the index still open and forget the index's bucket."""
         del self._open[bucket.index]
@@ -466,7 +504,12 @@ class Clusterer:
             return None, bucket.deadline_ms  # the node set has not settled: the watermark
         first = bucket.first_seen  # contributors(), with the bucket's numbers
         last = self._last_view.get(sig)
-        waiting = {n for n, i in last.items() if i >= first} if last is not None else set()
+        if not last:
+            waiting = set()
+        elif min(last.values()) >= first:  # the usual case: every node saw it recently
+            waiting = set(last)
+        else:
+            waiting = {n for n, i in last.items() if i >= first}
         waiting.update(bucket.views[sig])
         waiting -= bucket.reported
         bucket.waiting[sig] = waiting
@@ -491,6 +534,19 @@ class Clusterer:
         of the last `advance` (every `add` ends with one). The shell's timer wakes then, so a
         missing report is given up when it is due, not at the next periodic tick."""
         return self._next_close
+
+    def idle_below_ms(self) -> int:
+        """A watermark below which `advance`, with nothing added before it, does nothing but
+        move the watermark: no group is due and nothing changed since the last call (0 when
+        something did). What the timer's idle ticks are skipped by (gateway/io/replay.py)."""
+        if self._dirty or self._dirty_all:
+            return 0
+        return self._wake
+
+    def pass_time(self, now_ms: int) -> None:
+        """`advance(now_ms)` below `idle_below_ms()`: only the watermark moves."""
+        if now_ms > self.watermark_ms:
+            self.watermark_ms = now_ms
 
     def advance(self, now_ms: int) -> list[ViewGroup]:
         """Close the groups the schedule or the watermark allows; forget old closed ones.
@@ -527,6 +583,8 @@ class Clusterer:
                 reason, at = self._ready(bucket, sig, wm)
                 if reason is not None:
                     out.append(self._close_group(bucket, sig, reason, wm))
+                    if not bucket.views and self._can_forget_early(bucket):
+                        del self._open[index]  # its last group closed (see _can_forget_early)
                 elif bucket.due.get(sig) != at:
                     bucket.due[sig] = at
                     heappush(due, (at, index, sig))
@@ -545,16 +603,22 @@ class Clusterer:
             self._provisional_stale = False
             if cfg.provisional:
                 out.extend(self._provisionals(wm))
-        self._forget_closed()
+        order = self._closed_order
+        if order and order[0] * cfg.keyframe_period_ms < wm - cfg.retention_ms:
+            self._forget_closed()
         self._forget_old_views((wm - cfg.retention_ms) // cfg.keyframe_period_ms)
         # the next watermark at which a deadline, a due group or a contributor's expiry comes
-        # (closed groups are forgotten when next looked at: add, sizes)
-        wake = [deadlines[0][0]] if deadlines else []
+        # (closed groups are forgotten when next looked at: add, sizes); wm + 1 if none
+        while deadlines and deadlines[0][1] not in self._open:
+            heappop(deadlines)  # a bucket forgotten before its deadline (_can_forget_early)
+        wake = deadlines[0][0] if deadlines else None
         if self._view_order:
-            wake.append(cfg.retention_ms + (self._view_order[0][0] + 1) * cfg.keyframe_period_ms)
-        if due:
-            wake.append(due[0][0])
-        self._wake = min(wake, default=wm + 1)
+            at = cfg.retention_ms + (self._view_order[0][0] + 1) * cfg.keyframe_period_ms
+            if wake is None or at < wake:
+                wake = at
+        if due and (wake is None or due[0][0] < wake):
+            wake = due[0][0]
+        self._wake = wm + 1 if wake is None else wake
         return out
 
     def _forget_closed(self) -> None:

@@ -64,6 +64,7 @@ from protocol.messages import (
     UnknownMessage,
     VisionReport,
     decode,
+    unchecked,
 )
 from protocol.xbee import (
     AtCommandResponse,
@@ -77,6 +78,10 @@ from protocol.xbee import (
 )
 
 __all__ = ["Pipeline", "PipelineConfig", "PipelineStats"]
+
+# View(...) without the frozen dataclass's __init__ (one per key frame and signature): the
+# same object (View has no __post_init__; tests/core/test_pipeline_fast_objects.py)
+_NEW_VIEW = unchecked(View)
 
 
 @dataclass(frozen=True, slots=True)
@@ -306,6 +311,47 @@ class Pipeline:
                 out.append(SendFrame(tx, "beacon"))
         return out
 
+    def idle_until(self) -> float:
+        """Gateway time (s) before which `tick`, with no input before it and at a time no
+        earlier than the last input's, would only move the clustering watermark and the
+        expiry schedule (`pass_time`): no node can be silent long enough to expire, no
+        group is due or changed
+        (`Clusterer.idle_below_ms`), and whether any node is expected stays as the clusterer
+        has it (the newest SYNCED report stays within `active_within_s`, or the node set has
+        not settled). -inf when the next tick may do more (beacons are generated, say)."""
+        config, clusterer = self.config, self.clusterer
+        if config.generate_beacons:
+            return -math.inf
+        until = (clusterer.idle_below_ms() - 1) / 1000.0
+        # a look for silent nodes finds none (`pass_time` keeps the looks' schedule)
+        quiet = self.registry.seen_floor() + (config.node_expiry_s - 1e-3)
+        if quiet < until:
+            until = quiet
+        # whether `_expected` names any node stays as the clusterer has it while the newest
+        # SYNCED report is within the window, or the first report is not yet 1 ms inside it
+        if clusterer.has_expected:
+            since = self.registry.newest_synced()
+            if since is None:
+                return -math.inf
+        else:
+            since = self._first_report
+        if since is not None and since + (config.active_within_s - 1e-3) < until:
+            until = since + (config.active_within_s - 1e-3)
+        return until
+
+    @property
+    def expiry_due(self) -> float:
+        """Gateway time (s) of the next tick's look for silent nodes."""
+        return self._next_expiry
+
+    def pass_time(self, now: float) -> None:
+        """`tick(now)` before `idle_until()`: what it changes, the clustering watermark and,
+        at or after `expiry_due`, when the next look for silent nodes is (this one finds
+        none)."""
+        if now >= self._next_expiry:
+            self._next_expiry = now + 1.0
+        self.clusterer.pass_time(int(now * 1000.0))
+
     def next_timer(self) -> float | None:
         """Gateway time (s) at which `tick` would next close a group if nothing arrived before
         (Clusterer.next_close_ms, half a millisecond after it so the watermark in whole ms has
@@ -456,27 +502,39 @@ class Pipeline:
             stats.reports_before_first_beacon += 1
             return []
         views: list[View] = []
-        covered: set[int] = set()
+        pairs: set[int] = set()  # the first index of each report period the report covers
         period = self.config.cluster.keyframe_period_ms
         estimate = self.timesync.estimate
         for k, kf, claimed in claims:
             index = claimed // period
-            pair = (index // L.KEYFRAMES_PER_REPORT) * L.KEYFRAMES_PER_REPORT
-            covered.update(range(pair, pair + L.KEYFRAMES_PER_REPORT))
+            pairs.add((index // L.KEYFRAMES_PER_REPORT) * L.KEYFRAMES_PER_REPORT)
             interp = bool(flags & (L.DR_FLAG_KF0_INTERP << k))
             est = estimate(node_id, kf.time_ms, now_ms, interpolated=interp)
-            by_sig = self._by_signature(kf.blocks)
-            if not by_sig:
-                continue
+            blocks: tuple[Block, ...] = kf.blocks
+            by_sig: list[tuple[int, tuple[Block, ...]]]
+            if len(blocks) == 1 and valid_signature(blocks[0].signature):
+                by_sig = [(blocks[0].signature, blocks)]  # the usual key frame (_by_signature)
+            else:
+                by_sig = self._by_signature(blocks)
+                if not by_sig:
+                    continue
             t_claimed = claimed / 1000.0
             t_est = round(est.t_est_ms / 1000.0, 6)
             sigma = round(est.sigma_ms / 1000.0, 6)
             for sig, bs in by_sig:
-                views.append(View(node_id, sig, index, seq, t_claimed, t_est, sigma, interp, bs, t))
+                views.append(
+                    _NEW_VIEW(node_id, sig, index, seq, t_claimed, t_est, sigma, interp, bs, t)
+                )
         if self.fusion is not None:
             self.fusion.observe(views)
         self.clusterer.set_expected(self._expected(t))
-        groups = self.clusterer.add(node_id, views, sorted(covered), now_ms)
+        per = L.KEYFRAMES_PER_REPORT
+        if len(pairs) == 1:  # the usual report: both key frames of one report period
+            (first,) = pairs
+            covered = list(range(first, first + per))
+        else:
+            covered = [i for p in sorted(pairs) for i in range(p, p + per)]  # ascending
+        groups = self.clusterer.add(node_id, views, covered, now_ms)
         return self._closed(groups)
 
     def _by_signature(self, blocks: tuple[Block, ...]) -> list[tuple[int, tuple[Block, ...]]]:

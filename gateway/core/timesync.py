@@ -297,6 +297,9 @@ class _Estimator:
     fit: ClockFit | None
     maps: tuple[tuple[float, int, float, BeaconRecord, int], ...]
     clocks: tuple[int, ...]
+    # of a fit of two pairs or more, what `estimate` reads of it: (jitter_ms**2, that over
+    # n, sxx, l0, g0, slope); None for no fit or a fit of one pair (the first sync period)
+    terms: tuple[float, float, float, float, float, float] | None = None
 
 
 @dataclass(slots=True)
@@ -315,6 +318,12 @@ class _NodeSync:
     # what `estimate` works from, None whenever what it is made of may have changed: the
     # node's (or a broadcast) beacon records, `mappings`, or the clock model's pairs
     estimator: _Estimator | None = None
+    # what `_uplink_point` works from under one beacon: (the beacon record, its mapping,
+    # the clock model's newest local time that unwraps the mapping, period + the node's
+    # slot, the node's G, its rate, the mapping's local time unwrapped); None until then
+    uplink_basis: (
+        tuple[BeaconRecord, tuple[int, int], int | None, int, int, float, float] | None
+    ) = None
 
 
 class Estimate(NamedTuple):
@@ -325,6 +334,9 @@ class Estimate(NamedTuple):
     t_est_ms: float
     sigma_ms: float
     known_beacon: bool
+
+
+_new_estimate = tuple.__new__  # Estimate(...) without the named tuple's Python-level __new__
 
 
 @dataclass(slots=True)
@@ -678,11 +690,25 @@ class TimeSync:
             return
         period = self.config.report_period_ms
         claimed = unwrap_u32(first.time_ms, int(rx_ms))
-        period_start = (claimed // period) * period
-        send_t = period_start + period + _slot_for(rec, r.node_id)
-        local, skew = ns.mappings[r.beacon_seq]
-        rate = 1.0 + (skew * 1e-6 if rec.flags & L.SB_FLAG_FINE else 0.0)
-        l_send = ns.model.unwrap_local(local) + math.ceil((send_t - rec.node_g_ms) / rate)
+        mapping = ns.mappings[r.beacon_seq]
+        pairs = ns.model.pairs
+        ref = pairs[-1][0] if pairs else None  # what ClockModel.unwrap_local unwraps near
+        basis = ns.uplink_basis
+        if basis is None or basis[0] is not rec or basis[1] is not mapping or basis[2] != ref:
+            local, skew = mapping
+            rate = 1.0 + (skew * 1e-6 if rec.flags & L.SB_FLAG_FINE else 0.0)
+            basis = ns.uplink_basis = (
+                rec,
+                mapping,
+                ref,
+                period + _slot_for(rec, r.node_id),
+                rec.node_g_ms,
+                rate,
+                ns.model.unwrap_local(local),
+            )
+        _, _, _, after_start, g, rate, l_mapped = basis
+        send_t = (claimed // period) * period + after_start  # period start + period + slot
+        l_send = l_mapped + math.ceil((send_t - g) / rate)
         ns.uplink.append((l_send, rx_ms))
 
     def _first_period_slope(self, ns: _NodeSync, fit: ClockFit) -> float | None:
@@ -735,7 +761,11 @@ class TimeSync:
             d = int(l_new - l_old)
             fine = rec_old.flags & L.SB_FLAG_FINE
             clocks.append(g_old + d + (int(d * skew_old / 1_000_000) if fine else 0))
-        est = ns.estimator = _Estimator(fit, tuple(maps), tuple(clocks))
+        terms = None
+        if fit is not None and fit.n >= 2:
+            j2 = fit.jitter_ms**2
+            terms = (j2, j2 / max(fit.n, 1), fit.sxx, fit.l0, fit.g0, fit.slope)
+        est = ns.estimator = _Estimator(fit, tuple(maps), tuple(clocks), terms)
         return est
 
     def estimate(
@@ -770,6 +800,14 @@ class TimeSync:
         if interpolated:
             l_node -= 0.5
         # ClockFit.sigma_ms with the quantisation floor, the same operations in the same order
+        terms = est.terms
+        if terms is not None:  # the usual fit (two pairs or more), its numbers at hand
+            j2, spread, sxx, l0, g0, rate_g = terms
+            if sxx > 0:
+                spread += j2 * (l_node - l0) ** 2 / sxx
+            return _new_estimate(
+                Estimate, (g0 + rate_g * (l_node - l0), math.sqrt(spread + self._floor_sq), True)
+            )
         j2 = fit.jitter_ms**2
         spread = j2 / max(fit.n, 1)
         if fit.sxx > 0:

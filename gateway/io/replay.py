@@ -9,7 +9,11 @@ records); a capture without them (the emulator's, a raw dump) gets the live serv
 instead: a tick every LIVE_TICK_S of record time, one when the pipeline's next group is due
 (`Pipeline.next_timer`, as the live timer also wakes then), and one before each record, so
 groups close at the instants a live gateway would close them, not only when the next record
-arrives. It reads no clock and no file: the same records give the same events, byte for byte.
+arrives. Most of those ticks would change nothing but the clustering watermark (no group due,
+nothing changed, no node near expiry: `Pipeline.idle_until`); the feeder moves the watermark
+for them (`Pipeline.pass_time`) instead of running them, with the same events and the same
+state after every record (tests/io/test_replay_idle_ticks.py compares it with running every
+tick). It reads no clock and no file: the same records give the same events, byte for byte.
 
 `timing_problem(capture, counters)` says, after a replay, when the capture's times cannot be
 the ones the live gateway saw: most key frames claimed instants beyond the clustering window
@@ -44,18 +48,26 @@ class CaptureFeeder:
         self.recorded_ticks = recorded_ticks
         self._next_tick_ns: int | None = None  # the next synthetic tick (no recorded ticks)
         self._last_tick_ns = -1  # the last synthetic tick
+        self._fed_ns = -1  # the latest record time fed so far
 
     def _synthetic_ticks(self, until_ns: int) -> list[Event]:
-        """The live timer's ticks strictly before `until_ns` since the last record."""
+        """The live timer's ticks strictly before `until_ns` since the last record, then the
+        tick at `until_ns` itself. A tick before `Pipeline.idle_until` (and not before the
+        latest record) would only move the clustering watermark, so it does just that
+        (`Pipeline.pass_time`, which also keeps the schedule of the looks for silent nodes):
+        most of the timer's ticks close nothing and change nothing else."""
         events: list[Event] = []
         nxt = self._next_tick_ns
         if nxt is None:
             nxt = (until_ns // _TICK_NS + 1) * _TICK_NS
         last = self._last_tick_ns
-        next_timer, tick = self.pipeline.next_timer, self.pipeline.tick
+        pipeline = self.pipeline
+        next_timer, tick = pipeline.next_timer, pipeline.tick
+        idle, fed, expiry = pipeline.idle_until(), self._fed_ns, pipeline.expiry_due
+        passed = None  # the latest tick skipped since the last one run (its time, s)
+        due = next_timer()  # the live timer also wakes when a group is due
+        due_ns = round(due * 1e9) if due is not None else None
         while True:
-            due = next_timer()  # the live timer also wakes when a group is due
-            due_ns = round(due * 1e9) if due is not None else None
             if due_ns is not None and last < due_ns < min(nxt, until_ns):
                 t_ns = due_ns
             elif nxt < until_ns:
@@ -63,11 +75,34 @@ class CaptureFeeder:
                 nxt += _TICK_NS
             else:
                 break
-            ticked = tick(t_ns / 1e9)
-            if ticked:
-                events += ticked
+            t = t_ns / 1e9
+            if t < idle and t_ns >= fed:
+                if t >= expiry:  # its look for silent nodes finds none, the next one is later
+                    pipeline.pass_time(t)
+                    expiry, passed = pipeline.expiry_due, None
+                else:
+                    passed = t  # next_timer stays as it was
+            else:
+                if passed is not None:
+                    pipeline.pass_time(passed)
+                    passed = None
+                ticked = tick(t)
+                if ticked:
+                    events += ticked
+                idle, expiry = pipeline.idle_until(), pipeline.expiry_due
+                due = next_timer()
+                due_ns = round(due * 1e9) if due is not None else None
             last = t_ns
         self._next_tick_ns, self._last_tick_ns = nxt, last
+        t = until_ns / 1e9
+        if t < idle and until_ns >= fed:
+            pipeline.pass_time(t)  # the latest of the skipped ticks
+        else:
+            if passed is not None:
+                pipeline.pass_time(passed)
+            ticked = tick(t)
+            if ticked:
+                events += ticked
         return events
 
     def feed(self, rec: CaptureRecord) -> list[Event]:
@@ -75,7 +110,8 @@ class CaptureFeeder:
         if self.recorded_ticks:
             events = self.pipeline.tick(t) if rec.direction == "tick" else []
         else:
-            events = self._synthetic_ticks(rec.mono_ns) + self.pipeline.tick(t)
+            events = self._synthetic_ticks(rec.mono_ns)
+            self._fed_ns = max(self._fed_ns, rec.mono_ns)
         if rec.direction == "rx":
             for frame in self.rx.feed(rec.data):
                 events += self.pipeline.feed_received(t, frame)
