@@ -71,7 +71,11 @@ from gateway.geometry.triangulation import (
     triangulate,
     triangulate_views,
 )
-from protocol.messages import Block
+from protocol.messages import Block, unchecked
+
+# PoseEstimated(...) without the frozen dataclass's __init__ (one per pose): the same object
+# (PoseEstimated has no __post_init__; tests/core/test_pipeline_fast_objects.py)
+_NEW_POSE = unchecked(PoseEstimated)
 
 __all__ = ["Fusion", "FusionStats", "Prediction"]
 
@@ -431,21 +435,22 @@ class Fusion:
         stats.poses += 1
         tx, ty, tz = state.position.tolist()  # (3,) float64 copies of the tracker's state
         vx, vy, vz = state.velocity.tolist()
-        return PoseEstimated(
-            robot=robot,
-            index=g.index,
-            t=g.t,
-            position=position,
-            covariance=tuple(map(tuple, covariance)),  # type: ignore[arg-type]
-            views=pose.views_used,
-            method=pose.method,
-            reproj_rms_px=float(pose.reproj_rms_px),
-            tracked=(tx, ty, tz),
-            velocity=(vx, vy, vz),
-            accepted=state.accepted,
-            late=g.late,
-            revision=g.revision,
-            closed_at=g.closed_at,
+        return _NEW_POSE(
+            robot,
+            g.index,
+            g.t,
+            position,
+            tuple(map(tuple, covariance)),
+            pose.views_used,
+            pose.method,
+            float(pose.reproj_rms_px),
+            (tx, ty, tz),  # tracked
+            (vx, vy, vz),  # velocity
+            state.accepted,
+            g.late,
+            g.revision,
+            g.closed_at,
+            False,  # provisional: `provisional_poses` marks its copies
         )
 
     def predict(self, robot: int, t: float) -> Prediction | None:

@@ -61,3 +61,14 @@ def test_closed_groups_and_their_poses_are_the_same_with_provisional_poses(
 
 def _prov(e: Event) -> bool:
     return isinstance(e, PoseEstimated) and e.provisional
+
+
+def test_poses_are_the_objects_their_constructor_makes(capture: tuple[Path, Path]) -> None:
+    """Fusion builds its poses through PoseEstimated's slots (protocol.messages.unchecked),
+    which is the same object only while the class checks nothing when built."""
+    assert not hasattr(PoseEstimated, "__post_init__")
+    poses = [e for e in _replay(capture, True) if isinstance(e, PoseEstimated)]
+    assert any(p.provisional for p in poses) and any(not p.provisional for p in poses)
+    for p in poses:
+        again = PoseEstimated(**{f.name: getattr(p, f.name) for f in dataclasses.fields(p)})
+        assert again == p and hash(again) == hash(p)
