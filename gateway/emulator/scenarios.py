@@ -330,6 +330,19 @@ def _effects(
     )
 
 
+def _robot_settings(p: ScenarioParams) -> str:
+    """The settings that decide where robots meet, as `--set` would give them."""
+    size = (
+        f"cross_arms={p.cross_arms[0]:g},{p.cross_arms[1]:g}"
+        if p.cross_arms and p.trajectory == "cross"
+        else f"trajectory_size={p.trajectory_size:g}"
+    )
+    return (
+        f"robots={p.robots} in {len(p.rooms)} room{'s' if len(p.rooms) != 1 else ''}, "
+        f"trajectory={p.trajectory}, {size}, speed={p.speed:g}, helmet_radius={p.helmet_radius:g}"
+    )
+
+
 def build(p: ScenarioParams, seed: int) -> World:
     """Concrete rooms, robots and nodes of scenario `p` for `seed`."""
     if p.sync not in ("coarse", "fine"):
@@ -363,8 +376,14 @@ def build(p: ScenarioParams, seed: int) -> World:
         sig = 1 if p.same_signature else r + 1
         robots.append(Robot(r + 1, traj, p.robot_height, p.helmet_radius, sig))
     if len(robots) >= 2:
-        # Robots never occupy the same space: the lower id has right of way (traffic.py).
-        traffic = RightOfWay([(r.robot_id, r.trajectory, r.helmet_radius) for r in robots])
+        # Robots never occupy the same space: the lower id has right of way (traffic.py). The
+        # rule is decided here until it can no longer fail, so that settings it cannot resolve
+        # are refused before a run, never in the middle of one.
+        try:
+            traffic = RightOfWay([(r.robot_id, r.trajectory, r.helmet_radius) for r in robots])
+            traffic.settle()
+        except ValueError as exc:
+            raise ValueError(f"{_robot_settings(p)}: {exc}") from None
         robots = [dataclasses.replace(r, traffic=traffic) for r in robots]
     cameras: list[CameraModel | None] = []
     truths: list[dict[str, Any]] = []

@@ -31,15 +31,21 @@ it stopped: it never leaves its path and never skips a piece of it.
 
 What it does not do: robots do not leave their paths to let another pass, so the rule fails
 where a robot is caught between two with right of way over it, or cannot back away (a 'still'
-robot in another's way); `position` then raises ValueError saying which robots and when. It
-does not model acceleration (waiting and resuming are instantaneous) nor the robots' bodies
-below the helmet. docs/emulator.md ("Robots keep clear") lists the preset path shapes it has
-been checked on.
+robot in another's way), or where no place on its path is clear at all (helmets wider than the
+path: on a square of side 1 m, robots of clearance 1.02 m on opposite sides); `xy` then raises
+ValueError saying which robots and when. `settle` finds that before a run: it decides the rule
+until the robots walk in step, every one at its own speed, with every pair at least its
+clearance (plus a step's reach) apart over a whole lap, so that the same lap repeats forever
+and the rule can no longer fail; or it raises the rule's ValueError, or says the robots did not
+get there within SETTLE_LAPS laps. It does not model acceleration (waiting and resuming are
+instantaneous) nor the robots' bodies below the helmet. docs/emulator.md ("Robots keep clear")
+lists the preset path shapes it has been checked on.
 """
 
 from __future__ import annotations
 
 import bisect
+import itertools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -60,6 +66,10 @@ STEP_S = 0.001
 # keeps the distance it had, to a few ulps; the rule accepts that (1 nm, far below anything the
 # cameras see), so "at least the clearance" below means to within ROUNDING_M.
 ROUNDING_M = 1e-9
+
+# How long `settle` lets the robots take to fall into step: the meetings it has to see are in
+# the first laps (the presets' robots are in step after one second, or from the start).
+SETTLE_LAPS = 20
 
 _FORWARD, _WAIT, _BACK = 1.0, 0.0, -1.0
 
@@ -99,6 +109,9 @@ class RightOfWay:
         self._rate: list[list[float]] = [[] for _ in range(n)]
         self._own_clock = [False] * n  # run 0 is the trajectory's own clock (Trajectory.xy)
         self._steps = 0  # steps decided: the runs hold for t < self._steps * STEP_S
+        # Set by `settle` once no robot will ever change its rate again: the runs then hold for
+        # every t and nothing is left to decide.
+        self._in_step = False
         self._place()
 
     # --- public ---------------------------------------------------------------------------
@@ -137,6 +150,54 @@ class RightOfWay:
                 end = t0[r + 1] if r + 1 < len(t0) else until_s
                 out.append((t0[r], min(end, until_s)))
         return out
+
+    def settle(self) -> float:
+        """Decide the rule until the robots are in step for good; the time (s) they are.
+
+        In step: every robot walks on at its own speed (or stands, if it does not move), all
+        moving robots take the same time for a lap, and over one whole lap from then on every
+        pair keeps at least `_guard` apart (its clearance plus what both walk in a step). The
+        lap then repeats, every step finds walking on clear, and no robot is held again: the
+        rule cannot fail later in the run. Raises ValueError when the rule cannot resolve a
+        meeting before that (the message of `xy`), or when the robots are not in step within
+        SETTLE_LAPS laps (or their laps differ, so no lap repeats).
+        """
+        moving = [w for w in self._walkers if w.speed != 0.0]
+        laps = {w.trajectory.length / abs(w.speed) for w in moving}
+        if len(laps) > 1:
+            raise ValueError(
+                "the robots' laps take different times, so the right-of-way rule cannot show "
+                "before the run that it resolves every meeting"
+            )
+        lap_s = laps.pop() if laps else 0.0
+        t = 0.0
+        while True:
+            self._decide_until(t)
+            if self._keeps_in_step(lap_s):
+                self._in_step = True
+                return t
+            if t >= SETTLE_LAPS * lap_s:
+                raise ValueError(
+                    f"the robots do not fall into step within {SETTLE_LAPS} laps "
+                    f"({SETTLE_LAPS * lap_s:.0f} s): the right-of-way rule cannot show before "
+                    "the run that it resolves every meeting"
+                )
+            t += min(1.0, lap_s / 8)
+
+    def _keeps_in_step(self, lap_s: float) -> bool:
+        """Whether, from the end of the steps decided, nobody is held for a whole lap (then
+        for ever): every robot at its own speed, every pair at least its guard apart."""
+        n = len(self._walkers)
+        if any(self._rate[i][-1] != self._walkers[i].speed for i in range(n)):
+            return False
+        t = self._steps * STEP_S
+        s = [self._s(i, t) for i in range(n)]
+        for a in range(n):
+            for b in range(a + 1, n):
+                least = _least_distance(self._walkers[a], s[a], self._walkers[b], s[b], lap_s)
+                if least is None or least < self._guard(a, b) - ROUNDING_M / 2:
+                    return False
+        return True
 
     # --- the rule -------------------------------------------------------------------------
     def _guard(self, a: int, b: int) -> float:
@@ -179,6 +240,8 @@ class RightOfWay:
         return self._s0[k][-1] + self._rate[k][-1] * (t - self._t0[k][-1])
 
     def _decide_until(self, t: float) -> None:
+        if self._in_step:
+            return
         target = math.floor(t / STEP_S) + 1
         walkers = self._walkers
         n = len(walkers)
@@ -245,3 +308,63 @@ class RightOfWay:
                 self._s0[i].append(s_now)
                 self._rate[i].append(rate)
             after.append(p)
+
+
+def _least_distance(a: _Walker, s_a: float, b: _Walker, s_b: float, lap_s: float) -> float | None:
+    """The least distance (m) between robots a and b over the lap (lap_s seconds) in which they
+    walk on from progress s_a and s_b (m) at their own speeds; None where this cannot tell
+    (a circle beside a polyline, circles of other radii or senses: never in one scenario).
+
+    Polylines (cross, square) and standing robots: in between the instants either robot passes
+    a corner both move on straight lines at constant speed, so their difference moves on a
+    straight line too and its least length is that of the segment between its ends. Two
+    circles of one radius walked in one sense: the difference is the centres' offset plus a
+    vector of constant length (the chord between the robots) turning at constant speed.
+    """
+    ta, tb = a.trajectory, b.trajectory
+    circles = [w for w in (a, b) if w.speed != 0.0 and w.trajectory.kind == "circle"]
+    if circles:
+        if len(circles) == 1 and (a.speed == 0.0 or b.speed == 0.0):
+            mover, other = (a, b) if a.speed != 0.0 else (b, a)
+            q = other.trajectory.point(0.0)
+            centre = mover.trajectory.centre
+            return abs(math.dist(centre, q) - mover.trajectory.size)
+        if len(circles) != 2 or ta.size != tb.size or a.speed != b.speed:
+            return None
+        pa, pb = ta.point(s_a), tb.point(s_b)
+        chord = math.dist(
+            (pa[0] - ta.centre[0], pa[1] - ta.centre[1]),
+            (pb[0] - tb.centre[0], pb[1] - tb.centre[1]),
+        )
+        return abs(math.dist(ta.centre, tb.centre) - chord)
+    # Instants in [0, lap_s] at which either passes a corner of its path.
+    cuts = {0.0, lap_s}
+    for w, s in ((a, s_a), (b, s_b)):
+        if w.speed == 0.0:
+            continue
+        length = w.trajectory.length
+        for corner in w.trajectory.corners():
+            dt = (
+                ((corner - s) % length) / w.speed
+                if w.speed > 0
+                else ((s - corner) % length) / -w.speed
+            )
+            if 0.0 < dt < lap_s:
+                cuts.add(dt)
+    least = math.inf
+    times = sorted(cuts)
+    ends = []
+    for dt in times:
+        pa, pb = ta.point(s_a + a.speed * dt), tb.point(s_b + b.speed * dt)
+        ends.append((pa[0] - pb[0], pa[1] - pb[1]))
+    for d0, d1 in itertools.pairwise(ends):
+        least = min(least, _origin_to_segment(d0, d1))
+    return least if len(ends) > 1 else math.hypot(*ends[0])
+
+
+def _origin_to_segment(d0: tuple[float, float], d1: tuple[float, float]) -> float:
+    """The least length of d0 + f (d1 - d0) for f in [0, 1]."""
+    ex, ey = d1[0] - d0[0], d1[1] - d0[1]
+    span = ex * ex + ey * ey
+    f = 0.0 if span == 0.0 else min(1.0, max(0.0, -(d0[0] * ex + d0[1] * ey) / span))
+    return math.hypot(d0[0] + f * ex, d0[1] + f * ey)

@@ -96,6 +96,13 @@ class Trajectory:
         stays at the centre)."""
         return not (self.kind == "still" or self.speed == 0.0 or self.size == 0.0)
 
+    def corners(self) -> list[float]:
+        """Metres along the path (from its start) at which it turns: a polyline's vertices but
+        its closing one; none for a circle or a path that does not move."""
+        if not self.moves or self.kind == "circle":
+            return []
+        return _polyline(self._points())[1][:-1]
+
     def xy(self, t: float) -> tuple[float, float]:
         """Where the path is at time t (s), walked from `phase` at constant `speed`."""
         if not self.moves:

@@ -219,3 +219,69 @@ def test_paths_the_rule_cannot_resolve_are_refused_with_a_sentence() -> None:
     traffic = RightOfWay([(1, one, 0.13), (2, three, 0.13), (3, one, 0.13)])
     with pytest.raises(ValueError, match="can neither walk on, wait nor back away"):
         traffic.xy(3, 60.0)
+
+
+# A square of side 1 m with robots of 1.02 m clearance (0.5 m helmets): half a lap apart they
+# start clear at opposite corners, but two robots on opposite sides are 1 m apart, and 3.185 s
+# in robot 2 has no clear place left to go to. The rule used to raise that mid-run, from the
+# first camera frame or truth line that asked for t >= 3.185 s.
+SQUARE_TOO_SMALL = {
+    "robots": 2,
+    "trajectory": "square",
+    "trajectory_size": 0.5,
+    "helmet_radius": 0.5,
+}
+
+
+def test_a_meeting_the_rule_cannot_resolve_is_refused_when_the_world_is_built() -> None:
+    with pytest.raises(ValueError) as err:
+        build(scenario("paper-room1", **SQUARE_TOO_SMALL), 0)
+    assert str(err.value) == (
+        "robots=2 in 1 room, trajectory=square, trajectory_size=0.5, speed=0.25, "
+        "helmet_radius=0.5: robot 2 can neither walk on, wait nor back away from robot 1 at "
+        "t = 3.185 s: the right-of-way rule keeps robots on their paths and cannot resolve this "
+        "meeting (square paths; docs/emulator.md, 'Robots keep clear')"
+    )
+    # Five robots of 1.02 m clearance on a square of side 2 m: robot 5 is caught between
+    # robot 2 and robot 1 at 11.9 s.
+    with pytest.raises(
+        ValueError, match=r"robots=5 .*robot 5 can neither .* robot 2 at t = 11\.936"
+    ):
+        build(scenario("paper-room1", robots=5, trajectory="square", helmet_radius=0.5), 0)
+    # Where no start is clear the sentence names the settings too.
+    with pytest.raises(ValueError, match=r"^robots=3 in 1 room, trajectory=circle, .*cannot start"):
+        build(scenario("paper-room1", robots=3, trajectory_size=0.5, helmet_radius=0.5), 0)
+
+
+def test_settling_the_rule_leaves_every_position_as_the_rule_steps_it() -> None:
+    # `build` settles the rule (decides it until the robots are in step for good, then stops
+    # deciding); the same robots stepped by an unsettled rule walk bit for bit the same.
+    for over in (
+        {"robots": 5, "trajectory": "square"},
+        {"robots": 2, "trajectory": "cross"},
+        {"robots": 4, "trajectory": "circle", "trajectory_size": 0.5},
+    ):
+        world = build(scenario("paper-room1", **over), 1)
+        stepped = RightOfWay([(r.robot_id, r.trajectory, r.helmet_radius) for r in world.robots])
+        for k in range(0, 300_000, 37):
+            t = k / 1000.0
+            for r in world.robots:
+                assert r.position(t)[:2] == stepped.xy(r.robot_id, t), (over, r.robot_id, t)
+
+
+def test_settle_says_when_the_robots_fell_into_step() -> None:
+    # The preset cross: robot 2 crawls behind robot 1 at the centre for 0.77 s, then the two
+    # walk in step (checked once a second).
+    world = build(scenario("paper-room1-hard", robots=2), 1)
+    traffic = _traffic(world.robots[0])
+    assert traffic.held(2, 1e6)[-1] == pytest.approx((0.768, 0.769))
+    again = RightOfWay([(r.robot_id, r.trajectory, r.helmet_radius) for r in world.robots])
+    assert again.settle() == 1.0
+    # Two robots half a lap apart on a circle never meet: in step from the start.
+    circle = build(scenario("paper-room1", robots=2), 1).robots
+    assert RightOfWay([(r.robot_id, r.trajectory, r.helmet_radius) for r in circle]).settle() == 0.0
+    # Laps of different times never repeat together: settle cannot vouch for them.
+    one = Trajectory("circle", (0.0, 0.0), 1.0, 0.25)
+    two = Trajectory("circle", (5.0, 0.0), 1.0, 0.5)
+    with pytest.raises(ValueError, match="laps take different times"):
+        RightOfWay([(1, one, 0.13), (2, two, 0.13)]).settle()
