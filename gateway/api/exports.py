@@ -21,7 +21,7 @@ from fastapi import APIRouter, Depends, FastAPI, Query, Request
 from starlette.responses import Response
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from gateway.api.deps import read_store, require_token
+from gateway.api.deps import require_token
 from gateway.api.models import Group
 from gateway.api.robots import MAX_LIMIT
 from gateway.report.exports import to_csv
@@ -83,18 +83,14 @@ def _groups_router() -> APIRouter:
     router = APIRouter(prefix="/api/v1", dependencies=[Depends(require_token)], tags=["groups"])
 
     @router.get("/groups", summary="Closed view groups (JSON, or CSV with ?format=csv)")
-    async def list_groups(
+    def list_groups(
         request: Request,
         robot: Annotated[int | None, Query(description="only this signature")] = None,
         since: Annotated[float | None, Query(description="from this gateway time (s)")] = None,
         limit: Annotated[int, Query(ge=1, le=MAX_LIMIT)] = MAX_LIMIT,
     ) -> list[Group]:
-        store = request.app.state.runtime.store
-
-        def read() -> list[Group]:  # on a history reader, as the validation was on a thread
-            return [Group.model_validate(g) for g in store.groups(robot, since, limit)]
-
-        return await read_store(read)
+        groups: list[dict[str, Any]] = request.app.state.runtime.store.groups(robot, since, limit)
+        return [Group.model_validate(g) for g in groups]
 
     return router
 

@@ -17,7 +17,7 @@ checked before the store is asked: a bad one is a 422 whose `detail[].loc` names
 bodies go out as the store keeps them (the same JSON as the WebSocket's), not re-validated per
 request, and the latest poses are answered on the event loop (microseconds, no thread hop):
 that is what keeps the API cheap for the process that also runs the pipeline. History reads
-run on the HISTORY_READERS threads of gateway/api/deps.py (`read_store`).
+run on at most HISTORY_READERS threads.
 
 What it does not do: counts or totals (a count would be a scan), other robots in one call.
 """
@@ -27,12 +27,13 @@ from __future__ import annotations
 from functools import partial
 from typing import Annotated, Any, Literal, NoReturn
 
+import anyio
 from fastapi import APIRouter, HTTPException, Query, Request
 from fastapi import Path as PathParam
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import Response
 
-from gateway.api.deps import RuntimeDep, read_store
+from gateway.api.deps import RuntimeDep
 from gateway.api.guards import error_response
 from gateway.api.models import Pose, PosePrediction
 from gateway.io.store import Cursor
@@ -41,6 +42,12 @@ __all__ = ["DEFAULT_LIMIT", "MAX_LIMIT", "router"]
 
 DEFAULT_LIMIT = 100  # poses per page unless `limit` says
 MAX_LIMIT = 1000  # the largest page: about 300 KB of JSON
+HISTORY_READERS = 4  # threads reading history at once; more requests wait on the event loop
+
+# At most HISTORY_READERS threads (not the 40 of the default thread pool) take the interpreter
+# lock from the event loop, which also runs the pipeline and the WebSocket.
+_READERS = anyio.CapacityLimiter(HISTORY_READERS)
+
 # Path and query numbers the store can hold: anything else is a 422 naming the parameter, not
 # a 500 from SQLite (an id beyond int64) or a silent answer (since=nan).
 RobotId = Annotated[
@@ -138,7 +145,7 @@ async def robot_poses(
         after=_cursor("after", after),
         order=order,
     )
-    page = await read_store(read)
+    page = await anyio.to_thread.run_sync(read, limiter=_READERS)
     headers = {}
     if page.next is not None:
         key = "before" if order == "desc" else "after"
