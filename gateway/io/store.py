@@ -22,8 +22,13 @@ rows are refused and counted (`dropped_queue_full`); accepted ones are kept. `st
 of it for the health view. A `kill -9` loses what was not yet committed: at most COMMIT_S of
 rows while the disk is healthy.
 
-Reads never wait for the writer. The file is in WAL mode and every reading thread has its own
-query-only connection, so a commit (or another process's write lock) never holds a reader up.
+Reads never wait for the writer. The file is in WAL mode and reads use query-only connections,
+so a commit (or another process's write lock) never holds a reader up. The read connections
+are a pool of at most READ_CONNECTIONS shared by every thread that reads (each connection keeps
+its SQLite page cache, about 2 MB, for as long as it lives): a web server's thread pool grows
+threads under load and keeps them, and one connection per thread kept all of their caches
+after the load was gone. A read takes an idle connection, or opens one while fewer are open,
+or waits for one.
 Rows accepted and not yet committed are kept in memory beside the queue, with the id the
 store gave them at `add_*` (ids are assigned here, not by SQLite: run * 2^32 + a count, so ids
 of different runs never collide and grow with time), and every read merges them
@@ -88,6 +93,7 @@ BUSY_TIMEOUT_S = 0.5  # the writer's SQLite busy timeout: then it counts a failu
 BATCH_MAX = 5000  # rows per transaction
 QUEUE_MAX = 200_000  # rows accepted and not yet committed (about 100 MB of pose JSON)
 PRUNE_ROWS = 500  # rows deleted per statement while pruning
+READ_CONNECTIONS = 4  # read connections open at most, shared by every reading thread
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS runs (
@@ -259,7 +265,10 @@ class Store:
         self.path = Path(path)
         self.retention = retention or RetentionSettings()
         self._wall = wall_clock
-        self._local = threading.local()
+        # the read connections: idle ones, and how many are open (idle or in a read)
+        self._readers: list[sqlite3.Connection] = []
+        self._readers_open = 0
+        self._readers_cv = threading.Condition(threading.Lock())
         self._lock = threading.Lock()
         self._committed_cv = threading.Condition(self._lock)
         # accepted rows the writer has not taken yet (at most queue_max), oldest first; the
@@ -334,14 +343,34 @@ class Store:
             raise StoreError(self.path, f"cannot be used as a SQLite database ({exc})") from None
         return conn, int(cur.lastrowid or 0)
 
-    def _conn(self) -> sqlite3.Connection:
-        """This thread's read connection (WAL: it never waits for the writer's commits)."""
-        conn: sqlite3.Connection | None = getattr(self._local, "conn", None)
-        if conn is None:
-            conn = sqlite3.connect(self.path, timeout=5.0)
-            conn.execute("PRAGMA query_only = ON")
-            self._local.conn = conn
+    def _open_reader(self) -> sqlite3.Connection:
+        """A new query-only read connection (WAL: it never waits for the writer's commits),
+        usable from any thread, one at a time (the pool hands it to one read at a time)."""
+        conn = sqlite3.connect(self.path, timeout=5.0, check_same_thread=False)
+        conn.execute("PRAGMA query_only = ON")
         return conn
+
+    def _take_reader(self) -> sqlite3.Connection:
+        """An idle read connection, a new one while fewer than READ_CONNECTIONS are open, or
+        the first one given back."""
+        with self._readers_cv:
+            while not self._readers and self._readers_open >= READ_CONNECTIONS:
+                self._readers_cv.wait()
+            if self._readers:
+                return self._readers.pop()
+            self._readers_open += 1
+        try:
+            return self._open_reader()
+        except BaseException:
+            with self._readers_cv:
+                self._readers_open -= 1
+                self._readers_cv.notify()
+            raise
+
+    def _give_back(self, conn: sqlite3.Connection) -> None:
+        with self._readers_cv:
+            self._readers.append(conn)
+            self._readers_cv.notify()
 
     # --- writes ---------------------------------------------------------------------------
     def add_pose(self, pose: dict[str, Any]) -> bytes | None:
@@ -444,10 +473,11 @@ class Store:
             log.error(
                 "store %s: %d rows could not be written: %s", self.path, lost, self.last_error
             )
-        conn = getattr(self._local, "conn", None)
-        if conn is not None:
+        with self._readers_cv:  # the idle read connections (a read still running keeps its own)
+            idle, self._readers = self._readers, []
+            self._readers_open -= len(idle)
+        for conn in idle:
             conn.close()
-            self._local.conn = None
         return lost
 
     # --- the writer thread ----------------------------------------------------------------
@@ -601,7 +631,11 @@ class Store:
 
     # --- reads ----------------------------------------------------------------------------
     def _read(self, sql: str, args: Iterable[Any] = ()) -> list[Any]:
-        return self._conn().execute(sql, tuple(args)).fetchall()
+        conn = self._take_reader()
+        try:
+            return conn.execute(sql, tuple(args)).fetchall()
+        finally:
+            self._give_back(conn)
 
     def robots(self) -> list[int]:
         """Robots with a pose in the current run (from memory: no scan of the history)."""
