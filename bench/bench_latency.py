@@ -183,11 +183,19 @@ def summarise(
         fl_views.append(b)
         excess.append(p.closed_at - p.t - a)
         by_reason.setdefault(cg.reason, []).append(p.closed_at - p.t - a)
+    # The first pose's floor is bimodal (SPEC.md 5.3: a K0 instant's report leaves at least
+    # 1 s after it, a K1 instant's 0.5 s), so the median of all first poses is whichever
+    # half has more indices: each half, and its count, separately.
+    halves: dict[int, tuple[list[float], list[float]]] = {0: ([], []), 1: ([], [])}
     for p in first.values():
         fg = by_key.get((p.robot % (1 << SLOT_SHIFT), p.index))
         if fg is not None:
-            fl_second.append(floors(fg, run.slots)[2])
-            excess_first.append(p.closed_at - p.t - floors(fg, run.slots)[2])
+            second = floors(fg, run.slots)[2]
+            fl_second.append(second)
+            excess_first.append(p.closed_at - p.t - second)
+            lat, floor = halves[p.index % 2]
+            lat.append(p.closed_at - p.t)
+            floor.append(second)
     res: dict[str, Any] = {
         "run": name,
         "groups": len(first_groups),
@@ -218,16 +226,6 @@ def summarise(
     k0 = [x for p, x in zip(closed, lat_closed, strict=True) if p.index % 2 == 0]
     k1 = [x for p, x in zip(closed, lat_closed, strict=True) if p.index % 2 == 1]
     res["closed latency K0 / K1 median"] = f"{pct(k0, 50):.3f} / {pct(k1, 50):.3f}"
-    # The first pose's floor is bimodal (SPEC.md 5.3: a K0 instant's report leaves at least
-    # 1 s after it, a K1 instant's 0.5 s), so the median of all first poses is whichever
-    # half has more indices: each half, and its count, separately.
-    halves: dict[int, tuple[list[float], list[float]]] = {0: ([], []), 1: ([], [])}
-    for p in first.values():
-        fg = by_key.get((p.robot % (1 << SLOT_SHIFT), p.index))
-        if fg is not None:
-            lat, floor = halves[p.index % 2]
-            lat.append(p.closed_at - p.t)
-            floor.append(floors(fg, run.slots)[2])
     for k, (lat, floor) in halves.items():
         res[f"first pose latency_s, K{k} indices"] = dist(lat)
         res[f"floor (2nd view), K{k} indices"] = (

@@ -368,9 +368,15 @@ class Store:
             raise
 
     def _give_back(self, conn: sqlite3.Connection) -> None:
+        """A read's connection back to the pool; closed instead once the store is."""
         with self._readers_cv:
-            self._readers.append(conn)
+            if not self._closed:
+                self._readers.append(conn)
+                self._readers_cv.notify()
+                return
+            self._readers_open -= 1
             self._readers_cv.notify()
+        conn.close()
 
     # --- writes ---------------------------------------------------------------------------
     def add_pose(self, pose: dict[str, Any]) -> bytes | None:
@@ -473,7 +479,7 @@ class Store:
             log.error(
                 "store %s: %d rows could not be written: %s", self.path, lost, self.last_error
             )
-        with self._readers_cv:  # the idle read connections (a read still running keeps its own)
+        with self._readers_cv:  # the idle read connections (a read still running closes its own)
             idle, self._readers = self._readers, []
             self._readers_open -= len(idle)
         for conn in idle:
